@@ -1,0 +1,235 @@
+"""Camera models and poses: the one place where conventions live.
+
+Conventions (pinned by tests/test_conventions.py):
+
+* Poses are ``cam_from_world`` everywhere in the code (COLMAP's world-to-camera):
+  ``x_cam = R @ x_world + t``. Files store ``world_from_cam``; conversion happens in
+  :mod:`limloc.dataset` only.
+* Camera parameters are in COLMAP's order and COLMAP's pixel convention (the
+  principal point is measured from the image's top-left *corner*).
+* Pixel coordinates in our arrays (keypoints, virtual images) put pixel *centres* at
+  integer coordinates: pixel ``(u, v)`` covers ``[u-0.5, u+0.5) x [v-0.5, v+0.5)``.
+  ``Camera.project`` returns such coordinates; ``COLMAP_PIXEL_OFFSET`` (+0.5) is added
+  only where COLMAP wants its own convention (pycolmap calls, model files).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from functools import cached_property
+
+import numpy as np
+import pycolmap
+
+from .errors import LimlocError
+
+# Our pixel centre u maps to COLMAP's u + 0.5.
+COLMAP_PIXEL_OFFSET = 0.5
+
+# COLMAP model name -> number of parameters.
+CAMERA_MODELS: dict[str, int] = {
+    "SIMPLE_PINHOLE": 3,
+    "PINHOLE": 4,
+    "SIMPLE_RADIAL": 4,
+    "RADIAL": 5,
+    "OPENCV": 8,
+    "OPENCV_FISHEYE": 8,
+}
+
+
+@dataclass(frozen=True)
+class Camera:
+    """A camera model by COLMAP name with COLMAP-ordered parameters."""
+
+    model: str
+    width: int
+    height: int
+    params: tuple[float, ...]
+
+    def __post_init__(self):
+        if self.model not in CAMERA_MODELS:
+            raise LimlocError(
+                f"unknown camera model {self.model!r} (expected one of {', '.join(CAMERA_MODELS)})"
+            )
+        n = CAMERA_MODELS[self.model]
+        if len(self.params) != n:
+            raise LimlocError(f"camera model {self.model} needs {n} params, got {len(self.params)}")
+        if not all(np.isfinite(self.params)):
+            raise LimlocError(f"camera params must be finite, got {list(self.params)}")
+        if int(self.width) <= 0 or int(self.height) <= 0:
+            raise LimlocError(f"camera size must be positive, got {self.width}x{self.height}")
+        if self.focal_lengths[0] <= 0 or self.focal_lengths[1] <= 0:
+            raise LimlocError(f"camera focal length must be positive, got {self.focal_lengths}")
+        object.__setattr__(self, "params", tuple(float(p) for p in self.params))
+        object.__setattr__(self, "width", int(self.width))
+        object.__setattr__(self, "height", int(self.height))
+
+    @property
+    def focal_lengths(self) -> tuple[float, float]:
+        p = self.params
+        if self.model in ("SIMPLE_PINHOLE", "SIMPLE_RADIAL", "RADIAL"):
+            return (p[0], p[0])
+        return (p[0], p[1])
+
+    @property
+    def size(self) -> tuple[int, int]:
+        """(W, H)."""
+        return (self.width, self.height)
+
+    @cached_property
+    def colmap(self) -> pycolmap.Camera:
+        return pycolmap.Camera(
+            model=self.model, width=self.width, height=self.height, params=list(self.params)
+        )
+
+    @property
+    def is_pinhole(self) -> bool:
+        return self.model in ("SIMPLE_PINHOLE", "PINHOLE")
+
+    def K(self) -> np.ndarray:
+        """(3, 3) intrinsic matrix in *our* pixel convention (centres at integers)."""
+        fx, fy = self.focal_lengths
+        cx, cy = self.params[1:3] if self.model in ("SIMPLE_PINHOLE", "SIMPLE_RADIAL", "RADIAL") else self.params[2:4]
+        return np.array(
+            [[fx, 0, cx - COLMAP_PIXEL_OFFSET], [0, fy, cy - COLMAP_PIXEL_OFFSET], [0, 0, 1.0]]
+        )
+
+    def project(self, points_cam: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Project camera-frame points to pixels.
+
+        Args:
+            points_cam: (N, 3) points in the camera frame.
+        Returns:
+            uv: (N, 2) float64 pixel coordinates, centres at integers (NaN where invalid).
+            valid: (N,) bool, in front of the camera (z > 0) and finite.
+        """
+        pts = np.asarray(points_cam, dtype=np.float64).reshape(-1, 3)
+        valid = pts[:, 2] > 1e-9
+        uv = np.full((len(pts), 2), np.nan)
+        if valid.any():
+            if self.is_pinhole:
+                K = self.K()
+                p = pts[valid]
+                uv[valid, 0] = K[0, 0] * p[:, 0] / p[:, 2] + K[0, 2]
+                uv[valid, 1] = K[1, 1] * p[:, 1] / p[:, 2] + K[1, 2]
+            else:
+                uv[valid] = self.colmap.img_from_cam(pts[valid]) - COLMAP_PIXEL_OFFSET
+        valid &= np.isfinite(uv).all(axis=1)
+        return uv, valid
+
+    def unproject(self, uv: np.ndarray) -> np.ndarray:
+        """Rays through pixels.
+
+        Args:
+            uv: (N, 2) pixel coordinates, centres at integers.
+        Returns:
+            (N, 3) camera-frame directions with z = 1.
+        """
+        uv = np.asarray(uv, dtype=np.float64).reshape(-1, 2)
+        if self.is_pinhole:
+            K = self.K()
+            xy = np.stack([(uv[:, 0] - K[0, 2]) / K[0, 0], (uv[:, 1] - K[1, 2]) / K[1, 1]], axis=1)
+        else:
+            xy = self.colmap.cam_from_img(uv + COLMAP_PIXEL_OFFSET)
+        return np.concatenate([xy, np.ones((len(xy), 1))], axis=1)
+
+    def in_image(self, uv: np.ndarray, margin: float = 0.0) -> np.ndarray:
+        """(N,) bool: pixel coordinates (centres at integers) inside the image (+margin px)."""
+        u, v = uv[:, 0], uv[:, 1]
+        return (
+            (u >= -0.5 - margin)
+            & (u < self.width - 0.5 + margin)
+            & (v >= -0.5 - margin)
+            & (v < self.height - 0.5 + margin)
+        )
+
+    def to_json(self) -> dict:
+        return {"model": self.model, "width": self.width, "height": self.height, "params": list(self.params)}
+
+    @staticmethod
+    def from_colmap(cam: pycolmap.Camera) -> "Camera":
+        return Camera(cam.model.name, int(cam.width), int(cam.height), tuple(float(p) for p in cam.params))
+
+
+@dataclass(frozen=True)
+class Pose:
+    """A rigid transform ``cam_from_world``: ``x_cam = R @ x_world + t``."""
+
+    R: np.ndarray = field(repr=False)
+    t: np.ndarray = field(repr=False)
+
+    def __post_init__(self):
+        R = np.asarray(self.R, dtype=np.float64).reshape(3, 3)
+        t = np.asarray(self.t, dtype=np.float64).reshape(3)
+        R.setflags(write=False)
+        t.setflags(write=False)
+        object.__setattr__(self, "R", R)
+        object.__setattr__(self, "t", t)
+
+    @staticmethod
+    def identity() -> "Pose":
+        return Pose(np.eye(3), np.zeros(3))
+
+    @staticmethod
+    def from_matrix(T: np.ndarray) -> "Pose":
+        T = np.asarray(T, dtype=np.float64)
+        return Pose(T[:3, :3], T[:3, 3])
+
+    @staticmethod
+    def from_world_from_cam(T: np.ndarray) -> "Pose":
+        """The file convention (camera-to-world) to ours."""
+        return Pose.from_matrix(T).inverse()
+
+    def matrix(self) -> np.ndarray:
+        """(4, 4) cam_from_world."""
+        T = np.eye(4)
+        T[:3, :3] = self.R
+        T[:3, 3] = self.t
+        return T
+
+    def world_from_cam(self) -> np.ndarray:
+        """(4, 4) camera-to-world, the file convention."""
+        return self.inverse().matrix()
+
+    def inverse(self) -> "Pose":
+        return Pose(self.R.T, -self.R.T @ self.t)
+
+    def __matmul__(self, other: "Pose") -> "Pose":
+        return Pose(self.R @ other.R, self.R @ other.t + self.t)
+
+    @property
+    def center(self) -> np.ndarray:
+        """(3,) camera centre in world coordinates."""
+        return -self.R.T @ self.t
+
+    @property
+    def viewing_direction(self) -> np.ndarray:
+        """(3,) optical axis (+z of the camera) in world coordinates."""
+        return self.R[2].copy()
+
+    def transform(self, points_world: np.ndarray) -> np.ndarray:
+        """(N, 3) world points -> (N, 3) camera-frame points."""
+        return np.asarray(points_world, dtype=np.float64) @ self.R.T + self.t
+
+    def to_rigid3d(self) -> pycolmap.Rigid3d:
+        return pycolmap.Rigid3d(self.matrix()[:3, :])
+
+    @staticmethod
+    def from_rigid3d(r: pycolmap.Rigid3d) -> "Pose":
+        return Pose.from_matrix(np.asarray(r.matrix()))
+
+    def qvec_wxyz(self) -> np.ndarray:
+        """(4,) rotation quaternion (w, x, y, z), hloc's results order."""
+        q = np.asarray(self.to_rigid3d().rotation.quat)  # pycolmap: (x, y, z, w)
+        return np.array([q[3], q[0], q[1], q[2]])
+
+
+def rotation_error_deg(R_est: np.ndarray, R_gt: np.ndarray) -> float:
+    """Angle of R_est @ R_gt^T in degrees."""
+    c = (np.trace(R_est @ R_gt.T) - 1) / 2
+    return float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
+
+
+def pose_error(est: Pose, gt: Pose) -> tuple[float, float]:
+    """(translation error of the camera centre in metres, rotation error in degrees)."""
+    return float(np.linalg.norm(est.center - gt.center)), rotation_error_deg(est.R, gt.R)

@@ -1,0 +1,35 @@
+"""limloc info DATASET"""
+
+from __future__ import annotations
+
+import json
+
+from ..dataset import load_dataset, summary
+
+
+def register(sub) -> None:
+    p = sub.add_parser("info", help="print a dataset's summary")
+    p.add_argument("dataset", help="dataset directory in the native format")
+    p.add_argument("--json", action="store_true", help="print the summary as JSON")
+    p.set_defaults(func=run)
+
+
+def format_summary(s: dict) -> str:
+    lines = [
+        f"dataset          {s['dataset']}",
+        f"reference images {s['reference_images']}",
+        f"query images     {s['query_images']}",
+        f"cloud points     {s['cloud_points']:,}" + (" (with colours)" if s["cloud_colors"] else ""),
+        "cloud extent (m) " + " x ".join(f"{x:.2f}" for x in s["cloud_extent_m"]),
+        f"camera models    {', '.join(s['camera_models'])}",
+        f"query GT poses   {'yes' if s['query_ground_truth'] else 'no'}",
+        f"reference depth  {'yes' if s['reference_depth'] else 'no'}",
+        f"query depth      {'yes' if s['query_depth'] else 'no'}",
+    ]
+    return "\n".join(lines)
+
+
+def run(args) -> int:
+    s = summary(load_dataset(args.dataset, load_points=True))
+    print(json.dumps(s, indent=1) if args.json else format_summary(s))
+    return 0

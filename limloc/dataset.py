@@ -1,0 +1,303 @@
+"""The native dataset format: load, validate and write.
+
+Layout (modelled on a NavVis-style export)::
+
+    DATASET/
+      pointcloud.ply                 registered cloud, world frame, metres (.pcd/.las accepted)
+      reference/images/...           image name = path relative to images/
+      reference/intrinsics.json      {"<name>": {"model", "width", "height", "params"}}
+      reference/extrinsics.json      {"<name>": {"world_from_cam": 4x4 row-major}}
+      reference/depth/<name>.png     optional uint16 depth in millimetres (ground truth only)
+      query/...                      same; extrinsics.json (ground truth) optional
+
+Intrinsics use COLMAP's parameter order and pixel convention (see limloc.camera). Poses are
+converted to ``cam_from_world`` here, once.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .camera import Camera, Pose
+from .cloud import CLOUD_SUFFIXES, Cloud, load_cloud
+from .errors import LimlocError
+
+ORTHONORMAL_TOL = 1e-3
+SPLITS = ("reference", "query")
+
+
+@dataclass(frozen=True)
+class View:
+    """One image of the dataset. ``pose`` is cam_from_world (None for a query without GT)."""
+
+    name: str
+    image_path: Path
+    camera: Camera
+    pose: Pose | None
+    depth_path: Path | None = None
+
+    def load_image(self, grayscale: bool = False) -> np.ndarray:
+        """(H, W, 3) uint8 RGB, or (H, W) uint8 when grayscale."""
+        import cv2
+
+        img = cv2.imread(str(self.image_path), cv2.IMREAD_GRAYSCALE if grayscale else cv2.IMREAD_COLOR)
+        if img is None:
+            raise LimlocError(f"{self.image_path}: unreadable image")
+        return img if grayscale else cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+
+    def load_depth(self) -> np.ndarray | None:
+        """(H, W) float32 depth in metres, 0 where unknown; None without a depth map."""
+        if self.depth_path is None:
+            return None
+        return read_depth(self.depth_path)
+
+
+@dataclass(frozen=True)
+class Dataset:
+    root: Path
+    cloud_path: Path
+    references: tuple[View, ...]
+    queries: tuple[View, ...] = ()
+    _cloud: list = field(default_factory=list, repr=False, compare=False)
+
+    @property
+    def cloud(self) -> Cloud:
+        """The registered cloud, loaded once on first use."""
+        if not self._cloud:
+            self._cloud.append(load_cloud(self.cloud_path))
+        return self._cloud[0]
+
+    def reference(self, name: str) -> View:
+        for v in self.references:
+            if v.name == name:
+                return v
+        raise LimlocError(f"{self.root}: no reference image named {name!r}")
+
+    @property
+    def has_query_gt(self) -> bool:
+        return bool(self.queries) and all(q.pose is not None for q in self.queries)
+
+    @property
+    def has_depth(self) -> bool:
+        return bool(self.references) and all(v.depth_path is not None for v in self.references)
+
+
+def read_depth(path: Path) -> np.ndarray:
+    import cv2
+
+    d = cv2.imread(str(path), cv2.IMREAD_ANYDEPTH)
+    if d is None:
+        raise LimlocError(f"{path}: unreadable depth map")
+    if d.dtype != np.uint16:
+        raise LimlocError(f"{path}: depth map must be uint16 millimetres, got {d.dtype}")
+    return d.astype(np.float32) / 1000.0
+
+
+def _read_json(path: Path) -> dict:
+    if not path.is_file():
+        raise LimlocError(f"{path}: file not found")
+    try:
+        data = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise LimlocError(f"{path}: malformed JSON ({e})") from e
+    if not isinstance(data, dict):
+        raise LimlocError(f"{path}: expected a JSON object keyed by image name")
+    return data
+
+
+def parse_camera(entry, where: str) -> Camera:
+    if not isinstance(entry, dict):
+        raise LimlocError(f"{where}: expected an object with model, width, height, params")
+    for key in ("model", "width", "height", "params"):
+        if key not in entry:
+            raise LimlocError(f"{where}: missing field {key!r}")
+    params = entry["params"]
+    if not isinstance(params, list) or not all(isinstance(p, (int, float)) for p in params):
+        raise LimlocError(f"{where}.params: expected a list of numbers")
+    for key in ("width", "height"):
+        if not isinstance(entry[key], int) or isinstance(entry[key], bool):
+            raise LimlocError(f"{where}.{key}: expected an integer, got {entry[key]!r}")
+    try:
+        return Camera(str(entry["model"]), entry["width"], entry["height"], tuple(params))
+    except LimlocError as e:
+        raise LimlocError(f"{where}: {e}") from e
+
+
+def parse_pose(entry, where: str) -> Pose:
+    if not isinstance(entry, dict) or "world_from_cam" not in entry:
+        raise LimlocError(f"{where}: missing field 'world_from_cam'")
+    try:
+        T = np.array(entry["world_from_cam"], dtype=np.float64)
+    except (TypeError, ValueError) as e:
+        raise LimlocError(f"{where}.world_from_cam: expected a 4x4 list of numbers") from e
+    if T.shape != (4, 4):
+        raise LimlocError(f"{where}.world_from_cam: expected 4x4, got shape {T.shape}")
+    if not np.isfinite(T).all():
+        raise LimlocError(f"{where}.world_from_cam: contains NaN or infinite values")
+    R = T[:3, :3]
+    err = np.abs(R @ R.T - np.eye(3)).max()
+    if err > ORTHONORMAL_TOL or np.linalg.det(R) < 0:
+        raise LimlocError(f"{where}.world_from_cam: rotation is not orthonormal (error {err:.2g})")
+    if np.abs(T[3] - [0, 0, 0, 1]).max() > 1e-9:
+        raise LimlocError(f"{where}.world_from_cam: last row must be [0, 0, 0, 1]")
+    # Re-orthonormalise within tolerance so downstream maths is exact.
+    U, _, Vt = np.linalg.svd(R)
+    T[:3, :3] = U @ Vt
+    return Pose.from_world_from_cam(T)
+
+
+def _image_size(path: Path) -> tuple[int, int]:
+    from PIL import Image, UnidentifiedImageError
+
+    try:
+        with Image.open(path) as im:
+            return im.size
+    except (UnidentifiedImageError, OSError) as e:
+        raise LimlocError(f"{path}: unreadable image ({e.__class__.__name__})") from e
+
+
+def _load_split(root: Path, split: str, need_poses: bool, check_images: bool) -> tuple[View, ...]:
+    base = root / split
+    intr = _read_json(base / "intrinsics.json")
+    extr_path = base / "extrinsics.json"
+    extr = _read_json(extr_path) if (need_poses or extr_path.exists()) else {}
+    views = []
+    for name in sorted(intr):
+        cam = parse_camera(intr[name], f"{base / 'intrinsics.json'}[{name!r}]")
+        pose = None
+        if name in extr:
+            pose = parse_pose(extr[name], f"{extr_path}[{name!r}]")
+        elif need_poses or extr:
+            raise LimlocError(f"{extr_path}: no pose for image {name!r}")
+        img = base / "images" / name
+        if check_images:
+            if not img.is_file():
+                raise LimlocError(f"{img}: image listed in intrinsics.json is missing")
+            size = _image_size(img)
+            if size != cam.size:
+                raise LimlocError(
+                    f"{img}: image is {size[0]}x{size[1]} but intrinsics.json says {cam.width}x{cam.height}"
+                )
+        depth = base / "depth" / (name + ".png")
+        views.append(View(name, img, cam, pose, depth if depth.is_file() else None))
+    for name in extr:
+        if name not in intr:
+            raise LimlocError(f"{extr_path}: image {name!r} has a pose but no intrinsics")
+    return tuple(views)
+
+
+def find_cloud(root: Path) -> Path:
+    for suffix in CLOUD_SUFFIXES:
+        p = root / f"pointcloud{suffix}"
+        if p.is_file():
+            return p
+    raise LimlocError(f"{root}: no pointcloud.ply (or .pcd/.las) found")
+
+
+def load_dataset(root: str | os.PathLike, check_images: bool = True, load_points: bool = False) -> Dataset:
+    """Load and validate a dataset. Raises LimlocError naming the file and field at fault."""
+    root = Path(root)
+    if not root.is_dir():
+        raise LimlocError(f"{root}: dataset directory not found")
+    cloud_path = find_cloud(root)
+    refs = _load_split(root, "reference", need_poses=True, check_images=check_images)
+    if not refs:
+        raise LimlocError(f"{root / 'reference' / 'intrinsics.json'}: no reference images")
+    queries = _load_split(root, "query", False, check_images) if (root / "query").is_dir() else ()
+    ds = Dataset(root, cloud_path, refs, queries)
+    if load_points:
+        _ = ds.cloud
+    return ds
+
+
+# ---------------------------------------------------------------------------- writing
+
+
+class DatasetWriter:
+    """Builds a dataset in a temporary sibling directory and renames it when complete."""
+
+    def __init__(self, out: str | os.PathLike, overwrite: bool = False):
+        self.out = Path(out)
+        if self.out.exists() and not overwrite:
+            raise LimlocError(f"{self.out}: output exists (pass --overwrite to replace it)")
+        self.tmp = self.out.with_name(f".{self.out.name}.partial")
+        shutil.rmtree(self.tmp, ignore_errors=True)
+        self.tmp.mkdir(parents=True)
+        self.intr: dict[str, dict] = {s: {} for s in SPLITS}
+        self.extr: dict[str, dict] = {s: {} for s in SPLITS}
+
+    def image_path(self, split: str, name: str) -> Path:
+        p = self.tmp / split / "images" / name
+        p.parent.mkdir(parents=True, exist_ok=True)
+        return p
+
+    def depth_path(self, split: str, name: str) -> Path:
+        p = self.tmp / split / "depth" / (name + ".png")
+        p.parent.mkdir(parents=True, exist_ok=True)
+        return p
+
+    def add_view(self, split: str, name: str, camera: Camera, pose: Pose | None) -> None:
+        self.intr[split][name] = camera.to_json()
+        if pose is not None:
+            self.extr[split][name] = {"world_from_cam": pose.world_from_cam().tolist()}
+
+    def write_depth(self, split: str, name: str, depth_m: np.ndarray) -> None:
+        import cv2
+
+        mm = np.clip(np.nan_to_num(depth_m, nan=0.0) * 1000.0 + 0.5, 0, 65535).astype(np.uint16)
+        cv2.imwrite(str(self.depth_path(split, name)), mm)
+
+    def cloud_path(self) -> Path:
+        return self.tmp / "pointcloud.ply"
+
+    def commit(self) -> Path:
+        for split in SPLITS:
+            if not self.intr[split]:
+                continue
+            d = self.tmp / split
+            d.mkdir(parents=True, exist_ok=True)
+            (d / "intrinsics.json").write_text(json.dumps(self.intr[split], indent=1))
+            if self.extr[split]:
+                (d / "extrinsics.json").write_text(json.dumps(self.extr[split], indent=1))
+        if self.out.exists():
+            shutil.rmtree(self.out)
+        os.replace(self.tmp, self.out)
+        return self.out
+
+    def abort(self) -> None:
+        shutil.rmtree(self.tmp, ignore_errors=True)
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, exc_type, exc, tb):
+        if exc_type is not None:
+            self.abort()
+        return False
+
+
+def summary(ds: Dataset) -> dict:
+    """Counts, cloud size/extent, camera models, ground truth presence."""
+    cloud = ds.cloud
+    lo, hi = cloud.extent
+    models = sorted({v.camera.model for v in ds.references + ds.queries})
+    return {
+        "dataset": str(ds.root),
+        "reference_images": len(ds.references),
+        "query_images": len(ds.queries),
+        "cloud_points": len(cloud),
+        "cloud_colors": cloud.rgb is not None,
+        "cloud_min": [round(float(x), 4) for x in lo],
+        "cloud_max": [round(float(x), 4) for x in hi],
+        "cloud_extent_m": [round(float(x), 4) for x in hi - lo],
+        "camera_models": models,
+        "query_ground_truth": ds.has_query_gt,
+        "reference_depth": ds.has_depth,
+        "query_depth": bool(ds.queries) and all(q.depth_path is not None for q in ds.queries),
+    }
