@@ -1,0 +1,1 @@
+"""Web viewer for limloc maps (viser). Imports limloc; limloc never imports it."""
