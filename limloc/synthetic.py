@@ -724,14 +724,6 @@ def demo_poses(scene: Scene | None = None, n_ref: int = DEMO_N_REF,
     return refs, queries
 
 
-def _recompress_png(path: Path) -> None:
-    """Rewrite a PNG at maximum compression (depth maps of planar scenes shrink about 5x)."""
-    import cv2
-
-    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-    cv2.imwrite(str(path), img, [cv2.IMWRITE_PNG_COMPRESSION, 9])
-
-
 def write_scene_dataset(out: str | os.PathLike, scene: Scene, ref_poses: list[Pose], query_poses: list[Pose],
                         camera: Camera, cloud_spacing: float = 0.01, seed: int = 0, overwrite: bool = False,
                         jpeg_quality: int = 95, supersample: int = 2, progress: bool = False) -> Path:
@@ -757,7 +749,6 @@ def write_scene_dataset(out: str | os.PathLike, scene: Scene, ref_poses: list[Po
                 if not ok:
                     raise LimlocError(f"{w.image_path(split, name)}: could not write image")
                 w.write_depth(split, name, r.depth)
-                _recompress_png(w.depth_path(split, name))
                 w.add_view(split, name, camera, pose)
                 if progress:
                     print(f"rendered {split}/{name}", file=sys.stderr)
