@@ -209,7 +209,8 @@ class Pose:
 
     def transform(self, points_world: np.ndarray) -> np.ndarray:
         """(N, 3) world points -> (N, 3) camera-frame points."""
-        return np.asarray(points_world, dtype=np.float64) @ self.R.T + self.t
+        # einsum, not BLAS: a (N,3)x(3,3) gemm gains nothing from threads and stalls under load.
+        return np.einsum("ij,kj->ik", np.asarray(points_world, dtype=np.float64), self.R) + self.t
 
     def to_rigid3d(self) -> pycolmap.Rigid3d:
         return pycolmap.Rigid3d(self.matrix()[:3, :])

@@ -1,0 +1,150 @@
+"""Lifting keypoints through virtual images."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from limloc.camera import Camera, Pose
+from limloc.errors import LimlocError
+from limloc.lift import (
+    LIFT_AMBIGUOUS,
+    LIFT_DIRECT,
+    LIFT_NEAREST,
+    LIFT_NONE,
+    LiftConfig,
+    lift_keypoints,
+)
+from limloc.virtual_image import VirtualImage, render_virtual_image
+
+OFF = LiftConfig(max_px=1.5, edge_mode="off")
+EDGE = dict(edge_radius_px=2.0, edge_abs_tol=0.05, edge_rel_tol=0.03)
+
+
+def _vimg(points: dict[tuple[int, int], tuple[int, float]], h: int = 20, w: int = 30) -> VirtualImage:
+    """Virtual image from {(col, row): (cloud index, depth)}."""
+    index = np.full((h, w), -1, np.int64)
+    depth = np.zeros((h, w), np.float32)
+    for (c, r), (i, z) in points.items():
+        index[r, c] = i
+        depth[r, c] = z
+    return VirtualImage(index, depth)
+
+
+def test_direct_nearest_none():
+    vimg = _vimg({(10, 5): (7, 2.0), (20, 5): (8, 2.0)})
+    kp = np.array(
+        [
+            [10.3, 4.8],  # inside pixel (10, 5)
+            [21.2, 5.9],  # empty pixel; (20, 5) centre at 1.56 px > 1.5
+            [21.0, 5.5],  # empty pixel (21, 6); (20, 5) centre at 1.12 px
+            [15.0, 5.0],  # nothing within 1.5 px
+            [-5.0, 3.0],  # outside the image
+        ],
+        np.float32,
+    )
+    lift = lift_keypoints(kp, vimg, OFF)
+    assert lift.point_idx.dtype == np.int64 and lift.reason.dtype == np.uint8
+    assert lift.point_idx.tolist() == [7, -1, 8, -1, -1]
+    assert lift.reason.tolist() == [LIFT_DIRECT, LIFT_NONE, LIFT_NEAREST, LIFT_NONE, LIFT_NONE]
+    assert lift.ratio == pytest.approx(0.4)
+
+
+def test_nearest_takes_the_closest_pixel_centre():
+    vimg = _vimg({(9, 5): (1, 2.0), (11, 5): (2, 2.0)})
+    lift = lift_keypoints(np.array([[10.4, 5.0], [9.6, 5.0]], np.float32), vimg, OFF)
+    assert lift.point_idx.tolist() == [2, 1]
+    assert (lift.reason == LIFT_NEAREST).all()
+
+
+def test_max_px_controls_the_search():
+    vimg = _vimg({(10, 5): (3, 2.0)})
+    kp = np.array([[12.0, 5.0]], np.float32)
+    assert lift_keypoints(kp, vimg, LiftConfig(max_px=1.5, edge_mode="off")).point_idx[0] == -1
+    assert lift_keypoints(kp, vimg, LiftConfig(max_px=2.0, edge_mode="off")).point_idx[0] == 3
+    # max_px = 0: own pixel only.
+    assert lift_keypoints(np.array([[10.4, 5.4]], np.float32), vimg, LiftConfig(max_px=0)).point_idx[0] == 3
+
+
+def _edge_image():
+    """Left half (cols < 15) a near surface at 1 m, right half a far one at 3 m, all occupied."""
+    pts = {}
+    for r in range(20):
+        for c in range(30):
+            pts[(c, r)] = (r * 30 + c, 1.0 if c < 15 else 3.0)
+    return _vimg(pts)
+
+
+def test_edge_modes():
+    vimg = _edge_image()
+    # Disc of radius 2 px = 13 pixels. On the first far column: 4 near, 9 far pixels.
+    on_edge = np.array([[15.0, 10.0]], np.float32)
+    # Two columns into the near side: 12 near pixels, 1 far.
+    near_side = np.array([[13.0, 10.0]], np.float32)
+    flat = np.array([[25.0, 10.0]], np.float32)
+    kp = np.vstack([on_edge, near_side, flat])
+    off = lift_keypoints(kp, vimg, OFF)
+    assert off.point_idx.tolist() == [10 * 30 + 15, 10 * 30 + 13, 10 * 30 + 25]
+    rej = lift_keypoints(kp, vimg, LiftConfig(edge_mode="reject", **EDGE))
+    assert rej.reason.tolist() == [LIFT_AMBIGUOUS, LIFT_AMBIGUOUS, LIFT_DIRECT]
+    assert rej.point_idx.tolist() == [-1, -1, 10 * 30 + 25]
+    nearer = lift_keypoints(kp, vimg, LiftConfig(edge_mode="nearer", **EDGE))
+    assert vimg.depth.ravel()[nearer.point_idx[0]] == pytest.approx(1.0)
+    assert nearer.point_idx[1:].tolist() == [10 * 30 + 13, 10 * 30 + 25]
+    # Majority keeps each keypoint's own pixel: both sit on their neighbourhood's main surface.
+    maj = lift_keypoints(kp, vimg, LiftConfig(edge_mode="majority", **EDGE))
+    assert maj.point_idx.tolist() == off.point_idx.tolist()
+    assert maj.reason.tolist() == [LIFT_DIRECT] * 3
+
+
+def test_majority_rejects_a_minority_surface():
+    # A single far pixel inside a near surface: a keypoint on it is left unlifted.
+    pts = {(c, r): (r * 30 + c, 1.0) for r in range(20) for c in range(30)}
+    pts[(10, 10)] = (999, 3.0)
+    lift = lift_keypoints(np.array([[10.0, 10.0], [20.0, 10.0]], np.float32), _vimg(pts), LiftConfig(edge_mode="majority", **EDGE))
+    assert lift.point_idx.tolist() == [-1, 10 * 30 + 20]
+    assert lift.reason.tolist() == [LIFT_AMBIGUOUS, LIFT_DIRECT]
+
+
+def test_median_moves_off_a_minority_surface():
+    pts = {(c, r): (r * 30 + c, 1.0) for r in range(20) for c in range(30)}
+    pts[(10, 10)] = (999, 3.0)  # a leaked far point inside a near surface
+    kp = np.array([[10.2, 10.0], [13.0, 10.0], [20.0, 10.0]], np.float32)
+    lift = lift_keypoints(kp, _vimg(pts), LiftConfig(edge_mode="median", **EDGE))
+    # Moved to the closest near-surface pixel (11, 10); others untouched.
+    assert lift.point_idx.tolist() == [10 * 30 + 11, 10 * 30 + 13, 10 * 30 + 20]
+    assert lift.reason.tolist() == [LIFT_NEAREST, LIFT_DIRECT, LIFT_DIRECT]
+    # On a straight edge the keypoint stays on the side that holds most of its neighbourhood.
+    vimg = _edge_image()
+    lift = lift_keypoints(np.array([[15.0, 10.0], [14.0, 10.0]], np.float32), vimg, LiftConfig(edge_mode="median", **EDGE))
+    assert vimg.depth.ravel()[lift.point_idx].tolist() == [3.0, 1.0]
+
+
+def test_default_config_lifts_across_holes():
+    """The default reaches 2.5 px, so sparse virtual images still lift."""
+    vimg = _vimg({(10, 5): (3, 2.0)})
+    assert lift_keypoints(np.array([[12.0, 6.0]], np.float32), vimg).point_idx.tolist() == [3]
+
+
+def test_fisheye_camera_lift():
+    cam = Camera("OPENCV_FISHEYE", 64, 48, (30.0, 30.0, 32.0, 24.0, 0.1, -0.02, 0.0, 0.0))
+    xyz = np.array([[0.8, -0.4, 1.0], [-0.5, 0.3, 1.2]])
+    uv, ok = cam.project(xyz)
+    assert ok.all()
+    vimg = render_virtual_image(xyz, np.arange(2), cam, Pose.identity())
+    lift = lift_keypoints((uv + [0.3, -0.2]).astype(np.float32), vimg, LiftConfig())
+    assert lift.point_idx.tolist() == [0, 1]
+
+
+def test_bad_input():
+    vimg = _vimg({})
+    with pytest.raises(LimlocError, match="shape"):
+        lift_keypoints(np.zeros((3, 3), np.float32), vimg)
+    with pytest.raises(LimlocError, match="NaN"):
+        lift_keypoints(np.array([[np.nan, 1.0]], np.float32), vimg)
+    with pytest.raises(LimlocError):
+        LiftConfig(max_px=-1)
+    with pytest.raises(LimlocError):
+        LiftConfig(edge_mode="vote")
+    empty = lift_keypoints(np.zeros((0, 2), np.float32), vimg)
+    assert empty.point_idx.shape == (0,) and empty.ratio == 0.0
