@@ -1,0 +1,191 @@
+"""The map builder end to end on a few images of the demo scene."""
+
+from __future__ import annotations
+
+import json
+import os
+import pickle
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pycolmap
+import pytest
+from scipy.spatial import cKDTree
+
+from limloc.build import BuildConfig, build_map, compact_points, lift_error_summary, process_reference_image
+from limloc.cli import main
+from limloc.dataset import load_dataset
+from limloc.errors import LimlocError
+from limloc.features import FeatureConfig
+from limloc.lift import LiftConfig
+from limloc.mapio import load_map, read_features_h5
+
+NAMES = ["ref_000.jpg", "ref_001.jpg", "ref_002.jpg"]
+# The demo cloud is a 1.9 cm grid: at 2-3 m a point every 3-5 px, so lifting needs a wider search.
+CONFIG = BuildConfig(lift=LiftConfig(max_px=4.0), features=FeatureConfig(max_keypoints=400))
+
+
+@pytest.fixture(scope="module")
+def demo(demo_dataset):
+    return load_dataset(demo_dataset)
+
+
+@pytest.fixture(scope="module")
+def built(demo, tmp_path_factory):
+    out = tmp_path_factory.mktemp("build") / "map"
+    stats = build_map(demo, out, CONFIG, progress=False, names=NAMES)
+    return out, stats
+
+
+def small_dataset(src: Path, dst: Path, names, with_depth: bool) -> Path:
+    """A dataset of a few demo references (files linked, JSON filtered)."""
+    ref = dst / "reference"
+    (ref / "images").mkdir(parents=True)
+    os.symlink(src / "pointcloud.ply", dst / "pointcloud.ply")
+    for f in ("intrinsics.json", "extrinsics.json"):
+        d = json.loads((src / "reference" / f).read_text())
+        (ref / f).write_text(json.dumps({n: d[n] for n in names}))
+    for n in names:
+        os.symlink(src / "reference" / "images" / n, ref / "images" / n)
+        if with_depth:
+            (ref / "depth").mkdir(exist_ok=True)
+            os.symlink(src / "reference" / "depth" / (n + ".png"), ref / "depth" / (n + ".png"))
+    return dst
+
+
+def test_stats_schema(built):
+    out, stats = built
+    assert json.loads((out / "stats.json").read_text()) == json.loads(json.dumps(stats))
+    assert set(stats["images"]) == set(NAMES)
+    for s in stats["images"].values():
+        assert set(s) == {"keypoints", "lifted", "lift_ratio", "visible_points", "frustum_points", "seconds"}
+        assert 0 < s["lifted"] <= s["keypoints"] <= 400
+        assert 0 < s["visible_points"] <= s["frustum_points"]
+    t = stats["totals"]
+    assert set(t) == {"images", "keypoints", "lifted", "lift_ratio", "points3D", "seconds"}
+    assert t["images"] == 3 and t["keypoints"] == sum(s["keypoints"] for s in stats["images"].values())
+    assert t["lift_ratio"] >= 0.9
+    assert 0 < t["points3D"] <= t["lifted"]
+    cfg = stats["config"]
+    assert cfg["lift"]["max_px"] == 4.0 and cfg["features"]["max_keypoints"] == 400
+    assert cfg["visibility"] == json.loads(json.dumps(CONFIG.to_dict()["visibility"]))
+    v = stats["visibility"]
+    assert v["precision"] > 0.8 and v["recall"] > 0.8
+    assert 0 <= v["precision_loose"] <= 1 and 0 <= v["recall_loose"] <= 1
+    e = stats["lift_error_m"]
+    assert e["count"] > 0.9 * t["lifted"]
+    assert e["median"] < 0.02 and e["frac_below_0.10"] > 0.95
+    assert e["frac_below_0.01"] <= e["frac_below_0.03"] <= e["frac_below_0.10"]
+    assert sum(stats["lift_reasons"].values()) == t["keypoints"]
+
+
+def test_map_geometry(built, demo):
+    out, stats = built
+    m = load_map(out)
+    assert m.names == NAMES
+    cloud = demo.cloud.xyz
+    rec = pycolmap.Reconstruction(str(out / "sfm"))
+    pts = rec.points3D
+    xyz = np.array([p.xyz for p in pts.values()])
+    # Every Point3D is a cloud point, exactly, with the cloud's colour, and no point twice.
+    dist, src = cKDTree(cloud).query(xyz)
+    assert (dist == 0).all()
+    np.testing.assert_array_equal(cloud[src], xyz)
+    np.testing.assert_array_equal(np.array([p.color for p in pts.values()]), demo.cloud.rgb[src])
+    assert len(np.unique(src)) == len(src)
+
+    # The taken pixel's centre is within max_px of the keypoint, or (where "median" moves off a
+    # depth edge) within edge_radius_px of the keypoint's own pixel centre; the point lies in the
+    # taken pixel.
+    h = np.sqrt(0.5)
+    max_err = max(CONFIG.lift.max_px + h, CONFIG.lift.edge_radius_px + 2 * h)
+    name_of = {iid: im.name for iid, im in rec.images.items()}
+    for name in NAMES:
+        kp = m.keypoints[name]
+        ids = m.point3d_ids(name)
+        assert (ids >= 0).sum() == stats["images"][name]["lifted"]
+        hit = ids >= 0
+        uv, ok = m.camera(name).project(m.pose(name).transform(m.points_xyz(ids[hit])))
+        assert ok.all()
+        assert np.linalg.norm(uv - kp[hit], axis=1).max() <= max_err
+        # Tracks list this keypoint.
+        for k in np.flatnonzero(hit)[:20]:
+            track = {(name_of[e.image_id], e.point2D_idx) for e in pts[int(ids[k])].track.elements}
+            assert (name, int(k)) in track
+    # Consecutive references overlap: some points are seen from several images.
+    multi = [p for p in pts.values() if len({e.image_id for e in p.track.elements}) > 1]
+    assert len(multi) > 10
+
+
+def test_features_file(built):
+    out, _ = built
+    f = read_features_h5(out / "features.h5")
+    assert set(f) == set(NAMES)
+    for feats in f.values():
+        assert feats.keypoints.dtype == np.float32 and feats.descriptors.shape[1] == 128
+
+
+def test_process_reference_image_is_picklable(demo):
+    view = demo.reference(NAMES[0])
+    cfg = replace(CONFIG, features=FeatureConfig(max_keypoints=50))
+    args = pickle.loads(pickle.dumps((view, demo.cloud.xyz[:1000], cfg)))
+    r = process_reference_image(*args, with_ground_truth=False)
+    back = pickle.loads(pickle.dumps(r))
+    np.testing.assert_array_equal(back.point_idx, r.point_idx)
+    assert back.vis_counts is None and back.lift_errors is None
+    assert len(back.features) == len(r.point_idx) <= 50
+
+
+def test_compact_points():
+    used, pok = compact_points({"a": np.array([5, -1, 9, 5]), "b": np.array([9, 2]), "c": np.zeros(0, np.int64)})
+    np.testing.assert_array_equal(used, [2, 5, 9])
+    np.testing.assert_array_equal(pok["a"], [1, -1, 2, 1])
+    np.testing.assert_array_equal(pok["b"], [2, 0])
+    assert pok["c"].shape == (0,)
+
+
+def test_lift_error_summary():
+    s = lift_error_summary(np.array([0.005, 0.02, 0.05, 0.2]))
+    assert s["count"] == 4 and s["median"] == pytest.approx(0.035)
+    assert s["frac_below_0.01"] == 0.25 and s["frac_below_0.03"] == 0.5 and s["frac_below_0.10"] == 0.75
+    assert lift_error_summary(np.zeros(0))["median"] is None
+
+
+def test_bad_names_and_existing_output(demo, tmp_path):
+    with pytest.raises(LimlocError, match="no reference image named"):
+        build_map(demo, tmp_path / "m", CONFIG, progress=False, names=["nope.jpg"])
+    (tmp_path / "exists").mkdir()
+    (tmp_path / "exists" / "keep").write_text("x")
+    with pytest.raises(LimlocError, match="exists"):
+        build_map(demo, tmp_path / "exists", CONFIG, progress=False, names=NAMES[:1])
+    assert (tmp_path / "exists" / "keep").read_text() == "x"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["exists"]
+
+
+def test_cli(demo_dataset, tmp_path, capsys):
+    ds = small_dataset(demo_dataset, tmp_path / "ds", NAMES[:1], with_depth=False)
+    out = tmp_path / "map"
+    argv = ["build-map", str(ds), str(out), "--max-keypoints", "100", "--max-px", "4",
+            "--visibility", "zbuffer", "--quiet"]
+    assert main(argv) == 0
+    printed = capsys.readouterr().out
+    assert "lifted" in printed and "points3D" in printed and "visibility" not in printed
+    stats = json.loads((out / "stats.json").read_text())
+    assert "visibility" not in stats and "lift_error_m" not in stats
+    assert stats["config"]["visibility"]["mode"] == "zbuffer"
+    assert stats["config"]["features"]["max_keypoints"] == 100
+    assert stats["totals"]["images"] == 1
+    load_map(out)
+    assert main(argv) == 2  # exists
+    assert "exists" in capsys.readouterr().err
+    assert main(argv + ["--overwrite", "--s-min", "2", "--s-max", "1"]) == 2  # bad shell
+    assert main(argv + ["--overwrite"]) == 0
+
+
+def test_cli_defaults_come_from_configs():
+    from limloc.cli import build_parser
+    from limloc.commands.build_map import config_from_args
+
+    args = build_parser().parse_args(["build-map", "d", "o"])
+    assert config_from_args(args) == BuildConfig()
