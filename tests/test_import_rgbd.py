@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import warnings
+from dataclasses import replace
 from pathlib import Path
 
 import cv2
@@ -138,9 +139,14 @@ def test_voxel_grid_merging_matches_one_shot():
 
 def test_config_validation():
     for bad in (dict(query_every=1), dict(query_every=-2), dict(reference_every=0), dict(voxel=0.0),
-                dict(max_depth=float("nan")), dict(min_samples=0)):
+                dict(max_depth=float("nan")), dict(min_samples=0), dict(fusion="mesh"), dict(trunc_voxels=1.0),
+                dict(trunc_voxels=float("inf")), dict(min_weight=0.5), dict(min_weight=float("nan"))):
         with pytest.raises(LimlocError):
             RgbdImportConfig(**bad)
+    # The voxel defaults per fusion; an explicit one is kept.
+    assert (RgbdImportConfig().fusion, RgbdImportConfig().voxel) == ("tsdf", 0.005)
+    assert RgbdImportConfig(fusion="points").voxel == 0.01
+    assert RgbdImportConfig(fusion="points", voxel=0.02).voxel == 0.02
 
 
 # ---------------------------------------------------------------------------- import
@@ -157,7 +163,7 @@ def test_fused_points_are_exact_back_projections(tmp_path):
     T2 = world_from_cam(-0.2, yaw_deg=-30, pitch_deg=15)
     mm2 = write_frame(src, 2, T2, plane_depth(T2, WALL_Z))
     out = tmp_path / "ds"
-    stats = import_rgbd(src, out, RgbdImportConfig(query_every=0, reference_every=1, voxel=1e-4))
+    stats = import_rgbd(src, out, RgbdImportConfig(query_every=0, reference_every=1, voxel=1e-4, fusion="points"))
     assert stats["references"] == 2 and stats["queries"] == 0
     cloud = load_dataset(out).cloud
     expected = np.concatenate([exact_points(T, mm), exact_points(T2, mm2)])
@@ -175,7 +181,7 @@ def test_split_fusion_and_ground_truth_depth(tmp_path):
     src = tmp_path / "src"
     depths = make_sequence(src, 10, markers={2: 3.0, 7: 3.0, 4: 2.5})
     out = tmp_path / "ds"
-    stats = import_rgbd(src, out, RgbdImportConfig(query_every=5, reference_every=2, voxel=0.01))
+    stats = import_rgbd(src, out, RgbdImportConfig(query_every=5, reference_every=2, voxel=0.01, fusion="points"))
     ds = load_dataset(out, load_points=True)
     names = lambda views: sorted(v.name for v in views)  # noqa: E731
     assert names(ds.queries) == ["frame-000004.color.png", "frame-000014.color.png"]
@@ -201,6 +207,56 @@ def test_split_fusion_and_ground_truth_depth(tmp_path):
     assert meta["importer"] == "rgbd" and meta["options"]["query_every"] == 5
 
 
+def test_tsdf_cloud_lies_on_the_known_geometry(tmp_path):
+    """Tilted, overlapping views of the wall: the TSDF zero crossing lies on it, about one point
+    per voxel, with its colour. Measured: median |z - wall| 0.1 mm, max 6 mm (edges of single
+    views, where the 4 cm pixel footprint makes depth a staircase); a principal point off by
+    half a pixel (Open3D reads pixels by truncation) gives 0.9 mm and 11 mm."""
+    src = tmp_path / "src"
+    write_intrinsics(src)
+    views = [(0.3, 12, -8), (-0.2, -12, 8), (0.0, 3, 10), (0.1, -5, -10)]
+    for i, (x, yaw, pitch) in enumerate(views):
+        T = world_from_cam(x, yaw_deg=yaw, pitch_deg=pitch)
+        write_frame(src, 2 * i, T, plane_depth(T, WALL_Z))
+    voxel = 0.02
+    out = tmp_path / "ds"
+    config = RgbdImportConfig(query_every=0, reference_every=1, voxel=voxel, fusion="tsdf", min_weight=1.0)
+    stats = import_rgbd(src, out, config)
+    cloud = load_dataset(out).cloud
+    assert stats["cloud_points"] == len(cloud) > 10_000
+    err = np.abs(cloud.xyz[:, 2] - WALL_Z)
+    assert np.median(err) < 3e-4
+    assert err.max() < 0.4 * voxel
+    spacing, _ = cKDTree(cloud.xyz).query(cloud.xyz, k=2)
+    assert np.median(spacing[:, 1]) <= voxel
+    np.testing.assert_array_equal(np.unique(cloud.rgb, axis=0), [COLOR])
+    # min_weight counts frames: four keeps the part every view saw, five nothing.
+    all_four = import_rgbd(src, tmp_path / "ds4", replace(config, min_weight=4.0))["cloud_points"]
+    assert 1000 < all_four < len(cloud) / 2
+    assert np.abs(load_dataset(tmp_path / "ds4").cloud.xyz[:, 2] - WALL_Z).max() < 0.25 * voxel
+    with pytest.raises(LimlocError, match="fused cloud has 0 points"):
+        import_rgbd(src, tmp_path / "ds5", replace(config, min_weight=5.0))
+    assert no_output(tmp_path / "ds5")
+
+
+def test_tsdf_fuses_non_query_frames_only(tmp_path):
+    # As test_split_fusion_and_ground_truth_depth: queries see a plane at z = 3, one fused-only
+    # frame one at z = 2.5, the rest the wall. min_weight=1 keeps single-frame surfaces.
+    src = tmp_path / "src"
+    make_sequence(src, 10, markers={2: 3.0, 7: 3.0, 4: 2.5})
+    out = tmp_path / "ds"
+    voxel = 0.02
+    config = RgbdImportConfig(query_every=5, reference_every=2, voxel=voxel, fusion="tsdf", min_weight=1.0)
+    stats = import_rgbd(src, out, config)
+    assert stats["fused_frames"] == 8
+    z = load_dataset(out).cloud.xyz[:, 2]
+    on_wall, on_marker = np.abs(z - WALL_Z) < voxel, np.abs(z - 2.5) < voxel
+    assert on_wall.sum() > 500 and on_marker.sum() > 100, "a fused-only frame must reach the cloud"
+    assert not (np.abs(z - 3.0) < 0.2).any(), "a query's depth leaked into the cloud"
+    assert (on_wall | on_marker).all()
+    assert json.loads((out / "import.json").read_text())["options"]["fusion"] == "tsdf"
+
+
 def test_max_depth_and_invalid_depth(tmp_path):
     src = tmp_path / "src"
     write_intrinsics(src)
@@ -212,7 +268,8 @@ def test_max_depth_and_invalid_depth(tmp_path):
     raw[0, -1] = 65535  # 7-Scenes' "no measurement"
     cv2.imwrite(str(src / "frame-000000.depth.png"), raw)
     out = tmp_path / "ds"
-    import_rgbd(src, out, RgbdImportConfig(query_every=0, reference_every=1, voxel=1e-4, max_depth=4.0))
+    import_rgbd(src, out, RgbdImportConfig(query_every=0, reference_every=1, voxel=1e-4, max_depth=4.0,
+                                           fusion="points"))
     ds = load_dataset(out, load_points=True)
     assert len(ds.cloud) == H * (W - W // 2) - 1
     assert np.abs(ds.cloud.xyz[:, 2] - WALL_Z).max() < 1e-3
@@ -233,7 +290,8 @@ def test_sequence_subfolders_and_invalid_poses(tmp_path):
     out = tmp_path / "ds"
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        stats = import_rgbd(src, out, RgbdImportConfig(query_every=2, reference_every=1))
+        # Point fusion: seq-02's depth was written with seq-01's K, so its surfaces disagree.
+        stats = import_rgbd(src, out, RgbdImportConfig(query_every=2, reference_every=1, fusion="points"))
     assert stats["skipped_invalid_pose"] == 1
     assert any("1 frame(s)" in str(w.message) for w in caught)
     ds = load_dataset(out)
@@ -260,6 +318,12 @@ def test_cli_import_and_overwrite(tmp_path, capsys):
     assert "--overwrite" in capsys.readouterr().err
     assert main(args[:4] + ["--query-every", "0", "--overwrite"]) == 0
     assert len(load_dataset(out).queries) == 0
+    tsdf = args + ["--fusion", "tsdf", "--voxel", "0.02", "--trunc-voxels", "3", "--min-weight", "2", "--overwrite"]
+    assert main(tsdf) == 0
+    options = json.loads((out / "import.json").read_text())["options"]
+    assert (options["fusion"], options["trunc_voxels"], options["min_weight"]) == ("tsdf", 3.0, 2.0)
+    with pytest.raises(SystemExit):
+        main(args + ["--fusion", "mesh", "--overwrite"])
 
 
 # ---------------------------------------------------------------------------- bad input

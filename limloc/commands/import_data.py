@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from ..importers import RgbdImportConfig, import_colmap, import_rgbd
+from ..importers.rgbd import DEFAULT_VOXEL, FUSIONS
 
 _DEFAULTS = RgbdImportConfig()
 
@@ -23,12 +24,21 @@ def register(sub) -> None:
                    help="every Nth frame is a query, 0 for none (default %(default)s)")
     r.add_argument("--reference-every", type=int, default=_DEFAULTS.reference_every,
                    help="every Mth non-query frame is a reference image (default %(default)s)")
-    r.add_argument("--voxel", type=float, default=_DEFAULTS.voxel,
-                   help="voxel size of the fused cloud in metres (default %(default)s)")
+    r.add_argument("--voxel", type=float, default=None,
+                   help="voxel size of the fused cloud in metres (default "
+                   + ", ".join(f"{v:g} for {k}" for k, v in DEFAULT_VOXEL.items()) + ")")
     r.add_argument("--max-depth", type=float, default=_DEFAULTS.max_depth,
                    help="ignore depth beyond this many metres when fusing (default %(default)s)")
     r.add_argument("--min-samples", type=int, default=_DEFAULTS.min_samples,
-                   help="drop voxels with fewer depth samples than this (default %(default)s: keep all)")
+                   help="points fusion: drop voxels with fewer depth samples than this "
+                   "(default %(default)s: keep all)")
+    r.add_argument("--fusion", choices=FUSIONS, default=_DEFAULTS.fusion,
+                   help="points: average back-projected depth per voxel; tsdf: zero crossing of a "
+                   "truncated signed distance field, one thin surface layer (default %(default)s)")
+    r.add_argument("--trunc-voxels", type=float, default=_DEFAULTS.trunc_voxels,
+                   help="tsdf fusion: truncation distance in voxels (default %(default)s)")
+    r.add_argument("--min-weight", type=float, default=_DEFAULTS.min_weight,
+                   help="tsdf fusion: drop surface points seen by fewer frames (default %(default)s)")
     r.add_argument("--overwrite", action="store_true", help="replace OUT if it exists")
     r.set_defaults(func=run_rgbd)
 
@@ -44,7 +54,16 @@ def register(sub) -> None:
 
 
 def run_rgbd(args) -> int:
-    config = RgbdImportConfig(args.query_every, args.reference_every, args.voxel, args.max_depth, args.min_samples)
+    config = RgbdImportConfig(
+        query_every=args.query_every,
+        reference_every=args.reference_every,
+        voxel=args.voxel,
+        max_depth=args.max_depth,
+        min_samples=args.min_samples,
+        fusion=args.fusion,
+        trunc_voxels=args.trunc_voxels,
+        min_weight=args.min_weight,
+    )
     s = import_rgbd(args.dir, args.out, config, overwrite=args.overwrite, progress=True)
     skipped = f", skipped {s['skipped_invalid_pose']} with invalid poses" if s["skipped_invalid_pose"] else ""
     print(

@@ -11,6 +11,13 @@ Within each sequence, frames at positions ``i % query_every == query_every // 2`
 queries, and every ``reference_every``-th of the remaining frames a reference image. The
 registered cloud is fused from *all* non-query frames, so no query's own depth is in the map.
 Depth maps of references and queries are kept as ground truth.
+
+Fusion (``RgbdImportConfig.fusion``):
+
+* ``points``: every depth pixel back-projected, averaged per voxel. Depth of frames far apart
+  disagrees by centimetres (sensor noise, pose drift), so surfaces come out that thick.
+* ``tsdf`` (default): a truncated signed distance field (Open3D's ``VoxelBlockGrid``) averages
+  those disagreements along the viewing rays; the cloud is its zero crossing, one thin layer.
 """
 
 from __future__ import annotations
@@ -43,20 +50,43 @@ _KEY_OFFSET = 1 << (_KEY_BITS - 1)
 _MERGE_ROWS = 6_000_000
 
 ROLE_OTHER, ROLE_REFERENCE, ROLE_QUERY = 0, 1, 2
+FUSIONS = ("points", "tsdf")
+# Default voxel (metres) per fusion, measured on 7-Scenes (benchmarks/import_fusion.py): a 5 mm
+# TSDF gives about as many points as 1 cm point voxels, and 1 cm TSDF voxels (about 3 pixels
+# apart at 2 m) leave most pixels of a z-buffered view empty.
+DEFAULT_VOXEL = {"points": 0.01, "tsdf": 0.005}
+# TSDF voxels per hash block edge; 8 allocates a thinner band around surfaces than Open3D's 16.
+_TSDF_BLOCK_RES = 8
+# Initial hash-map capacity in blocks; Open3D grows it as needed.
+_TSDF_BLOCKS = 20_000
 
 
 @dataclass(frozen=True)
 class RgbdImportConfig:
-    """Split and fusion options. ``query_every=0`` makes no queries. ``min_samples`` drops
-    voxels backed by fewer depth pixels (over all fused frames): flying pixels and noise."""
+    """Split and fusion options. ``query_every=0`` makes no queries.
+
+    ``fusion`` is one of :data:`FUSIONS` (see the module docstring); ``voxel`` (metres) left
+    as None becomes :data:`DEFAULT_VOXEL` of the fusion. For ``points``, ``min_samples`` drops
+    voxels backed by fewer depth pixels (over all fused frames): flying pixels and noise. For
+    ``tsdf``, ``voxel`` is the TSDF voxel, ``trunc_voxels`` the truncation distance in voxels
+    (it must cover the centimetres by which frames disagree), and ``min_weight`` drops surface
+    points seen by fewer frames.
+    """
 
     query_every: int = 10
     reference_every: int = 4
-    voxel: float = 0.01
+    voxel: float | None = None
     max_depth: float = 4.0
     min_samples: int = 1
+    fusion: str = "tsdf"
+    trunc_voxels: float = 5.0
+    min_weight: float = 3.0
 
     def __post_init__(self):
+        if self.fusion not in FUSIONS:
+            raise LimlocError(f"fusion must be one of {', '.join(FUSIONS)}, got {self.fusion!r}")
+        if self.voxel is None:
+            object.__setattr__(self, "voxel", DEFAULT_VOXEL[self.fusion])
         if not isinstance(self.query_every, int) or self.query_every < 0 or self.query_every == 1:
             raise LimlocError(f"query_every must be 0 (no queries) or at least 2, got {self.query_every!r}")
         if not isinstance(self.reference_every, int) or self.reference_every < 1:
@@ -67,6 +97,12 @@ class RgbdImportConfig:
             raise LimlocError(f"max_depth must be a positive depth in metres, got {self.max_depth!r}")
         if not isinstance(self.min_samples, int) or self.min_samples < 1:
             raise LimlocError(f"min_samples must be a positive integer, got {self.min_samples!r}")
+        # Below ~1.5 voxels the band misses voxels on one side of the surface: holes.
+        if not (np.isfinite(self.trunc_voxels) and self.trunc_voxels >= 1.5):
+            raise LimlocError(f"trunc_voxels must be at least 1.5, got {self.trunc_voxels!r}")
+        # Weight counts frames; below one, never-observed voxels would give spurious crossings.
+        if not (np.isfinite(self.min_weight) and self.min_weight >= 1):
+            raise LimlocError(f"min_weight must be a frame count of at least 1, got {self.min_weight!r}")
 
 
 @dataclass(frozen=True)
@@ -318,6 +354,95 @@ class VoxelGrid:
         return sums[:, :3] / n, np.clip(np.rint(sums[:, 3:6] / n), 0, 255).astype(np.uint8)
 
 
+class TsdfVolume:
+    """Open3D TSDF (tensor ``VoxelBlockGrid``, CPU) fed frame by frame; the cloud is its zero
+    crossing. Weights count the frames that saw a voxel (one per integrated frame)."""
+
+    def __init__(self, voxel: float, trunc_voxels: float, max_depth: float):
+        import open3d as o3d
+        import open3d.core as o3c
+
+        self._o3d, self._o3c = o3d, o3c
+        self.voxel = float(voxel)
+        self.trunc_voxels = float(trunc_voxels)
+        self.max_depth = float(max_depth)
+        self._grid = o3d.t.geometry.VoxelBlockGrid(
+            attr_names=("tsdf", "weight", "color"),
+            attr_dtypes=(o3c.float32, o3c.float32, o3c.float32),
+            attr_channels=((1), (1), (3)),
+            voxel_size=self.voxel,
+            block_resolution=_TSDF_BLOCK_RES,
+            block_count=_TSDF_BLOCKS,
+            device=o3c.Device("CPU:0"),
+        )
+
+    def add(self, depth_mm: np.ndarray, rgb: np.ndarray, camera: Camera, pose: Pose) -> None:
+        """depth_mm (H, W) uint16, rgb (H, W, 3) uint8, camera PINHOLE, pose cam_from_world."""
+        o3d, o3c = self._o3d, self._o3c
+        K = camera.K()  # our convention: pixel centres at integers, as Open3D unprojects
+        # Open3D's integration reads the pixel at int(u), int(v) (truncation); shifting the
+        # principal point by half a pixel makes that the nearest pixel, int(u + 0.5).
+        K_lookup = K + np.array([[0, 0, 0.5], [0, 0, 0.5], [0, 0, 0]])
+        T = o3c.Tensor(pose.matrix(), o3c.float64)
+        depth = o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(depth_mm)))
+        color = o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(rgb)))
+        blocks = self._grid.compute_unique_block_coordinates(
+            depth, o3c.Tensor(K, o3c.float64), T, 1000.0, self.max_depth, self.trunc_voxels
+        )
+        Kl = o3c.Tensor(K_lookup, o3c.float64)
+        self._grid.integrate(blocks, depth, color, Kl, Kl, T, 1000.0, self.max_depth, self.trunc_voxels)
+
+    def points(self, min_weight: float = 3.0) -> tuple[np.ndarray, np.ndarray]:
+        """(M, 3) float64 zero-crossing points of voxels with weight >= ``min_weight``, (M, 3)
+        uint8 colours; sorted by position (Open3D's order depends on its hash map)."""
+        # Open3D keeps weights strictly above its threshold; ours are whole frame counts.
+        pcd = self._grid.extract_point_cloud(weight_threshold=float(min_weight) - 0.5)
+        if "positions" not in pcd.point or len(pcd.point.positions) == 0:
+            return np.zeros((0, 3)), np.zeros((0, 3), np.uint8)
+        xyz = pcd.point.positions.numpy().astype(np.float64)
+        # Open3D stores colours scaled to [0, 1].
+        rgb = np.clip(np.rint(pcd.point.colors.numpy() * 255.0), 0, 255).astype(np.uint8)
+        order = np.lexsort((xyz[:, 2], xyz[:, 1], xyz[:, 0]))
+        return xyz[order], rgb[order]
+
+
+class PointFusion:
+    """``fusion="points"``: back-projected depth pixels averaged in a :class:`VoxelGrid`."""
+
+    def __init__(self, config: RgbdImportConfig):
+        self.config = config
+        self.grid = VoxelGrid(config.voxel)
+        self._rays: dict[Camera, np.ndarray] = {}
+
+    def add(self, depth_mm: np.ndarray, rgb: np.ndarray, camera: Camera, pose: Pose) -> None:
+        """depth_mm (H, W) uint16, rgb (H, W, 3) uint8, pose cam_from_world."""
+        if camera not in self._rays:
+            self._rays[camera] = pixel_rays(camera)
+        xyz, pix = backproject(depth_mm, self._rays[camera], pose, self.config.max_depth)
+        self.grid.add(xyz, rgb.reshape(-1, 3)[pix])
+
+    def points(self) -> tuple[np.ndarray, np.ndarray]:
+        return self.grid.points(self.config.min_samples)
+
+
+class TsdfFusion:
+    """``fusion="tsdf"``: a :class:`TsdfVolume` with the config's voxel, truncation and weight."""
+
+    def __init__(self, config: RgbdImportConfig):
+        self.config = config
+        self.volume = TsdfVolume(config.voxel, config.trunc_voxels, config.max_depth)
+
+    def add(self, depth_mm: np.ndarray, rgb: np.ndarray, camera: Camera, pose: Pose) -> None:
+        self.volume.add(depth_mm, rgb, camera, pose)
+
+    def points(self) -> tuple[np.ndarray, np.ndarray]:
+        return self.volume.points(self.config.min_weight)
+
+
+def make_fusion(config: RgbdImportConfig) -> PointFusion | TsdfFusion:
+    return TsdfFusion(config) if config.fusion == "tsdf" else PointFusion(config)
+
+
 # ---------------------------------------------------------------------------- import
 
 
@@ -371,8 +496,7 @@ def import_rgbd(
     if not (roles == ROLE_REFERENCE).any():
         raise LimlocError(f"{root}: no reference frames with these options")
 
-    rays = {seq: pixel_rays(cam) for seq, cam in cameras.items()}
-    grid = VoxelGrid(config.voxel)
+    fusion = make_fusion(config)
     with DatasetWriter(out, overwrite=overwrite) as writer:
         items = tqdm(
             list(zip(kept, roles)), desc="import rgbd", unit="frame", file=sys.stderr, disable=not progress
@@ -387,19 +511,18 @@ def import_rgbd(
                         f"{f.color_path}: image is {size[0]}x{size[1]}, expected {cam.width}x{cam.height}"
                     )
             else:
-                rgb = _read_color(f.color_path, cam.size).reshape(-1, 3)
-                xyz, pix = backproject(depth, rays[f.sequence], pose, config.max_depth)
-                grid.add(xyz, rgb[pix])
+                fusion.add(depth, _read_color(f.color_path, cam.size), cam, pose)
             if role != ROLE_OTHER:
                 split = "query" if role == ROLE_QUERY else "reference"
                 shutil.copyfile(f.color_path, writer.image_path(split, f.name))
                 if not cv2.imwrite(str(writer.depth_path(split, f.name)), depth):
                     raise LimlocError(f"{writer.depth_path(split, f.name)}: could not write depth map")
                 writer.add_view(split, f.name, cam, pose)
-        xyz, rgb = grid.points(config.min_samples)
+        xyz, rgb = fusion.points()
         if len(xyz) < 4:
+            hint = f", or none seen by {config.min_weight:g} frames" if config.fusion == "tsdf" else ""
             raise LimlocError(
-                f"{root}: fused cloud has {len(xyz)} points (no valid depth within {config.max_depth} m?)"
+                f"{root}: fused cloud has {len(xyz)} points (no valid depth within {config.max_depth} m{hint}?)"
             )
         save_cloud(writer.cloud_path(), xyz, rgb)
         stats = {

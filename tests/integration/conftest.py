@@ -10,9 +10,9 @@ Fixtures (session-scoped, stable for other integration tests):
 
 ``realdata_dataset`` -> Path
     That folder imported once with ``limloc import rgbd`` and default options
-    (``RgbdImportConfig()``: 50 queries, 113 references, 1 cm cloud fused from the 450
+    (``RgbdImportConfig()``: 50 queries, 113 references, 5 mm TSDF cloud (~1.9M points) fused from the 450
     non-query frames, depth ground truth for all). Cached in ``$LIMLOC_CACHE``, default
-    ``<repo>/out/cache/7scenes-redkitchen-default``, and reused while its ``import.json``
+    ``<repo>/out/cache/7scenes-redkitchen``, and reused while its ``import.json``
     records the same source and options and it loads with ``load_dataset``; otherwise it is
     re-imported (about a minute). A file lock keeps parallel test runs from importing at once.
     Treat the dataset as read-only.
@@ -37,7 +37,7 @@ from limloc.importers import RgbdImportConfig, import_rgbd
 
 REPO = Path(__file__).resolve().parents[2]
 DEFAULT_REALDATA = REPO.parent / "shared" / "data" / "7scenes-redkitchen"
-DEFAULT_CACHE = REPO / "out" / "cache" / "7scenes-redkitchen-default"
+DEFAULT_CACHE = REPO / "out" / "cache" / "7scenes-redkitchen"
 
 
 def realdata_path() -> Path:

@@ -1,11 +1,14 @@
 """The RGB-D importer on the real 7-Scenes data: split counts, and the fused cloud lies in the
 poses' frame (checked by z-buffering it into held-out query frames against their own depth).
 
-Measured on this data (default options): pooled median |dz| over these 5 queries about 3.8 cm
-(3.7 cm over all 50, 2.3-5.2 cm per query), signed median about -1 cm. The spread is the data's: Kinect v1 depth noise and quantisation
-(about 1 cm at 2 m) and the drift between KinectFusion poses of frames far apart in the
-sequence; a cloud fused from a query's immediate neighbours agrees to about 8 mm. A convention
-error (pose inverted, pixel grid misplaced by a few pixels) gives decimetres.
+Measured on this data (benchmarks/import_fusion.py, all 50 queries). Default options (TSDF,
+5 mm voxels, 2.5 cm truncation): pooled median |dz| 1.3 cm (0.8-1.8 cm per query), signed
+median +0.5 cm, about 1.9M points. ``fusion="points"`` (1 cm voxel averages of every depth
+pixel): 3.7 cm (2.3-5.2 cm per query), signed -1.1 cm; its surfaces are several cm thick because
+depth of frames far apart disagrees (Kinect v1 noise and quantisation, about 1 cm at 2 m, and
+drift between KinectFusion poses), while a cloud fused from a query's immediate neighbours agrees
+to about 8 mm. A convention error (pose inverted, pixel grid misplaced by a few pixels) gives
+decimetres.
 """
 
 from __future__ import annotations
@@ -71,10 +74,10 @@ def test_fused_cloud_agrees_with_held_out_query_depth(realdata_dataset):
     res = [depth_residuals(xyz, q.camera, q.pose, q.load_depth()) for q in queries]
     for q, r in zip(queries, res):
         assert len(r) > 50_000, f"{q.name}: cloud covers only {len(r)} pixels"
-        assert np.median(np.abs(r)) < 0.06, f"{q.name}: median |dz| {np.median(np.abs(r)):.3f} m"
+        assert np.median(np.abs(r)) < 0.03, f"{q.name}: median |dz| {np.median(np.abs(r)):.3f} m"
     pooled = np.concatenate(res)
-    assert np.median(np.abs(pooled)) < 0.045
-    assert abs(np.median(pooled)) < 0.02
+    assert np.median(np.abs(pooled)) < 0.03
+    assert abs(np.median(pooled)) < 0.01
     # The check discriminates: the same cloud under an inverted pose misses by decimetres.
     q = queries[0]
     wrong = depth_residuals(xyz, q.camera, q.pose.inverse(), q.load_depth())
