@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 from hypothesis import HealthCheck, assume, given, settings
@@ -15,6 +17,8 @@ from limloc.visibility import (
     frustum_cull,
     hpr_radius,
     katz_hpr,
+    katz_hpr_layers,
+    layer_representatives,
     shell_compress,
     visibility_ground_truth,
     zbuffer_visible,
@@ -50,13 +54,19 @@ def _visible_mask(vis, n):
     return m
 
 
-@pytest.mark.parametrize("mode", ["shell-hpr", "hpr", "zbuffer"])
-def test_front_plane_hides_back_plane(two_planes, mode):
+@pytest.mark.parametrize("mode,fast", [("shell-hpr", False), ("shell-hpr", True), ("hpr", False), ("hpr", True), ("zbuffer", False)])
+def test_front_plane_hides_back_plane(two_planes, mode, fast):
     xyz, nf, hidden, shown = two_planes
-    vis = compute_visibility(xyz, CAM, Pose.identity(), VisibilityConfig(mode=mode, hpr_exponent=3.0))
+    cfg = VisibilityConfig(mode=mode, hpr_exponent=3.0, fast=fast)
+    vis = compute_visibility(xyz, CAM, Pose.identity(), cfg)
     m = _visible_mask(vis, len(xyz))
     assert m[:nf].mean() > 0.99
     assert m[nf:][hidden].mean() < 0.01
+    if fast:
+        # A block holding the front plane's edge hides the back points in it: up to
+        # fast_block_px (3 px = 6 cm on the back plane) more shadow than the exact path.
+        back = xyz[nf:]
+        shown = (np.abs(back[:, 0]) > 0.52) | (np.abs(back[:, 1]) > 0.52)
     assert m[nf:][shown].mean() > 0.99
 
 
@@ -297,3 +307,62 @@ def test_visibility_ground_truth():
     # 2.03 within max(3 cm, 4 cm); 2.05 not; (2.6, 2.4) -> pixel (3, 2); no depth; outside.
     assert valid.tolist() == [True, True, True, False, False]
     assert truth.tolist() == [True, False, True, False, False]
+
+
+# ----------------------------------------------------------------------------- fast path
+
+
+def test_layer_representatives():
+    # Block (0, 0): a surface at 1.00-1.01 m and a layer behind it at 1.5 m; block (1, 0) alone.
+    uv = np.array([[0.0, 0.0], [1.0, 1.0], [0.5, 0.2], [1.2, 0.0], [4.0, 0.0]])
+    dist = np.array([1.01, 1.0, 1.5, 1.005, 2.0])
+    rep, block = layer_representatives(uv, dist, block_px=3.0, abs_tol=0.015, rel_tol=0.01)
+    assert dist[rep].tolist() == [1.0, 2.0]
+    assert block.tolist() == [0, 0, -1, 0, 1]
+    # A gap just over max(abs, rel * d) starts a layer; chained small gaps do not.
+    rep, block = layer_representatives(np.zeros((4, 2)), np.array([1.0, 1.014, 1.028, 1.06]))
+    assert block.tolist() == [0, 0, 0, -1]
+    assert layer_representatives(np.zeros((0, 2)), np.zeros(0))[0].shape == (0,)
+
+
+def test_fast_path_few_points():
+    three = np.array([[0.0, 0.0, 1.0], [0.3, 0.0, 1.0], [0.0, 0.3, 1.0]])
+    uv, _ = CAM.project(three)
+    assert katz_hpr_layers(three, uv, np.linalg.norm(three, axis=1), 1e3).all()
+    assert katz_hpr_layers(np.zeros((0, 3)), np.zeros((0, 2)), np.zeros(0), 1e3).shape == (0,)
+
+
+@pytest.fixture(scope="module")
+def demo():
+    from limloc.dataset import load_dataset
+    from limloc.synthetic import load_scene
+
+    root = Path(__file__).resolve().parents[1] / "assets" / "demo_scene"
+    ds = load_dataset(root, check_images=False)
+    return ds.cloud.xyz, ds.references, load_scene(root / "scene.json")
+
+
+def test_fast_path_agrees_with_exact_on_demo_scene(demo):
+    """Against ray-cast ground truth, the fast path is no worse than the exact one (precision and recall)."""
+    from limloc.synthetic import true_visible_mask
+
+    xyz, refs, scene = demo
+    counts = {fast: np.zeros(3) for fast in (False, True)}
+    for view in refs[::9]:
+        for fast in (False, True):
+            vis = compute_visibility(xyz, view.camera, view.pose, VisibilityConfig(fast=fast))
+            truth = true_visible_mask(scene, xyz[vis.frustum_idx], view.camera, view.pose, tol=0.01)
+            counts[fast] += [(vis.visible & truth).sum(), vis.visible.sum(), truth.sum()]
+    (tp0, nv0, nt0), (tp1, nv1, nt1) = counts[False], counts[True]
+    assert tp1 / nv1 >= tp0 / nv0 - 0.02
+    assert tp1 / nt1 >= tp0 / nt0 - 0.04
+
+
+def test_fast_path_exact_flag_is_the_plain_katz(two_planes):
+    xyz, *_ = two_planes
+    cfg = VisibilityConfig(fast=False)
+    vis = compute_visibility(xyz, CAM, Pose.identity(), cfg)
+    idx, pts = frustum_cull(xyz, CAM, Pose.identity(), cfg.frustum_margin_px)
+    want = katz_hpr(shell_compress(pts, cfg.s_min, cfg.s_max), hpr_radius(pts, cfg))
+    np.testing.assert_array_equal(vis.visible, want)
+    assert {"cull", "shell", "hpr", "total"} <= set(vis.timings)
