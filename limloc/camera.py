@@ -15,6 +15,7 @@ Conventions (pinned by tests/test_conventions.py):
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from functools import cached_property
 
@@ -25,6 +26,9 @@ from .errors import LimlocError
 
 # Our pixel centre u maps to COLMAP's u + 0.5.
 COLMAP_PIXEL_OFFSET = 0.5
+
+# Largest image side COLMAP can store (int32).
+MAX_SIZE = 2**31 - 1
 
 # COLMAP model name -> number of parameters.
 CAMERA_MODELS: dict[str, int] = {
@@ -54,15 +58,23 @@ class Camera:
         n = CAMERA_MODELS[self.model]
         if len(self.params) != n:
             raise LimlocError(f"camera model {self.model} needs {n} params, got {len(self.params)}")
-        if not all(np.isfinite(self.params)):
-            raise LimlocError(f"camera params must be finite, got {list(self.params)}")
-        if int(self.width) <= 0 or int(self.height) <= 0:
-            raise LimlocError(f"camera size must be positive, got {self.width}x{self.height}")
+        try:
+            params = tuple(float(p) for p in self.params)
+        except (TypeError, ValueError, OverflowError) as e:
+            raise LimlocError(f"camera params must be numbers ({e})") from e
+        if not all(math.isfinite(p) for p in params):
+            raise LimlocError(f"camera params must be finite, got {list(params)}")
+        try:
+            width, height = int(self.width), int(self.height)
+        except (TypeError, ValueError, OverflowError) as e:
+            raise LimlocError(f"camera size must be integers ({e})") from e
+        if not (0 < width <= MAX_SIZE and 0 < height <= MAX_SIZE):
+            raise LimlocError(f"camera size must be in 1..{MAX_SIZE}, got {width}x{height}")
+        object.__setattr__(self, "params", params)
+        object.__setattr__(self, "width", width)
+        object.__setattr__(self, "height", height)
         if self.focal_lengths[0] <= 0 or self.focal_lengths[1] <= 0:
             raise LimlocError(f"camera focal length must be positive, got {self.focal_lengths}")
-        object.__setattr__(self, "params", tuple(float(p) for p in self.params))
-        object.__setattr__(self, "width", int(self.width))
-        object.__setattr__(self, "height", int(self.height))
 
     @property
     def focal_lengths(self) -> tuple[float, float]:

@@ -62,15 +62,16 @@ def load_cloud(path: str | os.PathLike, min_points: int = 4) -> Cloud:
         if {"red", "green", "blue"} <= set(las.point_format.dimension_names):
             c = np.stack([las.red, las.green, las.blue], axis=1).astype(np.float64)
             rgb = (c / 256.0 if c.max() > 255 else c).clip(0, 255).astype(np.uint8)
-    elif suffix in (".ply", ".pcd"):
+    elif suffix == ".ply":
+        xyz, rgb = read_ply(path)
+    elif suffix == ".pcd":
         import open3d as o3d
 
-        pcd = o3d.io.read_point_cloud(str(path), format="auto", remove_nan_points=False,
+        pcd = o3d.io.read_point_cloud(str(path), format="pcd", remove_nan_points=False,
                                       remove_infinite_points=False)
         xyz = np.asarray(pcd.points)
         if len(xyz) == 0 and path.stat().st_size > 0:
-            # Open3D reports parse failures only on stderr; a PLY of mesh vertices still loads.
-            xyz = _ply_vertices_with_trimesh(path) if suffix == ".ply" else xyz
+            raise LimlocError(f"{path}: unreadable PCD file")
         rgb = (np.asarray(pcd.colors) * 255).round().astype(np.uint8) if pcd.has_colors() else None
     else:
         raise LimlocError(f"{path}: unsupported cloud format {suffix!r} (use {', '.join(CLOUD_SUFFIXES)})")
@@ -80,14 +81,98 @@ def load_cloud(path: str | os.PathLike, min_points: int = 4) -> Cloud:
     return Cloud(xyz, rgb)
 
 
-def _ply_vertices_with_trimesh(path: Path) -> np.ndarray:
-    import trimesh
+PLY_TYPES = {
+    "char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1", "short": "i2", "int16": "i2",
+    "ushort": "u2", "uint16": "u2", "int": "i4", "int32": "i4", "uint": "u4", "uint32": "u4",
+    "float": "f4", "float32": "f4", "double": "f8", "float64": "f8",
+}
 
-    try:
-        obj = trimesh.load(str(path), process=False)
-    except Exception as e:
-        raise LimlocError(f"{path}: unreadable PLY file ({e})") from e
-    return np.asarray(getattr(obj, "vertices", np.zeros((0, 3))))
+
+def _ply_header(f, path: Path) -> tuple[str, list[tuple[str, int, list]]]:
+    if f.readline().strip() != b"ply":
+        raise LimlocError(f"{path}: not a PLY file (no 'ply' magic line)")
+    fmt, elements = None, []
+    while True:
+        line = f.readline()
+        if not line:
+            raise LimlocError(f"{path}: PLY header has no end_header")
+        tok = line.decode("ascii", errors="replace").split()
+        if not tok or tok[0] in ("comment", "obj_info"):
+            continue
+        try:
+            if tok[0] == "format":
+                fmt = tok[1]
+            elif tok[0] == "element":
+                elements.append((tok[1], int(tok[2]), []))
+            elif tok[0] == "property":
+                if not elements:
+                    raise LimlocError(f"{path}: PLY property before any element")
+                if tok[1] == "list":
+                    elements[-1][2].append((tok[4], "list", PLY_TYPES[tok[2]], PLY_TYPES[tok[3]]))
+                else:
+                    elements[-1][2].append((tok[2], PLY_TYPES[tok[1]]))
+            elif tok[0] == "end_header":
+                break
+        except (IndexError, ValueError, KeyError) as e:
+            raise LimlocError(f"{path}: malformed PLY header line {line.strip()[:60]!r}") from e
+    if fmt not in ("ascii", "binary_little_endian", "binary_big_endian"):
+        raise LimlocError(f"{path}: unknown PLY format {fmt!r}")
+    return fmt, elements
+
+
+def read_ply(path: Path) -> tuple[np.ndarray, np.ndarray | None]:
+    """Vertices of a PLY file: xyz (N, 3) float64 and rgb (N, 3) uint8 or None.
+
+    Read with numpy, checking the data length against the header, so a truncated file is an
+    error rather than points of uninitialised memory.
+    """
+    with open(path, "rb") as f:
+        fmt, elements = _ply_header(f, path)
+        offset = f.tell()
+        names = [e[0] for e in elements]
+        if "vertex" not in names:
+            raise LimlocError(f"{path}: PLY file has no vertex element")
+        vi = names.index("vertex")
+        _, count, props = elements[vi]
+        if any(len(p) != 2 for p in props):
+            raise LimlocError(f"{path}: PLY vertex element has list properties")
+        if any(len(p) != 2 for e in elements[:vi] for p in e[2]):
+            raise LimlocError(f"{path}: PLY elements before the vertices have list properties")
+        prop_names = [p[0] for p in props]
+        if not {"x", "y", "z"} <= set(prop_names):
+            raise LimlocError(f"{path}: PLY vertices have no x, y, z properties")
+        if fmt == "ascii":
+            skip = sum(e[1] for e in elements[:vi])
+            lines = f.read().decode("ascii", errors="replace").splitlines()[skip : skip + count]
+            if len(lines) < count:
+                raise LimlocError(f"{path}: truncated PLY file ({len(lines)} of {count} vertex lines)")
+            try:
+                table = np.array([ln.split()[: len(props)] for ln in lines], dtype=np.float64)
+            except ValueError as e:
+                raise LimlocError(f"{path}: malformed PLY vertex data ({e})") from e
+            if table.shape != (count, len(props)):
+                raise LimlocError(f"{path}: malformed PLY vertex data (expected {len(props)} values per line)")
+            col = {n: table[:, k] for k, n in enumerate(prop_names)}
+        else:
+            end = "<" if fmt == "binary_little_endian" else ">"
+            dtypes = [np.dtype([(n, end + t) for n, t in e[2]]) for e in elements[: vi + 1]]
+            offset += sum(e[1] * d.itemsize for e, d in zip(elements[:vi], dtypes[:vi]))
+            need = count * dtypes[vi].itemsize
+            have = path.stat().st_size - offset
+            if have < need:
+                raise LimlocError(f"{path}: truncated PLY file ({max(have, 0)} of {need} vertex data bytes)")
+            data = np.fromfile(path, dtype=dtypes[vi], count=count, offset=offset)
+            col = {n: data[n] for n in prop_names}
+    xyz = np.stack([col["x"], col["y"], col["z"]], axis=1).astype(np.float64)
+    rgb = None
+    for keys in (("red", "green", "blue"), ("r", "g", "b"), ("diffuse_red", "diffuse_green", "diffuse_blue")):
+        if set(keys) <= set(col):
+            c = np.stack([col[k] for k in keys], axis=1)
+            if np.issubdtype(c.dtype, np.floating) and c.size and c.max() <= 1.0:
+                c = c * 255.0
+            rgb = np.clip(np.round(c.astype(np.float64)), 0, 255).astype(np.uint8)
+            break
+    return xyz, rgb
 
 
 def save_cloud(path: str | os.PathLike, xyz: np.ndarray, rgb: np.ndarray | None = None) -> None:

@@ -103,7 +103,13 @@ def _read_json(path: Path) -> dict:
     if not path.is_file():
         raise LimlocError(f"{path}: file not found")
     try:
-        data = json.loads(path.read_text())
+        text = path.read_text()
+    except UnicodeDecodeError as e:
+        raise LimlocError(f"{path}: malformed JSON (not UTF-8 text)") from e
+    except OSError as e:
+        raise LimlocError(f"{path}: unreadable file ({e.strerror or e})") from e
+    try:
+        data = json.loads(text)
     except (json.JSONDecodeError, UnicodeDecodeError) as e:
         raise LimlocError(f"{path}: malformed JSON ({e})") from e
     if not isinstance(data, dict):
@@ -134,7 +140,7 @@ def parse_pose(entry, where: str) -> Pose:
         raise LimlocError(f"{where}: missing field 'world_from_cam'")
     try:
         T = np.array(entry["world_from_cam"], dtype=np.float64)
-    except (TypeError, ValueError) as e:
+    except (TypeError, ValueError, OverflowError) as e:
         raise LimlocError(f"{where}.world_from_cam: expected a 4x4 list of numbers") from e
     if T.shape != (4, 4):
         raise LimlocError(f"{where}.world_from_cam: expected 4x4, got shape {T.shape}")
@@ -152,13 +158,25 @@ def parse_pose(entry, where: str) -> Pose:
     return Pose.from_world_from_cam(T)
 
 
+def check_image_name(name: str, where: Path) -> None:
+    """Image names are relative paths inside images/: no absolute paths, no '..', sane lengths."""
+    parts = Path(name).parts
+    if (
+        not name
+        or Path(name).is_absolute()
+        or ".." in parts
+        or any(len(part.encode()) > 255 for part in parts)
+    ):
+        raise LimlocError(f"{where}: image name {name[:80]!r} must be a relative path inside images/")
+
+
 def _image_size(path: Path) -> tuple[int, int]:
     from PIL import Image, UnidentifiedImageError
 
     try:
         with Image.open(path) as im:
             return im.size
-    except (UnidentifiedImageError, OSError) as e:
+    except (UnidentifiedImageError, OSError, Image.DecompressionBombError) as e:
         raise LimlocError(f"{path}: unreadable image ({e.__class__.__name__})") from e
 
 
@@ -169,6 +187,7 @@ def _load_split(root: Path, split: str, need_poses: bool, check_images: bool) ->
     extr = _read_json(extr_path) if (need_poses or extr_path.exists()) else {}
     views = []
     for name in sorted(intr):
+        check_image_name(name, base / "intrinsics.json")
         cam = parse_camera(intr[name], f"{base / 'intrinsics.json'}[{name!r}]")
         pose = None
         if name in extr:

@@ -87,7 +87,8 @@ class FeatureConfig:
     sift_sigma: float = 1.6
 
     def __post_init__(self):
-        if int(self.max_keypoints) != self.max_keypoints or self.max_keypoints < 1:
+        mk = self.max_keypoints
+        if isinstance(mk, bool) or not isinstance(mk, (int, np.integer)) or mk < 1:
             raise LimlocError(f"max_keypoints must be a positive integer, got {self.max_keypoints}")
         if self.name not in EXTRACTORS:
             raise LimlocError(

@@ -246,6 +246,19 @@ def _checked_cloud(xyz: np.ndarray, index: CloudIndex | None) -> np.ndarray:
     return arr
 
 
+def as_points(points, what: str) -> np.ndarray:
+    """(M, 3) float64 view of ``points``, or a LimlocError naming the bad shape or type."""
+    try:
+        p = np.asarray(points, dtype=np.float64)
+    except (TypeError, ValueError) as e:
+        raise LimlocError(f"{what}: points must be numbers ({e})") from e
+    if p.size == 0:
+        return p.reshape(0, 3)
+    if p.ndim != 2 or p.shape[1] != 3:
+        raise LimlocError(f"{what}: points must have shape (M, 3), got {p.shape}")
+    return p
+
+
 def shell_compress(points_cam: np.ndarray, s_min: float, s_max: float) -> np.ndarray:
     """Radially remap distances from [Pmin, Pmax] to the shell [s_min, s_max] (paper eq. 3-4).
 
@@ -258,7 +271,7 @@ def shell_compress(points_cam: np.ndarray, s_min: float, s_max: float) -> np.nda
         (M, 3) float64 compressed points.
     """
     _check_shell(s_min, s_max)
-    p = np.asarray(points_cam, dtype=np.float64).reshape(-1, 3)
+    p = as_points(points_cam, "shell_compress")
     d = np.sqrt(np.einsum("ij,ij->i", p, p))
     ok = d > 0
     if not ok.any():
@@ -293,7 +306,7 @@ def katz_hpr(points: np.ndarray, radius: float) -> np.ndarray:
     Returns:
         (M,) bool visible.
     """
-    p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    p = as_points(points, "hpr")
     if not np.isfinite(p).all():
         raise LimlocError("hpr: points contain NaN or infinite values")
     d = np.linalg.norm(p, axis=1)
@@ -442,7 +455,7 @@ def katz_hpr_layers(
     Returns:
         (M,) bool visible; points of deeper layers are never visible.
     """
-    p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    p = as_points(points, "hpr")
     if len(p) == 0:
         return np.zeros(0, dtype=bool)
     rep, block = layer_representatives(uv, dist, block_px, abs_tol, rel_tol)
