@@ -2,7 +2,9 @@
 
 Per reference image (:func:`process_reference_image`, pure, picklable in and out so it can run
 in worker processes): extract features, remove hidden points, render the virtual image of the
-visible points, lift every keypoint to the cloud point under it. :func:`build_map` then gives
+visible points (splatted by the cloud spacing, :mod:`limloc.virtual_image`; the spacing is
+estimated once per cloud by :func:`build_map` unless the config gives it), lift every keypoint to
+the cloud point under it. :func:`build_map` then gives
 each cloud point hit by at least one keypoint one Point3D (its exact LiDAR coordinates and
 colour; every hitting keypoint of every image is in its track), writes the map with
 :mod:`limloc.mapio` and a ``stats.json``.
@@ -22,7 +24,7 @@ import json
 import os
 import sys
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Sequence
 
@@ -31,7 +33,7 @@ import numpy as np
 from .errors import LimlocError
 from .features import FeatureConfig, Features, extract_features
 from .lift import REASONS, LiftConfig, lift_keypoints
-from .virtual_image import pixel_of, render_virtual_image
+from .virtual_image import VirtualImageConfig, estimate_spacing, pixel_of, render_virtual_image
 from .visibility import VisibilityConfig, compute_visibility, visibility_ground_truth
 
 # Ground-truth tolerances max(abs m, rel * depth): strict and loose.
@@ -45,6 +47,7 @@ class BuildConfig:
     """Every parameter of a map build."""
 
     visibility: VisibilityConfig = field(default_factory=VisibilityConfig)
+    virtual_image: VirtualImageConfig = field(default_factory=VirtualImageConfig)
     lift: LiftConfig = field(default_factory=LiftConfig)
     features: FeatureConfig = field(default_factory=FeatureConfig)
 
@@ -119,8 +122,27 @@ def lift_errors(
     return np.linalg.norm(points_cam[ok] - ref, axis=1)
 
 
+def resolve_spacing(xyz: np.ndarray, config: VirtualImageConfig) -> float | None:
+    """The cloud spacing the virtual images use: None without splatting, else the config's or
+    :func:`limloc.virtual_image.estimate_spacing` of the (P, 3) cloud."""
+    if not config.splat:
+        return None
+    return config.spacing if config.spacing is not None else estimate_spacing(xyz)
+
+
+def render_for_build(xyz: np.ndarray, point_idx: np.ndarray, camera, pose, config: VirtualImageConfig,
+                     spacing: float | None):
+    """render_virtual_image with the build's virtual image config (spacing from resolve_spacing)."""
+    if spacing is None:
+        return render_virtual_image(xyz, point_idx, camera, pose)
+    return render_virtual_image(xyz, point_idx, camera, pose, spacing=spacing, splat_scale=config.splat_scale,
+                                max_splat_px=config.max_splat_px, occlusion=config.occlusion,
+                                depth_band=config.depth_band)
+
+
 def process_reference_image(
-    view, xyz: np.ndarray, config: BuildConfig = BuildConfig(), with_ground_truth: bool = True
+    view, xyz: np.ndarray, config: BuildConfig = BuildConfig(), with_ground_truth: bool = True,
+    spacing: float | None = None,
 ) -> ImageResult:
     """Features, visibility, virtual image and lifting for one reference image.
 
@@ -128,6 +150,9 @@ def process_reference_image(
         view: a limloc.dataset.View with a pose (its image and depth are read from disk).
         xyz: (P, 3) float64 world cloud.
         with_ground_truth: measure visibility and lift error when the view has a depth map.
+        spacing: the cloud spacing in metres for splatting (:func:`resolve_spacing`, computed
+            once per cloud by build_map); None takes config.virtual_image.spacing or, when that is
+            None too, estimates it here (a k-d tree over the cloud, per call).
     """
     if view.pose is None:
         raise LimlocError(f"{view.image_path}: reference image has no pose")
@@ -144,7 +169,11 @@ def process_reference_image(
     vis = compute_visibility(xyz, view.camera, view.pose, config.visibility)
     t2 = time.perf_counter()
     times["visibility"] = t2 - t1
-    vimg = render_virtual_image(xyz, vis.visible_idx, view.camera, view.pose)
+    if spacing is None:
+        spacing = resolve_spacing(xyz, config.virtual_image)
+    elif not config.virtual_image.splat:
+        spacing = None
+    vimg = render_for_build(xyz, vis.visible_idx, view.camera, view.pose, config.virtual_image, spacing)
     t3 = time.perf_counter()
     times["render"] = t3 - t2
     lift = lift_keypoints(feats.keypoints, vimg, config.lift)
@@ -273,7 +302,8 @@ def build_map(
         The stats dict, also written to out_dir/stats.json: ``images`` {name: {keypoints, lifted,
         lift_ratio, visible_points, frustum_points, seconds}}, ``totals`` {images, keypoints, lifted,
         lift_ratio, points3D, seconds}, ``lift_reasons``, ``timings`` (seconds per step, summed),
-        ``config``; with reference depth also ``visibility`` {precision, recall, precision_loose,
+        ``config`` (with ``virtual_image.spacing`` the spacing used), ``virtual_image`` {spacing
+        (metres, None without splatting), spacing_estimated}; with reference depth also ``visibility`` {precision, recall, precision_loose,
         recall_loose} and ``lift_error_m`` {count, median, p90, frac_below_0.01/0.03/0.10}.
     """
     from tqdm import tqdm
@@ -287,12 +317,17 @@ def build_map(
     cloud = dataset.cloud
     xyz = cloud.xyz
     with_gt = all(v.depth_path is not None for v in views)
+    # Once per cloud; the stats record the spacing used.
+    spacing = resolve_spacing(xyz, config.virtual_image)
+    estimated = spacing is not None and config.virtual_image.spacing is None
+    if spacing is not None:
+        config = replace(config, virtual_image=replace(config.virtual_image, spacing=spacing))
     results: list[ImageResult] = []
     point_idx: dict[str, np.ndarray] = {}
     out = Path(out_dir)
     with MapWriter(out, overwrite) as writer:
         for view in tqdm(views, desc="build-map", unit="img", file=sys.stderr, disable=not progress):
-            r = process_reference_image(view, xyz, config, with_ground_truth=with_gt)
+            r = process_reference_image(view, xyz, config, with_ground_truth=with_gt, spacing=spacing)
             writer.add_features(r.name, r.features)
             point_idx[r.name] = r.point_idx
             # Keep the result without its descriptors: they are in the h5 file now.
@@ -301,6 +336,7 @@ def build_map(
         colors = cloud.rgb[used] if cloud.rgb is not None else None
         t_write = time.perf_counter()
         stats = summarize(results, len(used), t_write - t0, config)
+        stats["virtual_image"] = {"spacing": spacing, "spacing_estimated": estimated}
         writer.finish(views, xyz[used], pok, colors, {"stats.json": json.dumps(stats, indent=1)})
     # Now that the map is in place, record the full time including writing (atomic replace).
     stats["timings"]["write"] = time.perf_counter() - t_write

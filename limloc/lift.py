@@ -108,6 +108,8 @@ def lift_keypoints(keypoints: np.ndarray, vimg: VirtualImage, config: LiftConfig
         raise LimlocError("keypoints contain NaN or infinite values")
     n = len(kp)
     h, w = vimg.index.shape
+    if h == 0 or w == 0:
+        return Lift(np.full(n, -1, np.int64), np.full(n, LIFT_NONE, np.uint8))
     # The search covers pixels whose centre can be within max_px of a keypoint anywhere in its pixel.
     search = _offsets(config.max_px + np.sqrt(0.5))
     edge = _offsets(config.edge_radius_px) if config.edge_mode != "off" else np.zeros((0, 2), np.int64)
@@ -149,8 +151,9 @@ def lift_keypoints(keypoints: np.ndarray, vimg: VirtualImage, config: LiftConfig
             # The closest pixel on the nearer surface.
             with np.errstate(invalid="ignore"):
                 on_near = nd <= (zmin + tol_min)[:, None]
-            near_k = np.argmin(np.where(on_near, dist, np.inf), axis=1)
-            point[is_edge] = idx[rows_n, near_k][is_edge]
+            near_d = np.where(on_near, dist, np.inf)
+            near_k = np.argmin(near_d, axis=1)
+            point[is_edge] = np.where(np.isfinite(near_d[rows_n, near_k]), idx[rows_n, near_k], -1)[is_edge]
             near_own = (allo[near_k] == 0).all(axis=1)
             reason[is_edge] = np.where(near_own, LIFT_DIRECT, LIFT_NEAREST)[is_edge]
         elif config.edge_mode == "median":
@@ -161,8 +164,10 @@ def lift_keypoints(keypoints: np.ndarray, vimg: VirtualImage, config: LiftConfig
                 zmed = np.nanmedian(np.where(is_edge[:, None], nd, np.nan), axis=1)
                 tolm = np.maximum(config.edge_abs_tol, config.edge_rel_tol * zmed)
                 on_med = np.abs(nd - zmed[:, None]) <= tolm[:, None]
-            med_k = np.argmin(np.where(on_med, dist, np.inf), axis=1)
-            point[is_edge] = idx[rows_n, med_k][is_edge]
+            med_d = np.where(on_med, dist, np.inf)
+            med_k = np.argmin(med_d, axis=1)
+            # No pixel on the median surface (e.g. an even split): nothing to take.
+            point[is_edge] = np.where(np.isfinite(med_d[rows_n, med_k]), idx[rows_n, med_k], -1)[is_edge]
             med_own = (allo[med_k] == 0).all(axis=1)
             reason[is_edge] = np.where(med_own, LIFT_DIRECT, LIFT_NEAREST)[is_edge]
         else:  # majority: the chosen point's surface must hold most of the neighbourhood
@@ -174,4 +179,6 @@ def lift_keypoints(keypoints: np.ndarray, vimg: VirtualImage, config: LiftConfig
             bad = is_edge & (2 * same <= occ)
             point[bad] = -1
             reason[bad] = LIFT_AMBIGUOUS
+    # An edge rule that found nothing leaves the keypoint unlifted, never "lifted" without a point.
+    reason[(point < 0) & (reason != LIFT_NONE)] = LIFT_AMBIGUOUS
     return Lift(point, reason)

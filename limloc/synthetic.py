@@ -511,6 +511,31 @@ def true_visible_mask(scene: Scene, xyz: np.ndarray, camera: Camera, pose: Pose,
     return vis
 
 
+def ray_surface_distance(scene: Scene, camera: Camera, pose: Pose, uv: np.ndarray,
+                         points_world: np.ndarray) -> np.ndarray:
+    """How far lifted points lie from the surface their keypoints' rays actually hit.
+
+    Args:
+        uv: (N, 2) pixel coordinates (centres at integers), e.g. keypoints.
+        points_world: (N, 3) the points lifted for them.
+    Returns:
+        (N,) float64 distance in metres from each point to the plane of the first surface hit by
+        the ray through its pixel coordinates (inf where the ray hits nothing).
+    """
+    uv = np.asarray(uv, dtype=np.float64).reshape(-1, 2)
+    pts = np.asarray(points_world, dtype=np.float64).reshape(-1, 3)
+    if len(uv) != len(pts):
+        raise LimlocError(f"ray_surface_distance: {len(uv)} pixels but {len(pts)} points")
+    out = np.full(len(uv), np.inf)
+    if not len(uv):
+        return out
+    _, prim = cast(scene, pose.center, camera.unproject(uv) @ pose.R)
+    hit = prim >= 0
+    n, off = scene._planes
+    out[hit] = np.abs(np.einsum("ij,ij->i", pts[hit], n[prim[hit]]) - off[prim[hit]])
+    return out
+
+
 # ---------------------------------------------------------------------------- LiDAR cloud
 
 

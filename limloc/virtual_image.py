@@ -1,9 +1,40 @@
 """LiDAR virtual images: the visible points projected into a reference camera (paper section 3.3).
 
-Each pixel keeps the nearest (smallest camera z) of the points that fall into it, so the virtual
+Each pixel keeps the nearest (smallest camera z) of the points that cover it, so the virtual
 image overlays the reference image exactly and keypoints can take 3D points by pixel position.
 Pixel ``(u, v)`` covers ``[u-0.5, u+0.5) x [v-0.5, v+0.5)`` (centres at integers): a point
 projecting to ``(u, v)`` lands in ``index[floor(v + 0.5), floor(u + 0.5)]``.
+
+Exact mode (``spacing=None``): a point covers its own pixel only. Where the cloud is sparse
+relative to the pixels (a 2 cm cloud at 2 m is a point every 5 px at f = 500), that leaves holes
+between foreground points through which hidden background points show, and keypoints get
+lifted onto the wrong surface.
+
+Splat mode (``spacing`` given, :func:`estimate_spacing` once per cloud): a point at camera depth
+``z`` has a disc of radius ``r = clip(f * spacing * splat_scale / z, 0.5, max_splat_px)`` pixels
+around its projection (``f`` the mean focal length), and occlusion is decided with the discs:
+
+* ``occlusion="nearest"``: plain surface splatting. Each disc covers the pixels whose centre is
+  within ``r`` (and always its own pixel); each pixel keeps the nearest covering point and its
+  camera z, except that covering points within ``depth_band * spacing`` of that nearest depth
+  count as one surface and the one projecting closest to the pixel wins (without that band a
+  pixel takes the front-most of its overlapping neighbours, up to ``r`` away on a slanted
+  surface). A surface hides whatever lies behind it, but its silhouette grows by about
+  ``r`` minus half a point gap, so keypoints just outside it are lifted onto it.
+* ``occlusion="surround"`` (default): a pixel's nearest point is hidden when, in each of the four
+  quadrants around the pixel, the disc of a point nearer by more than ``depth_band * spacing``
+  reaches the pixel (:func:`surrounded`): a point seen through a gap of a nearer surface has that
+  surface all around, while a point just outside a silhouette keeps a free side and a plane
+  never hides itself. Then every pixel takes the kept point projecting closest to it, if that
+  point's disc reaches (a distance transform), so silhouettes stay where the points put them and
+  discs can be large enough to close every gap.
+
+Measured (benchmarks/splat_sweep.py; demo = assets/demo_scene, every 3rd reference; real =
+7-Scenes redkitchen import, every 7th): "surround" with splat_scale 3 keeps lifted points on the
+keypoint's true surface far more often than "nearest" at any scale (99 % vs 97-98 % within 1 mm
+on the demo) and does not move the real-data lift error; depth_band trades the demo's hidden
+points (smaller is better: back faces of thin boxes are within a few centimetres) against the
+real fused cloud, whose surfaces are centimetres thick (larger is better).
 """
 
 from __future__ import annotations
@@ -11,9 +42,54 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from scipy import ndimage
 
 from .camera import Camera, Pose
 from .errors import LimlocError
+
+# Defaults chosen on the demo scene and 7-Scenes (module docstring).
+SPLAT_SCALE = 3.0
+MAX_SPLAT_PX = 16.0
+DEPTH_BAND = 8.0
+OCCLUSION = "surround"
+OCCLUSIONS = ("surround", "nearest")
+
+
+@dataclass(frozen=True)
+class VirtualImageConfig:
+    """How points are drawn into virtual images.
+
+    splat: draw each point as a disc sized by the cloud spacing (module docstring); False draws
+        exact pixels.
+    splat_scale: disc radius in units of the cloud spacing (projected at the point's depth).
+    max_splat_px: upper bound of the disc radius in pixels (very near points); the surround
+        test's cost grows with its square.
+    spacing: cloud spacing in metres; None estimates it once per cloud (:func:`estimate_spacing`).
+    occlusion: "surround" or "nearest" (module docstring).
+    depth_band: in units of the spacing: how much nearer a disc must be to hide a point
+        ("surround"), or the depth range counted as one surface ("nearest").
+    """
+
+    splat: bool = True
+    splat_scale: float = SPLAT_SCALE
+    max_splat_px: float = MAX_SPLAT_PX
+    spacing: float | None = None
+    occlusion: str = OCCLUSION
+    depth_band: float = DEPTH_BAND
+
+    def __post_init__(self):
+        if not isinstance(self.splat, (bool, np.bool_)):
+            raise LimlocError(f"virtual image splat must be a boolean, got {self.splat!r}")
+        if not np.isfinite(self.splat_scale) or self.splat_scale <= 0:
+            raise LimlocError(f"virtual image splat_scale must be finite and > 0, got {self.splat_scale}")
+        if not np.isfinite(self.max_splat_px) or not 0.5 <= self.max_splat_px <= 64:
+            raise LimlocError(f"virtual image max_splat_px must be in [0.5, 64], got {self.max_splat_px}")
+        if self.spacing is not None and (not np.isfinite(self.spacing) or self.spacing <= 0):
+            raise LimlocError(f"virtual image spacing must be finite and > 0 (or None), got {self.spacing}")
+        if self.occlusion not in OCCLUSIONS:
+            raise LimlocError(f"virtual image occlusion must be one of {', '.join(OCCLUSIONS)}, got {self.occlusion!r}")
+        if not np.isfinite(self.depth_band) or self.depth_band < 0:
+            raise LimlocError(f"virtual image depth_band must be finite and >= 0, got {self.depth_band}")
 
 
 @dataclass(frozen=True)
@@ -40,6 +116,46 @@ def pixel_of(uv: np.ndarray) -> np.ndarray:
     return np.floor(np.asarray(uv, dtype=np.float64) + 0.5).astype(np.int64)
 
 
+def estimate_spacing(xyz: np.ndarray, sample: int = 20000, seed: int = 0) -> float:
+    """Median nearest-neighbour distance of the cloud, in metres, over a deterministic sample.
+
+    Args:
+        xyz: (N, 3) points, N >= 2. sample: points whose neighbour distance is measured
+            (all when N <= sample). seed: picks the sample.
+    Returns:
+        The median over the sample of each point's distance to its nearest distinct point.
+    """
+    from scipy.spatial import cKDTree
+
+    xyz = np.asarray(xyz, dtype=np.float64)
+    if xyz.ndim != 2 or xyz.shape[1] != 3:
+        raise LimlocError(f"cloud: points must have shape (N, 3), got {xyz.shape}")
+    if len(xyz) < 2:
+        raise LimlocError(f"cloud: spacing needs at least 2 points, got {len(xyz)}")
+    if not np.isfinite(xyz).all():
+        raise LimlocError("cloud: points contain NaN or infinite values")
+    if int(sample) < 1:
+        raise LimlocError(f"spacing sample must be >= 1, got {sample}")
+    rng = np.random.default_rng(seed)
+    rows = np.arange(len(xyz)) if len(xyz) <= sample else np.sort(rng.choice(len(xyz), int(sample), replace=False))
+    k = min(4, len(xyz))
+    dist, _ = cKDTree(xyz).query(xyz[rows], k=k)
+    # Column 0 is the point itself; skip exact duplicates, which say nothing about the spacing.
+    d = np.where(dist[:, 1:] > 0, dist[:, 1:], np.inf).min(axis=1)
+    d = d[np.isfinite(d)]
+    if not len(d):
+        raise LimlocError("cloud: all sampled points coincide with their neighbours; no spacing")
+    return float(np.median(d))
+
+
+def splat_radii(z: np.ndarray, focal: float, spacing: float, splat_scale: float = SPLAT_SCALE,
+                max_splat_px: float = MAX_SPLAT_PX) -> np.ndarray:
+    """(K,) float64 disc radii in pixels, clip(focal * spacing * splat_scale / z, 0.5, max_splat_px),
+    for (K,) camera depths z > 0."""
+    z = np.asarray(z, dtype=np.float64)
+    return np.clip(focal * spacing * splat_scale / z, 0.5, max(0.5, max_splat_px))
+
+
 def zbuffer_pixels(pix: np.ndarray, depth: np.ndarray, ids: np.ndarray, width: int, height: int):
     """Nearest point per pixel.
 
@@ -50,29 +166,131 @@ def zbuffer_pixels(pix: np.ndarray, depth: np.ndarray, ids: np.ndarray, width: i
         index (H, W) int64 (-1 empty), depth (H, W) float32 (0 empty). Ties in depth go to the
         smallest id, so the result does not depend on input order.
     """
-    lin = pix[:, 1] * width + pix[:, 0]
+    return _zbuffer_linear(pix[:, 1] * width + pix[:, 0], depth, ids, width, height)
+
+
+def _zbuffer_linear(lin: np.ndarray, depth: np.ndarray, ids: np.ndarray, width: int, height: int,
+                    d2: np.ndarray | None = None, band: float = 0.0):
+    """zbuffer_pixels on (K,) linear pixel indices row * width + column.
+
+    With d2 ((K,) squared pixel distance from each candidate's projection to the pixel centre) and
+    band > 0 metres, the candidates within band of a pixel's nearest depth count as one surface
+    and the one projecting closest to the pixel wins (so a pixel takes the point under it, not the
+    nearest of its overlapping neighbours on a slanted surface).
+    """
     zbest = np.full(width * height, np.inf)
     np.minimum.at(zbest, lin, depth)
-    win = depth == zbest[lin]
+    if d2 is not None and band > 0:
+        win = depth <= zbest[lin] + band
+        lin, depth, ids, d2 = lin[win], depth[win], ids[win], d2[win]
+        dbest = np.full(width * height, np.inf)
+        np.minimum.at(dbest, lin, d2)
+        win = d2 == dbest[lin]
+    else:
+        win = depth == zbest[lin]
     best = np.full(width * height, np.iinfo(np.int64).max)
     np.minimum.at(best, lin[win], ids[win])
     empty = best == np.iinfo(np.int64).max
     best[empty] = -1
-    zbest[empty] = 0.0
-    return best.reshape(height, width), zbest.astype(np.float32).reshape(height, width)
+    # The winner's own depth (with a band it need not be the pixel's nearest).
+    chosen = win & (ids == best[lin])
+    zout = np.zeros(width * height)
+    zout[lin[chosen]] = depth[chosen]
+    return best.reshape(height, width), zout.astype(np.float32).reshape(height, width)
+
+
+def splat_candidates(uv: np.ndarray, radius: np.ndarray, width: int, height: int):
+    """The pixels each disc covers.
+
+    Args:
+        uv: (K, 2) float64 pixel coordinates (centres at integers), inside the image.
+        radius: (K,) float64 disc radii in pixels.
+    Returns:
+        lin: (C,) int64 linear pixel indices (row * width + column) inside the image,
+        src: (C,) int64 row of uv each comes from, and off: (C, 2) float64 uv minus the pixel
+        centre (where the disc's point lies seen from the pixel). A disc covers the pixels whose
+        centre is within its radius of uv, and always uv's own pixel.
+    """
+    pix = pixel_of(uv)
+    lins = [pix[:, 1] * width + pix[:, 0]]
+    srcs = [np.arange(len(uv), dtype=np.int64)]
+    offs = [uv - pix]
+    # Largest integer offset along an axis whose pixel centre can be within r of uv.
+    reach = np.floor(radius + 0.5).astype(np.int64)
+    for R in np.unique(reach[reach > 0]):
+        rows = np.flatnonzero(reach == R)
+        p, q, r2 = pix[rows], uv[rows], radius[rows] ** 2
+        # Offsets within the disc's reach from any sub-pixel position (a loop over offsets, not points).
+        g = np.arange(-R, R + 1)
+        du, dv = (a.ravel() for a in np.meshgrid(g, g))
+        keep = ((np.abs(du) - 0.5).clip(0) ** 2 + (np.abs(dv) - 0.5).clip(0) ** 2 <= r2.max()) & ((du != 0) | (dv != 0))
+        for a, b in zip(du[keep], dv[keep]):
+            cu, cv = p[:, 0] + a, p[:, 1] + b
+            o = np.stack([q[:, 0] - cu, q[:, 1] - cv], axis=1)
+            ok = ((o**2).sum(axis=1) <= r2) & (cu >= 0) & (cu < width) & (cv >= 0) & (cv < height)
+            lins.append(cv[ok] * width + cu[ok])
+            srcs.append(rows[ok])
+            offs.append(o[ok])
+    return np.concatenate(lins), np.concatenate(srcs), np.concatenate(offs)
+
+
+def surrounded(depth: np.ndarray, radius: np.ndarray, band: float) -> np.ndarray:
+    """Pixels whose point nearer discs cover from all sides.
+
+    Args:
+        depth: (H, W) float64 camera z of each pixel's nearest point, inf where empty.
+        radius: (H, W) float64 disc radius in pixels of that point (0 where empty).
+        band: metres a disc must be nearer by to count.
+    Returns:
+        (H, W) bool: in each of the four quadrants around the pixel, a pixel whose point is nearer
+        by more than band has a disc that reaches this pixel's centre. Nearer points of one plane
+        lie in a half-plane of directions, which leaves a quadrant free, so a surface never hides
+        itself and a point just outside a silhouette keeps its free side; a point seen through a
+        gap between the points of a nearer surface has that surface all around.
+    """
+    h, w = depth.shape
+    reach = int(np.floor(radius.max())) if radius.size else 0
+    covered = np.zeros((4, h, w), bool)
+    limit = depth - band
+    r2 = radius**2
+    # A loop over pixel offsets (a, b) to the covering pixel, not over points.
+    for b in range(-reach, reach + 1):
+        for a in range(-reach, reach + 1):
+            d2 = a * a + b * b
+            if d2 == 0 or d2 > reach * reach:
+                continue
+            q = int(a >= 0) + 2 * int(b >= 0)
+            xs = (slice(max(0, -b), h - max(0, b)), slice(max(0, -a), w - max(0, a)))
+            ys = (slice(max(0, b), h + min(0, b)), slice(max(0, a), w + min(0, a)))
+            covered[q][xs] |= (r2[ys] >= d2) & (depth[ys] < limit[xs])
+    return covered.all(axis=0)
 
 
 def render_virtual_image(
-    xyz: np.ndarray, point_idx: np.ndarray, camera: Camera, pose: Pose
+    xyz: np.ndarray,
+    point_idx: np.ndarray,
+    camera: Camera,
+    pose: Pose,
+    *,
+    spacing: float | None = None,
+    splat_scale: float = SPLAT_SCALE,
+    max_splat_px: float = MAX_SPLAT_PX,
+    occlusion: str = OCCLUSION,
+    depth_band: float = DEPTH_BAND,
 ) -> VirtualImage:
-    """Project the points ``xyz[point_idx]`` into the camera and z-buffer them.
+    """Project the points ``xyz[point_idx]`` into the camera and z-buffer (or splat) them.
 
     Args:
         xyz: (N, 3) world points (the whole cloud).
         point_idx: (K,) int indices into xyz of the points to draw (e.g. Visibility.visible_idx).
         camera, pose: the camera (any COLMAP model, via Camera.project) and cam_from_world pose.
+        spacing: cloud spacing in metres (:func:`estimate_spacing`): draw discs of radius
+            :func:`splat_radii` (module docstring); None draws each point in its own pixel only.
+        splat_scale, max_splat_px, occlusion, depth_band: splat parameters (VirtualImageConfig),
+            used with spacing.
     Returns:
-        VirtualImage of the camera's size; points behind the camera or outside the image are dropped.
+        VirtualImage of the camera's size; points behind the camera or outside the image are dropped
+        (with "surround", points up to max_splat_px outside still take part in the occlusion test).
     """
     xyz = np.asarray(xyz)
     if xyz.ndim != 2 or xyz.shape[1] != 3:
@@ -83,12 +301,45 @@ def render_virtual_image(
     point_idx = point_idx.astype(np.int64)
     if point_idx.size and (point_idx.min() < 0 or point_idx.max() >= len(xyz)):
         raise LimlocError(f"point_idx out of range for a cloud of {len(xyz)} points")
+    if spacing is not None:
+        # Validates the splat parameters with the config's messages.
+        VirtualImageConfig(True, splat_scale, max_splat_px, spacing, occlusion, depth_band)
     w, h = camera.size
     pts = pose.transform(xyz[point_idx])
     if not np.isfinite(pts).all():
         raise LimlocError("cloud: points to render contain NaN or infinite values")
     uv, ok = camera.project(pts)
-    ok &= camera.in_image(np.nan_to_num(uv, nan=-1e9))
-    pix = pixel_of(uv[ok])
-    index, depth = zbuffer_pixels(pix, pts[ok, 2], point_idx[ok], w, h)
+    if spacing is None:
+        ok &= camera.in_image(np.nan_to_num(uv, nan=-1e9))
+        index, depth = zbuffer_pixels(pixel_of(uv[ok]), pts[ok, 2], point_idx[ok], w, h)
+        return VirtualImage(index, depth)
+    focal = float(np.mean(camera.focal_lengths))
+    if occlusion == "nearest":
+        ok &= camera.in_image(np.nan_to_num(uv, nan=-1e9))
+        uv, z, ids = uv[ok], pts[ok, 2], point_idx[ok]
+        radius = splat_radii(z, focal, spacing, splat_scale, max_splat_px)
+        lin, src, off = splat_candidates(uv, radius, w, h)
+        index, depth = _zbuffer_linear(lin, z[src], ids[src], w, h, (off**2).sum(axis=1), depth_band * spacing)
+        return VirtualImage(index, depth)
+    # Points just outside the image (e.g. the visibility's frustum margin) go on a padded canvas:
+    # they are neighbours of the border pixels in the surround test.
+    pad = int(np.ceil(max_splat_px))
+    ok &= camera.in_image(np.nan_to_num(uv, nan=-1e9), pad)
+    uv, z, ids = uv[ok] + pad, pts[ok, 2], point_idx[ok]
+    W, H = w + 2 * pad, h + 2 * pad
+    # Occlusion and hole filling work on the nearest point per pixel: a farther point in the same
+    # pixel has the same neighbours and is hidden whenever the nearest one is.
+    index, zpix = zbuffer_pixels(pixel_of(uv), z, ids, W, H)
+    occ = index >= 0
+    zimg = np.where(occ, zpix.astype(np.float64), np.inf)
+    rimg = np.where(occ, splat_radii(np.where(occ, zimg, 1.0), focal, spacing, splat_scale, max_splat_px), 0.0)
+    keep = occ & ~surrounded(zimg, rimg, depth_band * spacing)
+    if not keep.any():
+        return VirtualImage(np.full((h, w), -1, np.int64), np.zeros((h, w), np.float32))
+    # Each pixel takes the kept point projecting closest (pixel centres), if its disc reaches.
+    dist, (rr, cc) = ndimage.distance_transform_edt(~keep, return_indices=True)
+    fill = dist <= rimg[rr, cc]
+    crop = (slice(pad, pad + h), slice(pad, pad + w))
+    index = np.where(fill, index[rr, cc], -1)[crop]
+    depth = np.where(fill, zpix[rr, cc], 0).astype(np.float32)[crop]
     return VirtualImage(index, depth)

@@ -70,6 +70,11 @@ def test_stats_schema(built):
     cfg = stats["config"]
     assert cfg["lift"]["max_px"] == 4.0 and cfg["features"]["max_keypoints"] == 400
     assert cfg["visibility"] == json.loads(json.dumps(CONFIG.to_dict()["visibility"]))
+    # The spacing is estimated once and recorded (the demo cloud: a jittered 1.9 cm grid).
+    assert stats["virtual_image"]["spacing_estimated"] is True
+    assert cfg["virtual_image"]["spacing"] == stats["virtual_image"]["spacing"]
+    assert 0.008 < stats["virtual_image"]["spacing"] < 0.019
+    assert cfg["virtual_image"]["splat"] is True
     v = stats["visibility"]
     assert v["precision"] > 0.8 and v["recall"] > 0.8
     assert 0 <= v["precision_loose"] <= 1 and 0 <= v["recall_loose"] <= 1
@@ -96,10 +101,10 @@ def test_map_geometry(built, demo):
     assert len(np.unique(src)) == len(src)
 
     # The taken pixel's centre is within max_px of the keypoint, or (where "median" moves off a
-    # depth edge) within edge_radius_px of the keypoint's own pixel centre; the point lies in the
-    # taken pixel.
+    # depth edge) within edge_radius_px of the keypoint's own pixel centre; the point lies within
+    # its splat disc (at most max_splat_px) of the taken pixel's centre.
     h = np.sqrt(0.5)
-    max_err = max(CONFIG.lift.max_px + h, CONFIG.lift.edge_radius_px + 2 * h)
+    max_err = max(CONFIG.lift.max_px + h, CONFIG.lift.edge_radius_px + 2 * h) + CONFIG.virtual_image.max_splat_px
     name_of = {iid: im.name for iid, im in rec.images.items()}
     for name in NAMES:
         kp = m.keypoints[name]
@@ -176,11 +181,20 @@ def test_cli(demo_dataset, tmp_path, capsys):
     assert stats["config"]["visibility"]["mode"] == "zbuffer"
     assert stats["config"]["features"]["max_keypoints"] == 100
     assert stats["totals"]["images"] == 1
+    assert stats["config"]["virtual_image"]["splat"] is True
     load_map(out)
     assert main(argv) == 2  # exists
     assert "exists" in capsys.readouterr().err
     assert main(argv + ["--overwrite", "--s-min", "2", "--s-max", "1"]) == 2  # bad shell
     assert main(argv + ["--overwrite"]) == 0
+    assert main(argv + ["--overwrite", "--no-splat"]) == 0
+    stats = json.loads((out / "stats.json").read_text())
+    assert stats["config"]["virtual_image"]["splat"] is False and stats["virtual_image"]["spacing"] is None
+    assert main(argv + ["--overwrite", "--splat-scale", "2", "--spacing", "0.02"]) == 0
+    stats = json.loads((out / "stats.json").read_text())
+    vi = stats["config"]["virtual_image"]
+    assert vi["splat_scale"] == 2 and vi["spacing"] == 0.02 and stats["virtual_image"]["spacing_estimated"] is False
+    assert main(argv + ["--overwrite", "--splat-scale", "0"]) == 2
 
 
 def test_cli_defaults_come_from_configs():

@@ -288,7 +288,7 @@ def test_point_arrays_must_be_n_by_3(fn):
         raise AssertionError(f"points of shape {shape} accepted")
 
 
-@bug("limloc.lift.lift_keypoints: a (0, 0) virtual image indexes vimg.index[-1, -1] (IndexError)", IndexError)
 def test_lift_on_an_empty_virtual_image():
     empty = VirtualImage(np.zeros((0, 0), np.int64), np.zeros((0, 0), np.float32))
-    call(lift_keypoints, np.zeros((2, 2), np.float32), empty)
+    lift = lift_keypoints(np.zeros((2, 2), np.float32), empty)
+    assert (lift.point_idx == -1).all()

@@ -148,3 +148,15 @@ def test_bad_input():
         LiftConfig(edge_mode="vote")
     empty = lift_keypoints(np.zeros((0, 2), np.float32), vimg)
     assert empty.point_idx.shape == (0,) and empty.ratio == 0.0
+
+
+def test_lifted_reason_always_has_a_point(demo_dataset):
+    """On real images, every keypoint marked lifted has a point, and every point a lifted reason."""
+    from limloc.build import BuildConfig, process_reference_image
+    from limloc.dataset import load_dataset
+    from limloc.lift import LIFT_DIRECT, LIFT_NEAREST
+
+    ds = load_dataset(demo_dataset)
+    r = process_reference_image(ds.references[0], ds.cloud.xyz, BuildConfig(), with_ground_truth=False)
+    lifted_reason = np.isin(r.reason, [LIFT_DIRECT, LIFT_NEAREST])
+    np.testing.assert_array_equal(lifted_reason, r.point_idx >= 0)

@@ -7,7 +7,7 @@ import pytest
 
 from limloc.camera import Camera, Pose
 from limloc.errors import LimlocError
-from limloc.virtual_image import render_virtual_image
+from limloc.virtual_image import VirtualImageConfig, estimate_spacing, render_virtual_image, splat_radii
 
 # fx = fy = 100, principal point (50.5, 40.5) in COLMAP's convention = (50, 40) in ours.
 CAM = Camera("PINHOLE", 100, 80, (100.0, 100.0, 50.5, 40.5))
@@ -85,3 +85,105 @@ def test_bad_indices_raise():
         render_virtual_image(xyz, np.array([0.5]), CAM, Pose.identity())
     with pytest.raises(LimlocError, match="NaN"):
         render_virtual_image(np.array([[np.nan, 0, 1.0]]), np.array([0]), CAM, Pose.identity())
+
+
+# ---------------------------------------------------------------------------- splatting
+
+def _grid(step_px: float, z: float, u0: float = 20.0, v0: float = 10.0, n: int = 6) -> np.ndarray:
+    """(n*n, 3) camera-frame points on a fronto-parallel grid every step_px pixels at depth z."""
+    return np.stack([_at_pixel(u0 + i * step_px, v0 + j * step_px, z) for j in range(n) for i in range(n)])
+
+
+@pytest.mark.parametrize("occlusion", ["surround", "nearest"])
+def test_splat_hides_a_point_seen_through_a_gap(occlusion):
+    # A foreground grid at 1 m with a point every 6 px: spacing 6 cm, 6 px at f = 100.
+    fg = _grid(6.0, 1.0)
+    bg = _at_pixel(20.0 + 2.5 * 6 + 0.2, 10.0 + 2.5 * 6 - 0.3, 3.0)  # centre of a grid cell, far behind
+    xyz = np.vstack([fg, bg])
+    idx = np.arange(len(xyz))
+    col, row = 35, 25
+    exact = render_virtual_image(xyz, idx, CAM, Pose.identity())
+    assert exact.index[row, col] == len(fg)  # shows through the hole
+    vimg = render_virtual_image(xyz, idx, CAM, Pose.identity(), spacing=0.06, splat_scale=1.0, occlusion=occlusion)
+    assert len(fg) not in vimg.index
+    assert vimg.index[row, col] in range(len(fg)) and vimg.depth[row, col] == pytest.approx(1.0)
+    # The grid's interior is covered without holes.
+    assert (vimg.index[10:41, 20:51] >= 0).all()
+
+
+def test_surround_keeps_a_point_just_outside_a_silhouette():
+    fg = _grid(6.0, 1.0)  # columns 20..50
+    out = _at_pixel(53.0, 25.0, 3.0)  # 3 px right of the last column, inside its discs' reach
+    xyz = np.vstack([fg, out])
+    vimg = render_virtual_image(xyz, np.arange(len(xyz)), CAM, Pose.identity(), spacing=0.06, splat_scale=1.0)
+    assert vimg.index[25, 53] == len(fg) and vimg.depth[25, 53] == pytest.approx(3.0)
+    # Plain nearest splatting lets the foreground disc take it (the silhouette grows).
+    near = render_virtual_image(xyz, np.arange(len(xyz)), CAM, Pose.identity(), spacing=0.06, splat_scale=1.0,
+                                occlusion="nearest")
+    assert len(fg) not in near.index
+
+
+def test_a_slanted_plane_does_not_hide_itself():
+    # Depth grows to the right (a wall seen at an angle), points every ~3 px.
+    pts = []
+    for j in range(20):
+        for i in range(20):
+            u, v = 10.0 + 3 * i, 10.0 + 3 * j
+            pts.append(_at_pixel(u, v, 1.0 + 0.05 * i))
+    xyz = np.array(pts)
+    vimg = render_virtual_image(xyz, np.arange(len(xyz)), CAM, Pose.identity(), spacing=0.03, splat_scale=2.0,
+                                depth_band=0.0)
+    assert set(np.unique(vimg.index[vimg.index >= 0])) == set(range(len(xyz)))
+
+
+def test_radius_shrinks_with_depth():
+    r = splat_radii(np.array([0.5, 1.0, 2.0, 4.0, 100.0]), 100.0, 0.02, 1.0, 3.0)
+    np.testing.assert_allclose(r, [3.0, 2.0, 1.0, 0.5, 0.5])
+    covered = []
+    for z in (1.0, 2.0, 8.0):
+        vimg = render_virtual_image(_at_pixel(50.0, 40.0, z)[None], np.array([0]), CAM, Pose.identity(),
+                                    spacing=0.04, splat_scale=1.0)
+        covered.append(int(vimg.occupied.sum()))
+        ys, xs = np.nonzero(vimg.occupied)
+        assert np.hypot(xs - 50, ys - 40).max() <= 4.0 / z + 1e-9
+        assert (vimg.depth[vimg.occupied] == pytest.approx(z)) and (vimg.index[vimg.occupied] == 0).all()
+    assert covered[0] > covered[1] > covered[2] == 1
+
+
+@pytest.mark.parametrize("occlusion", ["surround", "nearest"])
+def test_tiny_spacing_is_the_exact_rendering(occlusion):
+    rng = np.random.default_rng(0)
+    uvz = np.column_stack([rng.uniform(-0.5, 99.4, 500), rng.uniform(-0.5, 79.4, 500), rng.uniform(1, 3, 500)])
+    xyz = np.stack([_at_pixel(u, v, z) for u, v, z in uvz])
+    idx = np.arange(len(xyz))
+    a = render_virtual_image(xyz, idx, CAM, Pose.identity())
+    b = render_virtual_image(xyz, idx, CAM, Pose.identity(), spacing=1e-4, occlusion=occlusion)
+    np.testing.assert_array_equal(a.index, b.index)
+    np.testing.assert_array_equal(a.depth, b.depth)
+
+
+def test_estimate_spacing():
+    g = np.arange(30) * 0.02
+    x, y = np.meshgrid(g, g)
+    plane = np.column_stack([x.ravel(), y.ravel(), np.zeros(x.size)])
+    assert estimate_spacing(plane) == pytest.approx(0.02)
+    assert estimate_spacing(plane, sample=50, seed=3) == pytest.approx(0.02)
+    # Duplicates say nothing about the spacing.
+    assert estimate_spacing(np.vstack([plane, plane])) == pytest.approx(0.02)
+    with pytest.raises(LimlocError, match="at least 2"):
+        estimate_spacing(plane[:1])
+    with pytest.raises(LimlocError, match="coincide"):
+        estimate_spacing(np.zeros((5, 3)))
+
+
+def test_splat_config_validation():
+    with pytest.raises(LimlocError, match="splat_scale"):
+        VirtualImageConfig(splat_scale=0)
+    with pytest.raises(LimlocError, match="max_splat_px"):
+        VirtualImageConfig(max_splat_px=100)
+    with pytest.raises(LimlocError, match="spacing"):
+        VirtualImageConfig(spacing=-1.0)
+    with pytest.raises(LimlocError, match="occlusion"):
+        VirtualImageConfig(occlusion="paint")
+    with pytest.raises(LimlocError, match="spacing"):
+        render_virtual_image(np.zeros((1, 3)) + [0, 0, 1.0], np.array([0]), CAM, Pose.identity(), spacing=0.0)
