@@ -1,0 +1,139 @@
+"""Viewer latency on a ~1M-point cloud: time from a control change to its redraw being sent.
+
+Drives the viewer's controls server-side (as a browser's websocket message would) and times
+(1) the first redraw (the callback's reconcile, a preview for big frustums) and (2) the exact
+full-resolution result. Prints a table and writes JSON.
+
+    .venv/bin/python benchmarks/viewer_latency.py [--dataset DIR] [--points 1000000]
+
+Without --dataset it uses the real import at out/cache/7scenes-redkitchen-default when present,
+else the demo scene's geometry resampled to --points points (images and poses from
+assets/demo_scene).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+REAL = REPO / "out" / "cache" / "7scenes-redkitchen-default"
+DEMO = REPO / "assets" / "demo_scene"
+
+
+def dense_demo(out: Path, points: int) -> Path:
+    """The demo scene with its cloud resampled to about ``points`` points."""
+    from limloc.cloud import save_cloud
+    from limloc.dataset import load_dataset
+    from limloc.synthetic import DEMO_CLOUD_SPACING, DEMO_SEED, load_scene, sample_cloud
+
+    n0 = len(load_dataset(DEMO).cloud)
+    spacing = DEMO_CLOUD_SPACING * (n0 / points) ** 0.5
+    out.mkdir(parents=True, exist_ok=True)
+    for split in ("reference", "query"):
+        os.symlink(DEMO / split, out / split)
+    xyz, rgb = sample_cloud(load_scene(DEMO / "scene.json"), spacing, DEMO_SEED)
+    save_cloud(out / "pointcloud.ply", xyz, rgb)
+    return out
+
+
+def free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def time_change(app, handle, value) -> tuple[float, float, bool]:
+    """(first redraw s, exact result s, was a preview)."""
+    t0 = time.perf_counter()
+    handle.value = value
+    first = time.perf_counter() - t0
+    preview = bool(app.state.view is not None and app.state.view.preview)
+    app.wait_idle(600)
+    app.sync()
+    return first, time.perf_counter() - t0, preview
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--dataset", type=Path, default=None)
+    p.add_argument("--points", type=int, default=1_000_000, help="cloud size when generating")
+    p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--reference", default=None, help="reference image to view (default: the first)")
+    p.add_argument("--no-rir", action="store_true", help="skip RIR (its metrics need every image's features)")
+    p.add_argument("--out", type=Path, default=REPO / "out" / "bench" / "viewer_latency.json")
+    args = p.parse_args(argv)
+
+    from limloc_viewer.app import ViewerApp
+
+    with tempfile.TemporaryDirectory() as tmp:
+        ds = args.dataset or (REAL if (REAL / "reference").is_dir() else dense_demo(Path(tmp) / "dense", args.points))
+        t0 = time.perf_counter()
+        app = ViewerApp(ds, port=free_port(), prepare=False, cache_dir=Path(tmp) / "cache")
+        if args.reference:
+            app.gui.reference.value = args.reference
+        app.wait_idle(600)
+        app.sync()
+        startup = time.perf_counter() - t0
+        g, m = app.gui, app.model
+        rv = app.state.view
+        print(f"dataset {ds}: {len(m.xyz):,} points, reference {rv.name} with {len(rv.frustum.idx):,} "
+              f"frustum points; start-up {startup:.1f} s", flush=True)
+        sweeps = [
+            ("HPR exponent", g.hpr_exponent, [2.0, 2.5, 3.5, 1.5, 2.75][: max(args.repeats, 1) + 2]),
+            ("s_max", g.s_max, [3.0, 4.0, 2.5, 5.0, 6.0][: max(args.repeats, 1) + 2]),
+            ("s_min", g.s_min, [0.5, 1.5, 0.8, 1.2, 0.6][: max(args.repeats, 1) + 2]),
+            ("visibility mode", g.mode, ["hpr", "zbuffer", "none", "shell-hpr", "hpr"][: max(args.repeats, 1) + 2]),
+            ("max_px", g.max_px, [2.0, 1.0, 2.5, 0.5, 3.0][: max(args.repeats, 1) + 2]),
+            ("depth blend", g.blend, [0.2, 0.8, 0.4, 0.6, 0.1][: max(args.repeats, 1) + 2]),
+        ]
+        if not args.no_rir:
+            t1 = time.perf_counter()
+            m.pair_metrics(float(g.cell_size.value))
+            print(f"RIR pair metrics (features of {len(m.refs)} images + matching): {time.perf_counter() - t1:.1f} s")
+            app.state.rir = None
+            app.sync()
+            sweeps.append(("RIR cos threshold", g.cos_threshold, [0.8, 0.95, 0.7, 0.85, 0.9][: max(args.repeats, 1) + 2]))
+            sweeps.append(("RIR min inliers", g.min_inliers, [50, 200, 20, 150, 100][: max(args.repeats, 1) + 2]))
+        rows = []
+        for label, handle, values in sweeps:
+            firsts, fulls, previews = [], [], 0
+            for v in values:
+                a, b, pv = time_change(app, handle, v)
+                firsts.append(a)
+                fulls.append(b)
+                previews += pv
+            rows.append({
+                "control": label, "changes": len(values),
+                "first_redraw_s_median": round(statistics.median(firsts), 4), "first_redraw_s_max": round(max(firsts), 4),
+                "exact_result_s_median": round(statistics.median(fulls), 4), "previews": previews,
+            })
+        app.stop()
+    print()
+    print(f"{'control':<20} {'n':>2} {'first redraw med':>17} {'max':>7} {'exact result med':>17} {'previews':>8}")
+    for r in rows:
+        print(f"{r['control']:<20} {r['changes']:>2} {r['first_redraw_s_median']:>16.3f}s {r['first_redraw_s_max']:>6.3f}s "
+              f"{r['exact_result_s_median']:>16.3f}s {r['previews']:>8}")
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    result = {
+        "dataset": str(args.dataset or ("7scenes import" if (REAL / "reference").is_dir() else f"demo geometry, {args.points} points")),
+        "cloud_points": len(m.xyz), "reference": rv.name, "frustum_points": len(rv.frustum.idx),
+        "preview_points": m.preview_points, "display_points": len(m.display_idx), "startup_s": round(startup, 2),
+        "cpus": os.cpu_count(), "load_average": os.getloadavg(), "rows": rows,
+    }
+    args.out.write_text(json.dumps(result, indent=1))
+    print(f"\nwrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

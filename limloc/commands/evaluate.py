@@ -1,0 +1,28 @@
+"""limloc evaluate DATASET OUT"""
+
+from __future__ import annotations
+
+
+def register(sub) -> None:
+    from ..evaluate import METHODS
+
+    p = sub.add_parser("evaluate", help="build each method's map, localize the queries, score against ground truth")
+    p.add_argument("dataset", help="dataset directory with query ground truth")
+    p.add_argument("out", help="output directory: results.json, results.md, recall.png, error_cdf.png, maps/, runs/")
+    p.add_argument("--features", default="sift", help="feature extractor for every method")
+    p.add_argument("--methods", default=",".join(METHODS), help=f"comma-separated subset of {','.join(METHODS)}")
+    p.add_argument("--degrade", action="store_true",
+                   help="also localize on the LiM-Loc map with keypoints removed (20/50/80 %%) and points shifted (1/3/10/20 cm)")
+    p.add_argument("--max-queries", type=int, default=None, help="evaluate only the first N queries (by name)")
+    p.add_argument("--reference-every", type=int, default=1, help="use every N-th reference image (by name)")
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    from ..evaluate import EvalConfig, format_markdown, run_evaluation
+
+    methods = [m.strip() for m in args.methods.split(",") if m.strip()]
+    results = run_evaluation(args.dataset, args.out, methods, EvalConfig(max_queries=args.max_queries, reference_every=args.reference_every),
+                             progress=True, features=args.features, degrade=args.degrade)
+    print(format_markdown(results))
+    return 0

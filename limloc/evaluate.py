@@ -1,0 +1,514 @@
+"""Evaluation: build each method's map, localize every query, compare with ground truth.
+
+Methods: ``limloc`` (LiM-Loc, default build), ``no-hpr`` (LiM-Loc with visibility mode
+``none``), ``image-only`` (triangulation from known poses, :mod:`limloc.baseline`). Every map is
+localized by the same :class:`limloc.localize.Localizer` with the same query features.
+
+Reported per method: recall (%) at the paper's thresholds plus (5 cm, 5 deg), median errors,
+localized count, retrieval recall, map analysis (keypoints per reference image, lifted count and
+ratio) and the 3D error of the map's keypoints against the depth map at the same pixel (the
+paper's cumulative curve). ``degrade`` repeats LiM-Loc's localization with keypoints removed
+evenly per image and with 3D positions shifted (the paper's analysis).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+
+from .baseline import BaselineConfig, build_baseline_map
+from .camera import Pose, pose_error
+from .errors import LimlocError
+from .features import FeatureConfig, Features, extract_features
+from .localize import LocalizationMap, LocalizeConfig, Localizer, QueryResult, write_run
+
+METHODS = ("limloc", "image-only", "no-hpr")
+# (key, metres, degrees): the paper's seven thresholds, then (5 cm, 5 deg).
+THRESHOLDS = (
+    ("1cm_1deg", 0.01, 1.0),
+    ("3cm_1deg", 0.03, 1.0),
+    ("5cm_1deg", 0.05, 1.0),
+    ("10cm_1deg", 0.10, 1.0),
+    ("10cm_10deg", 0.10, 10.0),
+    ("25cm_10deg", 0.25, 10.0),
+    ("1m_10deg", 1.0, 10.0),
+    ("5cm_5deg", 0.05, 5.0),
+)
+KEYPOINT_ERROR_BINS_M = (0.01, 0.03, 0.05, 0.10, 0.25)
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    """Evaluation parameters.
+
+    max_queries: evaluate only the first n queries (sorted by name), for bounded runs.
+    reference_every: use every n-th reference image (sorted by name) for every method's map.
+    drop_fractions, shifts_m: the degradation study (with ``degrade``).
+    overlap_min: a retrieved reference counts for retrieval recall when at least this fraction
+        of its map points lies in the query's frustum at the ground-truth pose.
+    """
+
+    features: FeatureConfig = FeatureConfig()
+    localize: LocalizeConfig = LocalizeConfig()
+    baseline: BaselineConfig | None = None
+    degrade: bool = False
+    drop_fractions: tuple[float, ...] = (0.2, 0.5, 0.8)
+    shifts_m: tuple[float, ...] = (0.01, 0.03, 0.10, 0.20)
+    max_queries: int | None = None
+    reference_every: int = 1
+    overlap_min: float = 0.2
+    seed: int = 0
+
+    def __post_init__(self):
+        if self.max_queries is not None and self.max_queries < 1:
+            raise LimlocError(f"max_queries must be >= 1, got {self.max_queries}")
+        if self.reference_every < 1:
+            raise LimlocError(f"reference_every must be >= 1, got {self.reference_every}")
+        if any(not (0 <= f < 1) for f in self.drop_fractions):
+            raise LimlocError(f"drop fractions must be in [0, 1), got {list(self.drop_fractions)}")
+        if any(s < 0 for s in self.shifts_m):
+            raise LimlocError(f"shifts must be >= 0, got {list(self.shifts_m)}")
+
+
+# ---------------------------------------------------------------------------- metrics
+
+
+def pose_errors(estimates: dict[str, Pose], truth: dict[str, Pose]) -> tuple[np.ndarray, np.ndarray]:
+    """(N,) centre distance (m) and rotation angle (deg) per ground-truth query, inf if not localized."""
+    names = sorted(truth)
+    t = np.full(len(names), np.inf)
+    r = np.full(len(names), np.inf)
+    for i, n in enumerate(names):
+        if n in estimates:
+            t[i], r[i] = pose_error(estimates[n], truth[n])
+    return t, r
+
+
+def recall(t: np.ndarray, r: np.ndarray, thresholds=THRESHOLDS) -> dict[str, float]:
+    """{threshold key: % of queries with t <= metres and r <= degrees}."""
+    n = max(len(t), 1)
+    return {k: round(100.0 * float(np.sum((t <= m) & (r <= d))) / n, 2) for k, m, d in thresholds}
+
+
+def finite_median(x: np.ndarray) -> float | None:
+    x = x[np.isfinite(x)]
+    return float(np.median(x)) if len(x) else None
+
+
+def map_analysis(lmap: LocalizationMap) -> dict:
+    """Keypoints and lifted (2D -> 3D) keypoints per reference image, and their ratio."""
+    n_kp = np.array([len(lmap.features[n]) for n in lmap.names], float)
+    n_lift = np.array([lmap.num_lifted(n) for n in lmap.names], float)
+    return {
+        "reference_images": len(lmap.names),
+        "keypoints_per_image": round(float(n_kp.mean()), 1) if len(n_kp) else 0.0,
+        "lifted_per_image": round(float(n_lift.mean()), 1) if len(n_lift) else 0.0,
+        "lift_ratio": round(float(n_lift.sum() / max(n_kp.sum(), 1)), 4),
+        "points3d": int(len(lmap.xyz)),
+    }
+
+
+def keypoint_3d_errors(lmap: LocalizationMap, views) -> np.ndarray:
+    """3D error (m) of every lifted map keypoint against the depth map at its pixel.
+
+    Args:
+        views: dataset reference views (with depth maps) covering the map's images.
+    Returns:
+        (K,) float64 errors for keypoints whose pixel has a depth measurement.
+    """
+    by_name = {v.name: v for v in views}
+    errs = []
+    for n in lmap.names:
+        v = by_name.get(n)
+        if v is None or v.depth_path is None:
+            continue
+        rows = lmap.point_rows[n]
+        sel = np.flatnonzero(rows >= 0)
+        if not len(sel):
+            continue
+        depth = v.load_depth()
+        kp = lmap.features[n].keypoints[sel].astype(np.float64)
+        ij = np.rint(kp).astype(np.int64)
+        H, W = depth.shape
+        inside = (ij[:, 0] >= 0) & (ij[:, 0] < W) & (ij[:, 1] >= 0) & (ij[:, 1] < H)
+        d = np.zeros(len(sel))
+        d[inside] = depth[ij[inside, 1], ij[inside, 0]]
+        ok = d > 0
+        cam = lmap.cameras[n]
+        pc = cam.unproject(kp[ok]) * d[ok, None]
+        truth = lmap.poses[n].inverse().transform(pc)
+        errs.append(np.linalg.norm(lmap.xyz[rows[sel[ok]]] - truth, axis=1))
+    return np.concatenate(errs) if errs else np.zeros(0)
+
+
+def frustum_overlap(lmap: LocalizationMap, ref: str, query_camera, query_pose: Pose) -> float:
+    """Fraction of the reference's map points inside the query's frustum (no occlusion test)."""
+    rows = lmap.point_rows[ref]
+    rows = np.unique(rows[rows >= 0])
+    if not len(rows):
+        return 0.0
+    uv, ok = query_camera.project(query_pose.transform(lmap.xyz[rows]))
+    ok &= query_camera.in_image(np.nan_to_num(uv, nan=-1e9))
+    return float(ok.mean())
+
+
+def retrieval_recall(results: list[QueryResult], lmap: LocalizationMap, queries, overlap_min: float) -> float | None:
+    """% of queries with at least one retrieved reference overlapping them (ground truth needed)."""
+    by_name = {q.name: q for q in queries}
+    hits, n = 0, 0
+    for r in results:
+        q = by_name[r.name]
+        if q.pose is None:
+            continue
+        n += 1
+        hits += any(frustum_overlap(lmap, ref, q.camera, q.pose) >= overlap_min for ref, _ in r.retrieved)
+    return round(100.0 * hits / n, 2) if n else None
+
+
+# ---------------------------------------------------------------------------- degradation
+
+
+def drop_keypoints(lmap: LocalizationMap, fraction: float, seed: int = 0) -> LocalizationMap:
+    """Remove ``fraction`` of the lifted keypoints of every reference image (evenly per image)."""
+    rng = np.random.default_rng(seed)
+    rows = {}
+    for n in lmap.names:
+        r = lmap.point_rows[n].copy()
+        lifted = np.flatnonzero(r >= 0)
+        k = int(round(fraction * len(lifted)))
+        r[rng.choice(lifted, k, replace=False)] = -1
+        rows[n] = r
+    return replace(lmap, point_rows=rows)
+
+
+def shift_points(lmap: LocalizationMap, shift_m: float, seed: int = 0) -> LocalizationMap:
+    """Shift every 3D point by shift_m along one axis: a third of the points each along x, y, z,
+    with a random sign so that the map gains no net offset."""
+    rng = np.random.default_rng(seed)
+    P = len(lmap.xyz)
+    axis = rng.permutation(np.arange(P) % 3)
+    sign = rng.choice([-1.0, 1.0], P)
+    xyz = lmap.xyz.copy()
+    xyz[np.arange(P), axis] += sign * shift_m
+    return replace(lmap, xyz=xyz)
+
+
+# ---------------------------------------------------------------------------- maps
+
+
+def build_method_map(method: str, dataset, out: Path, config: EvalConfig,
+                     progress: bool = False) -> tuple[Path, float]:
+    """Build one method's map into out/ (its stats.json beside it). Returns (map dir, seconds)."""
+    t0 = time.perf_counter()
+    if method in ("limloc", "no-hpr"):
+        from .build import BuildConfig, build_map
+        from .visibility import VisibilityConfig
+
+        cfg = BuildConfig(features=config.features)
+        if method == "no-hpr":
+            cfg = replace(cfg, visibility=VisibilityConfig(mode="none"))
+        build_map(dataset, out, cfg, progress=progress, overwrite=True)
+    elif method == "image-only":
+        bcfg = config.baseline or BaselineConfig(features=config.features)
+        build_baseline_map(dataset, out, bcfg, overwrite=True, progress=progress)
+    else:
+        raise LimlocError(f"unknown method {method!r} (use {', '.join(METHODS)})")
+    return out, time.perf_counter() - t0
+
+
+def load_localization_map(map_dir: str | os.PathLike) -> LocalizationMap:
+    from .mapio import load_map
+
+    return LocalizationMap.from_reference_map(load_map(map_dir))
+
+
+# ---------------------------------------------------------------------------- running
+
+
+@dataclass
+class MethodRun:
+    results: list[QueryResult]
+    t: np.ndarray
+    r: np.ndarray
+    seconds: np.ndarray = field(default_factory=lambda: np.zeros(0))
+
+
+def run_queries(lmap: LocalizationMap, queries, qfeats: dict[str, Features], extract_s: dict[str, float],
+                config: LocalizeConfig, localizer: Localizer | None = None) -> MethodRun:
+    """Localize all queries with pre-extracted features; seconds include the extraction time."""
+    loc = localizer or Localizer(lmap, config)
+    results = [loc.localize_features(q.name, qfeats[q.name], q.camera, q.pose) for q in queries]
+    est = {r.name: r.pose for r in results if r.pose is not None}
+    t, r = pose_errors(est, {q.name: q.pose for q in queries})
+    secs = np.array([res.seconds + extract_s[res.name] for res in results])
+    return MethodRun(results, t, r, secs)
+
+
+def summarize(run: MethodRun) -> dict:
+    return {
+        "recall": recall(run.t, run.r),
+        "median_t_m": finite_median(run.t),
+        "median_r_deg": finite_median(run.r),
+        "localized": int(sum(res.success for res in run.results)),
+    }
+
+
+def run_evaluation(dataset_path: str | os.PathLike, out: str | os.PathLike, methods=METHODS,
+                   config: EvalConfig = EvalConfig(), progress: bool = False, features: str | None = None,
+                   degrade: bool | None = None) -> dict:
+    """Build, localize and score every method; write results.json, results.md and the plots.
+
+    Args:
+        dataset_path: native dataset with query ground truth.
+        out: output directory (maps under out/maps/<method>, runs under out/runs/<method>).
+        methods: subset of METHODS.
+        features: feature extractor name (overrides config.features.name).
+        degrade: run the degradation study on the LiM-Loc map (overrides config.degrade).
+    Returns:
+        The results dict (the schema of results.json).
+    """
+    from .dataset import load_dataset
+
+    if features is not None:
+        config = replace(config, features=replace(config.features, name=features))
+    if degrade is not None:
+        config = replace(config, degrade=degrade)
+    config = replace(config, localize=replace(config.localize, features=config.features))
+    methods = list(methods)
+    bad = [m for m in methods if m not in METHODS]
+    if bad or not methods:
+        raise LimlocError(f"unknown methods {bad} (use some of {', '.join(METHODS)})")
+    ds = load_dataset(dataset_path)
+    if not ds.queries:
+        raise LimlocError(f"{ds.root}: no query images to evaluate")
+    if not ds.has_query_gt:
+        raise LimlocError(f"{ds.root / 'query' / 'extrinsics.json'}: evaluation needs ground-truth query poses")
+    if config.reference_every > 1:
+        refs = tuple(sorted(ds.references, key=lambda v: v.name)[:: config.reference_every])
+        ds = replace(ds, references=refs)
+    queries = sorted(ds.queries, key=lambda q: q.name)[: config.max_queries]
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    log = (lambda msg: print(msg, flush=True)) if progress else (lambda msg: None)
+
+    # Query features once, shared by every method (timed per query).
+    qfeats, extract_s = {}, {}
+    for q in queries:
+        t0 = time.perf_counter()
+        qfeats[q.name] = extract_features(q.load_image(grayscale=True), config.features, what=str(q.image_path))
+        extract_s[q.name] = time.perf_counter() - t0
+    log(f"extracted features of {len(queries)} queries")
+
+    results: dict = {"dataset": str(ds.root), "queries": len(queries), "methods": {}}
+    runs: dict[str, MethodRun] = {}
+    kp_errors: dict[str, np.ndarray] = {}
+    maps: dict[str, LocalizationMap] = {}
+    for m in methods:
+        log(f"[{m}] building map")
+        map_dir, map_s = build_method_map(m, ds, out / "maps" / m, config, progress)
+        lmap = load_localization_map(map_dir)
+        maps[m] = lmap
+        log(f"[{m}] map: {len(lmap.names)} images, {len(lmap.xyz)} points ({map_s:.1f} s); localizing")
+        loc = Localizer(lmap, config.localize)
+        run = run_queries(lmap, queries, qfeats, extract_s, config.localize, loc)
+        runs[m] = run
+        write_run(out / "runs" / m, _as_localization_run(run), {"method": m, "map_dir": str(map_dir)})
+        analysis = map_analysis(lmap)
+        entry = {
+            "features": config.features.name,
+            **summarize(run),
+            "reference_images": analysis["reference_images"],
+            "keypoints_per_image": analysis["keypoints_per_image"],
+            "lifted_per_image": analysis["lifted_per_image"],
+            "lift_ratio": analysis["lift_ratio"],
+            "points3d": analysis["points3d"],
+            "map_seconds": round(map_s, 3),
+            "query_seconds_median": round(float(np.median(run.seconds)), 4),
+            "retrieval_recall": retrieval_recall(run.results, lmap, queries, config.overlap_min),
+            "failures": _failure_counts(run.results),
+            "map_dir": str(map_dir),
+        }
+        if ds.has_depth:
+            e = keypoint_3d_errors(lmap, ds.references)
+            kp_errors[m] = e
+            entry["keypoint_error"] = {
+                "reference": "depth",
+                "count": int(len(e)),
+                "median_m": finite_median(e),
+                "pct_below": {f"{int(round(b * 100))}cm": round(100.0 * float(np.mean(e <= b)), 2) if len(e) else None
+                              for b in KEYPOINT_ERROR_BINS_M},
+            }
+        results["methods"][m] = entry
+        log(f"[{m}] localized {entry['localized']}/{len(queries)}, median {entry['median_t_m']} m, "
+            f"recall(5cm,5deg) {entry['recall']['5cm_5deg']}%")
+
+    if config.degrade:
+        base = "limloc" if "limloc" in maps else methods[0]
+        results["degrade"] = {"method": base, **degradation_study(maps[base], queries, qfeats, extract_s, config, log)}
+
+    (out / "results.json").write_text(json.dumps(results, indent=1))
+    (out / "results.md").write_text(format_markdown(results))
+    plot_recall(runs, out / "recall.png")
+    plot_error_cdf(runs, out / "error_cdf.png")
+    if kp_errors:
+        plot_keypoint_error_cdf(kp_errors, out / "keypoint_error_cdf.png")
+    return results
+
+
+def degradation_study(lmap: LocalizationMap, queries, qfeats, extract_s, config: EvalConfig, log) -> dict:
+    """Recall with keypoints removed and with 3D positions shifted (one localizer per variant)."""
+    out = {"drop": {}, "shift": {}}
+    for f in config.drop_fractions:
+        dm = drop_keypoints(lmap, f, config.seed)
+        run = run_queries(dm, queries, qfeats, extract_s, config.localize)
+        out["drop"][f"{int(round(f * 100))}%"] = summarize(run)
+        log(f"[degrade] -{f:.0%} keypoints: recall(5cm,5deg) {out['drop'][f'{int(round(f * 100))}%']['recall']['5cm_5deg']}%")
+    for s in config.shifts_m:
+        sm = shift_points(lmap, s, config.seed)
+        run = run_queries(sm, queries, qfeats, extract_s, config.localize)
+        out["shift"][f"{int(round(s * 100))}cm"] = summarize(run)
+        log(f"[degrade] +{s * 100:.0f} cm shift: recall(5cm,5deg) {out['shift'][f'{int(round(s * 100))}cm']['recall']['5cm_5deg']}%")
+    return out
+
+
+def _failure_counts(results: list[QueryResult]) -> dict[str, int]:
+    out: dict[str, int] = {}
+    for r in results:
+        if r.reason is not None:
+            key = r.reason.split(" (")[0]
+            out[key] = out.get(key, 0) + 1
+    return out
+
+
+def _as_localization_run(run: MethodRun):
+    from .localize import LocalizationRun
+
+    return LocalizationRun(run.results, {r.name: r.pose for r in run.results if r.pose is not None})
+
+
+# ---------------------------------------------------------------------------- reports
+
+
+def _fmt(x, nd=1) -> str:
+    return "-" if x is None else f"{x:.{nd}f}"
+
+
+def _threshold_label(key: str) -> str:
+    t, d = key.split("_")
+    t = f"{float(t[:-2]) / 100:.2f}m" if t.endswith("cm") else f"{float(t[:-1]):.1f}m"
+    return f"{t}/{d[:-3]}°"
+
+
+def format_markdown(results: dict) -> str:
+    keys = [k for k, _, _ in THRESHOLDS]
+    lines = [f"# Evaluation: {results['dataset']}", "", f"{results['queries']} queries.", "",
+             "## Localization recall (%)", "",
+             "| Method | " + " | ".join(_threshold_label(k) for k in keys) + " | median t (cm) | median r (°) | localized |",
+             "|---" * (len(keys) + 4) + "|"]
+    for m, e in results["methods"].items():
+        mt = None if e["median_t_m"] is None else 100 * e["median_t_m"]
+        lines.append(f"| {m} ({e['features']}) | " + " | ".join(_fmt(e["recall"][k]) for k in keys)
+                     + f" | {_fmt(mt, 2)} | {_fmt(e['median_r_deg'], 2)} | {e['localized']}/{results['queries']} |")
+    lines += ["", "## Reference maps", "",
+              "| Method | Reference images | 2D keypoints | 2D→3D keypoints | 2D→3D ratio (%) | 3D points | map time (s) | query time median (s) | retrieval recall (%) |",
+              "|---|---|---|---|---|---|---|---|---|"]
+    for m, e in results["methods"].items():
+        lines.append(f"| {m} | {e['reference_images']} | {e['keypoints_per_image']:.0f} | {e['lifted_per_image']:.0f} | "
+                     f"{100 * e['lift_ratio']:.1f} | {e['points3d']} | {e['map_seconds']:.1f} | "
+                     f"{e['query_seconds_median']:.3f} | {_fmt(e['retrieval_recall'])} |")
+    ke = {m: e["keypoint_error"] for m, e in results["methods"].items() if "keypoint_error" in e}
+    if ke:
+        bins = list(next(iter(ke.values()))["pct_below"])
+        lines += ["", "## 3D error of map keypoints vs depth at the same pixel (% of keypoints below)", "",
+                  "| Method | keypoints | median (cm) | " + " | ".join(f"≤ {b}" for b in bins) + " |",
+                  "|---" * (len(bins) + 3) + "|"]
+        for m, k in ke.items():
+            med = None if k["median_m"] is None else 100 * k["median_m"]
+            lines.append(f"| {m} | {k['count']} | {_fmt(med, 2)} | " + " | ".join(_fmt(k["pct_below"][b]) for b in bins) + " |")
+    if "degrade" in results:
+        d = results["degrade"]
+        lines += ["", f"## Degraded {d['method']} map: recall (%)", "",
+                  "| Variant | " + " | ".join(_threshold_label(k) for k in keys) + " |",
+                  "|---" * (len(keys) + 1) + "|"]
+        base = results["methods"].get(d["method"])
+        if base:
+            lines.append("| original | " + " | ".join(_fmt(base["recall"][k]) for k in keys) + " |")
+        for kind, sign in (("drop", "-"), ("shift", "+")):
+            for name, s in d[kind].items():
+                label = f"{sign}{name} keypoints" if kind == "drop" else f"{sign}{name} shift"
+                lines.append(f"| {label} | " + " | ".join(_fmt(s["recall"][k]) for k in keys) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def plot_recall(runs: dict[str, MethodRun], path: Path) -> None:
+    """Recall vs translation threshold (rotation bounded by 1 deg and by 10 deg), one curve per method."""
+    plt = _plt()
+    fig, axes = plt.subplots(1, 2, figsize=(10, 4))
+    ts = np.logspace(-3, 0, 200)
+    for ax, rdeg in zip(axes, (1.0, 10.0)):
+        for m, run in runs.items():
+            n = max(len(run.t), 1)
+            ax.plot(ts * 100, [100.0 * np.sum((run.t <= t) & (run.r <= rdeg)) / n for t in ts], label=m)
+        ax.set_xscale("log")
+        ax.set_xlabel("translation threshold (cm)")
+        ax.set_ylabel("recall (%)")
+        ax.set_title(f"rotation ≤ {rdeg:g}°")
+        ax.set_ylim(0, 100)
+        ax.grid(True, alpha=0.3)
+        ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def plot_error_cdf(runs: dict[str, MethodRun], path: Path) -> None:
+    """Cumulative distribution of translation and rotation errors (unlocalized never reach 100%)."""
+    plt = _plt()
+    fig, axes = plt.subplots(1, 2, figsize=(10, 4))
+    for ax, attr, xlabel, scale in ((axes[0], "t", "translation error (cm)", 100.0), (axes[1], "r", "rotation error (°)", 1.0)):
+        for m, run in runs.items():
+            e = np.sort(getattr(run, attr)) * scale
+            n = max(len(e), 1)
+            fin = np.isfinite(e)
+            ax.step(e[fin], 100.0 * np.arange(1, fin.sum() + 1) / n, where="post", label=m)
+        ax.set_xscale("log")
+        ax.set_xlabel(xlabel)
+        ax.set_ylabel("queries (%)")
+        ax.set_ylim(0, 100)
+        ax.grid(True, alpha=0.3)
+        ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def plot_keypoint_error_cdf(errors: dict[str, np.ndarray], path: Path) -> None:
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(5.5, 4))
+    for m, e in errors.items():
+        if len(e):
+            e = np.sort(e) * 100
+            ax.plot(e, 100.0 * np.arange(1, len(e) + 1) / len(e), label=m)
+    ax.set_xscale("log")
+    ax.set_xlabel("3D keypoint error vs depth (cm)")
+    ax.set_ylabel("keypoints (%)")
+    ax.set_ylim(0, 100)
+    ax.grid(True, alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)

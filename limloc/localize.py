@@ -1,0 +1,464 @@
+"""Online localization on an hloc-format map: retrieval -> matching -> PnP RANSAC.
+
+Per query: extract features, retrieve the top-k references, match against each, collect the
+2D-3D correspondences through the matched reference keypoints' 3D points, deduplicate them and
+estimate ``cam_from_world`` with pycolmap's LO-RANSAC + refinement. A failure is reported with a
+reason and no pose; nothing is substituted for it.
+
+Results are written in hloc's format (``name qw qx qy qz tx ty tz``, cam_from_world, one line
+per localized query) with a ``log.json`` beside them.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pycolmap
+
+from .camera import COLMAP_PIXEL_OFFSET, Camera, Pose
+from .errors import LimlocError
+from .features import FeatureConfig, Features, extract_features
+from .matching import MatcherConfig, Matches, match_descriptors, write_matches_h5
+from .retrieval import RETRIEVAL_MODES, RetrievalConfig, RetrievalIndex, build_index, query, query_by_pose
+
+FAIL_NO_RETRIEVAL = "no retrieval candidates"
+FAIL_FEW_MATCHES = "too few 2D-3D matches"
+FAIL_PNP = "PnP failed"
+
+
+@dataclass(frozen=True)
+class LocalizeConfig:
+    """Online localization parameters.
+
+    retrieval: ``vocab`` (VLAD on local descriptors) or ``poses`` (nearest reference poses to the
+        query's prior pose, for debugging).
+    ransac_max_error_px: PnP RANSAC inlier threshold in pixels (hloc's default is 12).
+    min_correspondences: fewer 2D-3D matches than this is a failure before PnP.
+    min_inliers: a PnP result with fewer inliers is a failure.
+    ransac_seed: fixed seed for reproducible runs (None: random).
+    """
+
+    retrieval: str = "vocab"
+    top_k: int = 10
+    ransac_max_error_px: float = 12.0
+    min_correspondences: int = 10
+    min_inliers: int = 10
+    refine: bool = True
+    ransac_seed: int | None = 0
+    matcher: MatcherConfig = MatcherConfig()
+    retrieval_config: RetrievalConfig = RetrievalConfig()
+    features: FeatureConfig = FeatureConfig()
+
+    def __post_init__(self):
+        if self.retrieval not in RETRIEVAL_MODES:
+            raise LimlocError(f"unknown retrieval mode {self.retrieval!r} (use {', '.join(RETRIEVAL_MODES)})")
+        if self.top_k < 1:
+            raise LimlocError(f"top-k must be >= 1, got {self.top_k}")
+        if not self.ransac_max_error_px > 0:
+            raise LimlocError(f"ransac max error must be positive, got {self.ransac_max_error_px}")
+        if self.min_correspondences < 4 or self.min_inliers < 4:
+            raise LimlocError("min_correspondences and min_inliers must be >= 4 (P3P plus one check)")
+
+
+@dataclass(frozen=True)
+class LocalizationMap:
+    """A reference map in memory, shaped for localization.
+
+    names: reference image names. features: {name: Features}.
+    point_rows: {name: (N,) int64} row in ``xyz`` of each keypoint's 3D point, -1 for none.
+    xyz: (P, 3) float64 world points. cameras, poses (cam_from_world): per reference name.
+    """
+
+    names: tuple[str, ...]
+    features: dict[str, Features]
+    point_rows: dict[str, np.ndarray]
+    xyz: np.ndarray
+    cameras: dict[str, Camera]
+    poses: dict[str, Pose]
+
+    def __post_init__(self):
+        for n in self.names:
+            if n not in self.features or n not in self.point_rows:
+                raise LimlocError(f"map: reference {n!r} has no features or point ids")
+            if len(self.point_rows[n]) != len(self.features[n]):
+                raise LimlocError(
+                    f"map: reference {n!r} has {len(self.features[n])} keypoints "
+                    f"but {len(self.point_rows[n])} point ids"
+                )
+
+    @staticmethod
+    def from_reference_map(rmap) -> "LocalizationMap":
+        """From :class:`limloc.mapio.ReferenceMap` (COLMAP point3D ids -> dense rows)."""
+        names = tuple(rmap.names)
+        ids = {n: np.asarray(rmap.point3d_ids(n), np.int64) for n in names}
+        all_ids = np.concatenate([i[i >= 0] for i in ids.values()] + [np.zeros(0, np.int64)])
+        uniq = np.unique(all_ids)
+        xyz = np.asarray(rmap.points_xyz(uniq), np.float64).reshape(-1, 3) if len(uniq) else np.zeros((0, 3))
+        rows = {}
+        for n, i in ids.items():
+            r = np.full(len(i), -1, np.int64)
+            r[i >= 0] = np.searchsorted(uniq, i[i >= 0])
+            rows[n] = r
+        from .mapio import FEATURES_FILE, read_features_h5
+
+        # One pass over the file instead of the lazy per-image reads; descriptors made
+        # row-contiguous once here rather than on every match.
+        feats = read_features_h5(Path(rmap.root) / FEATURES_FILE, names) if names else {}
+        feats = {n: Features(f.keypoints, np.ascontiguousarray(f.descriptors), f.scores, f.image_size)
+                 for n, f in feats.items()}
+        return LocalizationMap(
+            names, feats, rows, xyz,
+            {n: rmap.camera(n) for n in names}, {n: rmap.pose(n) for n in names},
+        )
+
+    def num_lifted(self, name: str) -> int:
+        return int((self.point_rows[name] >= 0).sum())
+
+
+@dataclass(frozen=True)
+class PoseEstimate:
+    """pose: cam_from_world or None. inliers: (K,) bool over the correspondences."""
+
+    pose: Pose | None
+    inliers: np.ndarray
+    reason: str | None = None
+
+    @property
+    def success(self) -> bool:
+        return self.pose is not None
+
+    @property
+    def num_inliers(self) -> int:
+        return int(self.inliers.sum())
+
+
+@dataclass(frozen=True)
+class QueryResult:
+    name: str
+    pose: Pose | None
+    reason: str | None
+    retrieved: list[tuple[str, float]]
+    matches: dict[str, int]
+    correspondences: int
+    inliers: int
+    seconds: float
+    timings: dict[str, float] = field(default_factory=dict)
+
+    @property
+    def success(self) -> bool:
+        return self.pose is not None
+
+    def to_json(self) -> dict:
+        d = {
+            "name": self.name,
+            "localized": self.success,
+            "reason": self.reason,
+            "retrieved": [[n, round(s, 5)] for n, s in self.retrieved],
+            "matches": self.matches,
+            "correspondences": self.correspondences,
+            "inliers": self.inliers,
+            "seconds": round(self.seconds, 4),
+            "timings": {k: round(v, 4) for k, v in self.timings.items()},
+        }
+        if self.pose is not None:
+            d["qvec_wxyz"] = self.pose.qvec_wxyz().tolist()
+            d["tvec"] = self.pose.t.tolist()
+        return d
+
+
+def estimate_pose(points2d: np.ndarray, points3d: np.ndarray, camera: Camera,
+                  config: LocalizeConfig = LocalizeConfig()) -> PoseEstimate:
+    """Absolute pose from 2D-3D correspondences with pycolmap (LO-RANSAC + refinement).
+
+    Args:
+        points2d: (K, 2) pixel coordinates, centres at integers (+0.5 added for COLMAP here).
+        points3d: (K, 3) world points.
+    Returns:
+        PoseEstimate with cam_from_world, or no pose and the reason.
+    """
+    points2d = np.asarray(points2d, np.float64).reshape(-1, 2)
+    points3d = np.asarray(points3d, np.float64).reshape(-1, 3)
+    if len(points2d) != len(points3d):
+        raise LimlocError(f"PnP: {len(points2d)} 2D points but {len(points3d)} 3D points")
+    k = len(points2d)
+    if k < config.min_correspondences:
+        return PoseEstimate(None, np.zeros(k, bool), f"{FAIL_FEW_MATCHES} ({k} < {config.min_correspondences})")
+    est = pycolmap.AbsolutePoseEstimationOptions()
+    est.ransac.max_error = float(config.ransac_max_error_px)
+    if config.ransac_seed is not None:
+        est.ransac.random_seed = int(config.ransac_seed)
+    ref = pycolmap.AbsolutePoseRefinementOptions()
+    if not config.refine:
+        ref.max_num_iterations = 0
+    ret = pycolmap.estimate_and_refine_absolute_pose(
+        points2d + COLMAP_PIXEL_OFFSET, points3d, camera.colmap, est, ref
+    )
+    if ret is None:
+        return PoseEstimate(None, np.zeros(k, bool), f"{FAIL_PNP} (RANSAC found no model)")
+    inliers = np.asarray(ret["inlier_mask"], bool).reshape(-1)
+    if inliers.sum() < config.min_inliers:
+        return PoseEstimate(None, inliers, f"{FAIL_PNP} ({int(inliers.sum())} inliers < {config.min_inliers})")
+    return PoseEstimate(Pose.from_rigid3d(ret["cam_from_world"]), inliers)
+
+
+def collect_correspondences(
+    query_features: Features, lmap: LocalizationMap, ref_names: list[str], matcher: MatcherConfig
+) -> tuple[np.ndarray, np.ndarray, dict[str, Matches]]:
+    """2D-3D correspondences of a query through its matches to references.
+
+    Returns:
+        kp_idx (K,) int64 query keypoint index, rows (K,) int64 rows of lmap.xyz, unique pairs;
+        {ref name: Matches} (all matches, lifted or not).
+    """
+    kps, rows, all_matches = [], [], {}
+    for ref in ref_names:
+        m = match_descriptors(query_features.descriptors, lmap.features[ref].descriptors, matcher)
+        all_matches[ref] = m
+        r = lmap.point_rows[ref][m.pairs[:, 1]]
+        ok = r >= 0
+        kps.append(m.pairs[ok, 0])
+        rows.append(r[ok])
+    kp = np.concatenate(kps + [np.zeros(0, np.int64)])
+    rw = np.concatenate(rows + [np.zeros(0, np.int64)])
+    # One correspondence per (query keypoint, 3D point); a keypoint may keep several 3D points
+    # (as hloc does) and RANSAC decides.
+    pairs = np.unique(np.stack([kp, rw], axis=1), axis=0) if len(kp) else np.zeros((0, 2), np.int64)
+    return pairs[:, 0], pairs[:, 1], all_matches
+
+
+class Localizer:
+    """Holds a map and its retrieval index; localizes one query at a time."""
+
+    def __init__(self, lmap: LocalizationMap, config: LocalizeConfig = LocalizeConfig()):
+        self.map = lmap
+        self.config = config
+        self.index: RetrievalIndex | None = None
+        if config.retrieval == "vocab":
+            self.index = build_index({n: lmap.features[n].descriptors for n in lmap.names}, config.retrieval_config)
+        for n in lmap.names:
+            if len(lmap.features[n]) and lmap.features[n].dim != lmap.features[lmap.names[0]].dim:
+                raise LimlocError("map: reference descriptors have mixed dimensions")
+
+    def retrieve(self, features: Features, prior: Pose | None) -> list[tuple[str, float]]:
+        c = self.config
+        if c.retrieval == "poses":
+            if prior is None:
+                raise LimlocError("retrieval 'poses' needs a prior pose for every query (query/extrinsics.json)")
+            return query_by_pose(self.map.names, [self.map.poses[n] for n in self.map.names], prior,
+                                 c.top_k, c.retrieval_config.max_angle_deg)
+        return query(self.index, features.descriptors, c.top_k)
+
+    def localize_features(self, name: str, features: Features, camera: Camera,
+                          prior: Pose | None = None) -> QueryResult:
+        """Localize pre-extracted query features (the timing excludes extraction)."""
+        t0 = time.perf_counter()
+        timings = {}
+        retrieved = self.retrieve(features, prior)
+        timings["retrieval"] = time.perf_counter() - t0
+        if not retrieved:
+            return QueryResult(name, None, FAIL_NO_RETRIEVAL, [], {}, 0, 0, time.perf_counter() - t0, timings)
+        t1 = time.perf_counter()
+        kp, rows, matches = collect_correspondences(features, self.map, [r for r, _ in retrieved], self.config.matcher)
+        timings["matching"] = time.perf_counter() - t1
+        t2 = time.perf_counter()
+        est = estimate_pose(features.keypoints[kp], self.map.xyz[rows], camera, self.config)
+        timings["pnp"] = time.perf_counter() - t2
+        return QueryResult(
+            name, est.pose, est.reason, retrieved, {r: len(m) for r, m in matches.items()},
+            len(kp), est.num_inliers, time.perf_counter() - t0, timings,
+        )
+
+    def localize_image(self, name: str, image: np.ndarray, camera: Camera,
+                       prior: Pose | None = None) -> tuple[QueryResult, Features]:
+        """Extract features and localize; the result's seconds include extraction."""
+        t0 = time.perf_counter()
+        feats = extract_features(image, self.config.features, what=name)
+        t_ext = time.perf_counter() - t0
+        res = self.localize_features(name, feats, camera, prior)
+        timings = {"extract": t_ext, **res.timings}
+        res = QueryResult(res.name, res.pose, res.reason, res.retrieved, res.matches, res.correspondences,
+                          res.inliers, res.seconds + t_ext, timings)
+        return res, feats
+
+
+def map_feature_config(map_dir: str | os.PathLike) -> FeatureConfig | None:
+    """The feature configuration a map was built with (its stats.json), None when not recorded."""
+    from dataclasses import fields
+
+    path = Path(map_dir) / "stats.json"
+    if not path.is_file():
+        return None
+    try:
+        cfg = json.loads(path.read_text()).get("config", {}).get("features")
+    except (json.JSONDecodeError, UnicodeDecodeError, AttributeError) as e:
+        raise LimlocError(f"{path}: malformed JSON ({e})") from e
+    if cfg is None:
+        return None
+    if not isinstance(cfg, dict):
+        raise LimlocError(f"{path}: config.features must be an object, got {type(cfg).__name__}")
+    known = {f.name for f in fields(FeatureConfig)}
+    unknown = set(cfg) - known
+    if unknown:
+        raise LimlocError(f"{path}: unknown feature settings {sorted(unknown)}")
+    try:
+        return FeatureConfig(**cfg)
+    except (TypeError, ValueError, OverflowError) as e:
+        raise LimlocError(f"{path}: invalid feature settings ({e})") from e
+
+
+# ---------------------------------------------------------------------------- results files
+
+
+def write_results(path: str | os.PathLike, poses: dict[str, Pose]) -> Path:
+    """hloc's results file: ``name qw qx qy qz tx ty tz`` (cam_from_world), one line each."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    lines = []
+    for name in sorted(poses):
+        if any(ch.isspace() for ch in name):
+            raise LimlocError(f"{path}: image name {name!r} contains whitespace (hloc splits on it)")
+        q, t = poses[name].qvec_wxyz(), poses[name].t
+        lines.append(" ".join([name] + [f"{x:.17g}" for x in (*q, *t)]))
+    path.write_text("\n".join(lines) + ("\n" if lines else ""))
+    return path
+
+
+def read_results(path: str | os.PathLike) -> dict[str, Pose]:
+    """Parse an hloc results file into {name: cam_from_world}."""
+    path = Path(path)
+    if not path.is_file():
+        raise LimlocError(f"{path}: results file not found")
+    out = {}
+    for i, line in enumerate(path.read_text().splitlines(), 1):
+        if not line.strip() or line.startswith("#"):
+            continue
+        parts = line.split()
+        if len(parts) != 8:
+            raise LimlocError(f"{path}:{i}: expected 'name qw qx qy qz tx ty tz', got {len(parts)} fields")
+        try:
+            w, x, y, z, *t = (float(v) for v in parts[1:])
+        except ValueError as e:
+            raise LimlocError(f"{path}:{i}: non-numeric pose value") from e
+        q = np.array([x, y, z, w])
+        if not np.isfinite(q).all() or not np.isfinite(t).all() or np.linalg.norm(q) < 1e-9:
+            raise LimlocError(f"{path}:{i}: invalid quaternion or translation")
+        R = pycolmap.Rotation3d(q / np.linalg.norm(q)).matrix()
+        out[parts[0]] = Pose(np.asarray(R), np.asarray(t))
+    return out
+
+
+# ---------------------------------------------------------------------------- hloc export
+
+
+def write_pairs(path: str | os.PathLike, pairs: list[tuple[str, str]]) -> Path:
+    """hloc's pairs file: ``name0 name1`` per line."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text("".join(f"{a} {b}\n" for a, b in pairs))
+    return path
+
+
+def write_queries_with_intrinsics(path: str | os.PathLike, cameras: dict[str, Camera]) -> Path:
+    """hloc's query list with intrinsics: ``name MODEL W H params...`` (COLMAP convention)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text("".join(
+        f"{n} {c.model} {c.width} {c.height} " + " ".join(f"{p:.17g}" for p in c.params) + "\n"
+        for n, c in sorted(cameras.items())
+    ))
+    return path
+
+
+def export_hloc(out_dir: str | os.PathLike, map_dir: str | os.PathLike | None, lmap: LocalizationMap,
+                query_features: dict[str, Features], query_cameras: dict[str, Camera],
+                results: list[QueryResult], matcher: MatcherConfig) -> Path:
+    """The files hloc's localize_sfm reads, for the same queries and retrievals.
+
+    out_dir/features.h5 (references + queries), matches.h5 (query-reference pairs),
+    pairs-query.txt, queries_with_intrinsics.txt, and sfm/ (the map's model) when map_dir is given.
+    """
+    from .mapio import write_features_h5
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    clash = set(query_features) & set(lmap.names)
+    if clash:
+        raise LimlocError(f"{out}: query names also name references: {sorted(clash)[:3]}")
+    write_features_h5(out / "features.h5", {**lmap.features, **query_features})
+    pairs, matches = [], {}
+    for r in results:
+        for ref, _ in r.retrieved:
+            pairs.append((r.name, ref))
+            q, f = query_features[r.name], lmap.features[ref]
+            matches[(r.name, ref)] = (match_descriptors(q.descriptors, f.descriptors, matcher), len(q), len(f))
+    mpath = out / "matches.h5"
+    if mpath.exists():
+        mpath.unlink()
+    write_matches_h5(mpath, matches)
+    write_pairs(out / "pairs-query.txt", pairs)
+    write_queries_with_intrinsics(out / "queries_with_intrinsics.txt", query_cameras)
+    if map_dir is not None and (Path(map_dir) / "sfm").is_dir():
+        shutil.copytree(Path(map_dir) / "sfm", out / "sfm", dirs_exist_ok=True)
+    return out
+
+
+# ---------------------------------------------------------------------------- a dataset
+
+
+@dataclass(frozen=True)
+class LocalizationRun:
+    results: list[QueryResult]
+    poses: dict[str, Pose]
+
+    @property
+    def localized(self) -> int:
+        return len(self.poses)
+
+
+def localize_queries(lmap: LocalizationMap, queries, config: LocalizeConfig = LocalizeConfig(),
+                     localizer: Localizer | None = None, query_features: dict[str, Features] | None = None,
+                     progress: bool = False) -> tuple[LocalizationRun, dict[str, Features]]:
+    """Localize dataset query views (limloc.dataset.View); features are extracted unless given.
+
+    Returns the run and the query features (for reuse across maps and for export).
+    """
+    loc = localizer or Localizer(lmap, config)
+    feats = dict(query_features or {})
+    results = []
+    it = queries
+    if progress:
+        from tqdm import tqdm
+
+        it = tqdm(queries, desc="localize", unit="img")
+    for v in it:
+        if v.name in feats:
+            res = loc.localize_features(v.name, feats[v.name], v.camera, v.pose)
+        else:
+            res, feats[v.name] = loc.localize_image(v.name, v.load_image(grayscale=True), v.camera, v.pose)
+        results.append(res)
+    poses = {r.name: r.pose for r in results if r.pose is not None}
+    return LocalizationRun(results, poses), feats
+
+
+def write_run(out: str | os.PathLike, run: LocalizationRun, extra: dict | None = None) -> Path:
+    """OUT/results.txt (hloc format) and OUT/log.json (per query)."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    write_results(out / "results.txt", run.poses)
+    secs = [r.seconds for r in run.results]
+    log = {
+        "queries": len(run.results),
+        "localized": run.localized,
+        "not_localized": len(run.results) - run.localized,
+        "seconds_median": float(np.median(secs)) if secs else None,
+        **(extra or {}),
+        "per_query": [r.to_json() for r in run.results],
+    }
+    (out / "log.json").write_text(json.dumps(log, indent=1))
+    return out

@@ -1,0 +1,76 @@
+"""Regenerate docs/screenshot.png: the viewer on the embedded demo scene, in headless chromium.
+
+    .venv/bin/python scripts/screenshot.py [--out docs/screenshot.png] [--query NAME]
+
+Starts the viewer on a free loopback port, selects a reference and a keypoint, localizes one
+query (the map is built into out/cache/viewer on the first run), and saves the browser window.
+Only loopback requests leave the browser.
+"""
+
+from __future__ import annotations
+
+import argparse
+import socket
+import sys
+import time
+from pathlib import Path
+from urllib.parse import urlparse
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+CHROMIUM_ARGS = ["--no-sandbox", "--disable-gpu", "--disable-background-networking", "--disable-component-update",
+                 "--disable-sync", "--no-first-run"]
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--out", type=Path, default=REPO / "docs" / "screenshot.png")
+    p.add_argument("--reference", default=None, help="reference image to select (default: the fourth)")
+    p.add_argument("--query", default=None, help="query to localize (default: the first)")
+    p.add_argument("--chromium", default="/usr/bin/chromium")
+    args = p.parse_args(argv)
+
+    from playwright.sync_api import sync_playwright
+
+    from limloc_viewer.app import ViewerApp
+
+    app = ViewerApp(None, port=free_port(), cache_dir=REPO / "out" / "cache" / "viewer")
+    try:
+        refs, queries = list(app.model.refs), list(app.model.queries)
+        app.gui.reference.value = args.reference or refs[min(3, len(refs) - 1)]
+        if queries:
+            app.gui.query.value = args.query or queries[0]
+            app.localize_selected()
+        app.wait_idle(900)
+        app.sync()
+        rv = app.state.view
+        lifted = [int(i) for i in rv.lift.lifted.nonzero()[0]]
+        if lifted:
+            app.gui.keypoint.value = lifted[len(lifted) // 2]
+        with sync_playwright() as pw:
+            browser = pw.chromium.launch(executable_path=args.chromium, headless=True, args=CHROMIUM_ARGS)
+            page = browser.new_page(viewport={"width": 1600, "height": 1000})
+            page.route("**/*", lambda r: r.continue_() if urlparse(r.request.url).hostname in ("127.0.0.1", "localhost")
+                       else r.abort())
+            page.goto(app.url)
+            page.get_by_text("HPR exponent", exact=True).wait_for(timeout=60_000)
+            time.sleep(8)  # software WebGL: let the clouds and thumbnails arrive and render
+            for close in page.locator("button.mantine-Notification-closeButton").all():
+                close.click()
+            args.out.parent.mkdir(parents=True, exist_ok=True)
+            page.screenshot(path=str(args.out))
+            browser.close()
+    finally:
+        app.stop()
+    print(args.out)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,65 @@
+"""The evaluation on real data (7-Scenes redkitchen, default import): LiM-Loc, No-HPR, image-only.
+
+All 113 references and 50 queries, SIFT, hloc's 12 px PnP threshold: the three map builds take
+about four minutes on two cores. Measured (full numbers in the report of ``limloc evaluate``):
+LiM-Loc median 0.9 cm, 98 % at (5 cm, 5 deg); image-only 1.0 cm, 96 %. Both sit on this data's
+ground-truth floor (KinectFusion poses of the depth camera, colour camera not calibrated to it:
+about 1 cm and 0.3-1.5 deg), so no threshold separates them by 20 points.
+"""
+
+import json
+
+import pytest
+
+from limloc.evaluate import EvalConfig, run_evaluation
+
+pytestmark = pytest.mark.realdata
+
+FINE = ("1cm_1deg", "3cm_1deg", "5cm_1deg", "5cm_5deg")
+
+
+@pytest.fixture(scope="module")
+def realdata_eval(realdata_dataset, tmp_path_factory):
+    out = tmp_path_factory.mktemp("realdata_eval")
+    res = run_evaluation(realdata_dataset, out, methods=["limloc", "no-hpr", "image-only"], config=EvalConfig())
+    print(json.dumps({m: {k: e[k] for k in ("recall", "median_t_m", "median_r_deg", "localized", "lift_ratio",
+                                            "query_seconds_median")} for m, e in res["methods"].items()}, indent=1))
+    return out, res
+
+
+def test_limloc_targets_on_real_data(realdata_eval):
+    _, res = realdata_eval
+    lim, img = res["methods"]["limloc"], res["methods"]["image-only"]
+    assert lim["localized"] >= 49
+    assert lim["median_t_m"] <= 0.015
+    assert lim["recall"]["5cm_5deg"] >= 95.0
+    # The LiDAR map lifts nearly every keypoint, and closer to the depth maps than triangulation.
+    assert lim["lift_ratio"] >= 0.9 > 0.5 > img["lift_ratio"]
+    assert lim["keypoint_error"]["median_m"] < 0.5 * img["keypoint_error"]["median_m"]
+    assert lim["retrieval_recall"] >= 95.0
+
+
+def test_limloc_not_behind_image_only_at_fine_thresholds(realdata_eval):
+    _, res = realdata_eval
+    lim, img = res["methods"]["limloc"], res["methods"]["image-only"]
+    # Within one query (2 points) on average over the fine thresholds; runs vary by about that.
+    gaps = [lim["recall"][k] - img["recall"][k] for k in FINE]
+    assert sum(gaps) / len(gaps) >= -2.0, gaps
+    assert lim["median_t_m"] <= img["median_t_m"] + 0.002
+
+
+@pytest.mark.xfail(reason="measured +8 points at (1 cm, 1 deg) and 0-2 elsewhere: both maps reach the data's "
+                   "ground-truth floor", strict=False)
+def test_limloc_leads_image_only_by_20_points(realdata_eval):
+    _, res = realdata_eval
+    lim, img = res["methods"]["limloc"], res["methods"]["image-only"]
+    gaps = {k: lim["recall"][k] - img["recall"][k] for k in FINE}
+    assert max(gaps.values()) >= 20.0, gaps
+
+
+@pytest.mark.xfail(reason="one room with few occluders: No-HPR measured level with LiM-Loc (the virtual "
+                   "image's nearest-point rendering already hides most occluded points)", strict=False)
+def test_no_hpr_below_limloc(realdata_eval):
+    _, res = realdata_eval
+    lim, nohpr = res["methods"]["limloc"], res["methods"]["no-hpr"]
+    assert sum(nohpr["recall"][k] for k in FINE) < sum(lim["recall"][k] for k in FINE)

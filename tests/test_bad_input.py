@@ -1,0 +1,425 @@
+"""The bad-input catalogue at the command line: exit 2, one ``error: ...`` line naming the file,
+no traceback, nothing written. Degenerate but loadable data (duplicate or planar clouds, cameras at
+a point or outside the cloud, an image without keypoints) gives a defined result instead.
+
+Every case runs on a copy of one tiny rendered dataset (3 references, 2 queries, 160x120).
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import struct
+import subprocess
+import sys
+import zlib
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from limloc.camera import Camera
+from limloc.cli import main
+from limloc.synthetic import look_at, make_room_scene, write_scene_dataset
+
+CAM = Camera("PINHOLE", 160, 120, (125.0, 125.0, 80.0, 60.0))
+REF0 = "ref_000.jpg"
+
+
+def make_tiny_dataset(out: Path) -> Path:
+    """A rendered room (textured, so SIFT finds keypoints) with a 6 cm cloud."""
+    scene = make_room_scene(seed=3, mezzanine=False, clutter=False)
+    refs = [look_at([1.2, 1.0 + 0.25 * i, 1.5], [3.0, 2.0 + 0.3 * i, 1.0]) for i in range(3)]
+    queries = [look_at([1.25, 1.2, 1.45], [3.0, 2.3, 1.05]), look_at([1.3, 1.5, 1.5], [3.0, 2.6, 1.0])]
+    return write_scene_dataset(out, scene, refs, queries, CAM, cloud_spacing=0.06, supersample=1)
+
+
+@pytest.fixture(scope="module")
+def pristine(tmp_path_factory) -> Path:
+    return make_tiny_dataset(tmp_path_factory.mktemp("tiny") / "ds")
+
+
+@pytest.fixture(scope="module")
+def pristine_map(pristine, tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("tinymap") / "map"
+    assert main(["build-map", str(pristine), str(out), "--quiet", "--max-keypoints", "300"]) == 0
+    return out
+
+
+@pytest.fixture
+def ds(pristine, tmp_path) -> Path:
+    return Path(shutil.copytree(pristine, tmp_path / "ds"))
+
+
+# ---------------------------------------------------------------------------- corruptions
+
+
+def edit_json(path: Path, fn) -> None:
+    data = json.loads(path.read_text())
+    fn(data)
+    path.write_text(json.dumps(data))
+
+
+def set_pose(r: Path, matrix, split: str = "reference", name: str = REF0) -> None:
+    edit_json(r / split / "extrinsics.json", lambda d: d[name].update(world_from_cam=matrix))
+
+
+def set_pose_text(r: Path, literal: str) -> None:
+    """A pose written as raw JSON text (for literals json.dumps cannot produce)."""
+    path = r / "reference" / "extrinsics.json"
+    data = json.loads(path.read_text())
+    data[REF0] = {"world_from_cam": "@POSE@"}
+    path.write_text(json.dumps(data).replace('"@POSE@"', literal))
+
+
+def write_ply(path: Path, xyz: np.ndarray) -> None:
+    """A binary PLY of any points, NaN and inf included (save_cloud refuses those)."""
+    header = ["ply", "format binary_little_endian 1.0", f"element vertex {len(xyz)}", "property double x",
+              "property double y", "property double z", "end_header"]
+    path.write_bytes(("\n".join(header) + "\n").encode() + np.asarray(xyz, "<f8").tobytes())
+
+
+def cloud_xyz(r: Path) -> np.ndarray:
+    from limloc.cloud import load_cloud
+
+    return load_cloud(r / "pointcloud.ply").xyz
+
+
+def replace_image(r: Path, img: np.ndarray, name: str = REF0) -> None:
+    # PNG bytes under the .jpg name: both readers sniff the content, not the suffix.
+    ok, buf = cv2.imencode(".png", img)
+    assert ok
+    (r / "reference" / "images" / name).write_bytes(buf.tobytes())
+
+
+def png_header_only(width: int, height: int) -> bytes:
+    def chunk(kind: bytes, data: bytes) -> bytes:
+        return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data) & 0xFFFFFFFF)
+
+    return b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", width, height, 8, 0, 0, 0, 0)) + chunk(b"IEND", b"")
+
+
+def long_name(r: Path) -> None:
+    for f in ("intrinsics.json", "extrinsics.json"):
+        edit_json(r / "reference" / f, lambda d: d.update({"x" * 300 + ".jpg": d[REF0]}))
+
+
+def _unreadable(r: Path) -> None:
+    # Running as root defeats chmod 000; a read that fails with EIO is the same failure.
+    p = r / "reference" / "intrinsics.json"
+    p.unlink()
+    p.symlink_to("/proc/self/mem")
+
+
+def bug(reason: str, raises: type[BaseException]):
+    """A known bug: the named exception escapes instead of a LimlocError (strict: un-xfail when fixed)."""
+    return pytest.mark.xfail(strict=True, raises=raises, reason=reason)
+
+
+ALL = ("info", "build-map", "reduce", "localize")
+CLOUD = ("info", "build-map")  # reduce and localize never read the cloud
+
+# name: (corruption, commands, expected message fragment, marks)
+DATASET_CASES = {
+    "intrinsics missing": (lambda r: (r / "reference/intrinsics.json").unlink(), ALL, "intrinsics.json: file not found", ()),
+    "intrinsics is a directory": (
+        lambda r: ((r / "reference/intrinsics.json").unlink(), (r / "reference/intrinsics.json").mkdir()),
+        ALL, "intrinsics.json: file not found", (),
+    ),
+    "intrinsics unreadable": (_unreadable, ALL, "intrinsics.json", ()),
+    "intrinsics binary garbage": (
+        lambda r: (r / "reference/intrinsics.json").write_bytes(b"\xff\xfe\x00\x81garbage"), ALL, "malformed JSON", ()),
+    "extrinsics malformed": (lambda r: (r / "reference/extrinsics.json").write_text("{ nope"), ALL, "extrinsics.json: malformed JSON", ()),
+    "intrinsics truncated": (
+        lambda r: (r / "reference/intrinsics.json").write_text((r / "reference/intrinsics.json").read_text()[:50]),
+        ALL, "intrinsics.json: malformed JSON", (),
+    ),
+    "query intrinsics truncated": (
+        lambda r: (r / "query/intrinsics.json").write_text((r / "query/intrinsics.json").read_text()[:50]),
+        ALL, "query/intrinsics.json: malformed JSON", (),
+    ),
+    "image absent": (lambda r: (r / "reference/images" / REF0).unlink(), ALL, f"{REF0}: image listed in intrinsics.json is missing", ()),
+    "image wrong size": (lambda r: replace_image(r, np.full((60, 80, 3), 128, np.uint8)), ALL, "image is 80x60 but intrinsics.json says 160x120", ()),
+    "image corrupt": (lambda r: (r / "reference/images" / REF0).write_bytes(b"not an image"), ALL, f"{REF0}: unreadable image", ()),
+    "image header claims 200 Mpx": (
+        lambda r: (r / "reference/images" / REF0).write_bytes(png_header_only(20000, 10000)), ALL, REF0, (),
+    ),
+    "image name too long": (long_name, ALL, "must be a relative path inside images/", ()),
+    "unknown camera model": (
+        lambda r: edit_json(r / "reference/intrinsics.json", lambda d: d[REF0].update(model="FISHEYE_9000")),
+        ALL, "unknown camera model 'FISHEYE_9000'", (),
+    ),
+    "params not numbers": (
+        lambda r: edit_json(r / "reference/intrinsics.json", lambda d: d[REF0].update(params=["a", None, 1, 2])),
+        ALL, "params: expected a list of numbers", (),
+    ),
+    "params with a 400-digit integer": (
+        lambda r: (r / "reference/intrinsics.json").write_text(
+            (r / "reference/intrinsics.json").read_text().replace("125.0", "1" + "0" * 400, 1)),
+        ALL, "intrinsics.json", (),
+    ),
+    "non-orthonormal pose": (
+        lambda r: set_pose(r, [[1.2, 0, 0, 1], [0, 1, 0, 1], [0, 0, 1, 1], [0, 0, 0, 1]]), ALL, "rotation is not orthonormal", ()),
+    "NaN pose": (
+        lambda r: set_pose(r, [[1, 0, 0, float("nan")], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]]), ALL, "NaN or infinite", ()),
+    "infinite pose": (
+        lambda r: set_pose(r, [[1, 0, 0, float("inf")], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]]), ALL, "NaN or infinite", ()),
+    "pose of strings": (lambda r: set_pose(r, [["a"] * 4] * 4), ALL, "expected a 4x4 list of numbers", ()),
+    "pose with a 400-digit integer": (
+        lambda r: set_pose_text(r, "[[1, 0, 0, 1%s], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]]" % ("0" * 400)),
+        ALL, "world_from_cam", (),
+    ),
+    "query pose not orthonormal": (
+        lambda r: set_pose(r, [[2, 0, 0, 1], [0, 1, 0, 1], [0, 0, 1, 1], [0, 0, 0, 1]], "query", "query_000.jpg"),
+        ALL, "query/extrinsics.json['query_000.jpg'].world_from_cam: rotation is not orthonormal", (),
+    ),
+    "cloud missing": (lambda r: (r / "pointcloud.ply").unlink(), ALL, "no pointcloud.ply", ()),
+    "cloud garbage": (
+        lambda r: (r / "pointcloud.ply").write_bytes(b"ply\nformat nonsense\n\x00\x01"), CLOUD, "pointcloud.ply", ()),
+    "cloud truncated": (
+        lambda r: (r / "pointcloud.ply").write_bytes((r / "pointcloud.ply").read_bytes()[:2000]), CLOUD, "truncated PLY file", ()),
+    "cloud NaN points": (
+        lambda r: write_ply(r / "pointcloud.ply", np.r_[cloud_xyz(r), [[np.nan, 0, 0]]]), CLOUD, "NaN or infinite", ()),
+    "cloud infinite points": (
+        lambda r: write_ply(r / "pointcloud.ply", np.r_[cloud_xyz(r), [[0, np.inf, 0]]]), CLOUD, "NaN or infinite", ()),
+    "cloud empty": (lambda r: write_ply(r / "pointcloud.ply", np.zeros((0, 3))), CLOUD, "pointcloud.ply", ()),
+    "cloud single point": (lambda r: write_ply(r / "pointcloud.ply", np.array([[3.0, 2.0, 1.0]])), CLOUD, "need at least 4", ()),
+}
+
+
+def listing(d: Path) -> set[str]:
+    return {p.name for p in d.iterdir()}
+
+
+def assert_fails_cleanly(argv: list[str], capfd, out: Path, expect: str) -> str:
+    """Exit 2, exactly one stderr line 'error: ...' containing expect, and out left absent."""
+    before = listing(out.parent)
+    rc = main(argv)
+    captured = capfd.readouterr()
+    err_lines = [ln for ln in captured.err.splitlines() if ln.strip()]
+    assert rc == 2, captured
+    assert "Traceback" not in captured.err
+    assert len(err_lines) == 1, err_lines
+    assert err_lines[0].startswith("error: ") and expect in err_lines[0], err_lines[0]
+    assert not out.exists()
+    # No temporary sibling (".map.partial", ".out.json.tmp123") left behind either.
+    assert listing(out.parent) == before
+    return err_lines[0]
+
+
+def argv_for(command: str, ds: Path, work: Path, map_dir: Path | None) -> tuple[list[str], Path]:
+    if command == "info":
+        return ["info", str(ds)], work / "none"
+    if command == "build-map":
+        return ["build-map", str(ds), str(work / "map"), "--quiet"], work / "map"
+    if command == "reduce":
+        return ["reduce", str(ds), str(work / "reduce.json")], work / "reduce.json"
+    return ["localize", str(map_dir), str(ds), str(work / "loc")], work / "loc"
+
+
+def _dataset_params():
+    for case, (_, commands, _, marks) in sorted(DATASET_CASES.items()):
+        for command in commands:
+            yield pytest.param(case, command, id=f"{command}-{case}", marks=marks)
+
+
+@pytest.mark.parametrize("case, command", list(_dataset_params()))
+def test_bad_dataset(case, command, ds, pristine_map, tmp_path, capfd):
+    corrupt, _, expect, _ = DATASET_CASES[case]
+    corrupt(ds)
+    work = tmp_path / "work"
+    work.mkdir()
+    argv, out = argv_for(command, ds, work, pristine_map)
+    assert_fails_cleanly(argv, capfd, out, expect)
+
+
+def test_subprocess_has_no_traceback(ds, tmp_path):
+    """The same contract through the installed entry point (process-level stderr)."""
+    edit_json(ds / "reference/intrinsics.json", lambda d: d[REF0].update(model="NOPE"))
+    r = subprocess.run([sys.executable, "-m", "limloc.cli", "build-map", str(ds), str(tmp_path / "m"), "--quiet"],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2
+    lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
+    assert lines == [lines[0]] and lines[0].startswith("error: ") and "unknown camera model 'NOPE'" in lines[0]
+    assert not (tmp_path / "m").exists() and not (tmp_path / ".m.partial").exists()
+
+
+# ---------------------------------------------------------------------------- degenerate data
+
+
+def dup_cloud(r: Path) -> None:
+    xyz = cloud_xyz(r)
+    write_ply(r / "pointcloud.ply", np.r_[xyz, xyz[::3]])
+
+
+def planar_cloud(r: Path) -> None:
+    g = np.arange(0.0, 6.0, 0.05)
+    x, y = np.meshgrid(g, g[g < 4.0])
+    write_ply(r / "pointcloud.ply", np.c_[x.ravel(), y.ravel(), np.zeros(x.size)])
+
+
+def collinear_cloud(r: Path) -> None:
+    t = np.linspace(0, 1, 400)
+    write_ply(r / "pointcloud.ply", np.c_[1.2 + 1.8 * t, 1.0 + t, 1.5 - 0.5 * t] + [0.5, 0.3, 0.0] * t[:, None])
+
+
+def point_at_camera(r: Path) -> None:
+    centre = np.array(json.loads((r / "reference/extrinsics.json").read_text())[REF0]["world_from_cam"])[:3, 3]
+    write_ply(r / "pointcloud.ply", np.r_[cloud_xyz(r), [centre]])
+
+
+def camera_outside(r: Path) -> None:
+    m = np.array(json.loads((r / "reference/extrinsics.json").read_text())[REF0]["world_from_cam"])
+    m[:3, 3] += [500.0, 0, 0]
+    set_pose(r, m.tolist())
+
+
+def cloud_behind(r: Path) -> None:
+    # Outside the room's west wall, facing further west: the whole cloud is behind it.
+    set_pose(r, look_at([-1.0, 2.0, 1.5], [-3.0, 2.0, 1.5]).world_from_cam().tolist())
+
+
+def grey_image(r: Path) -> None:
+    replace_image(r, np.full((CAM.height, CAM.width, 3), 128, np.uint8))
+
+
+# name: (corruption, validate warning fragment)
+DEGENERATE = {
+    "duplicate points": (dup_cloud, "exact duplicates"),
+    "planar cloud": (planar_cloud, "planar"),
+    "collinear cloud": (collinear_cloud, "collinear"),
+    "point at a camera centre": (point_at_camera, "of the camera centre"),
+    "camera outside the cloud": (camera_outside, "outside the cloud's bounding box"),
+    "cloud behind the camera": (cloud_behind, "behind the camera"),
+    "uniform grey image": (grey_image, "image is uniform"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(DEGENERATE))
+def test_degenerate_data_builds_a_valid_map(case, ds, tmp_path, capfd):
+    from limloc.mapio import load_map
+    from limloc.validate import validate_dataset
+
+    corrupt, warning = DEGENERATE[case]
+    corrupt(ds)
+    report = validate_dataset(ds)
+    assert report.errors == [], report.errors
+    assert any(warning in w for w in report.warnings), report.warnings
+    assert main(["info", str(ds)]) == 0
+    out = tmp_path / "map"
+    rc = main(["build-map", str(ds), str(out), "--quiet", "--max-keypoints", "300"])
+    captured = capfd.readouterr()
+    assert rc == 0, captured.err
+    assert "Traceback" not in captured.err
+    rmap = load_map(out)  # validates the points2D / keypoints invariant
+    stats = json.loads((out / "stats.json").read_text())
+    assert set(stats["images"]) == set(rmap.names) == {"ref_000.jpg", "ref_001.jpg", "ref_002.jpg"}
+    s0 = stats["images"][REF0]
+    assert 0 <= s0["lifted"] <= s0["keypoints"] and 0 <= s0["visible_points"] <= s0["frustum_points"]
+    if case == "uniform grey image":
+        assert s0["keypoints"] == 0 and s0["lifted"] == 0
+        assert len(rmap.point3d_ids(REF0)) == 0
+        assert stats["images"]["ref_001.jpg"]["keypoints"] > 0
+    if case in ("camera outside the cloud", "cloud behind the camera"):
+        assert s0["frustum_points"] == 0 and s0["lifted"] == 0
+
+
+def test_reduce_with_a_keypointless_image(ds, tmp_path, capfd):
+    grey_image(ds)
+    out = tmp_path / "reduce.json"
+    rc = main(["reduce", str(ds), str(out)])
+    captured = capfd.readouterr()
+    assert rc == 0 and "Traceback" not in captured.err, captured.err
+    report = json.loads(out.read_text())
+    assert report["images"] == 3
+
+
+# ---------------------------------------------------------------------------- corrupt maps
+
+
+def _truncate(p: Path, keep: float = 0.5) -> None:
+    data = p.read_bytes()
+    p.write_bytes(data[: int(len(data) * keep)])
+
+
+def _drop_group(m: Path) -> None:
+    import h5py
+
+    with h5py.File(m / "features.h5", "a") as f:
+        del f[REF0]
+
+
+def _fewer_keypoints(m: Path) -> None:
+    import h5py
+
+    with h5py.File(m / "features.h5", "a") as f:
+        g = f[REF0]
+        kp, desc, sc = g["keypoints"][()], g["descriptors"][()], g["scores"][()]
+        for k in ("keypoints", "descriptors", "scores"):
+            del g[k]
+        g["keypoints"], g["descriptors"], g["scores"] = kp[:-1], desc[:, :-1], sc[:-1]
+
+
+def _nan_keypoints(m: Path) -> None:
+    import h5py
+
+    with h5py.File(m / "features.h5", "a") as f:
+        f[REF0]["keypoints"][0, 0] = np.nan
+
+
+MAP_CASES = {
+    "map directory missing": (lambda m: shutil.rmtree(m), "map directory not found"),
+    "features.h5 missing": (lambda m: (m / "features.h5").unlink(), "features.h5: features file not found"),
+    "features.h5 garbage": (lambda m: (m / "features.h5").write_bytes(b"\x89HDF\r\n\x1a\n" + b"\x00" * 64), "features.h5"),
+    "features.h5 truncated": (lambda m: _truncate(m / "features.h5"), "features.h5"),
+    "features.h5 without an image": (_drop_group, f"features.h5['{REF0}']: no features for this image"),
+    "features.h5 keypoint count differs": (_fewer_keypoints, "points2D in sfm/ but"),
+    "features.h5 NaN keypoint": (_nan_keypoints, "features.h5"),
+    "sfm missing": (lambda m: shutil.rmtree(m / "sfm"), "COLMAP model directory not found"),
+    "sfm empty": (lambda m: [p.unlink() for p in (m / "sfm").iterdir()], "no COLMAP model"),
+    "sfm images.bin truncated": (lambda m: _truncate(m / "sfm/images.bin"), "images.bin: truncated COLMAP binary file"),
+    "sfm points3D.bin truncated": (lambda m: _truncate(m / "sfm/points3D.bin", 0.7), "points3D.bin"),
+    "sfm cameras.bin garbage": (lambda m: (m / "sfm/cameras.bin").write_bytes(b"\xff" * 37), "cameras.bin"),
+    "sfm images.bin padded": (lambda m: (m / "sfm/images.bin").write_bytes((m / "sfm/images.bin").read_bytes() + b"\0" * 5),
+                              "unexpected trailing bytes"),
+    "stats.json malformed": (lambda m: (m / "stats.json").write_text("{"), "stats.json: malformed JSON"),
+    "stats.json unknown extractor": (
+        lambda m: (m / "stats.json").write_text(json.dumps({"config": {"features": {"name": "nope"}}})),
+        "unknown feature extractor 'nope'"),
+    "stats.json features not an object": (
+        lambda m: (m / "stats.json").write_text(json.dumps({"config": {"features": []}})), "must be an object", ()),
+    "stats.json max_keypoints null": (
+        lambda m: (m / "stats.json").write_text(json.dumps({"config": {"features": {"max_keypoints": None}}})),
+        "max_keypoints", ()),
+}
+
+
+def _map_params():
+    for name, case in sorted(MAP_CASES.items()):
+        corrupt, expect, *marks = case
+        yield pytest.param(name, corrupt, expect, id=name, marks=marks[0] if marks else ())
+
+
+@pytest.mark.parametrize("case, corrupt, expect", list(_map_params()))
+def test_localize_on_a_corrupt_map(case, corrupt, expect, pristine, pristine_map, tmp_path, capfd):
+    m = Path(shutil.copytree(pristine_map, tmp_path / "map"))
+    corrupt(m)
+    work = tmp_path / "work"
+    work.mkdir()
+    assert_fails_cleanly(["localize", str(m), str(pristine), str(work / "loc")], capfd, work / "loc", expect)
+
+
+def test_localize_without_queries(ds, pristine_map, tmp_path, capfd):
+    shutil.rmtree(ds / "query")
+    work = tmp_path / "work"
+    work.mkdir()
+    assert_fails_cleanly(["localize", str(pristine_map), str(ds), str(work / "loc")], capfd, work / "loc",
+                         "no query images")
+
+
+def test_localize_on_the_pristine_map(pristine, pristine_map, tmp_path, capfd):
+    """The baseline the corrupt-map cases depart from: it works."""
+    rc = main(["localize", str(pristine_map), str(pristine), str(tmp_path / "loc")])
+    assert rc == 0, capfd.readouterr().err
+    assert (tmp_path / "loc" / "results.txt").is_file()

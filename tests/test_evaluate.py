@@ -1,0 +1,173 @@
+import json
+
+import numpy as np
+import pytest
+
+from limloc.camera import Camera, Pose
+from limloc.cli import main as cli_main
+from limloc.dataset import View, load_dataset
+from limloc.errors import LimlocError
+from limloc.evaluate import (
+    THRESHOLDS,
+    EvalConfig,
+    drop_keypoints,
+    format_markdown,
+    keypoint_3d_errors,
+    pose_errors,
+    recall,
+    run_evaluation,
+    shift_points,
+)
+from limloc.features import FeatureConfig, Features
+from limloc.localize import LocalizationMap, read_results
+from limloc.synthetic import look_at
+
+CAM = Camera("PINHOLE", 64, 48, (50.0, 50.0, 32.0, 24.0))
+
+
+def test_pose_errors_and_recall():
+    gt = {f"q{i}": look_at([i, 0, 1.0], [i, 5, 1.0]) for i in range(4)}
+    est = {
+        "q0": gt["q0"],
+        "q1": Pose(gt["q1"].R, gt["q1"].t + [0.02, 0, 0]),  # 2 cm off
+        "q2": look_at([2.3, 0, 1.0], [2.3, 5, 1.2]),  # 30 cm, ~2.3 deg
+    }
+    t, r = pose_errors(est, gt)
+    np.testing.assert_allclose(t[:3], [0, 0.02, 0.3], atol=1e-9)
+    assert np.isinf(t[3]) and np.isinf(r[3])
+    rc = recall(t, r)
+    assert list(rc) == [k for k, _, _ in THRESHOLDS]
+    assert rc["1cm_1deg"] == 25.0 and rc["3cm_1deg"] == 50.0 and rc["1m_10deg"] == 75.0
+
+
+def tiny_map(n_images=3, n_kp=100, n_pts=250, seed=0):
+    rng = np.random.default_rng(seed)
+    names = tuple(f"r{i}" for i in range(n_images))
+    feats = {n: Features(rng.uniform(0, 40, (n_kp, 2)), rng.random((n_kp, 8)), np.ones(n_kp), (64, 48))
+             for n in names}
+    rows = {n: np.where(rng.random(n_kp) < 0.7, rng.integers(0, n_pts, n_kp), -1) for n in names}
+    return LocalizationMap(names, feats, rows, rng.normal(size=(n_pts, 3)), {n: CAM for n in names},
+                           {n: Pose.identity() for n in names})
+
+
+def test_drop_keypoints_evenly_per_image():
+    lmap = tiny_map()
+    for f in (0.2, 0.5, 0.8):
+        d = drop_keypoints(lmap, f, seed=1)
+        for n in lmap.names:
+            before = lmap.point_rows[n] >= 0
+            after = d.point_rows[n] >= 0
+            assert after.sum() == before.sum() - round(f * before.sum())
+            assert not (after & ~before).any()  # nothing is added
+            np.testing.assert_array_equal(d.point_rows[n][after], lmap.point_rows[n][after])
+    assert (lmap.point_rows["r0"] >= 0).sum() > 50  # the original is untouched
+
+
+def test_shift_points_a_third_per_axis():
+    lmap = tiny_map(n_pts=300)
+    s = shift_points(lmap, 0.1, seed=2)
+    delta = s.xyz - lmap.xyz
+    moved = np.abs(delta) > 1e-12
+    assert (moved.sum(axis=1) == 1).all()
+    np.testing.assert_allclose(np.abs(delta[moved]), 0.1)
+    np.testing.assert_array_equal(moved.sum(axis=0), [100, 100, 100])
+    assert abs(delta.sum(axis=0)).max() < 0.1 * 40  # signs balance out roughly
+
+
+def test_keypoint_3d_errors_against_depth(tmp_path):
+    from limloc.dataset import DatasetWriter
+
+    pose = look_at([0, 0, 0], [0, 0, 1], up=(0, -1, 0))
+    depth = np.full((48, 64), 2.0, np.float32)
+    depth[:, :10] = 0  # no measurement there
+    w = DatasetWriter(tmp_path / "d")
+    w.write_depth("reference", "r0", depth)
+    dpath = w.depth_path("reference", "r0")
+    kp = np.array([[20.0, 10.0], [30.2, 40.0], [5.0, 5.0]], np.float32)
+    truth = pose.inverse().transform(CAM.unproject(kp) * 2.0)
+    xyz = truth + [[0, 0, 0.05], [0.0, 0.0, 0.0], [0, 0, 0]]
+    lmap = LocalizationMap(("r0",), {"r0": Features(kp, np.zeros((3, 4)), np.ones(3), (64, 48))},
+                           {"r0": np.array([0, 1, 2])}, xyz, {"r0": CAM}, {"r0": pose})
+    e = keypoint_3d_errors(lmap, [View("r0", None, CAM, pose, dpath)])
+    # The third keypoint has no depth; the second sits 0.2 px off its pixel centre (same depth).
+    np.testing.assert_allclose(e, [0.05, 0.0], atol=1e-6)
+    w.abort()
+
+
+def test_config_and_input_errors(tmp_path):
+    with pytest.raises(LimlocError):
+        EvalConfig(drop_fractions=(1.0,))
+    with pytest.raises(LimlocError):
+        EvalConfig(max_queries=0)
+    with pytest.raises(LimlocError, match="unknown methods"):
+        run_evaluation(tmp_path, tmp_path / "o", methods=["netvlad"])
+
+
+# ---------------------------------------------------------------------------- demo scene, end to end
+
+
+@pytest.fixture(scope="module")
+def demo_eval(demo_dataset, tmp_path_factory):
+    out = tmp_path_factory.mktemp("eval")
+    # Fewer keypoints than the default keep this test to a minute or so on two cores.
+    cfg = EvalConfig(features=FeatureConfig(max_keypoints=1500), max_queries=5)
+    res = run_evaluation(demo_dataset, out, methods=["limloc", "image-only"], config=cfg)
+    return out, res
+
+
+def test_evaluation_end_to_end_on_demo_scene(demo_eval, demo_dataset):
+    out, res = demo_eval
+    on_disk = json.loads((out / "results.json").read_text())
+    assert on_disk == json.loads(json.dumps(res))
+    assert res["queries"] == 5 and set(res["methods"]) == {"limloc", "image-only"}
+    for m, e in res["methods"].items():
+        assert set(e["recall"]) == {k for k, _, _ in THRESHOLDS}
+        for k in ("features", "median_t_m", "median_r_deg", "localized", "reference_images", "lift_ratio",
+                  "map_seconds", "query_seconds_median", "retrieval_recall", "keypoint_error"):
+            assert k in e, k
+        assert e["features"] == "sift" and e["reference_images"] == 26
+        assert e["localized"] == 5 and e["recall"]["5cm_5deg"] == 100.0
+        assert e["median_t_m"] < 0.01 and e["retrieval_recall"] == 100.0
+        # Every localized query is in the hloc results file, and errors agree.
+        poses = read_results(out / "runs" / m / "results.txt")
+        assert len(poses) == 5
+    lim, img = res["methods"]["limloc"], res["methods"]["image-only"]
+    # The LiDAR map lifts (nearly) every keypoint; triangulation only the matched, verified ones.
+    assert lim["lift_ratio"] > 0.9 > img["lift_ratio"] and lim["points3d"] > img["points3d"]
+    assert lim["keypoint_error"]["count"] > 0 and img["keypoint_error"]["count"] > 0
+    for f in ("results.md", "recall.png", "error_cdf.png", "keypoint_error_cdf.png"):
+        assert (out / f).stat().st_size > 0
+    md = (out / "results.md").read_text()
+    assert "| limloc (sift) |" in md and "0.01m/1°" in md and "2D→3D ratio" in md
+
+
+def test_localize_cli_on_demo_map(demo_eval, demo_dataset, tmp_path):
+    out, res = demo_eval
+    map_dir = res["methods"]["limloc"]["map_dir"]
+    rc = cli_main(["localize", map_dir, str(demo_dataset), str(tmp_path / "loc"), "--max-queries", "2",
+                   "--top-k", "3", "--export-hloc", str(tmp_path / "hloc")])
+    assert rc == 0
+    log = json.loads((tmp_path / "loc" / "log.json").read_text())
+    assert log["queries"] == 2 and log["localized"] == 2
+    assert all(len(q["retrieved"]) == 3 and q["localized"] for q in log["per_query"])
+    poses = read_results(tmp_path / "loc" / "results.txt")
+    gt = {q.name: q.pose for q in load_dataset(demo_dataset).queries}
+    t, _ = pose_errors(poses, {n: gt[n] for n in poses})
+    assert (t < 0.02).all()
+    assert len((tmp_path / "hloc" / "pairs-query.txt").read_text().splitlines()) == 6
+    for f in ("features.h5", "matches.h5", "queries_with_intrinsics.txt", "sfm/points3D.bin"):
+        assert (tmp_path / "hloc" / f).is_file()
+    # Bad input: a CLI error, exit code 2.
+    assert cli_main(["localize", str(tmp_path / "nomap"), str(demo_dataset), str(tmp_path / "x")]) == 2
+
+
+def test_markdown_with_degrade_section():
+    rec = {k: 50.0 for k, _, _ in THRESHOLDS}
+    entry = {"features": "sift", "recall": rec, "median_t_m": 0.012, "median_r_deg": 0.3, "localized": 4,
+             "reference_images": 3, "keypoints_per_image": 10.0, "lifted_per_image": 9.0, "lift_ratio": 0.9,
+             "points3d": 20, "map_seconds": 1.0, "query_seconds_median": 0.2, "retrieval_recall": None}
+    res = {"dataset": "x", "queries": 8, "methods": {"limloc": entry},
+           "degrade": {"method": "limloc", "drop": {"20%": {"recall": rec}}, "shift": {"1cm": {"recall": rec}}}}
+    md = format_markdown(res)
+    assert "| -20% keypoints |" in md and "| +1cm shift |" in md and "| original |" in md
+    assert "| 1.20 | 0.30 | 4/8 |" in md

@@ -1,0 +1,133 @@
+"""The viewer's state logic without a browser: callbacks' effects, caches, messages."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from limloc.lift import LIFT_AMBIGUOUS, LIFT_DIRECT, LIFT_NONE, Lift
+from limloc.reduction import PairMetrics
+
+viewer = pytest.importorskip("limloc_viewer.app")
+model_mod = pytest.importorskip("limloc_viewer.model")
+
+
+@pytest.fixture(scope="module")
+def app(demo_dataset, tmp_path_factory, free_port):
+    a = viewer.ViewerApp(demo_dataset, port=free_port(), prepare=False,
+                         cache_dir=tmp_path_factory.mktemp("viewer-cache"))
+    yield a
+    a.stop()
+
+
+@pytest.fixture
+def fresh(app):
+    """The app with its controls at the defaults and the full-resolution result drawn."""
+    g = app.gui
+    g.keypoint.value = -1
+    g.mode.value = "shell-hpr"
+    g.s_max.value, g.s_min.value, g.hpr_exponent.value, g.max_px.value = 2.0, 1.0, 3.0, 1.5
+    app.wait_idle(120)
+    app.sync()
+    assert app.state.view is not None and not app.state.view.preview
+    return app
+
+
+def test_invalid_shell_shows_message_and_keeps_state(fresh):
+    before = fresh.state.view
+    fresh.gui.s_min.value = 3.0  # >= s_max
+    assert "s_min" in fresh.gui.status.content
+    assert fresh.state.view is before
+    assert fresh.state.messages
+    fresh.gui.s_min.value = 1.0
+    fresh.sync()
+    assert fresh.gui.status.content == ""
+    assert fresh.state.view.params.s_min == 1.0
+
+
+def test_exponent_changes_visible_count(fresh):
+    n0 = fresh.state.view.counters["visible points"]
+    fresh.gui.hpr_exponent.value = 0.5
+    fresh.wait_idle(120)
+    fresh.sync()
+    rv = fresh.state.view
+    assert rv.params.hpr_exponent == 0.5 and not rv.preview
+    assert rv.counters["visible points"] < n0
+    assert f"visible points: **{rv.counters['visible points']}**" in fresh.gui.counters.content
+
+
+def test_max_px_relifts_without_new_visibility(fresh):
+    vis = fresh.state.view.visibility
+    fresh.gui.max_px.value = 3.0
+    rv = fresh.state.view
+    assert rv.params.max_px == 3.0
+    assert rv.visibility is vis  # cached: only the lift depends on max_px
+
+
+def test_callback_exception_is_shown_and_server_keeps_serving(fresh, monkeypatch):
+    def boom(*a, **k):
+        raise RuntimeError("kaputt")
+
+    monkeypatch.setattr(fresh.model, "reference_view", boom)
+    fresh.gui.hpr_exponent.value = 2.0
+    assert "RuntimeError: kaputt" in fresh.gui.status.content
+    monkeypatch.undo()
+    fresh.sync()
+    assert fresh.gui.status.content == ""
+
+
+def test_nearest_keypoint_and_assignment_readout(fresh):
+    fresh.gui.pixel.value = "320, 240"
+    fresh.pick_nearest_keypoint()
+    k = int(fresh.gui.keypoint.value)
+    kp = fresh.state.view.features.keypoints
+    d = np.hypot(kp[:, 0] - 320, kp[:, 1] - 240)
+    assert d[k] == d.min()
+    assert f"keypoint **{k}**" in fresh.gui.keypoint_info.content
+    assert fresh.state.keypoint_key == (id(fresh.state.view), k)
+    # A lifted keypoint on the demo scene reports its depth and the ground-truth error.
+    lifted = int(np.flatnonzero(fresh.state.view.lift.lifted)[0])
+    fresh.gui.keypoint.value = lifted
+    assert "depth" in fresh.gui.keypoint_info.content and "error" in fresh.gui.keypoint_info.content
+
+
+def test_bad_pixel_text_is_a_message(fresh):
+    fresh.gui.pixel.value = "abc"
+    fresh.pick_nearest_keypoint()
+    assert "two numbers" in fresh.gui.status.content
+
+
+def test_rir_reselects_from_cached_metrics(fresh):
+    names = tuple(fresh.model.refs)
+    n = len(names)
+    # Two pairs in one cell: (0, 1) very similar, (2, 3) less so.
+    metrics = PairMetrics(names, np.zeros(n, np.int64), np.arange(n, 0, -1).astype(np.int64),
+                          np.array([0, 2]), np.array([1, 3]), np.array([0.99, 0.8]), np.array([500, 500]), 0.5)
+    cell = float(fresh.gui.cell_size.value)
+    fresh.model._metrics[cell] = metrics
+    fresh.state.rir = None
+    fresh.gui.cos_threshold.value = 0.9
+    fresh.sync()
+    assert "removed: **1**" in fresh.gui.rir_info.content
+    fresh.gui.cos_threshold.value = 0.7
+    assert "removed: **2**" in fresh.gui.rir_info.content
+    assert fresh.state.colors[names[3]] == viewer.draw.REMOVED
+
+
+def test_keypoint_fates_and_precision_recall():
+    lift = Lift(np.array([5, -1, -1, -1]), np.array([LIFT_DIRECT, LIFT_NONE, LIFT_NONE, LIFT_AMBIGUOUS], np.uint8))
+    all_frustum = Lift(np.array([5, 7, -1, 9]), np.zeros(4, np.uint8))
+    fates = model_mod.keypoint_fates(lift, all_frustum)
+    assert fates.tolist() == [model_mod.FATE_LIFTED, model_mod.FATE_HIDDEN, model_mod.FATE_NO_POINT,
+                              model_mod.FATE_AMBIGUOUS]
+    vis = np.array([1, 1, 0, 0, 1], bool)
+    truth = np.array([1, 0, 1, 0, 1], bool)
+    valid = np.array([1, 1, 1, 1, 0], bool)
+    assert model_mod.precision_recall(vis, truth, valid) == (0.5, 0.5)
+
+
+def test_view_command_is_registered():
+    from limloc.cli import build_parser
+
+    args = build_parser().parse_args(["view", "--port", "0"])
+    assert args.dataset is None and args.host == "127.0.0.1" and args.func.__module__ == "limloc.commands.view"
