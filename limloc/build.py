@@ -9,6 +9,20 @@ each cloud point hit by at least one keypoint one Point3D (its exact LiDAR coord
 colour; every hitting keypoint of every image is in its track), writes the map with
 :mod:`limloc.mapio` and a ``stats.json``.
 
+Running a build (none of it changes the map: results are merged in reference order):
+
+* ``workers=N``: N local processes ('spawn'), each memory-mapping the cloud from a ``.npy`` written
+  once into the map's temporary directory, so the cloud is not sent with every task and each
+  worker builds the cloud's spatial index once. Callers of build_map with workers > 1 in a script
+  need the usual ``if __name__ == "__main__":`` guard of multiprocessing.
+* ``executor="dask"``: the same work units on a dask.distributed cluster; the cloud is broadcast
+  to the workers once, and the workers read the images and depth maps at the dataset's paths
+  (a shared filesystem, or the dataset copied to the same path on every machine) with the same
+  limloc version installed.
+* ``checkpoint`` / ``resume``: each finished result is stored in ``OUT.partial/`` under a key of
+  the config, the cloud, the image's camera, pose and file contents; a resumed build reuses the
+  matching ones. The map itself is still written to a temporary sibling and renamed when complete.
+
 With ground-truth reference depth maps, the build also measures:
 
 * visibility precision/recall of the predicted visible set over the frustum points, against the
@@ -20,10 +34,14 @@ With ground-truth reference depth maps, the build also measures:
 
 from __future__ import annotations
 
+import contextlib
+import hashlib
 import json
 import os
+import shutil
 import sys
 import time
+import uuid
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Sequence
@@ -154,6 +172,18 @@ def process_reference_image(
             once per cloud by build_map); None takes config.virtual_image.spacing or, when that is
             None too, estimates it here (a k-d tree over the cloud, per call).
     """
+    return process_reference_stages(view, xyz, config, with_ground_truth, spacing)[0]
+
+
+def process_reference_stages(
+    view, xyz: np.ndarray, config: BuildConfig = BuildConfig(), with_ground_truth: bool = True,
+    spacing: float | None = None,
+):
+    """:func:`process_reference_image` (same arguments) that also returns the stage outputs.
+
+    Returns:
+        (ImageResult, limloc.visibility.Visibility, limloc.virtual_image.VirtualImage).
+    """
     if view.pose is None:
         raise LimlocError(f"{view.image_path}: reference image has no pose")
     t0 = time.perf_counter()
@@ -196,7 +226,7 @@ def process_reference_image(
             feats.keypoints[hit], view.pose.transform(xyz[lift.point_idx[hit]]), view.camera, depth
         )
         times["ground_truth"] = time.perf_counter() - t4
-    return ImageResult(
+    result = ImageResult(
         name=view.name,
         features=feats,
         point_idx=lift.point_idx.astype(np.int64),
@@ -208,6 +238,7 @@ def process_reference_image(
         vis_counts=vis_counts,
         lift_errors=errors,
     )
+    return result, vis, vimg
 
 
 def compact_points(point_idx: dict[str, np.ndarray]) -> tuple[np.ndarray, dict[str, np.ndarray]]:
@@ -236,6 +267,7 @@ def summarize(results: Sequence[ImageResult], points3d: int, seconds: float, con
             "visible_points": r.visible_points,
             "frustum_points": r.frustum_points,
             "seconds": r.seconds,
+            "timings": dict(r.timings),
         }
         for r in results
     }
@@ -284,6 +316,307 @@ def lift_error_summary(err: np.ndarray) -> dict:
     return out
 
 
+# ---------------------------------------------------------------------------- running a build
+
+EXECUTORS = ("local", "dask")
+CHECKPOINT_SUFFIX = ".partial"
+# Results buffered ahead of the next one in reference order, per worker (bounds parent memory).
+WINDOW_PER_WORKER = 3
+DASK_CONNECT_TIMEOUT_S = 20
+
+
+def check_run_options(workers: int, executor: str, scheduler: str | None) -> None:
+    """Raise LimlocError for a bad ``--workers`` / ``--executor`` / ``--scheduler`` combination."""
+    if isinstance(workers, bool) or not isinstance(workers, (int, np.integer)) or workers < 1:
+        raise LimlocError(f"workers must be an integer >= 1, got {workers!r}")
+    if executor not in EXECUTORS:
+        raise LimlocError(f"unknown executor {executor!r} (known: {', '.join(EXECUTORS)})")
+    if executor == "dask" and not scheduler:
+        raise LimlocError("the dask executor needs a scheduler address (--scheduler tcp://HOST:PORT)")
+    if executor != "dask" and scheduler:
+        raise LimlocError("a scheduler address is only used with the dask executor (--executor dask)")
+
+
+def checkpoint_dir(out_dir: str | os.PathLike) -> Path:
+    """Where a build of ``out_dir`` keeps its finished per-image results: ``OUT.partial/``."""
+    out = Path(out_dir)
+    return out.with_name(out.name + CHECKPOINT_SUFFIX)
+
+
+def _hash_array(h, a: np.ndarray) -> None:
+    a = np.ascontiguousarray(a)
+    h.update(f"{a.dtype.str}{a.shape}".encode())
+    h.update(memoryview(a).cast("B"))
+
+
+def _hash_file(h, path: Path | None) -> None:
+    if path is None:
+        h.update(b"-")
+        return
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+
+
+def build_key(config: BuildConfig, xyz: np.ndarray, with_ground_truth: bool) -> str:
+    """Identity of everything a per-image result depends on besides the image itself: the code
+    version, the config (with the spacing resolved), the ground-truth switch and the (P, 3) cloud."""
+    from . import __version__
+
+    h = hashlib.sha256()
+    h.update(json.dumps({"version": __version__, "config": config.to_dict(), "gt": bool(with_ground_truth)},
+                        sort_keys=True).encode())
+    _hash_array(h, np.asarray(xyz, np.float64))
+    return h.hexdigest()
+
+
+def image_key(key: str, view, with_ground_truth: bool) -> str:
+    """Identity of one reference image's result: the build key, its name, camera, pose and the
+    bytes of its image (and depth map when ground truth is measured)."""
+    cam = view.camera
+    h = hashlib.sha256()
+    h.update(json.dumps([key, view.name, cam.model, cam.width, cam.height,
+                         [float(p) for p in cam.params]]).encode())
+    _hash_array(h, np.asarray(view.pose.R, np.float64))
+    _hash_array(h, np.asarray(view.pose.t, np.float64))
+    _hash_file(h, Path(view.image_path))
+    _hash_file(h, Path(view.depth_path) if with_ground_truth and view.depth_path is not None else None)
+    return h.hexdigest()
+
+
+class ResultStore:
+    """Finished per-image results of a build, one ``<image key>.npz`` each (written to a temporary
+    sibling and renamed, so a file that exists is complete). A changed config, cloud, pose or
+    image changes the key, so stale results are never reused."""
+
+    def __init__(self, root: Path, keep: bool):
+        self.root = Path(root)
+        if self.root.exists() and not self.root.is_dir():
+            raise LimlocError(f"{self.root}: checkpoint path exists and is not a directory")
+        if not keep:
+            shutil.rmtree(self.root, ignore_errors=True)
+        self.root.mkdir(parents=True, exist_ok=True)
+
+    def path(self, key: str) -> Path:
+        return self.root / f"{key[:40]}.npz"
+
+    def has(self, key: str) -> bool:
+        return self.path(key).is_file()
+
+    def save(self, key: str, r: ImageResult) -> None:
+        f = r.features
+        meta = {"key": key, "name": r.name, "image_size": list(f.image_size), "frustum_points": r.frustum_points,
+                "visible_points": r.visible_points, "seconds": r.seconds, "timings": r.timings,
+                "vis_counts": r.vis_counts}
+        arrays = {"keypoints": f.keypoints, "descriptors": f.descriptors, "scores": f.scores,
+                  "point_idx": r.point_idx, "reason": r.reason,
+                  "meta": np.frombuffer(json.dumps(meta).encode(), np.uint8)}
+        if r.lift_errors is not None:
+            arrays["lift_errors"] = r.lift_errors
+        path = self.path(key)
+        tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+        try:
+            with open(tmp, "wb") as fh:
+                np.savez(fh, **arrays)
+            os.replace(tmp, path)
+        finally:
+            tmp.unlink(missing_ok=True)
+
+    def load(self, key: str, name: str) -> ImageResult | None:
+        """The stored result, or None when it is missing or unreadable (it is then recomputed)."""
+        try:
+            with np.load(self.path(key), allow_pickle=False) as z:
+                meta = json.loads(z["meta"].tobytes().decode())
+                if meta["key"] != key or meta["name"] != name:
+                    return None
+                feats = Features(z["keypoints"], z["descriptors"], z["scores"], tuple(meta["image_size"]))
+                vis = meta["vis_counts"]
+                return ImageResult(
+                    name=name, features=feats, point_idx=z["point_idx"], reason=z["reason"],
+                    frustum_points=int(meta["frustum_points"]), visible_points=int(meta["visible_points"]),
+                    seconds=float(meta["seconds"]), timings=dict(meta["timings"]),
+                    vis_counts=None if vis is None else {k: tuple(v) for k, v in vis.items()},
+                    lift_errors=z["lift_errors"] if "lift_errors" in z.files else None,
+                )
+        except (OSError, ValueError, KeyError, LimlocError):
+            return None
+
+    def remove(self) -> None:
+        shutil.rmtree(self.root, ignore_errors=True)
+
+
+def _pack(stages, keep_stages: bool):
+    """What a worker sends back: the result, and the stage outputs only when a hook wants them
+    (without the shell-compressed points, which nothing downstream reads)."""
+    r, vis, vimg = stages
+    if not keep_stages:
+        return r, None, None
+    return r, replace(vis, shelled=None), vimg
+
+
+# Per-process state of a local worker, set once by _init_worker (the cloud is memory-mapped, so
+# all workers share the page cache; its spatial index is built on first use, once per worker).
+_WORKER: dict = {}
+
+
+# Set for the spawned workers (unless the user set them): N processes already fill the cores, and
+# idle BLAS threads spinning in one worker steal the core of the other (measured: 2x per image).
+SINGLE_THREAD_ENV = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
+
+
+def _init_worker(cloud_npy: str, config: BuildConfig, with_gt: bool, spacing: float | None,
+                 keep_stages: bool) -> None:
+    import cv2
+
+    cv2.setNumThreads(1)  # OpenCV's own thread pool, for the same reason as SINGLE_THREAD_ENV
+    _WORKER.update(xyz=np.load(cloud_npy, mmap_mode="r"), config=config, with_gt=with_gt, spacing=spacing,
+                   keep_stages=keep_stages)
+
+
+def _local_task(view):
+    w = _WORKER
+    return _pack(process_reference_stages(view, w["xyz"], w["config"], w["with_gt"], w["spacing"]),
+                 w["keep_stages"])
+
+
+def _dask_task(view, xyz, config: BuildConfig, with_gt: bool, spacing: float | None, keep_stages: bool):
+    # xyz is the worker's copy of the broadcast cloud: the same object for every task on that
+    # worker, so limloc.visibility's per-array index cache builds the index once per worker.
+    return _pack(process_reference_stages(view, xyz, config, with_gt, spacing), keep_stages)
+
+
+def _in_order(n: int, submit, wait_first, window: int, on_done):
+    """Run tasks 0..n-1 with at most ``window`` ahead of the next one due; yield (i, result) in
+    index order. ``submit(i)`` returns a future, ``wait_first(futures)`` the done ones;
+    ``on_done(i, result)`` sees each result as soon as it completes (any order)."""
+    running: dict = {}
+    done: dict[int, object] = {}
+    next_submit = next_yield = 0
+    while next_yield < n:
+        while next_submit < n and next_submit < next_yield + window:
+            running[submit(next_submit)] = next_submit
+            next_submit += 1
+        if next_yield not in done:
+            for fut in wait_first(list(running)):
+                i = running.pop(fut)
+                done[i] = fut.result()
+                on_done(i, done[i])
+        while next_yield in done:
+            yield next_yield, done.pop(next_yield)
+            next_yield += 1
+
+
+def _make_runner(workers: int, client, n: int, args: tuple, scratch: Path):
+    """The runner for n images (None when there is nothing to compute). client: a dask Client or
+    None (local); args: (xyz, config, with_gt, spacing, keep_stages); scratch: a directory for the
+    local workers' cloud file."""
+    if n == 0:
+        return None
+    if client is not None:
+        return _DaskPool(client, *args)
+    if workers > 1 and n > 1:
+        return _LocalPool(min(workers, n), *args, scratch)
+    return _Sequential(*args)
+
+
+class _Sequential:
+    """Runs the images one after the other in this process."""
+
+    workers = 1
+
+    def __init__(self, xyz, config, with_gt, spacing, keep_stages):
+        self.args = (xyz, config, with_gt, spacing)
+        self.keep_stages = keep_stages
+
+    def run(self, views, on_done):
+        for i, view in enumerate(views):
+            out = process_reference_stages(view, *self.args)
+            if not self.keep_stages:
+                out = (out[0], None, None)
+            on_done(i, out)
+            yield i, out
+
+    def close(self):
+        pass
+
+
+class _LocalPool:
+    """Worker processes on this machine ('spawn': no inherited thread pools or locks) that map the
+    cloud from a .npy file instead of receiving it with every task."""
+
+    def __init__(self, workers, xyz, config, with_gt, spacing, keep_stages, scratch: Path):
+        import multiprocessing
+        from concurrent.futures import ProcessPoolExecutor
+
+        self.workers = workers
+        self.npy = scratch / "cloud.npy"
+        np.save(self.npy, np.ascontiguousarray(xyz, np.float64))
+        # Workers are spawned on submit and inherit the environment then: keep it until close.
+        self.env = {k: os.environ.get(k) for k in SINGLE_THREAD_ENV if k not in os.environ}
+        os.environ.update({k: "1" for k in self.env})
+        self.pool = ProcessPoolExecutor(
+            workers, mp_context=multiprocessing.get_context("spawn"), initializer=_init_worker,
+            initargs=(str(self.npy), config, with_gt, spacing, keep_stages))
+
+    def run(self, views, on_done):
+        from concurrent.futures import FIRST_COMPLETED, wait
+
+        yield from _in_order(len(views), lambda i: self.pool.submit(_local_task, views[i]),
+                             lambda fs: wait(fs, return_when=FIRST_COMPLETED).done,
+                             WINDOW_PER_WORKER * self.workers, on_done)
+
+    def close(self):
+        try:
+            self.pool.shutdown(wait=True, cancel_futures=True)
+        finally:
+            for k in self.env:
+                os.environ.pop(k, None)
+            self.npy.unlink(missing_ok=True)
+
+
+def connect_dask(scheduler: str):
+    """A dask.distributed Client of the scheduler at ``scheduler``, or LimlocError."""
+    try:
+        from distributed import Client
+    except ImportError as e:
+        raise LimlocError("the dask executor needs the 'distributed' package (pip install "
+                          "'dask[distributed]')") from e
+    try:
+        return Client(scheduler, timeout=f"{DASK_CONNECT_TIMEOUT_S}s")
+    except (OSError, TimeoutError, ValueError) as e:
+        raise LimlocError(f"cannot connect to the dask scheduler at {scheduler} ({e})") from e
+
+
+class _DaskPool:
+    """Tasks on a dask.distributed cluster. The cloud is broadcast once to every worker; images and
+    depth maps are read by the workers, so they must see the dataset at the same path."""
+
+    def __init__(self, client, xyz, config, with_gt, spacing, keep_stages):
+        self.client = client
+        n = len(client.scheduler_info(n_workers=-1).get("workers", {}))
+        self.workers = max(n, 1)  # sizes the submission window only
+        self.cloud = client.scatter(np.ascontiguousarray(xyz, np.float64), broadcast=True)
+        self.args = (config, with_gt, spacing, keep_stages)
+        self.futures: list = []
+
+    def run(self, views, on_done):
+        from distributed import wait
+
+        def submit(i):
+            fut = self.client.submit(_dask_task, views[i], self.cloud, *self.args, pure=False,
+                                     key=f"limloc-build-{i}-{uuid.uuid4().hex}")
+            self.futures.append(fut)
+            return fut
+
+        yield from _in_order(len(views), submit,
+                             lambda fs: wait(fs, return_when="FIRST_COMPLETED").done,
+                             WINDOW_PER_WORKER * self.workers, on_done)
+
+    def close(self):
+        # The client belongs to build_map, which closes it.
+        self.client.cancel([f for f in self.futures if not f.done()] + [self.cloud])
+
+
 def build_map(
     dataset,
     out_dir: str | os.PathLike,
@@ -291,29 +624,69 @@ def build_map(
     progress: bool = True,
     overwrite: bool = False,
     names: Sequence[str] | None = None,
+    workers: int = 1,
+    executor: str = "local",
+    scheduler: str | None = None,
+    checkpoint: bool = False,
+    resume: bool = False,
+    on_result=None,
 ) -> dict:
     """Build a LiM-Loc map of the dataset's reference images into ``out_dir``.
+
+    The per-image work (:func:`process_reference_stages`) runs in this process (workers=1), in
+    ``workers`` local processes, or on a dask cluster; results are merged in reference order, so
+    the map does not depend on how it was run.
 
     Args:
         dataset: a limloc.dataset.Dataset.
         names: build from these reference images only (default: all).
         progress: tqdm progress bar on stderr.
+        workers: local worker processes (executor "local"); 1 runs in this process.
+        executor: "local" or "dask" (then ``scheduler`` is the address of a dask.distributed
+            scheduler; its workers must see the dataset directory at the same path).
+        checkpoint: keep each finished per-image result in ``OUT.partial/`` (:func:`checkpoint_dir`)
+            until the map is complete, so that an interrupted build can be resumed.
+        resume: reuse the results in ``OUT.partial/`` that match this build (same config, cloud,
+            pose and image); implies checkpoint.
+        on_result: called as ``on_result(index, view, result, visibility, vimg)`` in reference
+            order with the ImageResult (descriptors included), the limloc.visibility.Visibility
+            (its ``shelled`` dropped in worker processes) and the VirtualImage; both are None for
+            results reused from a checkpoint.
     Returns:
         The stats dict, also written to out_dir/stats.json: ``images`` {name: {keypoints, lifted,
-        lift_ratio, visible_points, frustum_points, seconds}}, ``totals`` {images, keypoints, lifted,
-        lift_ratio, points3D, seconds}, ``lift_reasons``, ``timings`` (seconds per step, summed),
-        ``config`` (with ``virtual_image.spacing`` the spacing used), ``virtual_image`` {spacing
-        (metres, None without splatting), spacing_estimated}; with reference depth also ``visibility`` {precision, recall, precision_loose,
-        recall_loose} and ``lift_error_m`` {count, median, p90, frac_below_0.01/0.03/0.10}.
+        lift_ratio, visible_points, frustum_points, seconds, timings (seconds per step)}},
+        ``totals`` {images, keypoints, lifted, lift_ratio, points3D, seconds}, ``lift_reasons``,
+        ``timings`` (seconds per step, summed), ``config`` (with ``virtual_image.spacing`` the
+        spacing used), ``virtual_image`` {spacing (metres, None without splatting),
+        spacing_estimated}, ``run`` {executor, workers, reused (images taken from the checkpoint),
+        computed}; with reference depth also ``visibility`` {precision, recall, precision_loose,
+        recall_loose} and ``lift_error_m`` {count, median,
+        p90, frac_below_0.01/0.03/0.10}.
     """
+    t0 = time.perf_counter()
+    check_run_options(workers, executor, scheduler)
+    views = list(dataset.references) if names is None else [dataset.reference(n) for n in names]
+    if not views:
+        raise LimlocError(f"{dataset.root}: no reference images to build a map from")
+    out = Path(out_dir)
+    if out.exists() and not overwrite:
+        raise LimlocError(f"{out}: output exists (pass --overwrite to replace it)")
+    # Connect before loading anything: an unreachable scheduler fails at once.
+    client = connect_dask(scheduler) if executor == "dask" else None
+    try:
+        return _build(dataset, views, out, config, progress, overwrite, workers, executor, client, checkpoint,
+                      resume, on_result, t0)
+    finally:
+        if client is not None:
+            client.close()
+
+
+def _build(dataset, views, out, config, progress, overwrite, workers, executor, client, checkpoint, resume,
+           on_result, t0) -> dict:
     from tqdm import tqdm
 
     from .mapio import MapWriter
 
-    t0 = time.perf_counter()
-    views = list(dataset.references) if names is None else [dataset.reference(n) for n in names]
-    if not views:
-        raise LimlocError(f"{dataset.root}: no reference images to build a map from")
     cloud = dataset.cloud
     xyz = cloud.xyz
     with_gt = all(v.depth_path is not None for v in views)
@@ -322,21 +695,59 @@ def build_map(
     estimated = spacing is not None and config.virtual_image.spacing is None
     if spacing is not None:
         config = replace(config, virtual_image=replace(config.virtual_image, spacing=spacing))
+    store = keys = None
+    cached = [False] * len(views)
+    if checkpoint or resume:
+        key = build_key(config, xyz, with_gt)
+        keys = [image_key(key, v, with_gt) for v in views]
+        store = ResultStore(checkpoint_dir(out), keep=resume)
+        cached = [resume and store.has(k) for k in keys]
+    todo = [i for i, c in enumerate(cached) if not c]
+    keep_stages = on_result is not None
+    reused = 0
+    if resume and progress:
+        print(f"build-map: reusing {sum(cached)} of {len(views)} images from {store.root}", file=sys.stderr)
+
+    def on_done(j: int, stages) -> None:
+        if store is not None:
+            store.save(keys[todo[j]], stages[0])
+
     results: list[ImageResult] = []
     point_idx: dict[str, np.ndarray] = {}
-    out = Path(out_dir)
     with MapWriter(out, overwrite) as writer:
-        for view in tqdm(views, desc="build-map", unit="img", file=sys.stderr, disable=not progress):
-            r = process_reference_image(view, xyz, config, with_ground_truth=with_gt, spacing=spacing)
-            writer.add_features(r.name, r.features)
-            point_idx[r.name] = r.point_idx
-            # Keep the result without its descriptors: they are in the h5 file now.
-            results.append(_slim(r))
+        runner = _make_runner(workers, client, len(todo), (xyz, config, with_gt, spacing, keep_stages), writer.tmp)
+        with contextlib.ExitStack() as stack:
+            if runner is not None:
+                stack.callback(runner.close)
+            computed = runner.run([views[i] for i in todo], on_done) if runner is not None else iter(())
+            bar = stack.enter_context(tqdm(total=len(views), desc="build-map", unit="img", file=sys.stderr,
+                                           disable=not progress))
+            for i, view in enumerate(views):
+                r = vis = vimg = None
+                if cached[i]:
+                    r = store.load(keys[i], view.name)
+                    if r is None:  # unreadable: compute it here
+                        r, vis, vimg = process_reference_stages(view, xyz, config, with_gt, spacing)
+                        store.save(keys[i], r)
+                    else:
+                        reused += 1
+                else:
+                    j, (r, vis, vimg) = next(computed)
+                    assert todo[j] == i, "results must arrive in reference order"
+                writer.add_features(r.name, r.features)
+                point_idx[r.name] = r.point_idx
+                if on_result is not None:
+                    on_result(i, view, r, vis, vimg)
+                # Keep the result without its descriptors: they are in the h5 file now.
+                results.append(_slim(r))
+                bar.update()
         used, pok = compact_points(point_idx)
         colors = cloud.rgb[used] if cloud.rgb is not None else None
         t_write = time.perf_counter()
         stats = summarize(results, len(used), t_write - t0, config)
         stats["virtual_image"] = {"spacing": spacing, "spacing_estimated": estimated}
+        stats["run"] = {"executor": executor, "workers": runner.workers if runner is not None else 0,
+                        "reused": reused, "computed": len(views) - reused}
         writer.finish(views, xyz[used], pok, colors, {"stats.json": json.dumps(stats, indent=1)})
     # Now that the map is in place, record the full time including writing (atomic replace).
     stats["timings"]["write"] = time.perf_counter() - t_write
@@ -344,6 +755,8 @@ def build_map(
     tmp = out / ".stats.json.tmp"
     tmp.write_text(json.dumps(stats, indent=1))
     os.replace(tmp, out / "stats.json")
+    if store is not None:
+        store.remove()
     return stats
 
 

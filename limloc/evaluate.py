@@ -26,8 +26,11 @@ from .camera import Pose, pose_error
 from .errors import LimlocError
 from .features import FeatureConfig, Features, extract_features
 from .localize import LocalizationMap, LocalizeConfig, Localizer, QueryResult, write_run
+from .reduction import RIRConfig, reduce_views, thin_uniformly
 
-METHODS = ("limloc", "image-only", "no-hpr")
+METHODS = ("limloc", "image-only", "no-hpr", "limloc-rir", "thin")
+# Methods whose reference set comes from Reference Image Reduction (thin: same count, uniform).
+RIR_METHODS = ("limloc-rir", "thin")
 # (key, metres, degrees): the paper's seven thresholds, then (5 cm, 5 deg).
 THRESHOLDS = (
     ("1cm_1deg", 0.01, 1.0),
@@ -61,6 +64,7 @@ class EvalConfig:
     shifts_m: tuple[float, ...] = (0.01, 0.03, 0.10, 0.20)
     max_queries: int | None = None
     reference_every: int = 1
+    rir: RIRConfig = RIRConfig()
     overlap_min: float = 0.2
     seed: int = 0
 
@@ -202,17 +206,20 @@ def shift_points(lmap: LocalizationMap, shift_m: float, seed: int = 0) -> Locali
 
 
 def build_method_map(method: str, dataset, out: Path, config: EvalConfig,
-                     progress: bool = False) -> tuple[Path, float]:
-    """Build one method's map into out/ (its stats.json beside it). Returns (map dir, seconds)."""
+                     progress: bool = False, names: list[str] | None = None) -> tuple[Path, float]:
+    """Build one method's map into out/ (its stats.json beside it). Returns (map dir, seconds).
+
+    names: the reference images to build from (the RIR methods); default all.
+    """
     t0 = time.perf_counter()
-    if method in ("limloc", "no-hpr"):
+    if method in ("limloc", "no-hpr", *RIR_METHODS):
         from .build import BuildConfig, build_map
         from .visibility import VisibilityConfig
 
         cfg = BuildConfig(features=config.features)
         if method == "no-hpr":
             cfg = replace(cfg, visibility=VisibilityConfig(mode="none"))
-        build_map(dataset, out, cfg, progress=progress, overwrite=True)
+        build_map(dataset, out, cfg, progress=progress, overwrite=True, names=names)
     elif method == "image-only":
         bcfg = config.baseline or BaselineConfig(features=config.features)
         build_baseline_map(dataset, out, bcfg, overwrite=True, progress=progress)
@@ -305,12 +312,27 @@ def run_evaluation(dataset_path: str | os.PathLike, out: str | os.PathLike, meth
     log(f"extracted features of {len(queries)} queries")
 
     results: dict = {"dataset": str(ds.root), "queries": len(queries), "methods": {}}
+    subsets: dict[str, list[str]] = {}
+    rir_s = 0.0
+    if any(m in RIR_METHODS for m in methods):
+        t0 = time.perf_counter()
+        selection, _, report = reduce_views(ds.references, config.rir, feature_config=config.features,
+                                            progress=progress)
+        rir_s = time.perf_counter() - t0
+        subsets["limloc-rir"] = selection.kept_names
+        subsets["thin"] = thin_uniformly([v.name for v in ds.references], len(selection.kept_names))
+        (out / "rir.json").write_text(json.dumps(report, indent=1))
+        results["rir"] = {k: report[k] for k in ("images", "kept_count", "kept_fraction", "cells", "pairs_matched")}
+        results["rir"]["seconds"] = round(rir_s, 3)
+        log(f"RIR kept {report['kept_count']} of {report['images']} reference images ({rir_s:.1f} s)")
     runs: dict[str, MethodRun] = {}
     kp_errors: dict[str, np.ndarray] = {}
     maps: dict[str, LocalizationMap] = {}
     for m in methods:
         log(f"[{m}] building map")
-        map_dir, map_s = build_method_map(m, ds, out / "maps" / m, config, progress)
+        map_dir, map_s = build_method_map(m, ds, out / "maps" / m, config, progress, subsets.get(m))
+        if m == "limloc-rir":
+            map_s += rir_s  # the reduction is part of building that map
         lmap = load_localization_map(map_dir)
         maps[m] = lmap
         log(f"[{m}] map: {len(lmap.names)} images, {len(lmap.xyz)} points ({map_s:.1f} s); localizing")
@@ -406,7 +428,12 @@ def _threshold_label(key: str) -> str:
 
 def format_markdown(results: dict) -> str:
     keys = [k for k, _, _ in THRESHOLDS]
-    lines = [f"# Evaluation: {results['dataset']}", "", f"{results['queries']} queries.", "",
+    lines = [f"# Evaluation: {results['dataset']}", "", f"{results['queries']} queries.", ""]
+    if "rir" in results:
+        r = results["rir"]
+        lines += [f"Reference Image Reduction kept {r['kept_count']} of {r['images']} reference images "
+                  f"({100 * r['kept_fraction']:.1f} %) in {r['seconds']:.1f} s; `thin` keeps as many, evenly spaced.", ""]
+    lines += [
              "## Localization recall (%)", "",
              "| Method | " + " | ".join(_threshold_label(k) for k in keys) + " | median t (cm) | median r (°) | localized |",
              "|---" * (len(keys) + 4) + "|"]

@@ -59,7 +59,10 @@ def test_stats_schema(built):
     assert json.loads((out / "stats.json").read_text()) == json.loads(json.dumps(stats))
     assert set(stats["images"]) == set(NAMES)
     for s in stats["images"].values():
-        assert set(s) == {"keypoints", "lifted", "lift_ratio", "visible_points", "frustum_points", "seconds"}
+        assert set(s) == {"keypoints", "lifted", "lift_ratio", "visible_points", "frustum_points", "seconds",
+                          "timings"}
+        assert set(s["timings"]) == {"features", "visibility", "render", "lift", "ground_truth"}
+        assert sum(s["timings"].values()) <= s["seconds"]
         assert 0 < s["lifted"] <= s["keypoints"] <= 400
         assert 0 < s["visible_points"] <= s["frustum_points"]
     t = stats["totals"]
@@ -83,6 +86,7 @@ def test_stats_schema(built):
     assert e["median"] < 0.02 and e["frac_below_0.10"] > 0.95
     assert e["frac_below_0.01"] <= e["frac_below_0.03"] <= e["frac_below_0.10"]
     assert sum(stats["lift_reasons"].values()) == t["keypoints"]
+    assert stats["run"] == {"executor": "local", "workers": 1, "reused": 0, "computed": 3}
 
 
 def test_map_geometry(built, demo):

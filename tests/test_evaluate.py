@@ -171,3 +171,19 @@ def test_markdown_with_degrade_section():
     md = format_markdown(res)
     assert "| -20% keypoints |" in md and "| +1cm shift |" in md and "| original |" in md
     assert "| 1.20 | 0.30 | 4/8 |" in md
+
+
+def test_rir_methods_on_demo(demo_dataset, tmp_path):
+    """limloc-rir builds from the RIR-kept images, thin from as many evenly spaced ones."""
+    from limloc.evaluate import EvalConfig, run_evaluation
+    from limloc.features import FeatureConfig
+
+    cfg = EvalConfig(max_queries=2, features=FeatureConfig(max_keypoints=1024))
+    res = run_evaluation(demo_dataset, tmp_path, methods=["limloc-rir", "thin"], config=cfg)
+    rir = json.loads((tmp_path / "rir.json").read_text())
+    kept = rir["kept_count"]
+    assert 0 < kept < rir["images"] == 26
+    assert res["methods"]["limloc-rir"]["reference_images"] == kept == res["methods"]["thin"]["reference_images"]
+    stats = json.loads((tmp_path / "maps" / "limloc-rir" / "stats.json").read_text())
+    assert sorted(stats["images"]) == sorted(rir["kept"])
+    assert "Reference Image Reduction kept" in (tmp_path / "results.md").read_text()

@@ -2,9 +2,10 @@
 
 from __future__ import annotations
 
+import sys
 from dataclasses import replace
 
-from ..build import BuildConfig, build_map, format_stats
+from ..build import EXECUTORS, BuildConfig, build_map, check_run_options, checkpoint_dir, format_stats
 from ..dataset import load_dataset
 from ..features import EXTRACTORS, FeatureConfig
 from ..lift import LiftConfig
@@ -44,8 +45,22 @@ def register(sub) -> None:
                    help=f"local features (default {_FEAT.name})")
     p.add_argument("--max-keypoints", type=int, default=_FEAT.max_keypoints,
                    help=f"keypoints per image, strongest first (default {_FEAT.max_keypoints})")
-    p.add_argument("--overwrite", action="store_true", help="replace OUT if it exists")
+    p.add_argument("--overwrite", action="store_true", help="replace OUT (and the --rerun file) if it exists")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    # Finished per-image results are always kept in OUT.partial/ until the map is complete.
+    g = p.add_argument_group("running the build (the map does not depend on these)")
+    g.add_argument("--workers", type=int, default=1,
+                   help="reference images built in parallel by this many local processes (default 1)")
+    g.add_argument("--executor", choices=EXECUTORS, default="local",
+                   help="local processes, or a dask.distributed cluster (needs --scheduler; its workers "
+                   "must see DATASET at the same path)")
+    g.add_argument("--scheduler", metavar="ADDRESS", help="dask scheduler address, e.g. tcp://host:8786")
+    g.add_argument("--resume", action="store_true",
+                   help="reuse the per-image results an interrupted build left in OUT.partial/ (results "
+                   "of another config, cloud, pose or image are recomputed)")
+    g.add_argument("--rerun", metavar="PATH.rrd", help="record every image's stages for the rerun viewer")
+    g.add_argument("--rerun-serve", action="store_true",
+                   help="stream the recording to rerun viewers on 127.0.0.1 (port 9876)")
     p.set_defaults(func=run)
 
 
@@ -62,8 +77,49 @@ def config_from_args(args) -> BuildConfig:
 
 def run(args) -> int:
     config = config_from_args(args)
-    dataset = load_dataset(args.dataset)
-    stats = build_map(dataset, args.out, config, progress=not args.quiet, overwrite=args.overwrite)
+    check_run_options(args.workers, args.executor, args.scheduler)
+    # The recording is opened before any work, so a bad path fails at once and leaves nothing.
+    log = None
+    if args.rerun or args.rerun_serve:
+        from ..rerun_log import RerunLogger
+
+        log = RerunLogger.open(args.rerun, serve=args.rerun_serve, overwrite=args.overwrite)
+        if log.serve_uri:
+            print(f"rerun: serving on {log.serve_uri}", file=sys.stderr)
+    try:
+        dataset = load_dataset(args.dataset)
+        on_result = None
+        if log is not None:
+            cloud = dataset.cloud
+            log.log_cloud(cloud.xyz, cloud.rgb)
+            on_result = _rerun_hook(log)
+        stats = build_map(dataset, args.out, config, progress=not args.quiet, overwrite=args.overwrite,
+                          workers=args.workers, executor=args.executor, scheduler=args.scheduler,
+                          checkpoint=True, resume=args.resume, on_result=on_result)
+    except BaseException:
+        if log is not None:
+            log.abort()
+        raise
+    if log is not None:
+        path = log.close()
+        if path is not None:
+            print(f"rerun recording written to {path}")
     print(f"map written to {args.out}")
+    if args.resume:
+        r = stats["run"]
+        print(f"reused {r['reused']} of {r['reused'] + r['computed']} images from {checkpoint_dir(args.out)}")
     print(format_stats(stats))
     return 0
+
+
+def _rerun_hook(log):
+    """build_map's on_result for the logger: images reused from a checkpoint come without their
+    stage outputs and are logged without the visible points and virtual image."""
+
+    def hook(index, view, result, visibility, vimg):
+        if visibility is None or vimg is None:
+            log.log_reference(index, view, result)
+        else:
+            log.on_build_result(index, view, result, visibility, vimg)
+
+    return hook

@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 
+from .reduce import add_rir_arguments, rir_config_from_args
+
+
 def register(sub) -> None:
     from ..evaluate import METHODS
 
@@ -15,6 +18,7 @@ def register(sub) -> None:
                    help="also localize on the LiM-Loc map with keypoints removed (20/50/80 %%) and points shifted (1/3/10/20 cm)")
     p.add_argument("--max-queries", type=int, default=None, help="evaluate only the first N queries (by name)")
     p.add_argument("--reference-every", type=int, default=1, help="use every N-th reference image (by name)")
+    add_rir_arguments(p, prefix="rir-")
     p.set_defaults(func=run)
 
 
@@ -22,7 +26,9 @@ def run(args) -> int:
     from ..evaluate import EvalConfig, format_markdown, run_evaluation
 
     methods = [m.strip() for m in args.methods.split(",") if m.strip()]
-    results = run_evaluation(args.dataset, args.out, methods, EvalConfig(max_queries=args.max_queries, reference_every=args.reference_every),
-                             progress=True, features=args.features, degrade=args.degrade)
+    config = EvalConfig(max_queries=args.max_queries, reference_every=args.reference_every,
+                        rir=rir_config_from_args(args, prefix="rir-"))
+    results = run_evaluation(args.dataset, args.out, methods, config, progress=True, features=args.features,
+                             degrade=args.degrade)
     print(format_markdown(results))
     return 0

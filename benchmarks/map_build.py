@@ -1,0 +1,128 @@
+"""Whole-map build time for several worker counts, with per-image stage medians.
+
+    python benchmarks/map_build.py --dataset out/cache/7scenes-redkitchen [--workers 1,2]
+        [--every 1] [--json out/bench/map_build.json]
+
+Builds the map of the dataset's reference images with the default BuildConfig once per worker
+count (into a temporary directory next to the JSON file, removed afterwards), checks that every
+build gives the same map as the first, prints a table and writes JSON. Wall times are on this
+machine and shared CPUs change them: the load average is recorded with them. Stage medians come
+from each build's stats.json (per-image timings); with several workers they include the slow-down
+of sharing the cores.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import shutil
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from limloc.build import BuildConfig, build_map  # noqa: E402
+from limloc.dataset import load_dataset  # noqa: E402
+from limloc.mapio import load_map, read_features_h5  # noqa: E402
+
+STAGES = ("features", "visibility", "render", "lift", "ground_truth")
+
+
+def stage_medians(stats: dict) -> dict[str, float]:
+    """{stage: median seconds per image, "image": median per-image total} from a build's stats."""
+    images = list(stats["images"].values())
+    out = {s: float(np.median([im["timings"].get(s, 0.0) for im in images])) for s in STAGES}
+    out["image"] = float(np.median([im["seconds"] for im in images]))
+    return out
+
+
+def map_signature(map_dir: Path) -> tuple:
+    """What must not depend on the worker count: point3D ids per keypoint and the keypoints."""
+    m = load_map(map_dir)
+    feats = read_features_h5(map_dir / "features.h5")
+    return tuple((n, m.point3d_ids(n).tobytes(), feats[n].keypoints.tobytes(), feats[n].descriptors.tobytes())
+                 for n in m.names)
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--dataset", required=True, help="dataset directory (native format)")
+    p.add_argument("--workers", default="1,2", help="comma-separated worker counts (default 1,2)")
+    p.add_argument("--every", type=int, default=1, help="use every N-th reference image (default all)")
+    p.add_argument("--json", default="out/bench/map_build.json", help="output JSON")
+    args = p.parse_args(argv)
+    try:
+        counts = [int(w) for w in args.workers.split(",") if w.strip()]
+    except ValueError:
+        print(f"error: --workers must be comma-separated integers, got {args.workers!r}", file=sys.stderr)
+        return 2
+    if not counts or min(counts) < 1 or args.every < 1:
+        print("error: worker counts and --every must be >= 1", file=sys.stderr)
+        return 2
+
+    ds = load_dataset(args.dataset)
+    names = [v.name for v in ds.references[:: args.every]]
+    t0 = time.perf_counter()
+    n_points = len(ds.cloud)
+    load_s = time.perf_counter() - t0
+    out_json = Path(args.json)
+    out_json.parent.mkdir(parents=True, exist_ok=True)
+    report = {
+        "dataset": str(args.dataset),
+        "images": len(names),
+        "cloud_points": n_points,
+        "cloud_load_s": load_s,
+        "cpus": os.cpu_count(),
+        "platform": platform.platform(),
+        "runs": [],
+    }
+    first = None
+    scratch = Path(tempfile.mkdtemp(prefix=".map_build.", dir=out_json.parent))
+    try:
+        for w in counts:
+            out = scratch / f"map-w{w}"
+            load_before = os.getloadavg()[0]
+            t = time.perf_counter()
+            stats = build_map(ds, out, BuildConfig(), progress=False, names=names, workers=w)
+            wall = time.perf_counter() - t
+            sig = map_signature(out)
+            first = sig if first is None else first
+            run = {
+                "workers": w,
+                "wall_s": wall,
+                "per_image_s": wall / len(names),
+                "stage_median_s": stage_medians(stats),
+                "stage_sum_s": stats["timings"],
+                "points3D": stats["totals"]["points3D"],
+                "lift_ratio": stats["totals"]["lift_ratio"],
+                "same_map_as_first": sig == first,
+                "loadavg_before": load_before,
+                "loadavg_after": os.getloadavg()[0],
+            }
+            report["runs"].append(run)
+            shutil.rmtree(out)
+            print(f"workers={w}: {wall:.1f} s", file=sys.stderr)
+    finally:
+        shutil.rmtree(scratch, ignore_errors=True)
+    out_json.write_text(json.dumps(report, indent=1))
+
+    print(f"{report['images']} images, {n_points:,} cloud points, {os.cpu_count()} CPUs")
+    head = f"{'workers':>7} {'wall s':>8} {'s/img':>6} " + " ".join(f"{s[:10]:>10}" for s in (*STAGES, "image"))
+    print(head + "   same map")
+    for r in report["runs"]:
+        med = r["stage_median_s"]
+        print(f"{r['workers']:>7} {r['wall_s']:>8.1f} {r['per_image_s']:>6.2f} "
+              + " ".join(f"{med[s]:>10.3f}" for s in (*STAGES, "image"))
+              + f"   {'yes' if r['same_map_as_first'] else 'NO'}")
+    print(f"(stage columns: median seconds per image; JSON: {out_json})")
+    return 0 if all(r["same_map_as_first"] for r in report["runs"]) else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

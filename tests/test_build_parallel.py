@@ -1,0 +1,217 @@
+"""Parallel map builds (local processes, a dask cluster) give the sequential build's map, and the
+per-image hook (rerun recording) sees every image in reference order."""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import subprocess
+import sys
+from collections import Counter
+
+import h5py
+import numpy as np
+import pycolmap
+import pytest
+
+from limloc import build, visibility
+from limloc.build import BuildConfig, build_map
+from limloc.cli import main
+from limloc.dataset import load_dataset
+from limloc.errors import LimlocError
+from limloc.features import FeatureConfig
+from limloc.lift import LiftConfig
+
+from test_build import small_dataset
+from test_rerun_log import n_instances, read_rrd
+
+NAMES = ["ref_000.jpg", "ref_001.jpg", "ref_002.jpg"]
+CONFIG = BuildConfig(lift=LiftConfig(max_px=4.0), features=FeatureConfig(max_keypoints=150))
+
+
+def h5_content(path) -> dict[str, tuple]:
+    """{dataset path: (dtype, shape, raw bytes, attributes)} of every dataset in the file."""
+    out = {}
+    with h5py.File(path, "r") as f:
+        def visit(name, obj):
+            if isinstance(obj, h5py.Dataset):
+                a = obj[()]
+                out[name] = (a.dtype.str, a.shape, np.asarray(a).tobytes(), dict(obj.attrs))
+        f.visititems(visit)
+    return out
+
+
+def model_content(map_dir) -> tuple[dict, dict]:
+    """({point3D id: (xyz, rgb, sorted track of (image name, keypoint index))},
+    {image name: (N,) point3D id per keypoint, -1 none})."""
+    rec = pycolmap.Reconstruction(str(map_dir / "sfm"))
+    name_of = {iid: im.name for iid, im in rec.images.items()}
+    points = {pid: (tuple(p.xyz), tuple(p.color),
+                    tuple(sorted((name_of[e.image_id], e.point2D_idx) for e in p.track.elements)))
+              for pid, p in rec.points3D.items()}
+    ids = {im.name: np.array([p.point3D_id if p.has_point3D() else -1 for p in im.points2D])
+           for im in rec.images.values()}
+    return points, ids
+
+
+def assert_same_map(a, b):
+    assert h5_content(a / "features.h5") == h5_content(b / "features.h5")
+    pa, ia = model_content(a)
+    pb, ib = model_content(b)
+    assert pa == pb
+    assert ia.keys() == ib.keys()
+    for name in ia:
+        np.testing.assert_array_equal(ia[name], ib[name])
+    sa, sb = (json.loads((m / "stats.json").read_text()) for m in (a, b))
+    for key in ("keypoints", "lifted", "visible_points", "frustum_points"):
+        assert {n: s[key] for n, s in sa["images"].items()} == {n: s[key] for n, s in sb["images"].items()}
+    assert sa.get("visibility") == sb.get("visibility")
+    # Ground-truth diagnostics only (not the map): BLAS may round the last bit differently per process.
+    assert ("lift_error_m" in sa) == ("lift_error_m" in sb)
+    if "lift_error_m" in sa:
+        assert sa["lift_error_m"] == pytest.approx(sb["lift_error_m"], rel=1e-12)
+
+
+@pytest.fixture(scope="module")
+def demo(demo_dataset):
+    return load_dataset(demo_dataset)
+
+
+@pytest.fixture(scope="module")
+def sequential(demo, tmp_path_factory):
+    out = tmp_path_factory.mktemp("seq") / "map"
+    calls = []
+    stats = build_map(demo, out, CONFIG, progress=False, names=NAMES,
+                      on_result=lambda *a: calls.append(a))
+    return out, stats, calls
+
+
+def test_local_workers_give_the_sequential_map(demo, sequential, tmp_path):
+    ref, ref_stats, ref_calls = sequential
+    calls = []
+    out = tmp_path / "map"
+    env = {k: os.environ.get(k) for k in build.SINGLE_THREAD_ENV}
+    stats = build_map(demo, out, CONFIG, progress=False, names=NAMES, workers=2,
+                      on_result=lambda *a: calls.append(a))
+    assert {k: os.environ.get(k) for k in build.SINGLE_THREAD_ENV} == env  # the workers' settings only
+    assert stats["run"] == {"executor": "local", "workers": 2, "reused": 0, "computed": 3}
+    assert_same_map(ref, out)
+    # The scratch cloud file of the workers is not part of the map.
+    assert sorted(p.name for p in out.iterdir()) == ["features.h5", "sfm", "stats.json"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["map"]
+    # The hook runs in the parent, in reference order, with the stage outputs (compacted).
+    assert [c[0] for c in calls] == [0, 1, 2] and [c[1].name for c in calls] == NAMES
+    for (i, view, r, vis, vimg), (_, _, r0, vis0, vimg0) in zip(calls, ref_calls):
+        assert r.features.descriptors.shape == (len(r.point_idx), 128)
+        np.testing.assert_array_equal(r.point_idx, r0.point_idx)
+        np.testing.assert_array_equal(vis.visible_idx, vis0.visible_idx)
+        assert vis.shelled is None and vis0.shelled is not None
+        np.testing.assert_array_equal(vimg.depth, vimg0.depth)
+
+
+def test_sequential_hook(sequential):
+    _, stats, calls = sequential
+    assert [c[0] for c in calls] == [0, 1, 2]
+    for i, view, r, vis, vimg in calls:
+        assert view.name == r.name == NAMES[i]
+        assert len(vis.visible_idx) == r.visible_points == stats["images"][r.name]["visible_points"]
+        assert vimg.depth.shape == (view.camera.height, view.camera.width)
+
+
+def test_dask_cluster_gives_the_local_map(demo, sequential, tmp_path):
+    distributed = pytest.importorskip("distributed")
+    ref, _, _ = sequential
+    out = tmp_path / "map"
+    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=":0",
+                                  silence_logs=logging.ERROR) as cluster:
+        stats = build_map(demo, out, CONFIG, progress=False, names=NAMES, executor="dask",
+                          scheduler=cluster.scheduler_address)
+    assert stats["run"]["executor"] == "dask" and stats["run"]["workers"] == 2
+    assert_same_map(ref, out)
+
+
+def test_worker_maps_the_cloud_and_builds_its_index_once(demo, tmp_path, monkeypatch):
+    """A local worker reads the cloud from a memory-mapped .npy once and reuses its index."""
+    npy = tmp_path / "cloud.npy"
+    np.save(npy, demo.cloud.xyz)
+    built = Counter()
+    real = visibility.build_index
+
+    def counting(xyz, *a, **k):
+        built[id(xyz)] += 1
+        return real(xyz, *a, **k)
+
+    monkeypatch.setattr(visibility, "LAZY_INDEX_MIN_POINTS", 0)
+    monkeypatch.setattr(visibility, "build_index", counting)
+    monkeypatch.setattr(build, "_WORKER", {})
+    build._init_worker(str(npy), CONFIG, False, 0.0125, False)
+    assert isinstance(build._WORKER["xyz"], np.memmap)
+    results = [build._local_task(demo.reference(n)) for n in NAMES[:2]]
+    assert sum(built.values()) == 1
+    assert all(vis is None and vimg is None for _, vis, vimg in results)
+
+
+def test_bad_run_options(demo, tmp_path, capsys):
+    for kwargs, match in (({"workers": 0}, "workers"), ({"workers": 1.5}, "workers"),
+                          ({"executor": "dask"}, "scheduler"), ({"executor": "spark"}, "executor"),
+                          ({"scheduler": "tcp://x:1"}, "only used with the dask")):
+        with pytest.raises(LimlocError, match=match):
+            build_map(demo, tmp_path / "m", CONFIG, progress=False, names=NAMES[:1], **kwargs)
+    base = ["build-map", str(demo.root), str(tmp_path / "m"), "--quiet"]
+    assert main(base + ["--workers", "0"]) == 2
+    assert "workers" in capsys.readouterr().err
+    assert main(base + ["--executor", "dask"]) == 2
+    assert "--scheduler" in capsys.readouterr().err
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_unreachable_scheduler(demo, tmp_path, monkeypatch):
+    pytest.importorskip("distributed")
+    monkeypatch.setattr(build, "DASK_CONNECT_TIMEOUT_S", 1)
+    with pytest.raises(LimlocError, match="cannot connect"):
+        build_map(demo, tmp_path / "m", CONFIG, progress=False, names=NAMES[:1], executor="dask",
+                  scheduler="tcp://127.0.0.1:1")
+    assert not (tmp_path / "m").exists()
+
+
+def test_cli_rerun_recording(demo_dataset, tmp_path, capsys):
+    ds = small_dataset(demo_dataset, tmp_path / "ds", NAMES[:2], with_depth=False)
+    out, rrd = tmp_path / "map", tmp_path / "build.rrd"
+    argv = ["build-map", str(ds), str(out), "--max-keypoints", "120", "--max-px", "4", "--quiet",
+            "--rerun", str(rrd)]
+    assert main(argv) == 0
+    assert str(rrd) in capsys.readouterr().out
+    stats = json.loads((out / "stats.json").read_text())
+    data = read_rrd(rrd)
+    assert n_instances(data["/world/cloud"]["Points3D:positions"]) > 0
+    for name, s in stats["images"].items():
+        kp = data[f"/world/refs/{name}/image/keypoints"]
+        assert n_instances(kp["Points2D:positions"]) == s["keypoints"]
+        assert f"/world/refs/{name}/image/virtual_image" in data
+        assert n_instances(data[f"/world/refs/{name}/visible"]["Points3D:positions"]) > 0
+    assert data["/metrics/image/lift_ratio"]["image"] == [0, 1]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["build.rrd", "ds", "map"]
+
+
+def test_cli_bad_rerun_path_fails_before_any_work(demo_dataset, tmp_path, capsys):
+    ds = small_dataset(demo_dataset, tmp_path / "ds", NAMES[:1], with_depth=False)
+    out = tmp_path / "map"
+    for bad in (tmp_path / "missing" / "x.rrd", tmp_path / "x.txt"):
+        assert main(["build-map", str(ds), str(out), "--quiet", "--rerun", str(bad)]) == 2
+        err = capsys.readouterr().err
+        assert err.startswith("error: ") and len(err.strip().splitlines()) == 1
+    # Checked before the dataset is even read.
+    assert main(["build-map", str(tmp_path / "no-dataset"), str(out), "--rerun", str(tmp_path / "x.txt")]) == 2
+    assert ".rrd" in capsys.readouterr().err
+    # Nothing at all was written: no map, no checkpoint, no partial recording.
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["ds"]
+
+
+def test_no_dask_import_unless_asked():
+    code = ("import sys, limloc.build, limloc.cli\n"
+            "limloc.cli.build_parser()\n"
+            "print(sorted(m for m in sys.modules if m.split('.')[0] in ('dask', 'distributed')))")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.strip() == "[]"
