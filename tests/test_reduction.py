@@ -178,3 +178,24 @@ def test_thin_uniformly():
     assert thin_uniformly(names, 10) == names
     with pytest.raises(LimlocError):
         thin_uniformly(names, 0)
+
+
+def test_reduce_and_build_map_rir_cli(demo_dataset, tmp_path):
+    """`limloc reduce` and `build-map --rir` on the demo scene agree and build from the kept images."""
+    import json
+
+    from limloc.cli import main
+
+    common = ["--rir-cos", "0.8", "--rir-min-inliers", "60"]
+    assert main(["reduce", str(demo_dataset), str(tmp_path / "rir.json"), "--cos", "0.8", "--min-inliers", "60"]) == 0
+    report = json.loads((tmp_path / "rir.json").read_text())
+    assert 0 < report["kept_count"] < report["images"] == 26
+    for r in report["removed"]:
+        assert r["cos"] >= 0.8 and r["inliers"] >= 60 and r["kept_partner"] in report["kept"]
+    out = tmp_path / "map"
+    assert main(["build-map", str(demo_dataset), str(out), "--rir", *common, "--quiet"]) == 0
+    stats = json.loads((out / "stats.json").read_text())
+    assert sorted(stats["images"]) == sorted(report["kept"])
+    assert json.loads((out / "rir.json").read_text())["kept"] == report["kept"]
+    assert main(["reduce", str(demo_dataset), str(tmp_path / "bad.json"), "--cos", "2"]) == 2
+    assert not (tmp_path / "bad.json").exists()

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import sys
 from dataclasses import replace
+from pathlib import Path
 
 from ..build import EXECUTORS, BuildConfig, build_map, check_run_options, checkpoint_dir, format_stats
 from ..dataset import load_dataset
@@ -11,6 +12,7 @@ from ..features import EXTRACTORS, FeatureConfig
 from ..lift import LiftConfig
 from ..virtual_image import VirtualImageConfig
 from ..visibility import MODES, VisibilityConfig
+from .reduce import add_rir_arguments, rir_config_from_args
 
 # Defaults come from the config dataclasses (one source of truth).
 _VIS, _VIMG, _LIFT, _FEAT = VisibilityConfig(), VirtualImageConfig(), LiftConfig(), FeatureConfig()
@@ -48,6 +50,9 @@ def register(sub) -> None:
     p.add_argument("--overwrite", action="store_true", help="replace OUT (and the --rerun file) if it exists")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     # Finished per-image results are always kept in OUT.partial/ until the map is complete.
+    r = p.add_argument_group("Reference Image Reduction (build from the kept images only)")
+    r.add_argument("--rir", action="store_true", help="run RIR first; the removals go to OUT/rir.json")
+    add_rir_arguments(r, prefix="rir-")
     g = p.add_argument_group("running the build (the map does not depend on these)")
     g.add_argument("--workers", type=int, default=1,
                    help="reference images built in parallel by this many local processes (default 1)")
@@ -93,9 +98,21 @@ def run(args) -> int:
             cloud = dataset.cloud
             log.log_cloud(cloud.xyz, cloud.rgb)
             on_result = _rerun_hook(log)
+        names, rir_report = None, None
+        if args.rir:
+            from ..reduction import reduce_views
+
+            selection, _, rir_report = reduce_views(dataset.references, rir_config_from_args(args, "rir-"),
+                                                    feature_config=config.features, progress=not args.quiet)
+            names = selection.kept_names
+            print(f"RIR kept {rir_report['kept_count']} of {rir_report['images']} reference images", file=sys.stderr)
         stats = build_map(dataset, args.out, config, progress=not args.quiet, overwrite=args.overwrite,
                           workers=args.workers, executor=args.executor, scheduler=args.scheduler,
-                          checkpoint=True, resume=args.resume, on_result=on_result)
+                          checkpoint=True, resume=args.resume, on_result=on_result, names=names)
+        if rir_report is not None:
+            from ..reduction import write_json_atomic
+
+            write_json_atomic(Path(args.out) / "rir.json", rir_report)
     except BaseException:
         if log is not None:
             log.abort()
