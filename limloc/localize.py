@@ -15,7 +15,7 @@ import json
 import os
 import shutil
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -149,6 +149,9 @@ class QueryResult:
     inliers: int
     seconds: float
     timings: dict[str, float] = field(default_factory=dict)
+    # Inlier correspondences for drawing: (K, 2) keypoints (centres at integers), (K, 3) world points.
+    inlier_points2d: np.ndarray | None = field(default=None, repr=False, compare=False)
+    inlier_points3d: np.ndarray | None = field(default=None, repr=False, compare=False)
 
     @property
     def success(self) -> bool:
@@ -267,11 +270,14 @@ class Localizer:
         kp, rows, matches = collect_correspondences(features, self.map, [r for r, _ in retrieved], self.config.matcher)
         timings["matching"] = time.perf_counter() - t1
         t2 = time.perf_counter()
-        est = estimate_pose(features.keypoints[kp], self.map.xyz[rows], camera, self.config)
+        p2d, p3d = features.keypoints[kp], self.map.xyz[rows]
+        est = estimate_pose(p2d, p3d, camera, self.config)
         timings["pnp"] = time.perf_counter() - t2
+        ok = est.pose is not None and len(est.inliers) == len(kp)
+        inl = est.inliers if ok else np.zeros(len(kp), bool)
         return QueryResult(
             name, est.pose, est.reason, retrieved, {r: len(m) for r, m in matches.items()},
-            len(kp), est.num_inliers, time.perf_counter() - t0, timings,
+            len(kp), est.num_inliers, time.perf_counter() - t0, timings, p2d[inl], p3d[inl],
         )
 
     def localize_image(self, name: str, image: np.ndarray, camera: Camera,
@@ -282,8 +288,7 @@ class Localizer:
         t_ext = time.perf_counter() - t0
         res = self.localize_features(name, feats, camera, prior)
         timings = {"extract": t_ext, **res.timings}
-        res = QueryResult(res.name, res.pose, res.reason, res.retrieved, res.matches, res.correspondences,
-                          res.inliers, res.seconds + t_ext, timings)
+        res = replace(res, seconds=res.seconds + t_ext, timings=timings)
         return res, feats
 
 
@@ -423,9 +428,10 @@ class LocalizationRun:
 
 def localize_queries(lmap: LocalizationMap, queries, config: LocalizeConfig = LocalizeConfig(),
                      localizer: Localizer | None = None, query_features: dict[str, Features] | None = None,
-                     progress: bool = False) -> tuple[LocalizationRun, dict[str, Features]]:
+                     progress: bool = False, on_query=None) -> tuple[LocalizationRun, dict[str, Features]]:
     """Localize dataset query views (limloc.dataset.View); features are extracted unless given.
 
+    on_query: called as on_query(index, view, QueryResult) after each query (e.g. rerun logging).
     Returns the run and the query features (for reuse across maps and for export).
     """
     loc = localizer or Localizer(lmap, config)
@@ -442,6 +448,8 @@ def localize_queries(lmap: LocalizationMap, queries, config: LocalizeConfig = Lo
         else:
             res, feats[v.name] = loc.localize_image(v.name, v.load_image(grayscale=True), v.camera, v.pose)
         results.append(res)
+        if on_query is not None:
+            on_query(len(results) - 1, v, res)
     poses = {r.name: r.pose for r in results if r.pose is not None}
     return LocalizationRun(results, poses), feats
 

@@ -299,7 +299,11 @@ def reduce_views(
 
     from tqdm import tqdm
 
+    from dataclasses import replace
+
     t0 = time.perf_counter()
+    # One selection needs only the pairs that can pass its own cos threshold: match no others.
+    config = replace(config, match_min_cos=max(config.match_min_cos, config.cos_threshold))
     if features is None:
         features = extract_reference_features(views, feature_config, progress)
     bar = tqdm(desc="RIR pairs", unit="pair", disable=not progress, leave=False)

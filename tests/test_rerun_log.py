@@ -274,3 +274,22 @@ def test_no_rerun_import_unless_asked():
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stderr
     assert proc.stdout.strip() == "[]"
+
+
+def test_localize_cli_records_queries(demo_dataset, tmp_path):
+    """`limloc localize --rerun` writes one query entity per query, with inlier points."""
+    from limloc.cli import main
+
+    m = tmp_path / "map"
+    assert main(["build-map", str(demo_dataset), str(m), "--max-keypoints", "600", "--quiet"]) == 0
+    rrd = tmp_path / "loc.rrd"
+    assert main(["localize", str(m), str(demo_dataset), str(tmp_path / "loc"), "--max-queries", "2",
+                 "--rerun", str(rrd)]) == 0
+    assert rrd.is_file()
+    printed = subprocess.run([sys.executable, "-m", "rerun", "rrd", "print", str(rrd)], capture_output=True, text=True)
+    text = printed.stdout + printed.stderr
+    for q in ("query_000", "query_001"):
+        assert q in text
+    assert "inliers" in text
+    assert main(["localize", str(m), str(demo_dataset), str(tmp_path / "x"), "--rerun", "/nonexistent/dir/a.rrd"]) == 2
+    assert not (tmp_path / "x").exists()

@@ -20,12 +20,29 @@ def register(sub) -> None:
     p.add_argument("--features", default=None,
                    help="feature extractor (default: the one recorded in MAPDIR/stats.json, else sift)")
     p.add_argument("--max-queries", type=int, default=None, help="localize only the first N queries (by name)")
+    p.add_argument("--rerun", metavar="PATH.rrd", help="record every query (poses, inliers, errors) for the rerun viewer")
+    p.add_argument("--rerun-serve", action="store_true", help="stream to a rerun viewer on 127.0.0.1")
     p.add_argument("--export-hloc", metavar="DIR", default=None,
                    help="also write hloc's inputs: features.h5, matches.h5, pairs, queries with intrinsics, sfm/")
     p.set_defaults(func=run)
 
 
 def run(args) -> int:
+    # The recording is opened before any work, so a bad path fails at once and leaves nothing.
+    log = None
+    if args.rerun or args.rerun_serve:
+        from ..rerun_log import RerunLogger
+
+        log = RerunLogger.open(args.rerun, serve=args.rerun_serve)
+    try:
+        return _run(args, log)
+    except BaseException:
+        if log is not None:
+            log.abort()
+        raise
+
+
+def _run(args, log) -> int:
     from dataclasses import replace
 
     from ..dataset import load_dataset
@@ -46,7 +63,10 @@ def run(args) -> int:
     queries = sorted(ds.queries, key=lambda q: q.name)[: args.max_queries]
     lmap = load_localization_map(args.map)
     loc = Localizer(lmap, config)
-    run_, qfeats = localize_queries(lmap, queries, config, localizer=loc, progress=True)
+    if log is not None:
+        log.log_cloud(lmap.xyz, None)
+    run_, qfeats = localize_queries(lmap, queries, config, localizer=loc, progress=True,
+                                    on_query=log.log_query_result if log is not None else None)
     write_run(args.out, run_, {"map": str(args.map), "dataset": str(ds.root), "retrieval": args.retrieval,
                                "top_k": args.top_k, "ransac_px": args.ransac_px})
     if args.export_hloc:
@@ -54,4 +74,8 @@ def run(args) -> int:
                     run_.results, config.matcher)
     n = len(run_.results)
     print(f"localized {run_.localized} of {n} queries -> {args.out}/results.txt")
+    if log is not None:
+        path = log.close()
+        if path is not None:
+            print(f"rerun recording written to {path}")
     return 0
