@@ -6,7 +6,7 @@ full-resolution result. Prints a table and writes JSON.
 
     .venv/bin/python benchmarks/viewer_latency.py [--dataset DIR] [--points 1000000]
 
-Without --dataset it uses the real import at out/cache/7scenes-redkitchen-default when present,
+Without --dataset it uses the real import at out/cache/7scenes-redkitchen when present,
 else the demo scene's geometry resampled to --points points (images and poses from
 assets/demo_scene).
 """
@@ -24,7 +24,7 @@ from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
-REAL = REPO / "out" / "cache" / "7scenes-redkitchen-default"
+REAL = REPO / "out" / "cache" / "7scenes-redkitchen"
 DEMO = REPO / "assets" / "demo_scene"
 
 
