@@ -206,10 +206,12 @@ def shift_points(lmap: LocalizationMap, shift_m: float, seed: int = 0) -> Locali
 
 
 def build_method_map(method: str, dataset, out: Path, config: EvalConfig,
-                     progress: bool = False, names: list[str] | None = None) -> tuple[Path, float]:
+                     progress: bool = False, names: list[str] | None = None,
+                     on_result=None) -> tuple[Path, float]:
     """Build one method's map into out/ (its stats.json beside it). Returns (map dir, seconds).
 
     names: the reference images to build from (the RIR methods); default all.
+    on_result: limloc.build.build_map's per-image callback (LiDAR methods only).
     """
     t0 = time.perf_counter()
     if method in ("limloc", "no-hpr", *RIR_METHODS):
@@ -219,7 +221,7 @@ def build_method_map(method: str, dataset, out: Path, config: EvalConfig,
         cfg = BuildConfig(features=config.features)
         if method == "no-hpr":
             cfg = replace(cfg, visibility=VisibilityConfig(mode="none"))
-        build_map(dataset, out, cfg, progress=progress, overwrite=True, names=names)
+        build_map(dataset, out, cfg, progress=progress, overwrite=True, names=names, on_result=on_result)
     elif method == "image-only":
         bcfg = config.baseline or BaselineConfig(features=config.features)
         build_baseline_map(dataset, out, bcfg, overwrite=True, progress=progress)
@@ -246,10 +248,17 @@ class MethodRun:
 
 
 def run_queries(lmap: LocalizationMap, queries, qfeats: dict[str, Features], extract_s: dict[str, float],
-                config: LocalizeConfig, localizer: Localizer | None = None) -> MethodRun:
-    """Localize all queries with pre-extracted features; seconds include the extraction time."""
+                config: LocalizeConfig, localizer: Localizer | None = None, on_query=None) -> MethodRun:
+    """Localize all queries with pre-extracted features; seconds include the extraction time.
+
+    on_query: called as on_query(index, view, QueryResult) after each query.
+    """
     loc = localizer or Localizer(lmap, config)
-    results = [loc.localize_features(q.name, qfeats[q.name], q.camera, q.pose) for q in queries]
+    results = []
+    for i, q in enumerate(queries):
+        results.append(loc.localize_features(q.name, qfeats[q.name], q.camera, q.pose))
+        if on_query is not None:
+            on_query(i, q, results[-1])
     est = {r.name: r.pose for r in results if r.pose is not None}
     t, r = pose_errors(est, {q.name: q.pose for q in queries})
     secs = np.array([res.seconds + extract_s[res.name] for res in results])
@@ -267,7 +276,7 @@ def summarize(run: MethodRun) -> dict:
 
 def run_evaluation(dataset_path: str | os.PathLike, out: str | os.PathLike, methods=METHODS,
                    config: EvalConfig = EvalConfig(), progress: bool = False, features: str | None = None,
-                   degrade: bool | None = None) -> dict:
+                   degrade: bool | None = None, rerun=None) -> dict:
     """Build, localize and score every method; write results.json, results.md and the plots.
 
     Args:
@@ -276,6 +285,8 @@ def run_evaluation(dataset_path: str | os.PathLike, out: str | os.PathLike, meth
         methods: subset of METHODS.
         features: feature extractor name (overrides config.features.name).
         degrade: run the degradation study on the LiM-Loc map (overrides config.degrade).
+        rerun: an open limloc.rerun_log.RerunLogger: records the first LiDAR method's build and
+            its queries (the caller closes it).
     Returns:
         The results dict (the schema of results.json).
     """
@@ -328,16 +339,21 @@ def run_evaluation(dataset_path: str | os.PathLike, out: str | os.PathLike, meth
     runs: dict[str, MethodRun] = {}
     kp_errors: dict[str, np.ndarray] = {}
     maps: dict[str, LocalizationMap] = {}
+    recorded = next((m for m in methods if m in ("limloc", "no-hpr", *RIR_METHODS)), None) if rerun else None
+    if recorded is not None:
+        rerun.log_cloud(ds.cloud.xyz, ds.cloud.rgb)
     for m in methods:
         log(f"[{m}] building map")
-        map_dir, map_s = build_method_map(m, ds, out / "maps" / m, config, progress, subsets.get(m))
+        hook = rerun.on_build_result if m == recorded else None
+        map_dir, map_s = build_method_map(m, ds, out / "maps" / m, config, progress, subsets.get(m), hook)
         if m == "limloc-rir":
             map_s += rir_s  # the reduction is part of building that map
         lmap = load_localization_map(map_dir)
         maps[m] = lmap
         log(f"[{m}] map: {len(lmap.names)} images, {len(lmap.xyz)} points ({map_s:.1f} s); localizing")
         loc = Localizer(lmap, config.localize)
-        run = run_queries(lmap, queries, qfeats, extract_s, config.localize, loc)
+        run = run_queries(lmap, queries, qfeats, extract_s, config.localize, loc,
+                          rerun.log_query_result if m == recorded else None)
         runs[m] = run
         write_run(out / "runs" / m, _as_localization_run(run), {"method": m, "map_dir": str(map_dir)})
         analysis = map_analysis(lmap)

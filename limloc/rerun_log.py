@@ -416,6 +416,10 @@ class RerunLogger:
         """
         if self._xyz is None:
             raise LimlocError("rerun: log_cloud must come before on_build_result")
+        if visibility is None or vimg is None:
+            # Images reused from a checkpoint come without their stage outputs.
+            self.log_reference(index, view, result)
+            return
         vis_idx = visibility.visible_idx
         # Subsample the indices before gathering: only the kept rows are copied.
         keep = _subsample(len(vis_idx), self.config.max_visible_points, self._rng)

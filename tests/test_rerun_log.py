@@ -293,3 +293,18 @@ def test_localize_cli_records_queries(demo_dataset, tmp_path):
     assert "inliers" in text
     assert main(["localize", str(m), str(demo_dataset), str(tmp_path / "x"), "--rerun", "/nonexistent/dir/a.rrd"]) == 2
     assert not (tmp_path / "x").exists()
+
+
+def test_evaluate_cli_records_build_and_queries(demo_dataset, tmp_path):
+    """`limloc evaluate --rerun` records the LiM-Loc map's references and its queries."""
+    from limloc.cli import main
+
+    rrd = tmp_path / "eval.rrd"
+    assert main(["evaluate", str(demo_dataset), str(tmp_path / "ev"), "--methods", "limloc", "--max-queries", "2",
+                 "--reference-every", "6", "--rerun", str(rrd)]) == 0
+    text = subprocess.run([sys.executable, "-m", "rerun", "rrd", "print", str(rrd)], capture_output=True, text=True)
+    text = text.stdout + text.stderr
+    assert "world/cloud" in text and "query_000" in text and "query_001" in text
+    assert "ref_000" in text and "ref_006" in text
+    assert main(["evaluate", str(demo_dataset), str(tmp_path / "x"), "--rerun", "/nonexistent/dir/a.rrd"]) == 2
+    assert not (tmp_path / "x").exists()

@@ -97,7 +97,7 @@ def run(args) -> int:
         if log is not None:
             cloud = dataset.cloud
             log.log_cloud(cloud.xyz, cloud.rgb)
-            on_result = _rerun_hook(log)
+            on_result = log.on_build_result
         names, rir_report = None, None
         if args.rir:
             from ..reduction import reduce_views
@@ -127,16 +127,3 @@ def run(args) -> int:
         print(f"reused {r['reused']} of {r['reused'] + r['computed']} images from {checkpoint_dir(args.out)}")
     print(format_stats(stats))
     return 0
-
-
-def _rerun_hook(log):
-    """build_map's on_result for the logger: images reused from a checkpoint come without their
-    stage outputs and are logged without the visible points and virtual image."""
-
-    def hook(index, view, result, visibility, vimg):
-        if visibility is None or vimg is None:
-            log.log_reference(index, view, result)
-        else:
-            log.on_build_result(index, view, result, visibility, vimg)
-
-    return hook

@@ -19,6 +19,8 @@ def register(sub) -> None:
     p.add_argument("--max-queries", type=int, default=None, help="evaluate only the first N queries (by name)")
     p.add_argument("--reference-every", type=int, default=1, help="use every N-th reference image (by name)")
     add_rir_arguments(p, prefix="rir-")
+    p.add_argument("--rerun", metavar="PATH.rrd", help="record the LiM-Loc map's build and its queries for rerun")
+    p.add_argument("--rerun-serve", action="store_true", help="stream to a rerun viewer on 127.0.0.1")
     p.set_defaults(func=run)
 
 
@@ -28,7 +30,22 @@ def run(args) -> int:
     methods = [m.strip() for m in args.methods.split(",") if m.strip()]
     config = EvalConfig(max_queries=args.max_queries, reference_every=args.reference_every,
                         rir=rir_config_from_args(args, prefix="rir-"))
-    results = run_evaluation(args.dataset, args.out, methods, config, progress=True, features=args.features,
-                             degrade=args.degrade)
+    # The recording is opened before any work, so a bad path fails at once and leaves nothing.
+    log = None
+    if args.rerun or args.rerun_serve:
+        from ..rerun_log import RerunLogger
+
+        log = RerunLogger.open(args.rerun, serve=args.rerun_serve)
+    try:
+        results = run_evaluation(args.dataset, args.out, methods, config, progress=True, features=args.features,
+                                 degrade=args.degrade, rerun=log)
+    except BaseException:
+        if log is not None:
+            log.abort()
+        raise
+    if log is not None:
+        path = log.close()
+        if path is not None:
+            print(f"rerun recording written to {path}")
     print(format_markdown(results))
     return 0
