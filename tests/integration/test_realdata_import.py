@@ -34,16 +34,9 @@ pytestmark = pytest.mark.realdata
 
 def zbuffer(xyz: np.ndarray, camera: Camera, pose: Pose) -> np.ndarray:
     """(H, W) camera-z of the nearest cloud point per pixel, 0 where none projects."""
-    pc = pose.transform(xyz)
-    uv, ok = camera.project(pc)
-    ok &= camera.in_image(uv)
-    pix = np.rint(uv[ok, 1]).astype(np.int64) * camera.width + np.rint(uv[ok, 0]).astype(np.int64)
-    z = pc[ok, 2]
-    order = np.argsort(z, kind="stable")
-    upix, first = np.unique(pix[order], return_index=True)
-    out = np.zeros(camera.width * camera.height)
-    out[upix] = z[order][first]
-    return out.reshape(camera.height, camera.width)
+    from limloc.virtual_image import render_virtual_image
+
+    return render_virtual_image(xyz, np.arange(len(xyz)), camera, pose).depth.astype(np.float64)
 
 
 def depth_residuals(xyz: np.ndarray, camera: Camera, pose: Pose, depth: np.ndarray) -> np.ndarray:
