@@ -31,6 +31,8 @@ The file is written to a temporary sibling and renamed by :meth:`RerunLogger.clo
 from __future__ import annotations
 
 import os
+import sys
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -524,6 +526,29 @@ class RerunLogger:
         ref = min(self._refs, key=self._refs.get) if self._refs else None
         qry = max(self._queries.values())[1] if self._queries else None
         return default_blueprint(ref, qry, list(self._refs))
+
+
+@contextmanager
+def recording(path: str | None, serve: bool = False, overwrite: bool = True):
+    """A command's optional recording: None when neither a path nor serve is asked.
+
+    Opened before the command does any work (a bad path fails at once and leaves nothing),
+    aborted if the work fails, closed and announced when it succeeds.
+    """
+    if not path and not serve:
+        yield None
+        return
+    log = RerunLogger.open(path, serve=serve, overwrite=overwrite)
+    if log.serve_uri:
+        print(f"rerun: serving on {log.serve_uri}", file=sys.stderr)
+    try:
+        yield log
+    except BaseException:
+        log.abort()
+        raise
+    written = log.close()
+    if written is not None:
+        print(f"rerun recording written to {written}")
 
 
 def default_blueprint(focus_ref: str | None = None, focus_query: str | None = None,

@@ -83,15 +83,9 @@ def config_from_args(args) -> BuildConfig:
 def run(args) -> int:
     config = config_from_args(args)
     check_run_options(args.workers, args.executor, args.scheduler)
-    # The recording is opened before any work, so a bad path fails at once and leaves nothing.
-    log = None
-    if args.rerun or args.rerun_serve:
-        from ..rerun_log import RerunLogger
+    from ..rerun_log import recording
 
-        log = RerunLogger.open(args.rerun, serve=args.rerun_serve, overwrite=args.overwrite)
-        if log.serve_uri:
-            print(f"rerun: serving on {log.serve_uri}", file=sys.stderr)
-    try:
+    with recording(args.rerun, args.rerun_serve, overwrite=args.overwrite) as log:
         dataset = load_dataset(args.dataset)
         on_result = None
         if log is not None:
@@ -113,14 +107,6 @@ def run(args) -> int:
             from ..reduction import write_json_atomic
 
             write_json_atomic(Path(args.out) / "rir.json", rir_report)
-    except BaseException:
-        if log is not None:
-            log.abort()
-        raise
-    if log is not None:
-        path = log.close()
-        if path is not None:
-            print(f"rerun recording written to {path}")
     print(f"map written to {args.out}")
     if args.resume:
         r = stats["run"]

@@ -30,22 +30,10 @@ def run(args) -> int:
     methods = [m.strip() for m in args.methods.split(",") if m.strip()]
     config = EvalConfig(max_queries=args.max_queries, reference_every=args.reference_every,
                         rir=rir_config_from_args(args, prefix="rir-"))
-    # The recording is opened before any work, so a bad path fails at once and leaves nothing.
-    log = None
-    if args.rerun or args.rerun_serve:
-        from ..rerun_log import RerunLogger
+    from ..rerun_log import recording
 
-        log = RerunLogger.open(args.rerun, serve=args.rerun_serve)
-    try:
+    with recording(args.rerun, args.rerun_serve) as log:
         results = run_evaluation(args.dataset, args.out, methods, config, progress=True, features=args.features,
                                  degrade=args.degrade, rerun=log)
-    except BaseException:
-        if log is not None:
-            log.abort()
-        raise
-    if log is not None:
-        path = log.close()
-        if path is not None:
-            print(f"rerun recording written to {path}")
     print(format_markdown(results))
     return 0

@@ -28,18 +28,10 @@ def register(sub) -> None:
 
 
 def run(args) -> int:
-    # The recording is opened before any work, so a bad path fails at once and leaves nothing.
-    log = None
-    if args.rerun or args.rerun_serve:
-        from ..rerun_log import RerunLogger
+    from ..rerun_log import recording
 
-        log = RerunLogger.open(args.rerun, serve=args.rerun_serve)
-    try:
+    with recording(args.rerun, args.rerun_serve) as log:
         return _run(args, log)
-    except BaseException:
-        if log is not None:
-            log.abort()
-        raise
 
 
 def _run(args, log) -> int:
@@ -74,8 +66,4 @@ def _run(args, log) -> int:
                     run_.results, config.matcher)
     n = len(run_.results)
     print(f"localized {run_.localized} of {n} queries -> {args.out}/results.txt")
-    if log is not None:
-        path = log.close()
-        if path is not None:
-            print(f"rerun recording written to {path}")
     return 0
