@@ -6,9 +6,10 @@
 Builds the map of the dataset's reference images with the default BuildConfig once per worker
 count (into a temporary directory next to the JSON file, removed afterwards), checks that every
 build gives the same map as the first, prints a table and writes JSON. Wall times are on this
-machine and shared CPUs change them: the load average is recorded with them. Stage medians come
-from each build's stats.json (per-image timings); with several workers they include the slow-down
-of sharing the cores.
+machine and shared CPUs change them: the load average is recorded with them, and the CPU seconds
+of this process and its worker processes (user + system, from getrusage) next to the wall time.
+Stage medians come from each build's stats.json (per-image timings); with several workers they
+include the slow-down of sharing the cores.
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ import argparse
 import json
 import os
 import platform
+import resource
 import shutil
 import sys
 import tempfile
@@ -40,6 +42,12 @@ def stage_medians(stats: dict) -> dict[str, float]:
     out = {s: float(np.median([im["timings"].get(s, 0.0) for im in images])) for s in STAGES}
     out["image"] = float(np.median([im["seconds"] for im in images]))
     return out
+
+
+def cpu_seconds() -> float:
+    """User + system CPU seconds of this process and its finished children."""
+    own, kids = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+    return own.ru_utime + own.ru_stime + kids.ru_utime + kids.ru_stime
 
 
 def map_signature(map_dir: Path) -> tuple:
@@ -88,14 +96,15 @@ def main(argv=None) -> int:
         for w in counts:
             out = scratch / f"map-w{w}"
             load_before = os.getloadavg()[0]
-            t = time.perf_counter()
+            t, c = time.perf_counter(), cpu_seconds()
             stats = build_map(ds, out, BuildConfig(), progress=False, names=names, workers=w)
-            wall = time.perf_counter() - t
+            wall, cpu = time.perf_counter() - t, cpu_seconds() - c
             sig = map_signature(out)
             first = sig if first is None else first
             run = {
                 "workers": w,
                 "wall_s": wall,
+                "cpu_s": cpu,
                 "per_image_s": wall / len(names),
                 "stage_median_s": stage_medians(stats),
                 "stage_sum_s": stats["timings"],
@@ -107,17 +116,19 @@ def main(argv=None) -> int:
             }
             report["runs"].append(run)
             shutil.rmtree(out)
-            print(f"workers={w}: {wall:.1f} s", file=sys.stderr)
+            print(f"workers={w}: {wall:.1f} s wall, {cpu:.1f} s CPU", file=sys.stderr)
     finally:
         shutil.rmtree(scratch, ignore_errors=True)
     out_json.write_text(json.dumps(report, indent=1))
 
     print(f"{report['images']} images, {n_points:,} cloud points, {os.cpu_count()} CPUs")
-    head = f"{'workers':>7} {'wall s':>8} {'s/img':>6} " + " ".join(f"{s[:10]:>10}" for s in (*STAGES, "image"))
+    head = (f"{'workers':>7} {'wall s':>8} {'CPU s':>7} {'load':>5} {'s/img':>6} "
+            + " ".join(f"{s[:10]:>10}" for s in (*STAGES, "image")))
     print(head + "   same map")
     for r in report["runs"]:
         med = r["stage_median_s"]
-        print(f"{r['workers']:>7} {r['wall_s']:>8.1f} {r['per_image_s']:>6.2f} "
+        print(f"{r['workers']:>7} {r['wall_s']:>8.1f} {r['cpu_s']:>7.1f} {r['loadavg_before']:>5.1f} "
+              f"{r['per_image_s']:>6.2f} "
               + " ".join(f"{med[s]:>10.3f}" for s in (*STAGES, "image"))
               + f"   {'yes' if r['same_map_as_first'] else 'NO'}")
     print(f"(stage columns: median seconds per image; JSON: {out_json})")

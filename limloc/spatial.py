@@ -12,7 +12,9 @@ modified in place after the index is built (a change that keeps the sum cannot b
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 
@@ -203,3 +205,28 @@ def cell_points(index: CloudIndex, cells: np.ndarray) -> np.ndarray:
     mask = np.zeros(index.n_points, dtype=bool)
     mask[sel] = True
     return np.flatnonzero(mask).astype(np.int64)
+
+
+_INDEX_ARRAYS = ("order", "starts", "lo", "hi", "checksum")
+
+
+def save_index(index: CloudIndex, directory: str | os.PathLike) -> Path:
+    """Write the index as .npy files in ``directory`` (created) for :func:`load_index`."""
+    d = Path(directory)
+    d.mkdir(parents=True, exist_ok=True)
+    for name in _INDEX_ARRAYS:
+        np.save(d / f"{name}.npy", getattr(index, name))
+    np.save(d / "cell_size.npy", np.array([index.cell_size]))
+    return d
+
+
+def load_index(directory: str | os.PathLike, mmap: bool = True) -> CloudIndex:
+    """The index :func:`save_index` wrote, its arrays memory-mapped read-only by default (worker
+    processes then share one copy in the page cache)."""
+    d = Path(directory)
+    try:
+        arrays = {name: np.load(d / f"{name}.npy", mmap_mode="r" if mmap else None) for name in _INDEX_ARRAYS}
+        cell_size = float(np.load(d / "cell_size.npy")[0])
+    except (OSError, ValueError, IndexError) as e:
+        raise LimlocError(f"{d}: unreadable cloud index ({e})") from e
+    return CloudIndex(cell_size, **arrays)

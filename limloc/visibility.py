@@ -26,10 +26,20 @@ decides, run on the nearest point of each block only, and the nearest layer's po
 representative's answer. On 7-Scenes this keeps the exact path's precision and raises its recall
 (benchmarks/visibility_speed.py); ``fast=False`` runs the exact path.
 
+Katz HPR on many points (:func:`katz_hpr`) skips most of Qhull's work with the same answer: the
+flip radius is thousands of times the distances, so a flipped point can only be pushed off the
+hull by points within a small angle of it (about 3 px on 7-Scenes); the points that no such
+neighbour rises above are vertices, and Qhull runs on the neighbourhoods of the few others
+(:func:`_certified_vertices`; on 7-Scenes a few hundred of the ~35k representatives, none of 67M
+frustum points' answers changed over the 113 reference images).
+
 Culling: a :class:`limloc.spatial.CloudIndex` (built once per cloud) limits the per-point test to
 the cells whose boxes meet the frustum, with the same result as the brute-force test.
 :func:`compute_visibility` builds one lazily for large clouds and reuses it while the same array
-is passed again.
+is passed again (:func:`remember_index` hands it one built elsewhere, e.g. a worker process's
+memory-mapped copy). The cull computes each frustum point's camera coordinates and pixel once
+(:class:`FrustumPoints`, returned by :func:`visibility_and_frustum` for later stages), in
+cache-sized chunks.
 """
 
 from __future__ import annotations
@@ -175,75 +185,138 @@ def frustum_cull(
     return out if return_uv else out[:2]
 
 
+@dataclass(frozen=True)
+class FrustumPoints:
+    """The frustum points of one camera as columns (what the cull computed once, for later stages).
+
+    idx: (M,) int64 ascending cloud indices.
+    x, y, z: (M,) float64 camera-frame coordinates (x, y None when not asked for).
+    u, v: (M,) float64 pixel coordinates (centres at integers).
+    """
+
+    idx: np.ndarray
+    x: np.ndarray | None
+    y: np.ndarray | None
+    z: np.ndarray
+    u: np.ndarray
+    v: np.ndarray
+
+    @property
+    def points_cam(self) -> np.ndarray:
+        """(M, 3) float64 camera-frame points."""
+        return np.stack([self.x, self.y, self.z], axis=1)
+
+    @property
+    def uv(self) -> np.ndarray:
+        """(M, 2) float64 pixel coordinates."""
+        return np.stack([self.u, self.v], axis=1)
+
+
 def _cull(xyz, index, camera, pose, margin_px, near, far):
-    """frustum_cull on a validated (N, 3) float64 cloud (and an index checked against it)."""
+    """frustum_cull on a validated (N, 3) float64 cloud: (idx, points_cam (M, 3), uv (M, 2))."""
+    fr = _cull_columns(xyz, index, camera, pose, margin_px, near, far)
+    return fr.idx, fr.points_cam, fr.uv
+
+
+# Points per step of the elementwise per-point passes: their temporaries then stay in the CPU
+# cache (measured: half the time of whole-array passes at 700k points).
+CHUNK = 1 << 15
+
+
+def _cull_columns(xyz, index, camera, pose, margin_px, near, far, need_xy: bool = True) -> FrustumPoints:
+    """The frustum points of a validated (N, 3) float64 cloud (and an index checked against it)."""
     _check_clip(near, far)
     if not np.isfinite(margin_px) or margin_px < 0:
         raise LimlocError(f"frustum margin must be >= 0 px, got {margin_px}")
     if index is None:
-        idx = None
-        cols = xyz.T
+        idx = np.arange(len(xyz), dtype=np.int64)
     else:
         idx = cell_points(index, frustum_cells(index, camera, pose, margin_px, near, far))
-        cols = xyz[idx].T
+    n = len(idx)
+    outs = [np.empty(n, np.int64)] + [np.empty(n) for _ in range(5 if need_xy else 3)]
+    m = 0
+    for s in range(0, n, CHUNK):
+        rows = idx[s:s + CHUNK]
+        # A row gather (faster than xyz[rows]); the brute-force cull's rows are a slice.
+        c = xyz[s:s + CHUNK] if index is None else np.take(xyz, rows, axis=0)
+        cols = _project_chunk(c, rows, camera, pose, margin_px, near, far)
+        if not need_xy:
+            cols = (cols[0], *cols[3:])
+        k = len(cols[0])
+        for out, col in zip(outs, cols):
+            out[m:m + k] = col
+        m += k
+    outs = [o[:m] for o in outs]
+    if not need_xy:
+        outs = [outs[0], None, None, *outs[1:]]
+    return FrustumPoints(*outs)
+
+
+def _project_chunk(c, rows, camera, pose, margin_px, near, far):
+    """(rows, x, y, z, u, v) of the (K, 3) world points c (cloud rows ``rows``) in the frustum."""
     # Row by row with elementwise ufuncs (no BLAS, no einsum reduction order): the indexed and
     # brute-force culls then compute bit-identical values for the same point.
     R, t = pose.R, pose.t
-    z = cols[0] * R[2, 0]
-    z += cols[1] * R[2, 1]
-    z += cols[2] * R[2, 2]
-    z += t[2]
+    cols = (c[:, 0], c[:, 1], c[:, 2])
+
+    def row(k):
+        r = cols[0] * R[k, 0]
+        r += cols[1] * R[k, 1]
+        r += cols[2] * R[k, 2]
+        r += t[k]
+        return r
+
+    z = row(2)
     keep = z > near
     if far is not None:
         keep &= z < far
-    sel = np.flatnonzero(keep)
-    if idx is not None:
-        sel_idx = idx[sel]
-    else:
-        sel_idx = sel.astype(np.int64)
-    c = cols[:, sel]
-    rows = []
-    for k in (0, 1):
-        r = c[0] * R[k, 0]
-        r += c[1] * R[k, 1]
-        r += c[2] * R[k, 2]
-        r += t[k]
-        rows.append(r)
-    zs = z[sel]
-    pts = np.stack([rows[0], rows[1], zs], axis=1)
-    if camera.is_pinhole:
-        # Camera.project's pinhole formula (same operations), without its masks: every point
-        # here has z > near.
-        K = camera.K()
-        u = K[0, 0] * rows[0]
-        u /= zs
-        u += K[0, 2]
-        v = K[1, 1] * rows[1]
-        v /= zs
-        v += K[1, 2]
-        w, h, m = camera.width, camera.height, float(margin_px)
-        ok = (u >= -0.5 - m) & (u < w - 0.5 + m) & (v >= -0.5 - m) & (v < h - 0.5 + m)
-        uv = np.stack([u, v], axis=1)
-    else:
-        uv, ok = camera.project(pts)
+    if not camera.is_pinhole:
+        sel = np.flatnonzero(keep)
+        rows, z = rows[sel], z[sel]
+        c = c[sel]
+        cols = (c[:, 0], c[:, 1], c[:, 2])
+        x, y = row(0), row(1)
+        uv, ok = camera.project(np.stack([x, y, z], axis=1))
         ok &= camera.in_image(np.nan_to_num(uv, nan=-1e9), margin_px)
-    if ok.all():
-        return sel_idx, pts, uv
-    return sel_idx[ok], pts[ok], uv[ok]
+        sel = np.flatnonzero(ok)
+        return rows[sel], x[sel], y[sel], z[sel], uv[sel, 0], uv[sel, 1]
+    # Pinhole: project every candidate (most pass) and select once; Camera.project's formula
+    # (same operations), without its masks. Points with z <= near are dropped by keep.
+    x, y = row(0), row(1)
+    K = camera.K()
+    with np.errstate(divide="ignore", invalid="ignore"):
+        u = K[0, 0] * x
+        u /= z
+        u += K[0, 2]
+        v = K[1, 1] * y
+        v /= z
+        v += K[1, 2]
+    w, h, m = camera.width, camera.height, float(margin_px)
+    keep &= u >= -0.5 - m
+    keep &= u < w - 0.5 + m
+    keep &= v >= -0.5 - m
+    keep &= v < h - 0.5 + m
+    sel = np.flatnonzero(keep)
+    return rows[sel], x[sel], y[sel], z[sel], u[sel], v[sel]
 
 
 def _checked_cloud(xyz: np.ndarray, index: CloudIndex | None) -> np.ndarray:
     """xyz as (N, 3) float64 after one pass that finds non-finite values and checks the index."""
+    return _checked_sums(xyz, index)[0]
+
+
+def _checked_sums(xyz: np.ndarray, index: CloudIndex | None) -> tuple[np.ndarray, np.ndarray]:
+    """(_checked_cloud's array, its (1,) checksum)."""
     arr = np.asarray(xyz)
     if arr.ndim != 2 or arr.shape[1] != 3:
-        return validate_xyz(arr, "cloud")  # raises with the shape
+        return validate_xyz(arr, "cloud"), np.zeros(1)  # raises with the shape
     arr = arr.astype(np.float64, copy=False)
     sums = cloud_checksum(arr)
     if not np.isfinite(sums).all():
         validate_xyz(arr, "cloud")  # raises naming the bad points (or passes on overflow)
     if index is not None and (len(arr) != index.n_points or not np.array_equal(sums, index.checksum)):
         index.check(arr)
-    return arr
+    return arr, sums
 
 
 def as_points(points, what: str) -> np.ndarray:
@@ -259,6 +332,33 @@ def as_points(points, what: str) -> np.ndarray:
     return p
 
 
+def _norm_cols(x: np.ndarray, y: np.ndarray, z: np.ndarray) -> np.ndarray:
+    """(M,) float64 sqrt(x^2 + y^2 + z^2) of (M,) coordinate columns (the same values as
+    np.linalg.norm of the stacked (M, 3) points)."""
+    d = x * x
+    d += y * y
+    d += z * z
+    return np.sqrt(d, out=d)
+
+
+def _shell_scale(d: np.ndarray, s_min: float, s_max: float) -> np.ndarray:
+    """(M,) factors that move points at distances d (M,) onto the shell (0 for d == 0)."""
+    ok = d > 0
+    if not ok.any():
+        return np.zeros_like(d)
+    all_ok = bool(ok.all())
+    dk = d if all_ok else d[ok]
+    dmin, dmax = dk.min(), dk.max()
+    span = dmax - dmin
+    a = (s_max - s_min) / span if span > 0 else 0.0
+    scale = ((dk - dmin) * a + s_min) / dk
+    if all_ok:
+        return scale
+    out = np.zeros_like(d)
+    out[ok] = scale
+    return out
+
+
 def shell_compress(points_cam: np.ndarray, s_min: float, s_max: float) -> np.ndarray:
     """Radially remap distances from [Pmin, Pmax] to the shell [s_min, s_max] (paper eq. 3-4).
 
@@ -272,21 +372,22 @@ def shell_compress(points_cam: np.ndarray, s_min: float, s_max: float) -> np.nda
     """
     _check_shell(s_min, s_max)
     p = as_points(points_cam, "shell_compress")
-    d = np.sqrt(np.einsum("ij,ij->i", p, p))
-    ok = d > 0
-    if not ok.any():
-        return np.zeros_like(p)
-    all_ok = bool(ok.all())
-    dk = d if all_ok else d[ok]
-    dmin, dmax = dk.min(), dk.max()
-    span = dmax - dmin
-    a = (s_max - s_min) / span if span > 0 else 0.0
-    scale = ((dk - dmin) * a + s_min) / dk
-    if all_ok:
-        return p * scale[:, None]
-    out = np.zeros_like(p)
-    out[ok] = p[ok] * scale[:, None]
-    return out
+    scale = _shell_scale(_norm_cols(p[:, 0], p[:, 1], p[:, 2]), s_min, s_max)
+    return p * scale[:, None]
+
+
+# Katz HPR on at least this many points first certifies most hull vertices locally
+# (_certified_vertices) and runs Qhull on the neighbourhoods of the rest only.
+LOCAL_HULL_MIN_POINTS = 2048
+# Neighbourhood radius of the local hull, in units of the largest angle at which one flipped point
+# can rise above another's radial plane; and the angle (radians) past which the full hull is cheaper.
+LOCAL_HULL_GROW = 3.0
+LOCAL_HULL_MAX_ANGLE = 0.05
+# More uncertified points than this fraction, or more neighbours within the angle than this on
+# average (over LOCAL_HULL_SAMPLE points): the local hulls would cover most of the input.
+LOCAL_HULL_MAX_FRACTION = 0.2
+LOCAL_HULL_MAX_NEIGHBOURS = 24
+LOCAL_HULL_SAMPLE = 512
 
 
 def katz_hpr(points: np.ndarray, radius: float) -> np.ndarray:
@@ -299,6 +400,11 @@ def katz_hpr(points: np.ndarray, radius: float) -> np.ndarray:
     in its own dimension (points on a plane through the origin: 2D hull in that plane; points on
     one line through the origin: the nearest on each side). Where Qhull fails even with joggling
     ("QJ"), every usable point is reported visible.
+
+    Large inputs take a shortcut with the same answer (:func:`_certified_vertices`): with the
+    flip radius far beyond the distances, only flipped points within a small angle of each other
+    can decide about each other, so most vertices are certified pairwise and Qhull runs on the
+    neighbourhoods of the others.
 
     Args:
         points: (M, 3) viewpoint-centred points.
@@ -319,15 +425,112 @@ def katz_hpr(points: np.ndarray, radius: float) -> np.ndarray:
         raise LimlocError(f"hpr radius must be >= the largest distance {d.max():.6g}, got {radius}")
     # Flip divided by R: a uniform scale that leaves hull vertices unchanged and keeps coordinates O(1).
     dk = d[ok]
-    flipped = p[ok] * ((2.0 - dk / radius) / dk)[:, None]
-    hull_pts = np.vstack([flipped, np.zeros((1, 3))])
-    vertices = _hull_vertices(hull_pts)
+    rho = 2.0 - dk / radius
+    flipped = p[ok] * (rho / dk)[:, None]
+    vertices = None
+    if len(ok) >= LOCAL_HULL_MIN_POINTS:
+        vertices = _certified_vertices(flipped, rho, p[ok] / dk[:, None])
     if vertices is None:
-        visible[ok] = True
-        return visible
-    vertices = vertices[vertices < len(ok)]
+        vertices = _hull_vertices(np.vstack([flipped, np.zeros((1, 3))]))
+        if vertices is None:
+            visible[ok] = True
+            return visible
+        vertices = vertices[vertices < len(ok)]
     visible[ok[vertices]] = True
     return visible
+
+
+def _chord(angle) -> np.ndarray:
+    """Chord length between unit vectors ``angle`` radians apart."""
+    return 2.0 * np.sin(np.asarray(angle, np.float64) / 2.0)
+
+
+def _certified_vertices(flipped: np.ndarray, rho: np.ndarray, dirs: np.ndarray) -> np.ndarray | None:
+    """Hull vertices of flipped points and the origin, local work only; None where it would not pay.
+
+    Flipped point i at ``rho_i * dirs_i``: the plane through it normal to dirs_i has every other
+    point below it unless ``rho_j cos(angle_ij) >= rho_i``, which needs the angle to be at most
+    ``arccos(min rho / max rho)``, a few pixels for large flip radii. Points without such a
+    neighbour are vertices. For the others Qhull runs on the points within an angle r of them;
+    a point that is not a vertex there is not one of the full hull (a subset's hull), and a vertex
+    there is one when the plane of one of its facets leaves every point outside that neighbourhood
+    below it (the plane's cap of directions, seen from its normal, lies within r of the point).
+
+    Args:
+        flipped: (n, 3) flipped points; rho: (n,) their norms; dirs: (n, 3) unit directions.
+    Returns:
+        (K,) int64 vertex indices into flipped, or None (run the full hull instead).
+    """
+    from scipy.spatial import cKDTree
+
+    n = len(flipped)
+    rmax = float(rho.max())
+    tol = 1e-9  # relative: flags a few more points than needed, never fewer
+    theta = float(np.arccos(np.clip(rho.min() * (1 - tol) / rmax, -1.0, 1.0)))
+    if dirs[:, 2].min() > 0.1:
+        # Points per angle-theta disc if spread evenly over their image-plane extent: too many
+        # means the full hull is cheaper, known before building a tree.
+        u, v = dirs[:, 0] / dirs[:, 2], dirs[:, 1] / dirs[:, 2]
+        area = max(float(np.ptp(u) * np.ptp(v)), 1e-300)
+        if n * np.pi * np.tan(theta) ** 2 / area > LOCAL_HULL_MAX_NEIGHBOURS:
+            return None
+    tree = cKDTree(dirs)
+    r = float(_chord(theta)) * (1 + tol) + 1e-12
+    # On a sample first: dense input (e.g. every frustum point, not one per pixel block) has many
+    # points within the angle and most of them uncertified; the full hull is cheaper then.
+    sample = np.unique(np.linspace(0, n - 1, LOCAL_HULL_SAMPLE).astype(np.int64))
+    around = tree.query_ball_point(dirs[sample], r, return_sorted=False)
+    if np.mean([len(x) for x in around]) > LOCAL_HULL_MAX_NEIGHBOURS:
+        return None
+    j = np.concatenate([np.asarray(x, np.int64) for x in around])
+    i = np.repeat(sample, [len(x) for x in around])
+    rises = (rho[j] * np.einsum("ij,ij->i", dirs[i], dirs[j]) >= rho[i] * (1 - tol)) & (i != j)
+    if len(np.unique(i[rises])) > LOCAL_HULL_MAX_FRACTION * len(sample):
+        return None
+    pairs = tree.query_pairs(r, output_type="ndarray")
+    a, b = pairs[:, 0], pairs[:, 1]
+    cos = np.einsum("ij,ij->i", dirs[a], dirs[b])
+    flagged = np.zeros(n, dtype=bool)
+    flagged[a[rho[b] * cos >= rho[a] * (1 - tol)]] = True
+    flagged[b[rho[a] * cos >= rho[b] * (1 - tol)]] = True
+    cand = np.flatnonzero(flagged)
+    if len(cand) == 0:
+        return np.arange(n, dtype=np.int64)
+    if len(cand) > LOCAL_HULL_MAX_FRACTION * n:
+        return None
+    reach = np.full(len(cand), max(LOCAL_HULL_GROW * theta, 1e-9))
+    while True:
+        near = tree.query_ball_point(dirs[cand], _chord(reach), return_sorted=False)
+        sub = np.unique(np.concatenate([cand, *(np.asarray(x, np.int64) for x in near)]))
+        try:
+            hull = ConvexHull(np.vstack([flipped[sub], np.zeros((1, 3))]))
+        except (QhullError, ValueError):
+            return None
+        slot = np.full(len(sub) + 1, -1, np.int64)  # local point -> candidate number
+        slot[np.searchsorted(sub, cand)] = np.arange(len(cand))
+        is_vertex = np.zeros(len(sub) + 1, dtype=bool)
+        is_vertex[hull.vertices] = True
+        is_vertex = is_vertex[np.searchsorted(sub, cand)]
+        # Per facet corner at a candidate: normal tilt from the point's direction + cap radius.
+        corner = hull.simplices.ravel()
+        facet = np.repeat(np.arange(len(hull.simplices)), hull.simplices.shape[1])
+        at = slot[corner] >= 0
+        corner, facet = corner[at], facet[at]
+        normal, offset = hull.equations[facet, :3], hull.equations[facet, 3]
+        tilt = np.arccos(np.clip(np.einsum("ij,ij->i", normal, dirs[sub[corner]]), -1.0, 1.0))
+        cap = np.arccos(np.clip(-offset / rmax, -1.0, 1.0))
+        need = np.full(len(cand), np.inf)
+        np.minimum.at(need, slot[corner], tilt + cap)
+        open_ = is_vertex & (need > reach * (1 - tol))
+        if not open_.any():
+            break
+        grown = need[open_] * (1 + 1e-3)
+        if not np.isfinite(grown).all() or grown.max() > LOCAL_HULL_MAX_ANGLE:
+            return None
+        reach[open_] = grown
+    keep = ~flagged
+    keep[cand[is_vertex]] = True
+    return np.flatnonzero(keep).astype(np.int64)
 
 
 def _hull_vertices(points: np.ndarray) -> np.ndarray | None:
@@ -367,19 +570,59 @@ def zbuffer_visible(
 
     Args:
         points_cam: (M, 3) camera-frame points (z > 0).
-        uv: (M, 2) their pixel coordinates (centres at integers; may lie slightly outside the image).
+        uv: (M, 2) their finite pixel coordinates (centres at integers; may lie slightly outside
+            the image).
         block_px: block edge in pixels.
         abs_tol, rel_tol: a point is kept when z <= zmin + max(abs_tol, rel_tol * zmin).
     Returns:
         (M,) bool visible.
     """
     z = np.asarray(points_cam, dtype=np.float64).reshape(-1, 3)[:, 2]
-    if len(z) == 0:
+    uv = np.asarray(uv, dtype=np.float64).reshape(-1, 2)
+    return _zbuffer_columns(z, uv[:, 0], uv[:, 1], block_px, abs_tol, rel_tol)
+
+
+def _block_keys(u: np.ndarray, v: np.ndarray, block_px: float, pixel_first: bool) -> np.ndarray:
+    """(M,) int64 block number (row-major over the points' bounding box) of (M,) pixel coordinates.
+
+    pixel_first: blocks of whole pixels, floor((floor(u + 0.5) - min) / block_px) (the zbuffer's),
+    else floor((u + 0.5) / block_px) - min (the fast path's). Float arithmetic on integer values
+    (exact below 2**53), in cache-sized chunks; the bounds come from the coordinates' extremes
+    (the block functions do not decrease).
+    """
+    def block(c, lo):
+        if pixel_first:
+            # floor(a / n) == a // n for integer-valued a and n; float floor_divide is much slower.
+            b = np.floor(c + 0.5)
+            b -= lo
+            b /= block_px
+            return np.floor(b, out=b)
+        b = c + 0.5
+        b /= block_px
+        np.floor(b, out=b)
+        b -= lo
+        return b
+
+    m = len(u)
+    ext = np.array([[u.min(), v.min()], [u.max(), v.max()]])
+    lo = np.floor(ext[0] + 0.5) if pixel_first else np.floor((ext[0] + 0.5) / block_px)
+    ncol = float(block(ext[1, :1], lo[0])[0]) + 1
+    key = np.empty(m, np.int64)
+    for s in range(0, m, CHUNK):
+        e = min(m, s + CHUNK)
+        bv = block(v[s:e], lo[1])
+        bv *= ncol
+        bv += block(u[s:e], lo[0])
+        key[s:e] = bv
+    return key
+
+
+def _zbuffer_columns(z, u, v, block_px, abs_tol, rel_tol) -> np.ndarray:
+    """zbuffer_visible on (M,) columns."""
+    m = len(z)
+    if m == 0:
         return np.zeros(0, dtype=bool)
-    pix = np.floor(np.asarray(uv, dtype=np.float64) + 0.5).astype(np.int64)
-    blk = (pix - pix.min(axis=0)) // int(block_px)
-    ncol = int(blk[:, 0].max()) + 1
-    key = blk[:, 1] * ncol + blk[:, 0]
+    key = _block_keys(u, v, int(block_px), pixel_first=True)
     nkey = int(key.max()) + 1
     if nkey > 4 * len(key) + (1 << 20):
         # Sparse blocks (points far outside any image): compact the keys first.
@@ -387,8 +630,14 @@ def zbuffer_visible(
         nkey = int(key.max()) + 1
     zmin = np.full(nkey, np.inf)
     np.minimum.at(zmin, key, z)
-    zn = zmin[key]
-    return z <= zn + np.maximum(abs_tol, rel_tol * zn)
+    visible = np.empty(m, dtype=bool)
+    for s in range(0, m, CHUNK):
+        zn = zmin[key[s:s + CHUNK]]
+        tol = zn * rel_tol
+        np.maximum(tol, abs_tol, out=tol)
+        tol += zn
+        np.less_equal(z[s:s + CHUNK], tol, out=visible[s:s + CHUNK])
+    return visible
 
 
 def layer_representatives(
@@ -398,7 +647,8 @@ def layer_representatives(
 
     Within a block, points sorted by distance start a new layer where the gap to the previous
     one exceeds ``max(abs_tol, rel_tol * previous distance)``; the block's nearest point
-    represents its first layer.
+    represents its first layer (of points closer together than the sort's distance step, at
+    most 2**-16 of the largest distance, the first in input order).
 
     Args:
         uv: (M, 2) finite pixel coordinates (centres at integers).
@@ -409,32 +659,82 @@ def layer_representatives(
         block: (M,) int64 the block (index into rep) of each point in its block's first layer,
             -1 for points of deeper layers.
     """
+    uv = np.asarray(uv, np.float64).reshape(-1, 2)
+    dist = np.asarray(dist, np.float64).reshape(-1)
+    return _layers(uv[:, 0], uv[:, 1], dist, block_px, abs_tol, rel_tol)
+
+
+def _sort_by_block_and_distance(key: np.ndarray, dist: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The points ordered by (key, distance, index): ((M,) int64 order, (M,) int64 sorted keys).
+
+    One int64 value sort (cheaper than an argsort) of block | quantised distance | index bits:
+    the distance steps (at least 2**-16 of the largest) only order points within a block.
+    """
+    m = len(dist)
+    ibits = max(1, (m - 1).bit_length())
+    kbits = max(1, int(key.max()).bit_length())
+    # At most 40 bits: dist * (2**qbits - 1) / dmax must not round up past 2**qbits - 1.
+    qbits = min(63 - ibits - kbits, 40)
+    if qbits < 16:
+        order = np.lexsort((np.arange(m), dist, key))
+        return order, key[order]
+    dmax = float(dist.max())
+    qscale = ((1 << qbits) - 1) / dmax if dmax > 0 else 0.0
+    packed = np.empty(m, np.int64)
+    for s in range(0, m, CHUNK):
+        e = min(m, s + CHUNK)
+        q = (dist[s:e] * qscale).astype(np.int64)
+        q <<= ibits
+        q |= np.arange(s, e, dtype=np.int64)
+        p = key[s:e] << (qbits + ibits)
+        p |= q
+        packed[s:e] = p
+    packed.sort()
+    keys = packed >> (qbits + ibits)
+    packed &= (1 << ibits) - 1
+    return packed, keys
+
+
+def _layers(u, v, dist, block_px, abs_tol, rel_tol) -> tuple[np.ndarray, np.ndarray]:
+    """layer_representatives on (M,) columns."""
     m = len(dist)
     if m == 0:
         return np.zeros(0, np.int64), np.zeros(0, np.int64)
-    blk = np.floor((np.asarray(uv, np.float64) + 0.5) / float(block_px)).astype(np.int64)
-    blk -= blk.min(axis=0)
-    key = blk[:, 1] * (int(blk[:, 0].max()) + 1) + blk[:, 0]
+    order, sorted_block, first = _sorted_layers(u, v, dist, block_px, abs_tol, rel_tol)
+    block = np.empty(m, dtype=np.int64)
+    block[order] = sorted_block
+    return order[first], block
+
+
+def _sorted_layers(u, v, dist, block_px, abs_tol, rel_tol) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The points in (block, distance) order, M > 0: (M,) int64 order, (M,) int64 block number in
+    that order (-1 for points of a deeper layer), (B,) int64 positions where the blocks start."""
+    m = len(dist)
+    key = _block_keys(u, v, float(block_px), pixel_first=False)
     if int(key.max()) >= 1 << 38:
         _, key = np.unique(key, return_inverse=True)
-    # One integer sort by (block, distance): 24-bit distance steps (0.25 um over 4 m) only order
-    # points within a block; the layer gaps use the true distances.
-    dmax = float(dist.max())
-    q = (dist * ((1 << 24) - 1) / dmax).astype(np.int64) if dmax > 0 else np.zeros(m, np.int64)
-    order = np.argsort((key << 24) | q)
-    ks, ds = key[order], dist[order]
+    order, ks = _sort_by_block_and_distance(key, dist)
+    ds = dist[order]
     new_block = np.empty(m, dtype=bool)
     new_block[0] = True
     np.not_equal(ks[1:], ks[:-1], out=new_block[1:])
-    new_layer = new_block.copy()
-    new_layer[1:] |= ds[1:] - ds[:-1] > np.maximum(abs_tol, rel_tol * ds[:-1])
-    # A point is in its block's first layer when no layer started since the block did.
-    block_no = np.cumsum(new_block) - 1
-    layers_since = np.cumsum(new_layer) - (np.cumsum(new_layer)[new_block])[block_no]
-    sorted_block = np.where(layers_since == 0, block_no, -1)
-    block = np.empty(m, dtype=np.int64)
-    block[order] = sorted_block
-    return order[new_block].astype(np.int64), block
+    # Layer starts after a block's first point; a point is in its block's first layer when their
+    # running count has not moved since the block started (the count never decreases).
+    gap = np.zeros(m, dtype=bool)
+    for s in range(1, m, CHUNK):
+        e = min(m, s + CHUNK)
+        prev = ds[s - 1:e - 1]
+        tol = prev * rel_tol
+        np.maximum(tol, abs_tol, out=tol)
+        np.greater(ds[s:e] - prev, tol, out=gap[s:e])
+    gap &= ~new_block
+    idx_t = np.int32 if m < (1 << 31) else np.int64
+    starts = np.cumsum(gap, dtype=idx_t)
+    first_layer = starts == np.maximum.accumulate(np.where(new_block, starts, 0))
+    block_no = np.cumsum(new_block, dtype=np.int64)
+    block_no -= 1
+    block_no[~first_layer] = -1
+    return order, block_no, np.flatnonzero(new_block)
 
 
 def katz_hpr_layers(
@@ -483,36 +783,53 @@ def visible_in_frustum(
     Returns:
         visible: (M,) bool; shelled: (M, 3) float32 or None; timings in seconds.
     """
+    points_cam = np.asarray(points_cam, dtype=np.float64).reshape(-1, 3)
+    if uv is None and (config.mode == "zbuffer" or (config.fast and config.mode != "none")):
+        uv, _ = camera.project(points_cam)
+    uv = np.full((len(points_cam), 2), np.nan) if uv is None else np.asarray(uv, np.float64).reshape(-1, 2)
+    fr = FrustumPoints(np.arange(len(points_cam)), points_cam[:, 0], points_cam[:, 1], points_cam[:, 2],
+                       uv[:, 0], uv[:, 1])
+    return _visible_columns(fr, config, keep_shelled=True)
+
+
+def _visible_columns(fr: FrustumPoints, config: VisibilityConfig, keep_shelled: bool):
+    """visible_in_frustum on the cull's columns; shelled only with keep_shelled (shell-hpr)."""
     t0 = time.perf_counter()
     timings: dict[str, float] = {}
-    shelled = None
-    points_cam = np.asarray(points_cam, dtype=np.float64).reshape(-1, 3)
+    m = len(fr.z)
     if config.mode == "none":
-        return np.ones(len(points_cam), dtype=bool), None, timings
-    needs_uv = config.mode == "zbuffer" or config.fast
-    if needs_uv and uv is None:
-        uv, _ = camera.project(points_cam)
+        return np.ones(m, dtype=bool), None, timings
     if config.mode == "zbuffer":
-        visible = zbuffer_visible(
-            points_cam, uv, config.zbuffer_block_px, config.zbuffer_abs_tol, config.zbuffer_rel_tol
-        )
+        visible = _zbuffer_columns(fr.z, fr.u, fr.v, config.zbuffer_block_px, config.zbuffer_abs_tol,
+                                   config.zbuffer_rel_tol)
         timings["zbuffer"] = time.perf_counter() - t0
         return visible, None, timings
-    hull_input = points_cam
+    dist = _norm_cols(fr.x, fr.y, fr.z)
+    fast = config.fast and m > 0 and bool(np.isfinite(fr.u).all() and np.isfinite(fr.v).all())
+    shelled = scale = None
     if config.mode == "shell-hpr":
-        hull_input = shell_compress(points_cam, config.s_min, config.s_max)
-        shelled = hull_input.astype(np.float32)
+        _check_shell(config.s_min, config.s_max)
+        scale = _shell_scale(dist, config.s_min, config.s_max)
+        if keep_shelled or not fast:
+            hull_input = fr.points_cam * scale[:, None]
+            shelled = hull_input.astype(np.float32) if keep_shelled else None
+        radius = config.s_max * 10.0**config.hpr_exponent
         timings["shell"] = time.perf_counter() - t0
-    t1 = time.perf_counter()
-    radius = hpr_radius(hull_input, config)
-    if config.fast and np.isfinite(uv).all():
-        dist = np.sqrt(np.einsum("ij,ij->i", points_cam, points_cam))
-        visible = katz_hpr_layers(
-            hull_input, uv, dist, radius, config.fast_block_px, config.fast_layer_abs_tol,
-            config.fast_layer_rel_tol,
-        )
     else:
-        visible = katz_hpr(hull_input, radius)
+        radius = float(dist.max(initial=0.0)) * 10.0**config.hpr_exponent
+    t1 = time.perf_counter()
+    if fast:
+        order, block, first = _sorted_layers(fr.u, fr.v, dist, config.fast_block_px, config.fast_layer_abs_tol,
+                                             config.fast_layer_rel_tol)
+        rep = order[first]
+        # The hull input of the representatives only (the same values as the full array's rows).
+        reps = np.stack([fr.x[rep], fr.y[rep], fr.z[rep]], axis=1)
+        if scale is not None:
+            reps *= scale[rep, None]
+        visible = np.empty(m, dtype=bool)
+        visible[order] = np.r_[katz_hpr(reps, radius), False][block]  # block -1: deeper layers
+    else:
+        visible = katz_hpr(hull_input if scale is not None else fr.points_cam, radius)
     timings["hpr"] = time.perf_counter() - t1
     return visible, shelled, timings
 
@@ -530,12 +847,12 @@ def _lazy_index(xyz) -> tuple[np.ndarray, CloudIndex | None]:
     Large arrays get an index built on first use and kept while the same array object is
     passed with the same coordinate sums; small clouds and non-arrays are culled brute force.
     """
-    arr = _checked_cloud(xyz, None)
+    arr, sums = _checked_sums(xyz, None)
     if not isinstance(xyz, np.ndarray) or len(arr) < LAZY_INDEX_MIN_POINTS:
         return arr, None
     key = id(xyz)
     hit = _INDEX_CACHE.get(key)
-    if hit is not None and hit[0]() is xyz and np.array_equal(cloud_checksum(arr), hit[1].checksum):
+    if hit is not None and hit[0]() is xyz and np.array_equal(sums, hit[1].checksum):
         return arr, hit[1]
     index = build_index(arr)
     for k in [k for k, (ref, _) in _INDEX_CACHE.items() if ref() is None]:
@@ -544,6 +861,22 @@ def _lazy_index(xyz) -> tuple[np.ndarray, CloudIndex | None]:
         del _INDEX_CACHE[next(iter(_INDEX_CACHE))]
     _INDEX_CACHE[key] = (weakref.ref(xyz, lambda _, k=key: _INDEX_CACHE.pop(k, None)), index)
     return arr, index
+
+
+def remember_index(xyz: np.ndarray, index: CloudIndex) -> None:
+    """Use ``index`` (built elsewhere, e.g. loaded with :func:`limloc.spatial.load_index`) whenever
+    this array object is culled without an explicit index, as if it had been built lazily.
+
+    Raises LimlocError when the index is not the array's.
+    """
+    arr = _checked_cloud(xyz, index)
+    if not isinstance(xyz, np.ndarray) or len(arr) < LAZY_INDEX_MIN_POINTS:
+        return
+    key = id(xyz)
+    _INDEX_CACHE.pop(key, None)
+    while len(_INDEX_CACHE) >= _INDEX_CACHE_SIZE:
+        del _INDEX_CACHE[next(iter(_INDEX_CACHE))]
+    _INDEX_CACHE[key] = (weakref.ref(xyz, lambda _, k=key: _INDEX_CACHE.pop(k, None)), index)
 
 
 def compute_visibility(
@@ -563,16 +896,34 @@ def compute_visibility(
     Returns:
         Visibility over the M frustum points.
     """
+    return visibility_and_frustum(xyz, camera, pose, config, index)[0]
+
+
+def visibility_and_frustum(
+    xyz: np.ndarray,
+    camera: Camera,
+    pose: Pose,
+    config: VisibilityConfig = VisibilityConfig(),
+    index: CloudIndex | None = None,
+    keep_shelled: bool = True,
+) -> tuple[Visibility, FrustumPoints]:
+    """:func:`compute_visibility` (same arguments) that also returns the frustum points it culled
+    (camera frame and pixels, so that later stages need not transform them again).
+
+    keep_shelled: fill Visibility.shelled (shell-hpr); False skips compressing every point when
+        only the visible set is wanted.
+    """
     t0 = time.perf_counter()
     if index is None:
         arr, index = _lazy_index(xyz)
     else:
         arr = _checked_cloud(xyz, index)
-    idx, pts, uv = _cull(arr, index, camera, pose, config.frustum_margin_px, config.near, config.far)
+    fr = _cull_columns(arr, index, camera, pose, config.frustum_margin_px, config.near, config.far,
+                       need_xy=config.mode in ("shell-hpr", "hpr"))
     t1 = time.perf_counter()
-    visible, shelled, timings = visible_in_frustum(pts, camera, config, uv=uv)
+    visible, shelled, timings = _visible_columns(fr, config, keep_shelled)
     timings = {"cull": t1 - t0, **timings, "total": time.perf_counter() - t0}
-    return Visibility(idx, visible, shelled, timings)
+    return Visibility(fr.idx, visible, shelled, timings), fr
 
 
 def visibility_ground_truth(

@@ -7,7 +7,7 @@ import pytest
 
 from limloc.camera import Camera, Pose
 from limloc.errors import LimlocError
-from limloc.spatial import auto_cell_size, build_index, cell_points, frustum_cells
+from limloc.spatial import auto_cell_size, build_index, cell_points, frustum_cells, load_index, save_index
 from limloc.synthetic import look_at
 from limloc.visibility import VisibilityConfig, compute_visibility, frustum_cull
 
@@ -135,3 +135,35 @@ def test_lazy_index_is_reused_and_rebuilt(monkeypatch, cloud):
 
     gc.collect()
     assert visibility._INDEX_CACHE == {}
+
+
+def test_saved_index_is_memory_mapped_and_culls_the_same(cloud, tmp_path):
+    index = build_index(cloud, 0.37)
+    loaded = load_index(save_index(index, tmp_path / "index"))
+    assert isinstance(loaded.order, np.memmap) and loaded.cell_size == index.cell_size
+    for name in ("order", "starts", "lo", "hi", "checksum"):
+        np.testing.assert_array_equal(getattr(loaded, name), getattr(index, name))
+    pose = look_at([0.5, -4.0, 1.0], [0.0, 0.0, 0.0])
+    np.testing.assert_array_equal(frustum_cull(cloud, PINHOLE, pose, index=loaded)[0], frustum_cull(cloud, PINHOLE, pose)[0])
+    with pytest.raises(LimlocError, match="unreadable cloud index"):
+        load_index(tmp_path / "missing")
+
+
+def test_remembered_index_is_used_without_a_build(monkeypatch, cloud):
+    import limloc.visibility as visibility
+
+    monkeypatch.setattr(visibility, "LAZY_INDEX_MIN_POINTS", 100)
+    monkeypatch.setattr(visibility, "_INDEX_CACHE", {})
+    xyz = cloud.copy()
+    index = build_index(xyz, 0.5)
+
+    def no_build(*a, **k):
+        raise AssertionError("index rebuilt")
+
+    monkeypatch.setattr(visibility, "build_index", no_build)
+    visibility.remember_index(xyz, index)
+    pose = look_at([0.5, -4.0, 1.0], [0.0, 0.0, 0.0])
+    got = compute_visibility(xyz, PINHOLE, pose)
+    np.testing.assert_array_equal(got.visible_idx, compute_visibility(xyz, PINHOLE, pose, index=index).visible_idx)
+    with pytest.raises(LimlocError, match="another cloud"):
+        visibility.remember_index(xyz[:-1], index)

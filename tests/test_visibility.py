@@ -366,3 +366,116 @@ def test_fast_path_exact_flag_is_the_plain_katz(two_planes):
     want = katz_hpr(shell_compress(pts, cfg.s_min, cfg.s_max), hpr_radius(pts, cfg))
     np.testing.assert_array_equal(vis.visible, want)
     assert {"cull", "shell", "hpr", "total"} <= set(vis.timings)
+
+
+# ----------------------------------------------------------------------------- shortcuts, same answers
+
+
+def _occluded_directions(seed=7, step=0.004):
+    """Jittered directions (about one per pixel block) on a background plane at 3 m, a tilted
+    foreground patch at about 1 m in front of part of it; shell-compressed like the fast path's
+    hull input. Returns (flipped (n, 3), rho (n,), dirs (n, 3), points (n, 3), radius)."""
+    rng = np.random.default_rng(seed)
+    g = np.arange(-0.2, 0.2, step)
+    a, b = (x.ravel() + rng.uniform(-0.5, 0.5, x.size) * step for x in np.meshgrid(g, g))
+    depth = 3.0 + rng.normal(0, 0.003, len(a))
+    fg = (np.abs(a) < 0.08) & (np.abs(b + 0.04) < 0.06)
+    depth[fg] = 1.0 + 0.2 * a[fg]
+    p = shell_compress(np.stack([a, b, np.ones_like(a)], axis=1) * depth[:, None], 1.0, 2.0)
+    radius = 2.0 * 10**4.25
+    d = np.linalg.norm(p, axis=1)
+    rho = 2.0 - d / radius
+    return p * (rho / d)[:, None], rho, p / d[:, None], p, radius
+
+
+def test_katz_local_hulls_equal_the_full_hull(monkeypatch):
+    from limloc import visibility
+
+    flipped, rho, dirs, p, radius = _occluded_directions()
+    local = visibility._certified_vertices(flipped, rho, dirs)
+    assert local is not None
+    full = visibility._hull_vertices(np.vstack([flipped, np.zeros((1, 3))]))
+    np.testing.assert_array_equal(np.sort(local), np.sort(full[full < len(flipped)]))
+    assert 0 < len(flipped) - len(local) < 100  # the foreground hides some background points
+    fast = katz_hpr(p, radius)
+    monkeypatch.setattr(visibility, "LOCAL_HULL_MIN_POINTS", 10**12)
+    np.testing.assert_array_equal(fast, katz_hpr(p, radius))
+
+
+def test_katz_local_hulls_give_way_on_dense_input():
+    """Every point of a frustum (not one per block): most have neighbours that rise above them."""
+    from limloc import visibility
+
+    _, _, dirs, _, radius = _occluded_directions(step=0.01)
+    p = np.vstack([dirs * s for s in np.linspace(1.0, 2.0, 12)])
+    d = np.linalg.norm(p, axis=1)
+    rho = 2.0 - d / radius
+    assert visibility._certified_vertices(p * (rho / d)[:, None], rho, p / d[:, None]) is None
+    v = katz_hpr(p, radius)
+    assert v[: len(dirs)].all() and not v[len(dirs):].any()  # the nearest shell hides the rest
+
+
+def _layers_reference(uv, dist, block_px, abs_tol, rel_tol):
+    """layer_representatives written plainly: a stable sort by (block, distance, index)."""
+    blk = np.floor((uv + 0.5) / block_px).astype(np.int64)
+    key = blk[:, 1] * (blk[:, 0].max() + 1 - blk[:, 0].min()) + blk[:, 0] - blk[:, 0].min()
+    order = np.lexsort((np.arange(len(dist)), dist, key))
+    block = np.full(len(dist), -1)
+    rep = []
+    for i, o in enumerate(order):
+        if i == 0 or key[o] != key[order[i - 1]]:
+            rep.append(o)
+            open_ = True
+        elif dist[o] - dist[order[i - 1]] > max(abs_tol, rel_tol * dist[order[i - 1]]):
+            open_ = False
+        if open_:
+            block[o] = len(rep) - 1
+    return np.array(rep), block
+
+
+def _zbuffer_reference(z, uv, block_px, abs_tol, rel_tol):
+    pix = np.floor(uv + 0.5).astype(np.int64)
+    blk = (pix - pix.min(axis=0)) // block_px
+    key = blk[:, 1] * (blk[:, 0].max() + 1) + blk[:, 0]
+    zmin = {k: z[key == k].min() for k in np.unique(key)}
+    zn = np.array([zmin[k] for k in key])
+    return z <= zn + np.maximum(abs_tol, rel_tol * zn)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_layers_and_zbuffer_match_plain_versions(seed):
+    rng = np.random.default_rng(seed)
+    n = 3000
+    uv = rng.uniform(-5.0, 60.0, (n, 2))
+    dist = rng.choice([1.0, 1.01, 1.02, 1.5, 1.51, 2.0], n) + rng.normal(0, 0.004, n)
+    dist[::7] = dist[3]  # ties: the first point of equal distance represents the block
+    uv[::11] = uv[5]
+    rep, block = layer_representatives(uv, dist, 3.0, 0.015, 0.01)
+    want_rep, want_block = _layers_reference(uv, dist, 3.0, 0.015, 0.01)
+    np.testing.assert_array_equal(rep, want_rep)
+    np.testing.assert_array_equal(block, want_block)
+    pts = np.column_stack([np.zeros((n, 2)), dist])
+    for block_px in (1, 2, 3):
+        np.testing.assert_array_equal(zbuffer_visible(pts, uv, block_px, 0.03, 0.02),
+                                      _zbuffer_reference(dist, uv, block_px, 0.03, 0.02))
+
+
+def test_visibility_and_frustum_share_the_cull(two_planes):
+    from limloc.visibility import visibility_and_frustum
+
+    xyz, *_ = two_planes
+    cfg = VisibilityConfig()
+    vis, fr = visibility_and_frustum(xyz, CAM, Pose.identity(), cfg, keep_shelled=False)
+    idx, pts, uv = frustum_cull(xyz, CAM, Pose.identity(), cfg.frustum_margin_px, return_uv=True)
+    np.testing.assert_array_equal(fr.idx, idx)
+    np.testing.assert_array_equal(fr.points_cam, pts)
+    np.testing.assert_array_equal(fr.uv, uv)
+    assert vis.shelled is None
+    full = compute_visibility(xyz, CAM, Pose.identity(), cfg)
+    np.testing.assert_array_equal(vis.visible, full.visible)
+    np.testing.assert_array_equal(full.shelled, shell_compress(pts, cfg.s_min, cfg.s_max).astype(np.float32))
+    zb, fz = visibility_and_frustum(xyz, CAM, Pose.identity(), VisibilityConfig(mode="zbuffer"))
+    assert fz.x is None and fz.y is None
+    np.testing.assert_array_equal(fz.z, pts[:, 2])
+    np.testing.assert_array_equal(zb.visible, zbuffer_visible(pts, uv, cfg.zbuffer_block_px, cfg.zbuffer_abs_tol,
+                                                              cfg.zbuffer_rel_tol))
