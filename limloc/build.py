@@ -12,9 +12,9 @@ colour; every hitting keypoint of every image is in its track), writes the map w
 Running a build (none of it changes the map: results are merged in reference order):
 
 * ``workers=N``: N local processes ('spawn'), each memory-mapping the cloud from a ``.npy`` written
-  once into the map's temporary directory, so the cloud is not sent with every task and each
-  worker builds the cloud's spatial index once. Callers of build_map with workers > 1 in a script
-  need the usual ``if __name__ == "__main__":`` guard of multiprocessing.
+  once into the map's temporary directory, so the cloud is not sent with every task, and the
+  cloud's spatial index, built once by this process while the workers start. Callers of build_map
+  with workers > 1 in a script need the usual ``if __name__ == "__main__":`` guard of multiprocessing.
 * ``executor="dask"``: the same work units on a dask.distributed cluster; the cloud is broadcast
   to the workers once, and the workers read the images and depth maps at the dataset's paths
   (a shared filesystem, or the dataset copied to the same path on every machine) with the same
@@ -50,14 +50,16 @@ import numpy as np
 
 from .errors import LimlocError
 from .features import FeatureConfig, Features, extract_features
-from .lift import REASONS, LiftConfig, lift_keypoints
+from .lift import REASONS, LiftConfig, lift_keypoints, refine_on_surface
 from .virtual_image import VirtualImageConfig, estimate_spacing, pixel_of, render_virtual_image
-from .visibility import VisibilityConfig, compute_visibility, visibility_ground_truth
+from .visibility import VisibilityConfig, visibility_and_frustum, visibility_ground_truth
 
 # Ground-truth tolerances max(abs m, rel * depth): strict and loose.
 GT_TOL = (0.03, 0.02)
 GT_TOL_LOOSE = (0.06, 0.04)
 LIFT_ERROR_THRESHOLDS = (0.01, 0.03, 0.10)
+# Refined points of one cloud point closer than this are one physical point (merge_points).
+MERGE_TOL_M = 0.002
 
 
 @dataclass(frozen=True)
@@ -84,6 +86,9 @@ class ImageResult:
     timings: seconds per step ("features", "visibility", "render", "lift", "ground_truth").
     vis_counts: with ground truth, {"strict"|"loose": (tp, fp, fn)} over points with depth.
     lift_errors: with ground truth, (K,) float64 metres for lifted keypoints on pixels with depth.
+    xyz: (N, 3) float64 world point per keypoint (NaN not lifted) when the lift refines points onto
+        their rays (limloc.lift.refine_on_surface); None when every lifted keypoint takes its
+        cloud point as it is.
     """
 
     name: str
@@ -96,6 +101,12 @@ class ImageResult:
     timings: dict[str, float] = field(default_factory=dict)
     vis_counts: dict[str, tuple[int, int, int]] | None = None
     lift_errors: np.ndarray | None = None
+    xyz: np.ndarray | None = None
+
+    def points(self, cloud_xyz: np.ndarray) -> np.ndarray:
+        """(K, 3) world points of the lifted keypoints, in keypoint order."""
+        hit = self.point_idx >= 0
+        return self.xyz[hit] if self.xyz is not None else np.asarray(cloud_xyz)[self.point_idx[hit]]
 
     @property
     def lifted(self) -> int:
@@ -118,6 +129,32 @@ def visibility_counts(
     truth, valid = visibility_ground_truth(points_cam, uv, depth, *tol)
     p, t = predicted[valid], truth[valid]
     return int((p & t).sum()), int((p & ~t).sum()), int((~p & t).sum())
+
+
+def frustum_counts(
+    frustum, predicted: np.ndarray, depth: np.ndarray, tols: Sequence[tuple[float, float]]
+) -> list[tuple[int, int, int]]:
+    """:func:`visibility_counts` for several tolerances, from the cull's columns in one depth lookup.
+
+    Args:
+        frustum: limloc.visibility.FrustumPoints (M points, finite pixels).
+        predicted: (M,) bool; depth: (H, W) metres, 0 unknown.
+    """
+    h, w = depth.shape
+    cu = np.floor(frustum.u + 0.5).astype(np.int64)
+    cv = np.floor(frustum.v + 0.5).astype(np.int64)
+    inside = np.flatnonzero((cu >= 0) & (cu < w) & (cv >= 0) & (cv < h))
+    ref = depth[cv[inside], cu[inside]].astype(np.float64)
+    ok = (ref > 0) & np.isfinite(ref)
+    inside, ref = inside[ok], ref[ok]
+    p = predicted[inside]
+    err = np.abs(frustum.z[inside] - ref)
+    out = []
+    for abs_tol, rel_tol in tols:
+        t = err <= np.maximum(abs_tol, rel_tol * ref)
+        tp = int(np.count_nonzero(p & t))
+        out.append((tp, int(np.count_nonzero(p)) - tp, int(np.count_nonzero(t)) - tp))
+    return out
 
 
 def lift_errors(
@@ -177,9 +214,12 @@ def process_reference_image(
 
 def process_reference_stages(
     view, xyz: np.ndarray, config: BuildConfig = BuildConfig(), with_ground_truth: bool = True,
-    spacing: float | None = None,
+    spacing: float | None = None, keep_shelled: bool = True,
 ):
     """:func:`process_reference_image` (same arguments) that also returns the stage outputs.
+
+    keep_shelled: fill the Visibility's ``shelled`` points (False: skip compressing every frustum
+        point when nothing will look at them; the result is the same).
 
     Returns:
         (ImageResult, limloc.visibility.Visibility, limloc.virtual_image.VirtualImage).
@@ -196,7 +236,8 @@ def process_reference_stages(
         )
     t1 = time.perf_counter()
     times["features"] = t1 - t0
-    vis = compute_visibility(xyz, view.camera, view.pose, config.visibility)
+    vis, frustum = visibility_and_frustum(xyz, view.camera, view.pose, config.visibility,
+                                          keep_shelled=keep_shelled)
     t2 = time.perf_counter()
     times["visibility"] = t2 - t1
     if spacing is None:
@@ -207,6 +248,11 @@ def process_reference_stages(
     t3 = time.perf_counter()
     times["render"] = t3 - t2
     lift = lift_keypoints(feats.keypoints, vimg, config.lift)
+    points = None
+    if config.lift.refine != "none":
+        sp = spacing if spacing is not None else resolve_spacing(xyz, replace(config.virtual_image, splat=True))
+        points = refine_on_surface(feats.keypoints, lift.point_idx, vimg, xyz, view.camera, view.pose, sp,
+                                   config.lift).xyz
     t4 = time.perf_counter()
     times["lift"] = t4 - t3
 
@@ -215,16 +261,12 @@ def process_reference_stages(
         depth = view.load_depth()
         if depth.shape != (view.camera.height, view.camera.width):
             raise LimlocError(f"{view.depth_path}: depth map is {depth.shape[::-1]}, camera is {view.camera.size}")
-        pts = view.pose.transform(xyz[vis.frustum_idx])
-        uv, _ = view.camera.project(pts)
-        vis_counts = {
-            "strict": visibility_counts(pts, uv, vis.visible, depth, GT_TOL),
-            "loose": visibility_counts(pts, uv, vis.visible, depth, GT_TOL_LOOSE),
-        }
+        # The cull's camera-frame depths and pixels: no second transform of the frustum points.
+        strict, loose = frustum_counts(frustum, vis.visible, depth, (GT_TOL, GT_TOL_LOOSE))
+        vis_counts = {"strict": strict, "loose": loose}
         hit = lift.point_idx >= 0
-        errors = lift_errors(
-            feats.keypoints[hit], view.pose.transform(xyz[lift.point_idx[hit]]), view.camera, depth
-        )
+        lifted_xyz = points[hit] if points is not None else xyz[lift.point_idx[hit]]
+        errors = lift_errors(feats.keypoints[hit], view.pose.transform(lifted_xyz), view.camera, depth)
         times["ground_truth"] = time.perf_counter() - t4
     result = ImageResult(
         name=view.name,
@@ -237,6 +279,7 @@ def process_reference_stages(
         timings=times,
         vis_counts=vis_counts,
         lift_errors=errors,
+        xyz=points,
     )
     return result, vis, vimg
 
@@ -251,6 +294,46 @@ def compact_points(point_idx: dict[str, np.ndarray]) -> tuple[np.ndarray, dict[s
         c[idx >= 0] = np.searchsorted(used, idx[idx >= 0])
         out[name] = c
     return used.astype(np.int64), out
+
+
+def merge_points(results: Sequence[ImageResult], cloud_xyz: np.ndarray, tol: float = MERGE_TOL_M
+                 ) -> tuple[np.ndarray, np.ndarray, dict[str, np.ndarray]]:
+    """The map's 3D points from per-image lifts.
+
+    Without refined points (ImageResult.xyz None) a Point3D is a cloud point, and every keypoint
+    that took it is in its track. With refined points, keypoints that took the same cloud point
+    share a Point3D only when their refined points fall in the same tol-sized cell (the same
+    physical point seen twice, e.g. one corner in two images); the Point3D is their mean.
+
+    Returns:
+        (points_xyz (P, 3) float64, source (P,) int64 cloud index each came from,
+        {name: (N,) int64 index into points_xyz or -1}).
+    """
+    if all(r.xyz is None for r in results):
+        used, pok = compact_points({r.name: r.point_idx for r in results})
+        return np.asarray(cloud_xyz)[used].astype(np.float64), used, pok
+    if not tol > 0:
+        raise LimlocError(f"merge tolerance must be > 0, got {tol}")
+    keys, pts = [], []
+    for r in results:
+        hit = r.point_idx >= 0
+        p = r.points(cloud_xyz).astype(np.float64)
+        cell = np.floor(p / tol).astype(np.int64)
+        keys.append(np.column_stack([r.point_idx[hit], cell]))
+        pts.append(p)
+    allk = np.concatenate(keys) if keys else np.zeros((0, 4), np.int64)
+    allp = np.concatenate(pts) if pts else np.zeros((0, 3))
+    uniq, inv = np.unique(allk, axis=0, return_inverse=True)
+    inv = inv.reshape(-1)
+    count = np.bincount(inv, minlength=len(uniq)).astype(np.float64)
+    xyz = np.stack([np.bincount(inv, allp[:, a], minlength=len(uniq)) for a in range(3)], axis=1) / count[:, None]
+    pok, start = {}, 0
+    for r, k in zip(results, keys):
+        c = np.full(len(r.point_idx), -1, np.int64)
+        c[r.point_idx >= 0] = inv[start:start + len(k)]
+        pok[r.name] = c
+        start += len(k)
+    return xyz, uniq[:, 0].astype(np.int64), pok
 
 
 def _ratio(a: float, b: float) -> float | None:
@@ -413,6 +496,8 @@ class ResultStore:
                   "meta": np.frombuffer(json.dumps(meta).encode(), np.uint8)}
         if r.lift_errors is not None:
             arrays["lift_errors"] = r.lift_errors
+        if r.xyz is not None:
+            arrays["xyz"] = r.xyz
         path = self.path(key)
         tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
         try:
@@ -437,6 +522,7 @@ class ResultStore:
                     seconds=float(meta["seconds"]), timings=dict(meta["timings"]),
                     vis_counts=None if vis is None else {k: tuple(v) for k, v in vis.items()},
                     lift_errors=z["lift_errors"] if "lift_errors" in z.files else None,
+                    xyz=z["xyz"] if "xyz" in z.files else None,
                 )
         except (OSError, ValueError, KeyError, LimlocError):
             return None
@@ -454,8 +540,8 @@ def _pack(stages, keep_stages: bool):
     return r, replace(vis, shelled=None), vimg
 
 
-# Per-process state of a local worker, set once by _init_worker (the cloud is memory-mapped, so
-# all workers share the page cache; its spatial index is built on first use, once per worker).
+# Per-process state of a local worker, set once by _init_worker (the cloud and its spatial index
+# are memory-mapped, so all workers share one copy in the page cache).
 _WORKER: dict = {}
 
 
@@ -465,24 +551,31 @@ SINGLE_THREAD_ENV = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS
 
 
 def _init_worker(cloud_npy: str, config: BuildConfig, with_gt: bool, spacing: float | None,
-                 keep_stages: bool) -> None:
+                 keep_stages: bool, index_dir: str | None = None) -> None:
     import cv2
 
     cv2.setNumThreads(1)  # OpenCV's own thread pool, for the same reason as SINGLE_THREAD_ENV
     _WORKER.update(xyz=np.load(cloud_npy, mmap_mode="r"), config=config, with_gt=with_gt, spacing=spacing,
-                   keep_stages=keep_stages)
+                   keep_stages=keep_stages, index_dir=index_dir)
 
 
 def _local_task(view):
     w = _WORKER
-    return _pack(process_reference_stages(view, w["xyz"], w["config"], w["with_gt"], w["spacing"]),
-                 w["keep_stages"])
+    if w.get("index_dir"):
+        # The parent's index, written while this worker started (before any task was sent).
+        from .spatial import load_index
+        from .visibility import remember_index
+
+        remember_index(w["xyz"], load_index(w.pop("index_dir")))
+    # keep_shelled=False: _pack drops the shelled points anyway.
+    return _pack(process_reference_stages(view, w["xyz"], w["config"], w["with_gt"], w["spacing"],
+                                          keep_shelled=False), w["keep_stages"])
 
 
 def _dask_task(view, xyz, config: BuildConfig, with_gt: bool, spacing: float | None, keep_stages: bool):
     # xyz is the worker's copy of the broadcast cloud: the same object for every task on that
     # worker, so limloc.visibility's per-array index cache builds the index once per worker.
-    return _pack(process_reference_stages(view, xyz, config, with_gt, spacing), keep_stages)
+    return _pack(process_reference_stages(view, xyz, config, with_gt, spacing, keep_shelled=False), keep_stages)
 
 
 def _in_order(n: int, submit, wait_first, window: int, on_done):
@@ -530,7 +623,7 @@ class _Sequential:
 
     def run(self, views, on_done):
         for i, view in enumerate(views):
-            out = process_reference_stages(view, *self.args)
+            out = process_reference_stages(view, *self.args, keep_shelled=self.keep_stages)
             if not self.keep_stages:
                 out = (out[0], None, None)
             on_done(i, out)
@@ -548,15 +641,32 @@ class _LocalPool:
         import multiprocessing
         from concurrent.futures import ProcessPoolExecutor
 
+        from .spatial import build_index, save_index
+        from .visibility import LAZY_INDEX_MIN_POINTS
+
         self.workers = workers
         self.npy = scratch / "cloud.npy"
-        np.save(self.npy, np.ascontiguousarray(xyz, np.float64))
+        xyz = np.ascontiguousarray(xyz, np.float64)
+        np.save(self.npy, xyz)
+        # One spatial index for all workers, memory-mapped like the cloud (as compute_visibility
+        # would build it lazily in each).
+        self.index_dir = scratch / "cloud-index" if len(xyz) >= LAZY_INDEX_MIN_POINTS else None
         # Workers are spawned on submit and inherit the environment then: keep it until close.
         self.env = {k: os.environ.get(k) for k in SINGLE_THREAD_ENV if k not in os.environ}
         os.environ.update({k: "1" for k in self.env})
-        self.pool = ProcessPoolExecutor(
-            workers, mp_context=multiprocessing.get_context("spawn"), initializer=_init_worker,
-            initargs=(str(self.npy), config, with_gt, spacing, keep_stages))
+        try:
+            self.pool = ProcessPoolExecutor(
+                workers, mp_context=multiprocessing.get_context("spawn"), initializer=_init_worker,
+                initargs=(str(self.npy), config, with_gt, spacing, keep_stages,
+                          None if self.index_dir is None else str(self.index_dir)))
+            # Start the workers now: their imports overlap the index build below.
+            for _ in range(workers):
+                self.pool.submit(os.getpid)
+            if self.index_dir is not None:
+                save_index(build_index(xyz), self.index_dir)
+        except BaseException:
+            self.close()
+            raise
 
     def run(self, views, on_done):
         from concurrent.futures import FIRST_COMPLETED, wait
@@ -567,11 +677,14 @@ class _LocalPool:
 
     def close(self):
         try:
-            self.pool.shutdown(wait=True, cancel_futures=True)
+            if hasattr(self, "pool"):
+                self.pool.shutdown(wait=True, cancel_futures=True)
         finally:
             for k in self.env:
                 os.environ.pop(k, None)
             self.npy.unlink(missing_ok=True)
+            if self.index_dir is not None:
+                shutil.rmtree(self.index_dir, ignore_errors=True)
 
 
 def connect_dask(scheduler: str):
@@ -695,6 +808,10 @@ def _build(dataset, views, out, config, progress, overwrite, workers, executor, 
     estimated = spacing is not None and config.virtual_image.spacing is None
     if spacing is not None:
         config = replace(config, virtual_image=replace(config.virtual_image, spacing=spacing))
+    elif config.lift.refine != "none" and config.virtual_image.spacing is None:
+        # Exact-pixel rendering still needs the spacing for the refinement's neighbourhoods.
+        config = replace(config, virtual_image=replace(config.virtual_image, spacing=estimate_spacing(xyz)))
+        estimated = True
     store = keys = None
     cached = [False] * len(views)
     if checkpoint or resume:
@@ -713,7 +830,6 @@ def _build(dataset, views, out, config, progress, overwrite, workers, executor, 
             store.save(keys[todo[j]], stages[0])
 
     results: list[ImageResult] = []
-    point_idx: dict[str, np.ndarray] = {}
     with MapWriter(out, overwrite) as writer:
         runner = _make_runner(workers, client, len(todo), (xyz, config, with_gt, spacing, keep_stages), writer.tmp)
         with contextlib.ExitStack() as stack:
@@ -735,20 +851,19 @@ def _build(dataset, views, out, config, progress, overwrite, workers, executor, 
                     j, (r, vis, vimg) = next(computed)
                     assert todo[j] == i, "results must arrive in reference order"
                 writer.add_features(r.name, r.features)
-                point_idx[r.name] = r.point_idx
                 if on_result is not None:
                     on_result(i, view, r, vis, vimg)
                 # Keep the result without its descriptors: they are in the h5 file now.
                 results.append(_slim(r))
                 bar.update()
-        used, pok = compact_points(point_idx)
+        points, used, pok = merge_points(results, xyz)
         colors = cloud.rgb[used] if cloud.rgb is not None else None
         t_write = time.perf_counter()
         stats = summarize(results, len(used), t_write - t0, config)
         stats["virtual_image"] = {"spacing": spacing, "spacing_estimated": estimated}
         stats["run"] = {"executor": executor, "workers": runner.workers if runner is not None else 0,
                         "reused": reused, "computed": len(views) - reused}
-        writer.finish(views, xyz[used], pok, colors, {"stats.json": json.dumps(stats, indent=1)})
+        writer.finish(views, points, pok, colors, {"stats.json": json.dumps(stats, indent=1)})
     # Now that the map is in place, record the full time including writing (atomic replace).
     stats["timings"]["write"] = time.perf_counter() - t_write
     stats["totals"]["seconds"] = time.perf_counter() - t0
@@ -764,7 +879,7 @@ def _slim(r: ImageResult) -> ImageResult:
     f = r.features
     empty = Features(f.keypoints, np.zeros((len(f), 0), np.float32), f.scores, f.image_size)
     return ImageResult(r.name, empty, r.point_idx, r.reason, r.frustum_points, r.visible_points,
-                       r.seconds, r.timings, r.vis_counts, r.lift_errors)
+                       r.seconds, r.timings, r.vis_counts, r.lift_errors, r.xyz)
 
 
 def format_stats(stats: dict) -> str:

@@ -6,6 +6,13 @@ nearest occupied pixel whose centre is within ``max_px`` (``LIFT_NEAREST``); els
 (the fused cloud is blurred by a few centimetres, and keypoints like corners sit on edges), so
 ``edge_mode`` decides what happens when the depths around a keypoint disagree (``LIFT_AMBIGUOUS``
 marks keypoints left unlifted for that reason).
+
+A cloud point lies up to half a point gap beside the keypoint's ray (about 1 cm on a 2 cm cloud).
+:func:`refine_on_surface` (``refine="plane"``, the default) moves each lifted keypoint's 3D point
+to where its ray meets the plane fitted to the chosen point's visible neighbours, when they are
+planar: the lateral error goes, and on exact geometry the point lands on the true surface. Where
+the neighbourhood is not planar (creases, edges, clutter) or the ray grazes it, the cloud point is
+kept as it is.
 """
 
 from __future__ import annotations
@@ -14,6 +21,8 @@ import warnings
 from dataclasses import dataclass
 
 import numpy as np
+
+from scipy import ndimage
 
 from .errors import LimlocError
 from .virtual_image import VirtualImage, pixel_of
@@ -25,6 +34,7 @@ LIFT_AMBIGUOUS = 3
 REASONS = {LIFT_DIRECT: "direct", LIFT_NEAREST: "nearest", LIFT_NONE: "none", LIFT_AMBIGUOUS: "ambiguous"}
 
 EDGE_MODES = ("off", "reject", "nearer", "majority", "median")
+REFINES = ("plane", "none")
 
 
 @dataclass(frozen=True)
@@ -41,6 +51,16 @@ class LiftConfig:
     edge_radius_px: neighbourhood radius (integer pixel offsets) for the edge test; "median"
         may take a point anywhere in it.
     edge_abs_tol, edge_rel_tol: depths disagree when max - min > max(abs, rel * min).
+    refine: "plane" (default) or "none" (the cloud point itself; :func:`refine_on_surface`).
+    refine_neighbors: most neighbours in the plane fit (the chosen point included).
+    refine_radius: neighbours lie within this many cloud spacings of the chosen point.
+    refine_max_curvature: largest surface variation l0 / (l0 + l1 + l2) of the neighbours'
+        covariance eigenvalues that counts as a plane (0 for a perfect plane; about 0.1 or more
+        across a crease).
+    refine_min_incidence: smallest |cos| between the ray and the plane's normal (grazing rays
+        turn small plane errors into large shifts along the ray).
+    refine_inlier_tol: smallest distance (in cloud spacings) from a candidate plane that counts a
+        neighbour on it (:func:`robust_planes`; noisy clouds get more).
     """
 
     max_px: float = 2.5
@@ -48,6 +68,12 @@ class LiftConfig:
     edge_radius_px: float = 4.0
     edge_abs_tol: float = 0.02
     edge_rel_tol: float = 0.01
+    refine: str = "plane"
+    refine_neighbors: int = 12
+    refine_radius: float = 4.0
+    refine_max_curvature: float = 0.05
+    refine_min_incidence: float = 0.1
+    refine_inlier_tol: float = 0.05
 
     def __post_init__(self):
         if not np.isfinite(self.max_px) or self.max_px < 0:
@@ -60,6 +86,19 @@ class LiftConfig:
             v = getattr(self, name)
             if not np.isfinite(v) or v < 0:
                 raise LimlocError(f"lift {name} must be finite and >= 0, got {v}")
+        if self.refine not in REFINES:
+            raise LimlocError(f"lift refine must be one of {', '.join(REFINES)}, got {self.refine!r}")
+        if isinstance(self.refine_neighbors, bool) or not isinstance(self.refine_neighbors, (int, np.integer)) \
+                or not 3 <= self.refine_neighbors <= 64:
+            raise LimlocError(f"lift refine_neighbors must be an integer in [3, 64], got {self.refine_neighbors!r}")
+        if not np.isfinite(self.refine_radius) or self.refine_radius <= 0:
+            raise LimlocError(f"lift refine_radius must be finite and > 0, got {self.refine_radius}")
+        if not np.isfinite(self.refine_max_curvature) or not 0 <= self.refine_max_curvature <= 1 / 3:
+            raise LimlocError(f"lift refine_max_curvature must be in [0, 1/3], got {self.refine_max_curvature}")
+        if not np.isfinite(self.refine_inlier_tol) or self.refine_inlier_tol <= 0:
+            raise LimlocError(f"lift refine_inlier_tol must be finite and > 0, got {self.refine_inlier_tol}")
+        if not np.isfinite(self.refine_min_incidence) or not 0 < self.refine_min_incidence <= 1:
+            raise LimlocError(f"lift refine_min_incidence must be in (0, 1], got {self.refine_min_incidence}")
 
 
 @dataclass(frozen=True)
@@ -182,3 +221,163 @@ def lift_keypoints(keypoints: np.ndarray, vimg: VirtualImage, config: LiftConfig
     # An edge rule that found nothing leaves the keypoint unlifted, never "lifted" without a point.
     reason[(point < 0) & (reason != LIFT_NONE)] = LIFT_AMBIGUOUS
     return Lift(point, reason)
+
+
+@dataclass(frozen=True)
+class Refinement:
+    """xyz: (N, 3) float64 world point per keypoint (NaN where not lifted).
+    refined: (N,) bool, True where xyz is the ray-plane intersection rather than the cloud point."""
+
+    xyz: np.ndarray
+    refined: np.ndarray
+
+
+# Fewest neighbours (the chosen point included) that define a plane worth trusting.
+MIN_PLANE_POINTS = 5
+# Least share of the neighbours that the chosen plane must hold.
+MIN_INLIER_FRACTION = 0.5
+# Neighbours (nearest first) whose pairs with the chosen point propose candidate planes.
+PROPOSERS = 8
+
+
+def _fit_planes(nbr: np.ndarray, w: np.ndarray):
+    """Least-squares planes of weighted point sets.
+
+    Args:
+        nbr: (K, k, 3) points; w: (K, k) bool or float weights.
+    Returns:
+        normal (K, 3) unit, centre (K, 3), count (K,) weight sums, curvature (K,) surface
+        variation l0 / (l0 + l1 + l2) of the weighted covariance (0 for a perfect plane).
+    """
+    w = np.asarray(w, dtype=np.float64)
+    count = w.sum(axis=1)
+    centre = np.einsum("nk,nki->ni", w, nbr) / np.maximum(count, 1)[:, None]
+    dev = (nbr - centre[:, None]) * w[..., None]
+    cov = np.einsum("nki,nkj->nij", dev, nbr - centre[:, None]) / np.maximum(count, 1)[:, None, None]
+    evals, evecs = np.linalg.eigh(cov)  # ascending: column 0 is the normal
+    curvature = evals[:, 0] / np.maximum(evals.sum(axis=1), np.finfo(np.float64).tiny)
+    return evecs[:, :, 0], centre, count, curvature
+
+
+def robust_planes(nbr: np.ndarray, valid: np.ndarray, p0: np.ndarray, spacing: float, inlier_tol: float):
+    """The plane through each chosen point that most of its neighbours lie on.
+
+    Near a crease a least-squares fit over all neighbours blends the two faces, so candidate
+    planes through the chosen point and pairs of its nearest neighbours are scored by their
+    inliers and the best one's inliers are fitted again. The inlier distance adapts to the cloud:
+    max(inlier_tol * spacing, 2.5 * the median rms residual of the plain fits), i.e. to the noise
+    of a real scan where most neighbourhoods are planes.
+
+    Args:
+        nbr: (K, k, 3) neighbours of each chosen point, nearest first (the point itself first).
+        valid: (K, k) bool. p0: (K, 3) the chosen points.
+    Returns:
+        normal (K, 3), centre (K, 3), count (K,) inliers, curvature (K,) of the inlier fit.
+    """
+    normal, centre, count, curvature = _fit_planes(nbr, valid)
+    ok = count >= MIN_PLANE_POINTS
+    if not ok.any():
+        return normal, centre, count, curvature
+    d = np.abs(np.einsum("nki,ni->nk", nbr - centre[:, None], normal))
+    rms = np.sqrt((np.where(valid, d, 0.0) ** 2).sum(axis=1) / np.maximum(count, 1))
+    tol = max(inlier_tol * spacing, 2.5 * float(np.median(rms[ok])))
+    m = min(PROPOSERS, nbr.shape[1])
+    i, j = np.triu_indices(m, 1)
+    i, j = i[i > 0], j[i > 0]  # index 0 is the chosen point itself
+    if not len(i):
+        return normal, centre, count, curvature
+    cand = np.cross(nbr[:, i] - p0[:, None], nbr[:, j] - p0[:, None])  # (K, C, 3)
+    norm = np.linalg.norm(cand, axis=2)
+    usable = valid[:, i] & valid[:, j] & (norm > 1e-12)
+    cand = cand / np.where(norm > 0, norm, 1)[..., None]
+    dist = np.abs(np.einsum("nci,nki->nck", cand, nbr - p0[:, None]))  # (K, C, k)
+    inl = (dist <= tol) & valid[:, None, :] & usable[..., None]
+    score = inl.sum(axis=2) - np.where(usable, 0, 1)  # unusable candidates lose ties
+    best = np.argmax(score, axis=1)
+    keep = inl[np.arange(len(nbr)), best]
+    use = ok & usable.any(axis=1)
+    normal2, centre2, count2, curv2 = _fit_planes(nbr[use], keep[use])
+    normal[use], centre[use], count[use], curvature[use] = normal2, centre2, count2, curv2
+    return normal, centre, count, curvature
+
+
+def _drawn_near(vimg: VirtualImage, kp: np.ndarray, z: np.ndarray, f_radius: float, n_cloud: int) -> np.ndarray:
+    """Sorted cloud indices drawn in the virtual image near the keypoints: within the pixel reach
+    of a 3D radius (f_radius = focal * radius in metres) at the nearest keypoint depth z, so the
+    k-d tree is built over the points a neighbourhood can use rather than the whole image."""
+    h, w = vimg.index.shape
+    reach = int(np.clip(np.ceil(f_radius / max(float(np.min(z)), 1e-6)) + 1, 1, 32))
+    seed = np.zeros((h, w), bool)
+    pix = pixel_of(kp)
+    inside = (pix[:, 0] >= 0) & (pix[:, 0] < w) & (pix[:, 1] >= 0) & (pix[:, 1] < h)
+    seed[pix[inside, 1], pix[inside, 0]] = True
+    near = ndimage.binary_dilation(seed, structure=np.ones((3, 3), bool), iterations=reach)
+    ids = vimg.index[near & (vimg.index >= 0)]
+    mark = np.zeros(n_cloud, bool)  # cheaper than np.unique on many repeats (splatted pixels)
+    mark[ids] = True
+    return np.flatnonzero(mark)
+
+
+def refine_on_surface(keypoints: np.ndarray, point_idx: np.ndarray, vimg: VirtualImage, xyz: np.ndarray,
+                      camera, pose, spacing: float, config: LiftConfig = LiftConfig()) -> Refinement:
+    """3D points on the keypoints' rays, on the plane through each chosen point's neighbourhood.
+
+    Args:
+        keypoints: (N, 2) pixel coordinates (centres at integers).
+        point_idx: (N,) int64 cloud index per keypoint, -1 none (Lift.point_idx).
+        vimg: the virtual image the points came from; its points are the candidate neighbours
+            (visible from this camera, so a fit never mixes in hidden surfaces).
+        xyz: (P, 3) world cloud. camera, pose: the reference camera and its cam_from_world.
+        spacing: cloud spacing in metres (limloc.virtual_image.estimate_spacing).
+    Returns:
+        Refinement. With config.refine == "none" every lifted keypoint keeps its cloud point.
+        Otherwise, per lifted keypoint: up to refine_neighbors drawn points within
+        refine_radius * spacing of its point (camera frame) give a plane (least squares); when at
+        least MIN_PLANE_POINTS of them are planar (refine_max_curvature), the ray meets the plane
+        at |cos| >= refine_min_incidence in front of the camera, and the intersection is within
+        refine_radius * spacing of the point, the intersection replaces it.
+    """
+    from scipy.spatial import cKDTree
+
+    kp = np.asarray(keypoints, dtype=np.float64).reshape(-1, 2)
+    idx = np.asarray(point_idx, dtype=np.int64).reshape(-1)
+    if len(kp) != len(idx):
+        raise LimlocError(f"refine: {len(kp)} keypoints but {len(idx)} point indices")
+    if not np.isfinite(spacing) or spacing <= 0:
+        raise LimlocError(f"refine: spacing must be finite and > 0, got {spacing}")
+    out = np.full((len(kp), 3), np.nan)
+    refined = np.zeros(len(kp), bool)
+    hit = idx >= 0
+    if not hit.any():
+        return Refinement(out, refined)
+    out[hit] = xyz[idx[hit]]
+    if config.refine == "none":
+        return Refinement(out, refined)
+    p0 = pose.transform(xyz[idx[hit]])
+    radius = config.refine_radius * spacing
+    drawn = _drawn_near(vimg, kp[hit], p0[:, 2], float(np.max(camera.focal_lengths)) * radius, len(xyz))
+    if len(drawn) < MIN_PLANE_POINTS:
+        return Refinement(out, refined)
+    cam_pts = pose.transform(xyz[drawn])
+    k = min(int(config.refine_neighbors), len(drawn))
+    dist, nn = cKDTree(cam_pts).query(p0, k=k, distance_upper_bound=radius)
+    dist, nn = dist.reshape(len(p0), k), nn.reshape(len(p0), k)
+    valid = np.isfinite(dist)
+    nbr = cam_pts[np.where(valid, nn, 0)]  # (K, k, 3)
+    normal, centre, count, curvature = robust_planes(nbr, valid, p0, spacing, config.refine_inlier_tol)
+    ray = camera.unproject(kp[hit])
+    ray = ray / np.linalg.norm(ray, axis=1, keepdims=True)
+    cos = np.einsum("ij,ij->i", normal, ray)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = np.einsum("ij,ij->i", normal, centre) / cos
+    meet = ray * t[:, None]
+    # Most neighbours must be on the plane: a few points of clutter can line up by chance.
+    good = ((count >= np.maximum(MIN_PLANE_POINTS, MIN_INLIER_FRACTION * valid.sum(axis=1))) & (curvature <= config.refine_max_curvature)
+            & (np.abs(cos) >= config.refine_min_incidence) & np.isfinite(t) & (t > 0)
+            & (np.linalg.norm(meet - p0, axis=1) <= radius))
+    rows = np.flatnonzero(hit)[good]
+    # Rounded to 1 nm: processes may differ in the last bit (BLAS kernels), and the map's point
+    # merging must not (points on a plane at x = 0 would fall on either side of a cell boundary).
+    out[rows] = np.round(pose.inverse().transform(meet[good]), 9) + 0.0
+    refined[rows] = True
+    return Refinement(out, refined)

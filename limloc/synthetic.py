@@ -511,6 +511,42 @@ def true_visible_mask(scene: Scene, xyz: np.ndarray, camera: Camera, pose: Pose,
     return vis
 
 
+def point_boxes(scene: Scene, xyz: np.ndarray, tol: float = 1e-4) -> np.ndarray:
+    """(N,) int64 index of the box whose surface each (N, 3) world point lies on (within tol
+    metres of the rectangle), -1 for none."""
+    xyz = np.asarray(xyz, dtype=np.float64).reshape(-1, 3)
+    out = np.full(len(xyz), -1, np.int64)
+    for s in scene.surfaces:
+        lu, lv = s.extent
+        loc = s.local(xyz)
+        on = (np.abs((xyz - s.origin) @ s.normal) <= tol) & (loc[:, 0] >= -tol) & (loc[:, 0] <= lu + tol) \
+            & (loc[:, 1] >= -tol) & (loc[:, 1] <= lv + tol)
+        out[on & (out < 0)] = s.box
+    return out
+
+
+def occluding_boxes(scene: Scene, xyz: np.ndarray, camera: Camera, pose: Pose) -> np.ndarray:
+    """(N,) int64 box of the first surface that the ray from the camera centre towards each (N, 3)
+    world point hits (-1 on a miss): for a hidden point, what hides it; for a visible one, its own
+    box. A hidden point whose occluder is another box than its own (:func:`point_boxes`) is behind
+    another object; otherwise its own box turns it away (a back or side face)."""
+    xyz = np.asarray(xyz, dtype=np.float64).reshape(-1, 3)
+    _, prim = cast(scene, pose.center, xyz - pose.center)
+    boxes = np.array([s.box for s in scene.surfaces], np.int64)[scene.triangle_surface]
+    return np.where(prim >= 0, boxes[np.maximum(prim, 0)], -1)
+
+
+def ray_hit_points(scene: Scene, camera: Camera, pose: Pose, uv: np.ndarray) -> np.ndarray:
+    """(N, 3) float64 world point where the ray through each (N, 2) pixel coordinate (centres at
+    integers) first hits the scene, NaN on a miss."""
+    uv = np.asarray(uv, dtype=np.float64).reshape(-1, 2)
+    d = camera.unproject(uv) @ pose.R
+    t, prim = cast(scene, pose.center, d)
+    out = pose.center + d * t[:, None]
+    out[prim < 0] = np.nan
+    return out
+
+
 def ray_surface_distance(scene: Scene, camera: Camera, pose: Pose, uv: np.ndarray,
                          points_world: np.ndarray) -> np.ndarray:
     """How far lifted points lie from the surface their keypoints' rays actually hit.

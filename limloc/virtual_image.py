@@ -34,7 +34,10 @@ Measured (benchmarks/splat_sweep.py; demo = assets/demo_scene, every 3rd referen
 keypoint's true surface far more often than "nearest" at any scale (99 % vs 97-98 % within 1 mm
 on the demo) and does not move the real-data lift error; depth_band trades the demo's hidden
 points (smaller is better: back faces of thin boxes are within a few centimetres) against the
-real fused cloud, whose surfaces are centimetres thick (larger is better).
+real fused cloud, whose surfaces are centimetres thick (larger is better). With depth_band 4 (the
+default) 99.4 % of the demo's points hidden behind another object and 98.1 % of all its hidden points
+(back and side faces just around a box's own edge included) stay out of the virtual image (band 8:
+99.3 % / 97.2 %); on the real import bands 2 to 12 give the same lift ratio and error.
 """
 
 from __future__ import annotations
@@ -50,7 +53,7 @@ from .errors import LimlocError
 # Defaults chosen on the demo scene and 7-Scenes (module docstring).
 SPLAT_SCALE = 3.0
 MAX_SPLAT_PX = 16.0
-DEPTH_BAND = 8.0
+DEPTH_BAND = 4.0
 OCCLUSION = "surround"
 OCCLUSIONS = ("surround", "nearest")
 

@@ -89,20 +89,66 @@ def test_stats_schema(built):
     assert stats["run"] == {"executor": "local", "workers": 1, "reused": 0, "computed": 3}
 
 
-def test_map_geometry(built, demo):
-    out, stats = built
-    m = load_map(out)
-    assert m.names == NAMES
+@pytest.fixture(scope="module")
+def built_unrefined(demo, tmp_path_factory):
+    out = tmp_path_factory.mktemp("build") / "map"
+    cfg = replace(CONFIG, lift=replace(CONFIG.lift, refine="none"))
+    return out, build_map(demo, out, cfg, progress=False, names=NAMES)
+
+
+def test_map_geometry_unrefined(built_unrefined, demo):
+    """The paper's form (refine="none"): every Point3D is a cloud point, exactly, with the cloud's
+    colour, and no point twice."""
+    out, stats = built_unrefined
     cloud = demo.cloud.xyz
-    rec = pycolmap.Reconstruction(str(out / "sfm"))
-    pts = rec.points3D
+    pts = pycolmap.Reconstruction(str(out / "sfm")).points3D
     xyz = np.array([p.xyz for p in pts.values()])
-    # Every Point3D is a cloud point, exactly, with the cloud's colour, and no point twice.
     dist, src = cKDTree(cloud).query(xyz)
     assert (dist == 0).all()
     np.testing.assert_array_equal(cloud[src], xyz)
     np.testing.assert_array_equal(np.array([p.color for p in pts.values()]), demo.cloud.rgb[src])
     assert len(np.unique(src)) == len(src)
+    assert stats["totals"]["points3D"] == len(pts)
+
+
+def test_refined_points_lie_on_their_rays(built, built_unrefined, demo):
+    """Default refine="plane": each Point3D is on (or within the 2 mm merge cell of) the ray of every
+    keypoint that observes it, near a cloud point, with that point's colour; most of the demo's
+    planar surfaces refine, and the refined map's points sit closer to the rays than cloud points."""
+    cloud = demo.cloud.xyz
+    spacing = built[1]["virtual_image"]["spacing"]
+    off = {}
+    for key, (out, _) in (("refined", built), ("cloud", built_unrefined)):
+        m = load_map(out)
+        pts = m.reconstruction.points3D
+        if key == "refined":
+            xyz = np.array([p.xyz for p in pts.values()])
+            dist, src = cKDTree(cloud).query(xyz)
+            assert dist.max() <= CONFIG.lift.refine_radius * spacing + 1e-9
+            assert (dist > 1e-9).mean() > 0.8  # most moved off the cloud point onto the ray
+            # The colour is that of a cloud point within the refinement radius (its source).
+            colors = np.array([p.color for p in pts.values()])
+            near = cKDTree(cloud).query_ball_point(xyz, CONFIG.lift.refine_radius * spacing + 1e-9)
+            assert all((demo.cloud.rgb[n] == c).all(axis=1).any() for n, c in zip(near, colors))
+        d = []
+        for name in NAMES:
+            ids = m.point3d_ids(name)
+            hit = ids >= 0
+            pc = m.pose(name).transform(m.points_xyz(ids[hit]))
+            ray = m.camera(name).unproject(m.keypoints[name][hit])
+            ray /= np.linalg.norm(ray, axis=1, keepdims=True)
+            d.append(np.linalg.norm(pc - (pc * ray).sum(1, keepdims=True) * ray, axis=1))
+        off[key] = np.concatenate(d)
+    assert np.median(off["refined"]) < 1e-6 and np.percentile(off["refined"], 90) < 0.002
+    assert np.median(off["cloud"]) > 0.002
+
+
+def test_map_geometry(built, demo):
+    out, stats = built
+    m = load_map(out)
+    assert m.names == NAMES
+    rec = pycolmap.Reconstruction(str(out / "sfm"))
+    pts = rec.points3D
 
     # The taken pixel's centre is within max_px of the keypoint, or (where "median" moves off a
     # depth edge) within edge_radius_px of the keypoint's own pixel centre; the point lies within
@@ -207,3 +253,29 @@ def test_cli_defaults_come_from_configs():
 
     args = build_parser().parse_args(["build-map", "d", "o"])
     assert config_from_args(args) == BuildConfig()
+
+
+def test_merge_points():
+    """Keypoints that took one cloud point share a Point3D only where their refined points agree."""
+    from limloc.build import ImageResult, merge_points
+
+    cloud = np.array([[0.0, 0, 2], [1.0, 0, 2], [2.0, 0, 2]])
+
+    def res(name, idx, xyz):
+        idx = np.asarray(idx, np.int64)
+        return ImageResult(name, None, idx, np.zeros(len(idx), np.uint8), 0, 0, 0.0,
+                           xyz=None if xyz is None else np.asarray(xyz, float))
+
+    nan = [np.nan] * 3
+    a = res("a", [0, 1, -1], [[0.0101, 0, 2], [1.0, 0.0001, 2], nan])
+    b = res("b", [0, 1], [[0.0102, 0, 2], [1.01, 0, 2]])  # same physical point as a's first; not its second
+    xyz, src, pok = merge_points([a, b], cloud, tol=0.002)
+    assert len(xyz) == 3 and sorted(src.tolist()) == [0, 1, 1]
+    assert pok["a"][0] == pok["b"][0] and pok["a"][1] != pok["b"][1] and pok["a"][2] == -1
+    np.testing.assert_allclose(xyz[pok["a"][0]], [0.01015, 0, 2])
+    np.testing.assert_allclose(xyz[pok["b"][1]], [1.01, 0, 2])
+    # Unrefined results: Point3Ds are the cloud points, as compact_points gives them.
+    xyz, src, pok = merge_points([res("a", [2, -1, 0], None), res("b", [2], None)], cloud)
+    np.testing.assert_array_equal(src, [0, 2])
+    np.testing.assert_array_equal(xyz, cloud[[0, 2]])
+    assert pok["a"].tolist() == [1, -1, 0] and pok["b"].tolist() == [1]

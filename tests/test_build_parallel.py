@@ -152,6 +152,29 @@ def test_worker_maps_the_cloud_and_builds_its_index_once(demo, tmp_path, monkeyp
     assert all(vis is None and vimg is None for _, vis, vimg in results)
 
 
+def test_workers_share_the_parents_index(demo, tmp_path, monkeypatch):
+    """With an index directory the worker maps the parent's index instead of building one."""
+    from limloc.spatial import build_index, save_index
+
+    npy = tmp_path / "cloud.npy"
+    np.save(npy, demo.cloud.xyz)
+    save_index(build_index(demo.cloud.xyz), tmp_path / "index")
+
+    def no_build(*a, **k):
+        raise AssertionError("index rebuilt in the worker")
+
+    monkeypatch.setattr(visibility, "LAZY_INDEX_MIN_POINTS", 0)
+    monkeypatch.setattr(visibility, "_INDEX_CACHE", {})
+    monkeypatch.setattr(visibility, "build_index", no_build)
+    monkeypatch.setattr(build, "_WORKER", {})
+    build._init_worker(str(npy), CONFIG, False, 0.0125, False, str(tmp_path / "index"))
+    got = [build._local_task(demo.reference(n))[0] for n in NAMES[:2]]
+    monkeypatch.setattr(visibility, "build_index", build_index)
+    for r, n in zip(got, NAMES[:2]):
+        want = build.process_reference_image(demo.reference(n), demo.cloud.xyz, CONFIG, False, 0.0125)
+        np.testing.assert_array_equal(r.point_idx, want.point_idx)
+
+
 def test_bad_run_options(demo, tmp_path, capsys):
     for kwargs, match in (({"workers": 0}, "workers"), ({"workers": 1.5}, "workers"),
                           ({"executor": "dask"}, "scheduler"), ({"executor": "spark"}, "executor"),

@@ -1,17 +1,21 @@
 """The default build on the embedded demo scene against its exact geometry.
 
-The demo cloud is a jittered 1.9 cm grid: at 2-3 m a point every 3-5 px, so an exact-pixel virtual
-image has holes through which hidden points show. With the default (splatted) virtual image,
-measured here on a few references with :mod:`limloc.synthetic`:
+Measured on every third reference (9 of 26) with :mod:`limloc.synthetic`:
 
 * hidden points: frustum points projecting into the image that a ray cast from the camera finds
-  behind another surface (``true_visible_mask``); the fraction absent from the virtual image, i.e.
-  never used for lifting (the visibility step alone removes about 70 % of them);
-* surface error: a lifted keypoint is right when its point lies within 1 mm of the plane of the
-  surface that the keypoint's ray hits (``ray_surface_distance``).
+  behind a surface (``true_visible_mask``), split by what hides them: another object (the
+  occluder: a box in front of a wall or of another box; :func:`limloc.synthetic.occluding_boxes`)
+  or their own box (back and side faces just around a corner). Counted is the fraction absent
+  from the virtual image, i.e. never used for lifting.
+* lifted points against the surface each keypoint's ray really hits: ``surface_1mm``, within
+  1 mm of that surface's plane; ``point_1mm``, within 1 mm of the hit point itself (the lift
+  refines points onto their rays, :func:`limloc.lift.refine_on_surface`; a cloud point alone is a
+  few millimetres to a centimetre beside the ray on this 1.9 cm cloud).
 
-The issue's targets are 99 % for both; the defaults reach about 97-99 % (benchmarks/splat_sweep.py
-has the full-scene numbers), so the strict targets are recorded as expected failures.
+Measured with the defaults: 99.4 % of the points behind another object and 98.1 % of all hidden
+points absent; 99.1 % of lifted points within 1 mm of the surface's plane, 99.0 % within 1 mm of
+the true point. What is left sits on silhouettes, where the true edge lies somewhere between the
+last point of the front surface and the first of the one behind.
 """
 
 from __future__ import annotations
@@ -19,12 +23,16 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from limloc.build import BuildConfig, process_reference_image, render_for_build, resolve_spacing
+from limloc.build import BuildConfig, process_reference_stages, resolve_spacing
 from limloc.dataset import load_dataset
-from limloc.synthetic import load_scene, ray_surface_distance, true_visible_mask
-from limloc.visibility import compute_visibility
-
-NAMES = ["ref_004.jpg", "ref_012.jpg", "ref_021.jpg"]
+from limloc.synthetic import (
+    load_scene,
+    occluding_boxes,
+    point_boxes,
+    ray_hit_points,
+    ray_surface_distance,
+    true_visible_mask,
+)
 
 
 @pytest.fixture(scope="module")
@@ -34,45 +42,53 @@ def measured(demo_dataset):
     xyz = ds.cloud.xyz
     cfg = BuildConfig()
     spacing = resolve_spacing(xyz, cfg.virtual_image)
-    hidden = absent = lifted = keypoints = 0
-    surf = []
-    for name in NAMES:
-        view = ds.reference(name)
-        r = process_reference_image(view, xyz, cfg, with_ground_truth=False, spacing=spacing)
+    n = dict(hidden=0, absent=0, behind=0, behind_absent=0, lifted=0, keypoints=0)
+    surf, point = [], []
+    for view in ds.references[::3]:
+        r, vis, vimg = process_reference_stages(view, xyz, cfg, with_ground_truth=False, spacing=spacing)
         hit = r.point_idx >= 0
-        keypoints += len(hit)
-        lifted += int(hit.sum())
-        surf.append(ray_surface_distance(scene, view.camera, view.pose, r.features.keypoints[hit], xyz[r.point_idx[hit]]))
-        # The same visibility and virtual image as the build, to see which points it uses.
-        vis = compute_visibility(xyz, view.camera, view.pose, cfg.visibility)
-        vimg = render_for_build(xyz, vis.visible_idx, view.camera, view.pose, cfg.virtual_image, spacing)
+        kp = r.features.keypoints[hit]
+        lifted = r.points(xyz)
+        n["keypoints"] += len(hit)
+        n["lifted"] += int(hit.sum())
+        surf.append(ray_surface_distance(scene, view.camera, view.pose, kp, lifted))
+        point.append(np.linalg.norm(lifted - ray_hit_points(scene, view.camera, view.pose, kp), axis=1))
+        # The build's own visibility and virtual image: which frustum points can a keypoint take?
         fx = xyz[vis.frustum_idx]
         uv, ok = view.camera.project(view.pose.transform(fx))
         inside = ok & view.camera.in_image(np.nan_to_num(uv, nan=-1e9))
-        h = inside & ~true_visible_mask(scene, fx, view.camera, view.pose)
+        hidden = inside & ~true_visible_mask(scene, fx, view.camera, view.pose)
         used = np.isin(vis.frustum_idx, vimg.index[vimg.index >= 0])
-        hidden += int(h.sum())
-        absent += int((h & ~used).sum())
-    surf = np.concatenate(surf)
-    return {"lift_ratio": lifted / keypoints, "hidden_absent": absent / hidden, "hidden": hidden,
-            "surface_1mm": float((surf < 0.001).mean())}
+        behind = np.zeros(len(hidden), bool)
+        behind[hidden] = point_boxes(scene, fx[hidden]) != occluding_boxes(scene, fx[hidden], view.camera, view.pose)
+        n["hidden"] += int(hidden.sum())
+        n["absent"] += int((hidden & ~used).sum())
+        n["behind"] += int(behind.sum())
+        n["behind_absent"] += int((behind & ~used).sum())
+    surf, point = np.concatenate(surf), np.concatenate(point)
+    return {"lift_ratio": n["lifted"] / n["keypoints"], "hidden": n["hidden"], "behind": n["behind"],
+            "hidden_absent": n["absent"] / n["hidden"], "behind_absent": n["behind_absent"] / n["behind"],
+            "surface_1mm": float((surf < 0.001).mean()), "point_1mm": float((point < 0.001).mean())}
 
 
 def test_lift_ratio(measured):
-    assert measured["lift_ratio"] >= 0.95, measured
+    assert measured["lift_ratio"] >= 0.99, measured
 
 
-def test_hidden_points_kept_out_of_the_virtual_image(measured):
-    assert measured["hidden"] > 1000
-    assert measured["hidden_absent"] >= 0.95, measured
+def test_points_behind_an_occluder_stay_out_of_the_virtual_image(measured):
+    """The issue's target: >= 99 % of the points hidden behind the occluder removed."""
+    assert measured["behind"] > 10000
+    assert measured["behind_absent"] >= 0.99, measured
+    # Self-occluded faces included (points a few centimetres around a box's own edge).
+    assert measured["hidden_absent"] >= 0.975, measured
 
 
 def test_lifted_points_on_the_true_surface(measured):
-    assert measured["surface_1mm"] >= 0.97, measured  # exact-pixel rendering: ~0.93
+    assert measured["surface_1mm"] >= 0.99, measured
+    assert measured["point_1mm"] >= 0.985, measured  # cloud points alone: about 1 %
 
 
-@pytest.mark.xfail(reason="open: the defaults keep ~1-3 % of hidden points (back faces within depth_band, "
-                   "points just inside silhouettes) and lift ~1 % of keypoints off their surface at edges",
-                   strict=False)
-def test_issue_targets_99_percent(measured):
-    assert measured["hidden_absent"] >= 0.99 and measured["surface_1mm"] >= 0.99, measured
+@pytest.mark.xfail(reason="open: about 1 % of lifted keypoints sit on silhouettes, where a sampled "
+                   "cloud cannot tell which surface the ray hits (measured 98.99 %)", strict=False)
+def test_every_lifted_point_within_1mm_of_the_true_point(measured):
+    assert measured["point_1mm"] >= 0.99, measured

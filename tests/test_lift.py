@@ -160,3 +160,115 @@ def test_lifted_reason_always_has_a_point(demo_dataset):
     r = process_reference_image(ds.references[0], ds.cloud.xyz, BuildConfig(), with_ground_truth=False)
     lifted_reason = np.isin(r.reason, [LIFT_DIRECT, LIFT_NEAREST])
     np.testing.assert_array_equal(lifted_reason, r.point_idx >= 0)
+
+
+# ---------------------------------------------------------------------------- refinement
+
+SPACING = 0.02
+
+
+def _plane_scene(normal=(0.0, 0.0, 1.0), depth=2.0, seed=0):
+    """A jittered SPACING grid on the plane n.x = depth (camera = world frame), its exact-pixel
+    virtual image in a 200x150 camera with f = 200, and that camera."""
+    cam = Camera("PINHOLE", 200, 150, (200.0, 200.0, 100.0, 75.0))
+    n = np.asarray(normal, float) / np.linalg.norm(normal)
+    a = np.cross(n, [0.0, 1.0, 0.0] if abs(n[1]) < 0.9 else [1.0, 0.0, 0.0])
+    a /= np.linalg.norm(a)
+    b = np.cross(n, a)
+    g = np.arange(-60, 61) * SPACING
+    s, t = (x.ravel() for x in np.meshgrid(g, g))
+    rng = np.random.default_rng(seed)
+    s, t = s + rng.uniform(-0.3, 0.3, s.shape) * SPACING, t + rng.uniform(-0.3, 0.3, t.shape) * SPACING
+    xyz = n * depth + s[:, None] * a + t[:, None] * b
+    xyz = xyz[xyz[:, 2] > 0.2]
+    return xyz, cam, render_virtual_image(xyz, np.arange(len(xyz)), cam, Pose.identity())
+
+
+def test_refine_puts_points_on_the_plane_along_the_ray():
+    from limloc.lift import refine_on_surface
+
+    xyz, cam, vimg = _plane_scene(normal=(0.3, -0.2, 1.0))
+    kp = np.array([[100.3, 70.6], [60.2, 40.9], [140.7, 100.1]], np.float32)
+    lift = lift_keypoints(kp, vimg, LiftConfig(max_px=4.0, edge_mode="off"))
+    assert (lift.point_idx >= 0).all()
+    ref = refine_on_surface(kp, lift.point_idx, vimg, xyz, cam, Pose.identity(), SPACING, LiftConfig())
+    assert ref.refined.all()
+    n = np.array([0.3, -0.2, 1.0]) / np.linalg.norm([0.3, -0.2, 1.0])
+    np.testing.assert_allclose(ref.xyz @ n, 2.0, atol=1e-9)  # on the plane
+    uv, _ = cam.project(ref.xyz)
+    np.testing.assert_allclose(uv, kp, atol=1e-6)  # on the keypoint's ray (integer = pixel centre)
+    # The cloud points themselves are off the ray by a fraction of the spacing.
+    uv0, _ = cam.project(xyz[lift.point_idx])
+    assert np.abs(uv0 - kp).max() > 0.05
+
+
+def test_refine_keeps_cloud_points_where_no_plane_fits():
+    from limloc.lift import refine_on_surface
+
+    xyz, cam, vimg = _plane_scene()
+    kp = np.array([[100.0 + 7 * i, 75.0 + 3 * i] for i in range(8)] + [[20.0, 20.0]], np.float32)
+    idx = lift_keypoints(kp, vimg, LiftConfig(max_px=4.0, edge_mode="off")).point_idx
+    # Clutter: the last keypoint's neighbourhood is scattered in depth, no plane through it.
+    rough = xyz.copy()
+    near = np.flatnonzero(np.linalg.norm(rough - rough[idx[-1]], axis=1) < 4 * SPACING)
+    rough[near, 2] += np.random.default_rng(1).uniform(-1.5, 1.5, len(near)) * SPACING
+    ref = refine_on_surface(kp, idx, vimg, rough, cam, Pose.identity(), SPACING, LiftConfig())
+    assert ref.refined.tolist() == [True] * 8 + [False]
+    np.testing.assert_array_equal(ref.xyz[-1], rough[idx[-1]])
+    np.testing.assert_allclose(ref.xyz[:8, 2], 2.0, atol=1e-9)
+    # "none" keeps every cloud point; unlifted keypoints stay NaN.
+    none = refine_on_surface(kp[:2], np.array([idx[0], -1]), vimg, xyz, cam, Pose.identity(), SPACING,
+                             LiftConfig(refine="none"))
+    np.testing.assert_array_equal(none.xyz[0], xyz[idx[0]])
+    assert np.isnan(none.xyz[1]).all() and not none.refined.any()
+
+
+def test_refine_finds_the_face_at_a_crease():
+    """At a 90-degree crease the plane through most neighbours is the chosen point's own face,
+    not a blend of both faces."""
+    from limloc.lift import refine_on_surface
+
+    xyz, cam, vimg = _plane_scene()
+    kp = np.array([[100.0 + 7 * i, 75.0 + 3 * i] for i in range(8)], np.float32)
+    idx = lift_keypoints(kp, vimg, LiftConfig(max_px=4.0, edge_mode="off")).point_idx
+    # Fold the plane at x = x0 + 1.2 spacings beyond the first keypoint's point: a wall going back.
+    x0 = xyz[idx[0], 0] + 1.2 * SPACING
+    bent = xyz.copy()
+    far = bent[:, 0] > x0
+    bent[far, 2] += bent[far, 0] - x0
+    ref = refine_on_surface(kp, idx, vimg, bent, cam, Pose.identity(), SPACING, LiftConfig())
+    assert ref.refined[0]
+    np.testing.assert_allclose(ref.xyz[0, 2], 2.0, atol=1e-9)  # on its own face (z = 2)
+
+
+def test_refine_rejects_grazing_rays():
+    from limloc.lift import refine_on_surface
+
+    # A plane seen nearly edge-on: |cos| between the rays and the normal below the bound.
+    n = np.array([1.0, 0.0, 0.05]) / np.linalg.norm([1.0, 0.0, 0.05])
+    xyz, cam, vimg = _plane_scene(normal=n, depth=2.0 * n[2])  # through (0, 0, 2)
+    occupied = np.argwhere(vimg.index >= 0)
+    r, c = occupied[np.argmin(np.hypot(occupied[:, 0] - 75, occupied[:, 1] - 100))]
+    kp = np.array([[c + 0.2, r - 0.1]], np.float32)
+    idx = lift_keypoints(kp, vimg, LiftConfig(max_px=4.0, edge_mode="off")).point_idx
+    assert idx[0] >= 0
+    ray = cam.unproject(kp)[0]
+    assert abs(ray @ n) / np.linalg.norm(ray) < 0.2
+    ref = refine_on_surface(kp, idx, vimg, xyz, cam, Pose.identity(), SPACING, LiftConfig())
+    assert not ref.refined.any()
+    loose = refine_on_surface(kp, idx, vimg, xyz, cam, Pose.identity(), SPACING, LiftConfig(refine_min_incidence=0.01))
+    assert loose.refined.all()
+
+
+def test_refine_bad_input():
+    from limloc.lift import refine_on_surface
+
+    xyz, cam, vimg = _plane_scene()
+    with pytest.raises(LimlocError, match="2 keypoints but 1"):
+        refine_on_surface(np.zeros((2, 2)), np.zeros(1, np.int64), vimg, xyz, cam, Pose.identity(), SPACING)
+    with pytest.raises(LimlocError, match="spacing"):
+        refine_on_surface(np.zeros((1, 2)), np.zeros(1, np.int64), vimg, xyz, cam, Pose.identity(), 0.0)
+    for bad in (dict(refine="mesh"), dict(refine_neighbors=2), dict(refine_neighbors=True),
+                dict(refine_radius=0.0), dict(refine_max_curvature=0.5), dict(refine_min_incidence=0.0)):
+        with pytest.raises(LimlocError, match="refine"):
+            LiftConfig(**bad)

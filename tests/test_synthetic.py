@@ -123,6 +123,25 @@ def test_true_visible_mask_matches_an_analytic_occluder():
     assert syn.true_visible_mask(scene, [[0.1, 0.1, 2.0], [0.1, 0.1, 2.05]], cam, pose).tolist() == [True, False]
 
 
+def test_occluders_boxes_and_ray_hits():
+    # The same square occluder (box 0) at z in [2, 2.1] in front of a back wall (box 1) at z = 4.
+    scene = syn.Scene((syn.Box("front", (0, 0, 2.05), (1.0, 1.0, 0.1)), syn.Box("back", (0, 0, 4.1), (8, 8, 0.2))))
+    cam = Camera("PINHOLE", 100, 100, (50.0, 50.0, 50.0, 50.0))
+    pose = Pose.identity()
+    pts = np.array([[0.2, 0.2, 4.0],    # wall, behind the occluder
+                    [3.0, 0.0, 4.0],    # wall, in the open
+                    [0.1, 0.1, 2.0],    # occluder's front face
+                    [0.1, 0.1, 2.1],    # occluder's own back face
+                    [0.1, 0.1, 3.0]])   # in the air
+    assert syn.point_boxes(scene, pts).tolist() == [1, 1, 0, 0, -1]
+    assert syn.occluding_boxes(scene, pts, cam, pose).tolist() == [0, 1, 0, 0, 0]
+    # Ray hits: the pixel of (x, y, 2) on the front face, the wall beside it; a miss is NaN.
+    uv, _ = cam.project(np.array([[0.1, -0.2, 2.0], [3.0, 1.0, 4.0]]))
+    np.testing.assert_allclose(syn.ray_hit_points(scene, cam, pose, uv), [[0.1, -0.2, 2.0], [3.0, 1.0, 4.0]], atol=1e-9)
+    away = Pose(np.diag([1.0, -1.0, -1.0]), np.zeros(3))  # looking down -z: nothing there
+    assert np.isnan(syn.ray_hit_points(scene, cam, away, [[50.0, 50.0]])).all()
+
+
 def test_partition_and_mezzanine_hide_points(room):
     xyz, sid = syn.sample_surface_points(room, spacing=0.05, seed=0, return_surface=True)
     names = np.array([s.name for s in room.surfaces])[sid]
