@@ -1,7 +1,8 @@
 """The image-only reference map: triangulation from known poses (what hloc does with COLMAP).
 
 Steps: reference pairs from poses (nearby centres, similar viewing directions, a cap per image);
-the same features and matcher as LiM-Loc; epipolar verification of each pair's matches with
+the same features and matcher as LiM-Loc (``auto``: nearest neighbour for SIFT, LightGlue for the
+learned features); epipolar verification of each pair's matches with
 the known relative pose; tracks from the pairwise matches (connected components over
 (image, keypoint) nodes); multi-view DLT per track, vectorised over all tracks, with a few
 rounds of dropping observations whose reprojection error is large; then tracks with too
@@ -21,12 +22,14 @@ from .camera import Camera, Pose
 from .errors import LimlocError
 from .features import FeatureConfig, Features, extract_features
 from .geometry import epipolar_errors_px
-from .matching import MatcherConfig, Matches, match_descriptors
+from .matching import MatcherConfig, Matches, match_features, resolve_matcher
 
 
 @dataclass(frozen=True)
 class BaselineConfig:
     """Image-only triangulation parameters.
+
+    features, matcher: as for LiM-Loc; ``auto`` matches with the feature type's own matcher.
 
     pairs_per_image: nearest references (by centre distance) matched with each image.
     max_pair_angle_deg: viewing directions of a pair differ by at most this.
@@ -259,12 +262,14 @@ class BaselineStats:
     timings: dict = field(default_factory=dict)
 
 
-def triangulate_map(views, features: dict[str, Features], config: BaselineConfig = BaselineConfig()):
+def triangulate_map(views, features: dict[str, Features], config: BaselineConfig = BaselineConfig(),
+                    progress: bool = False):
     """Image-only map in memory.
 
     Args:
         views: reference views (name, camera, pose).
         features: {name: Features} for every view.
+        progress: a progress bar over the matched pairs.
     Returns:
         (points_xyz (P, 3), point_of_keypoint {name: (N,) int64}, BaselineStats).
     """
@@ -277,8 +282,14 @@ def triangulate_map(views, features: dict[str, Features], config: BaselineConfig
     st.pairs = len(pairs)
     t1 = time.perf_counter()
     pm = []
-    for i, j in pairs.tolist():
-        m = match_descriptors(feats[i].descriptors, feats[j].descriptors, config.matcher)
+    matcher = resolve_matcher(config.matcher, config.features.name)
+    it = pairs.tolist()
+    if progress:
+        from tqdm import tqdm
+
+        it = tqdm(it, desc=f"match pairs ({matcher.name})", unit="pair")
+    for i, j in it:
+        m = match_features(feats[i], feats[j], matcher)
         st.raw_matches += len(m)
         m = verify_matches(m, feats[i].keypoints, feats[j].keypoints, cams[i], cams[j], poses[i], poses[j],
                            config.max_epipolar_px)
@@ -328,7 +339,7 @@ def build_baseline_map(dataset, out: str | os.PathLike, config: BaselineConfig =
     for v in it:
         feats[v.name] = extract_features(v.load_image(grayscale=True), config.features, what=str(v.image_path))
     t_ext = time.perf_counter() - t0
-    xyz, pok, st = triangulate_map(views, feats, config)
+    xyz, pok, st = triangulate_map(views, feats, config, progress=progress)
     st.timings = {"extract": t_ext, **st.timings}
     st.seconds = time.perf_counter() - t0
     stats = asdict(st)

@@ -3,6 +3,9 @@
 Methods: ``limloc`` (LiM-Loc, default build), ``no-hpr`` (LiM-Loc with visibility mode
 ``none``), ``image-only`` (triangulation from known poses, :mod:`limloc.baseline`). Every map is
 localized by the same :class:`limloc.localize.Localizer` with the same query features.
+``features`` may name several extractors (``sift,aliked``): every method then runs once per
+feature type, keyed ``<method>+<features>`` in results.json (one feature type keeps the plain
+method names), each matched with its own matcher (LightGlue for the learned features).
 
 Reported per method: recall (%) at the paper's thresholds plus (5 cm, 5 deg), median errors,
 localized count, retrieval recall, map analysis (keypoints per reference image, lifted count and
@@ -24,7 +27,7 @@ import numpy as np
 from .baseline import BaselineConfig, build_baseline_map
 from .camera import Pose, pose_error
 from .errors import LimlocError
-from .features import FeatureConfig, Features, extract_features
+from .features import EXTRACTORS, FeatureConfig, Features, extract_features, require_extractor
 from .localize import LocalizationMap, LocalizeConfig, Localizer, QueryResult, write_run
 from .reduction import RIRConfig, reduce_views, thin_uniformly
 
@@ -274,29 +277,54 @@ def summarize(run: MethodRun) -> dict:
     }
 
 
+def parse_features(features) -> list[str]:
+    """``"sift,aliked"`` or ``["sift", "aliked"]`` -> ["sift", "aliked"] (order kept, duplicates dropped)."""
+    items = features.split(",") if isinstance(features, str) else list(features)
+    names = list(dict.fromkeys(str(f).strip() for f in items if str(f).strip()))
+    if not names:
+        raise LimlocError("no feature extractor given")
+    bad = [f for f in names if f not in EXTRACTORS]
+    if bad:
+        raise LimlocError(f"unknown feature extractors {bad} (known: {', '.join(sorted(EXTRACTORS))})")
+    return names
+
+
+def method_key(method: str, feature: str, several: bool) -> str:
+    """results.json key of a method: the method name, or ``<method>+<features>`` when several feature types run."""
+    return f"{method}+{feature}" if several else method
+
+
 def run_evaluation(dataset_path: str | os.PathLike, out: str | os.PathLike, methods=METHODS,
-                   config: EvalConfig = EvalConfig(), progress: bool = False, features: str | None = None,
+                   config: EvalConfig = EvalConfig(), progress: bool = False, features=None,
                    degrade: bool | None = None, rerun=None) -> dict:
-    """Build, localize and score every method; write results.json, results.md and the plots.
+    """Build, localize and score every method for every feature type; write results.json, results.md, plots.
 
     Args:
         dataset_path: native dataset with query ground truth.
-        out: output directory (maps under out/maps/<method>, runs under out/runs/<method>).
+        out: output directory (maps under out/maps/<key>, runs under out/runs/<key>).
         methods: subset of METHODS.
-        features: feature extractor name (overrides config.features.name).
-        degrade: run the degradation study on the LiM-Loc map (overrides config.degrade).
+        features: extractor name(s), a comma-separated string or a list (overrides config.features.name;
+            the other settings of config.features apply to each). With one feature type the methods are
+            keyed by name (``limloc``); with several, each method runs once per feature type, keyed
+            ``<method>+<features>`` (``limloc+aliked``), in the order given. Every entry records its
+            ``method`` and ``features``. Each feature type is matched with its own matcher
+            (``config.localize.matcher``, ``auto`` by default), in the maps and for the queries.
+        degrade: run the degradation study on the LiM-Loc map of the first feature type (overrides config.degrade).
         rerun: an open limloc.rerun_log.RerunLogger: records the first LiDAR method's build and
             its queries (the caller closes it).
     Returns:
         The results dict (the schema of results.json).
+
+    Reference Image Reduction (limloc-rir, thin) runs once, with the first feature type, and every
+    feature type builds those maps from the same kept images.
     """
     from .dataset import load_dataset
 
-    if features is not None:
-        config = replace(config, features=replace(config.features, name=features))
+    names = parse_features(features if features is not None else [config.features.name])
+    for f in names:
+        require_extractor(f)
     if degrade is not None:
         config = replace(config, degrade=degrade)
-    config = replace(config, localize=replace(config.localize, features=config.features))
     methods = list(methods)
     bad = [m for m in methods if m not in METHODS]
     if bad or not methods:
@@ -313,21 +341,15 @@ def run_evaluation(dataset_path: str | os.PathLike, out: str | os.PathLike, meth
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     log = (lambda msg: print(msg, flush=True)) if progress else (lambda msg: None)
+    several = len(names) > 1
 
-    # Query features once, shared by every method (timed per query).
-    qfeats, extract_s = {}, {}
-    for q in queries:
-        t0 = time.perf_counter()
-        qfeats[q.name] = extract_features(q.load_image(grayscale=True), config.features, what=str(q.image_path))
-        extract_s[q.name] = time.perf_counter() - t0
-    log(f"extracted features of {len(queries)} queries")
-
-    results: dict = {"dataset": str(ds.root), "queries": len(queries), "methods": {}}
+    results: dict = {"dataset": str(ds.root), "queries": len(queries), "features": names, "methods": {}}
     subsets: dict[str, list[str]] = {}
     rir_s = 0.0
     if any(m in RIR_METHODS for m in methods):
         t0 = time.perf_counter()
-        selection, _, report = reduce_views(ds.references, config.rir, feature_config=config.features,
+        rir_features = replace(config.features, name=names[0])
+        selection, _, report = reduce_views(ds.references, config.rir, feature_config=rir_features,
                                             progress=progress)
         rir_s = time.perf_counter() - t0
         subsets["limloc-rir"] = selection.kept_names
@@ -335,59 +357,81 @@ def run_evaluation(dataset_path: str | os.PathLike, out: str | os.PathLike, meth
         (out / "rir.json").write_text(json.dumps(report, indent=1))
         results["rir"] = {k: report[k] for k in ("images", "kept_count", "kept_fraction", "cells", "pairs_matched")}
         results["rir"]["seconds"] = round(rir_s, 3)
+        results["rir"]["features"] = names[0]
         log(f"RIR kept {report['kept_count']} of {report['images']} reference images ({rir_s:.1f} s)")
     runs: dict[str, MethodRun] = {}
     kp_errors: dict[str, np.ndarray] = {}
     maps: dict[str, LocalizationMap] = {}
-    recorded = next((m for m in methods if m in ("limloc", "no-hpr", *RIR_METHODS)), None) if rerun else None
+    lidar = ("limloc", "no-hpr", *RIR_METHODS)
+    recorded = next((m for m in methods if m in lidar), None) if rerun else None
     if recorded is not None:
         rerun.log_cloud(ds.cloud.xyz, ds.cloud.rgb)
-    for m in methods:
-        log(f"[{m}] building map")
-        hook = rerun.on_build_result if m == recorded else None
-        map_dir, map_s = build_method_map(m, ds, out / "maps" / m, config, progress, subsets.get(m), hook)
-        if m == "limloc-rir":
-            map_s += rir_s  # the reduction is part of building that map
-        lmap = load_localization_map(map_dir)
-        maps[m] = lmap
-        log(f"[{m}] map: {len(lmap.names)} images, {len(lmap.xyz)} points ({map_s:.1f} s); localizing")
-        loc = Localizer(lmap, config.localize)
-        run = run_queries(lmap, queries, qfeats, extract_s, config.localize, loc,
-                          rerun.log_query_result if m == recorded else None)
-        runs[m] = run
-        write_run(out / "runs" / m, _as_localization_run(run), {"method": m, "map_dir": str(map_dir)})
-        analysis = map_analysis(lmap)
-        entry = {
-            "features": config.features.name,
-            **summarize(run),
-            "reference_images": analysis["reference_images"],
-            "keypoints_per_image": analysis["keypoints_per_image"],
-            "lifted_per_image": analysis["lifted_per_image"],
-            "lift_ratio": analysis["lift_ratio"],
-            "points3d": analysis["points3d"],
-            "map_seconds": round(map_s, 3),
-            "query_seconds_median": round(float(np.median(run.seconds)), 4),
-            "retrieval_recall": retrieval_recall(run.results, lmap, queries, config.overlap_min),
-            "failures": _failure_counts(run.results),
-            "map_dir": str(map_dir),
-        }
-        if ds.has_depth:
-            e = keypoint_3d_errors(lmap, ds.references)
-            kp_errors[m] = e
-            entry["keypoint_error"] = {
-                "reference": "depth",
-                "count": int(len(e)),
-                "median_m": finite_median(e),
-                "pct_below": {f"{int(round(b * 100))}cm": round(100.0 * float(np.mean(e <= b)), 2) if len(e) else None
-                              for b in KEYPOINT_ERROR_BINS_M},
+        recorded = method_key(recorded, names[0], several)
+    fcfgs: dict[str, EvalConfig] = {}
+    for fname in names:
+        fcfg = feature_eval_config(config, fname)
+        fcfgs[fname] = fcfg
+        # Query features once per feature type, shared by every method (timed per query).
+        qfeats, extract_s = {}, {}
+        for q in queries:
+            t0 = time.perf_counter()
+            qfeats[q.name] = extract_features(q.load_image(grayscale=True), fcfg.features, what=str(q.image_path))
+            extract_s[q.name] = time.perf_counter() - t0
+        log(f"extracted {fname} features of {len(queries)} queries "
+            f"(median {np.median(list(extract_s.values())):.2f} s per image)")
+        for m in methods:
+            key = method_key(m, fname, several)
+            log(f"[{key}] building map")
+            hook = rerun.on_build_result if key == recorded else None
+            map_dir, map_s = build_method_map(m, ds, out / "maps" / key, fcfg, progress, subsets.get(m), hook)
+            if m == "limloc-rir":
+                map_s += rir_s  # the reduction is part of building that map
+            lmap = load_localization_map(map_dir)
+            maps[key] = lmap
+            log(f"[{key}] map: {len(lmap.names)} images, {len(lmap.xyz)} points ({map_s:.1f} s); localizing")
+            loc = Localizer(lmap, fcfg.localize)
+            run = run_queries(lmap, queries, qfeats, extract_s, fcfg.localize, loc,
+                              rerun.log_query_result if key == recorded else None)
+            runs[key] = run
+            write_run(out / "runs" / key, _as_localization_run(run),
+                      {"method": m, "features": fname, "matcher": loc.config.matcher.name, "map_dir": str(map_dir)})
+            analysis = map_analysis(lmap)
+            entry = {
+                "method": m,
+                "features": fname,
+                "matcher": loc.config.matcher.name,
+                **summarize(run),
+                "reference_images": analysis["reference_images"],
+                "keypoints_per_image": analysis["keypoints_per_image"],
+                "lifted_per_image": analysis["lifted_per_image"],
+                "lift_ratio": analysis["lift_ratio"],
+                "points3d": analysis["points3d"],
+                "map_seconds": round(map_s, 3),
+                "query_seconds_median": round(float(np.median(run.seconds)), 4),
+                "extract_seconds_median": round(float(np.median(list(extract_s.values()))), 4),
+                "retrieval_recall": retrieval_recall(run.results, lmap, queries, fcfg.overlap_min),
+                "failures": _failure_counts(run.results),
+                "map_dir": str(map_dir),
             }
-        results["methods"][m] = entry
-        log(f"[{m}] localized {entry['localized']}/{len(queries)}, median {entry['median_t_m']} m, "
-            f"recall(5cm,5deg) {entry['recall']['5cm_5deg']}%")
+            if ds.has_depth:
+                e = keypoint_3d_errors(lmap, ds.references)
+                kp_errors[key] = e
+                entry["keypoint_error"] = {
+                    "reference": "depth",
+                    "count": int(len(e)),
+                    "median_m": finite_median(e),
+                    "pct_below": {f"{int(round(b * 100))}cm": round(100.0 * float(np.mean(e <= b)), 2) if len(e) else None
+                                  for b in KEYPOINT_ERROR_BINS_M},
+                }
+            results["methods"][key] = entry
+            log(f"[{key}] localized {entry['localized']}/{len(queries)}, median {entry['median_t_m']} m, "
+                f"recall(5cm,5deg) {entry['recall']['5cm_5deg']}%")
 
-    if config.degrade:
-        base = "limloc" if "limloc" in maps else methods[0]
-        results["degrade"] = {"method": base, **degradation_study(maps[base], queries, qfeats, extract_s, config, log)}
+        if config.degrade and fname == names[0]:
+            base_m = "limloc" if "limloc" in methods else methods[0]
+            base = method_key(base_m, fname, several)
+            results["degrade"] = {"method": base,
+                                  **degradation_study(maps[base], queries, qfeats, extract_s, fcfg, log)}
 
     (out / "results.json").write_text(json.dumps(results, indent=1))
     (out / "results.md").write_text(format_markdown(results))
@@ -396,6 +440,16 @@ def run_evaluation(dataset_path: str | os.PathLike, out: str | os.PathLike, meth
     if kp_errors:
         plot_keypoint_error_cdf(kp_errors, out / "keypoint_error_cdf.png")
     return results
+
+
+def feature_eval_config(config: EvalConfig, feature: str) -> EvalConfig:
+    """config for one feature type: its extraction in every map, the baseline and the queries."""
+    feats = replace(config.features, name=feature)
+    if config.baseline is None:  # the image-only map is matched like the queries
+        baseline = BaselineConfig(features=feats, matcher=config.localize.matcher)
+    else:
+        baseline = replace(config.baseline, features=feats)
+    return replace(config, features=feats, baseline=baseline, localize=replace(config.localize, features=feats))
 
 
 def degradation_study(lmap: LocalizationMap, queries, qfeats, extract_s, config: EvalConfig, log) -> dict:
@@ -455,7 +509,8 @@ def format_markdown(results: dict) -> str:
              "|---" * (len(keys) + 4) + "|"]
     for m, e in results["methods"].items():
         mt = None if e["median_t_m"] is None else 100 * e["median_t_m"]
-        lines.append(f"| {m} ({e['features']}) | " + " | ".join(_fmt(e["recall"][k]) for k in keys)
+        label = m if "+" in m else f"{m} ({e['features']})"
+        lines.append(f"| {label} | " + " | ".join(_fmt(e["recall"][k]) for k in keys)
                      + f" | {_fmt(mt, 2)} | {_fmt(e['median_r_deg'], 2)} | {e['localized']}/{results['queries']} |")
     lines += ["", "## Reference maps", "",
               "| Method | Reference images | 2D keypoints | 2D→3D keypoints | 2D→3D ratio (%) | 3D points | map time (s) | query time median (s) | retrieval recall (%) |",

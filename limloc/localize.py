@@ -1,6 +1,7 @@
 """Online localization on an hloc-format map: retrieval -> matching -> PnP RANSAC.
 
-Per query: extract features, retrieve the top-k references, match against each, collect the
+Per query: extract features, retrieve the top-k references, match against each (the map's
+feature type decides the matcher: nearest neighbour for SIFT, LightGlue for the learned ones), collect the
 2D-3D correspondences through the matched reference keypoints' 3D points, deduplicate them and
 estimate ``cam_from_world`` with pycolmap's LO-RANSAC + refinement. A failure is reported with a
 reason and no pose; nothing is substituted for it.
@@ -24,7 +25,7 @@ import pycolmap
 from .camera import COLMAP_PIXEL_OFFSET, Camera, Pose
 from .errors import LimlocError
 from .features import FeatureConfig, Features, extract_features
-from .matching import MatcherConfig, Matches, match_descriptors, write_matches_h5
+from .matching import MatcherConfig, Matches, match_features, resolve_matcher, write_matches_h5
 from .retrieval import RETRIEVAL_MODES, RetrievalConfig, RetrievalIndex, build_index, query, query_by_pose
 
 FAIL_NO_RETRIEVAL = "no retrieval candidates"
@@ -42,10 +43,19 @@ class LocalizeConfig:
     min_correspondences: fewer 2D-3D matches than this is a failure before PnP.
     min_inliers: a PnP result with fewer inliers is a failure.
     ransac_seed: fixed seed for reproducible runs (None: random).
+    matcher: ``auto`` (default) matches with the feature type's own matcher.
+    nearest_refs: after a first pose from every retrieved reference, estimate it again from the
+        matched references nearest to that pose (camera centre distance, among those facing within
+        NEAR_MAX_ANGLE_DEG of it): they see the query's view with the least change, while far ones
+        add matches that are slightly off yet pass a loose RANSAC threshold. 0 keeps the first pose.
+        The second pose is used when it succeeds (at least min_inliers); else the first.
+    features: query feature extraction; None takes the map's recorded configuration (its
+        stats.json), else the SIFT defaults. A :class:`Localizer` holds the resolved config.
     """
 
     retrieval: str = "vocab"
     top_k: int = 10
+    nearest_refs: int = 3
     ransac_max_error_px: float = 12.0
     min_correspondences: int = 10
     min_inliers: int = 10
@@ -53,13 +63,16 @@ class LocalizeConfig:
     ransac_seed: int | None = 0
     matcher: MatcherConfig = MatcherConfig()
     retrieval_config: RetrievalConfig = RetrievalConfig()
-    features: FeatureConfig = FeatureConfig()
+    features: FeatureConfig | None = None
 
     def __post_init__(self):
         if self.retrieval not in RETRIEVAL_MODES:
             raise LimlocError(f"unknown retrieval mode {self.retrieval!r} (use {', '.join(RETRIEVAL_MODES)})")
         if self.top_k < 1:
             raise LimlocError(f"top-k must be >= 1, got {self.top_k}")
+        if isinstance(self.nearest_refs, bool) or not isinstance(self.nearest_refs, (int, np.integer)) \
+                or self.nearest_refs < 0:
+            raise LimlocError(f"nearest_refs must be an integer >= 0, got {self.nearest_refs!r}")
         if not self.ransac_max_error_px > 0:
             raise LimlocError(f"ransac max error must be positive, got {self.ransac_max_error_px}")
         if self.min_correspondences < 4 or self.min_inliers < 4:
@@ -73,6 +86,8 @@ class LocalizationMap:
     names: reference image names. features: {name: Features}.
     point_rows: {name: (N,) int64} row in ``xyz`` of each keypoint's 3D point, -1 for none.
     xyz: (P, 3) float64 world points. cameras, poses (cam_from_world): per reference name.
+    feature_config: the extraction the reference features came from (the map's stats.json),
+        None when not recorded.
     """
 
     names: tuple[str, ...]
@@ -81,6 +96,7 @@ class LocalizationMap:
     xyz: np.ndarray
     cameras: dict[str, Camera]
     poses: dict[str, Pose]
+    feature_config: FeatureConfig | None = None
 
     def __post_init__(self):
         for n in self.names:
@@ -115,7 +131,12 @@ class LocalizationMap:
         return LocalizationMap(
             names, feats, rows, xyz,
             {n: rmap.camera(n) for n in names}, {n: rmap.pose(n) for n in names},
+            map_feature_config(rmap.root),
         )
+
+    @property
+    def feature_name(self) -> str | None:
+        return None if self.feature_config is None else self.feature_config.name
 
     def num_lifted(self, name: str) -> int:
         return int((self.point_rows[name] >= 0).sum())
@@ -152,6 +173,8 @@ class QueryResult:
     # Inlier correspondences for drawing: (K, 2) keypoints (centres at integers), (K, 3) world points.
     inlier_points2d: np.ndarray | None = field(default=None, repr=False, compare=False)
     inlier_points3d: np.ndarray | None = field(default=None, repr=False, compare=False)
+    # {reference: Matches} of the query against each retrieved reference (for the hloc export).
+    pair_matches: dict[str, Matches] | None = field(default=None, repr=False, compare=False)
 
     @property
     def success(self) -> bool:
@@ -215,14 +238,23 @@ def collect_correspondences(
 ) -> tuple[np.ndarray, np.ndarray, dict[str, Matches]]:
     """2D-3D correspondences of a query through its matches to references.
 
+    matcher: ``auto`` is resolved with the map's feature type.
     Returns:
         kp_idx (K,) int64 query keypoint index, rows (K,) int64 rows of lmap.xyz, unique pairs;
         {ref name: Matches} (all matches, lifted or not).
     """
-    kps, rows, all_matches = [], [], {}
+    matcher = resolve_matcher(matcher, lmap.feature_name)
+    all_matches = {ref: match_features(query_features, lmap.features[ref], matcher) for ref in ref_names}
+    kp, rows = correspondences_of(all_matches, lmap, ref_names)
+    return kp, rows, all_matches
+
+
+def correspondences_of(matches: dict[str, Matches], lmap: LocalizationMap, ref_names: list[str]
+                       ) -> tuple[np.ndarray, np.ndarray]:
+    """(kp_idx (K,), rows (K,)) unique 2D-3D pairs through the matches of ``ref_names``."""
+    kps, rows = [], []
     for ref in ref_names:
-        m = match_descriptors(query_features.descriptors, lmap.features[ref].descriptors, matcher)
-        all_matches[ref] = m
+        m = matches[ref]
         r = lmap.point_rows[ref][m.pairs[:, 1]]
         ok = r >= 0
         kps.append(m.pairs[ok, 0])
@@ -232,14 +264,47 @@ def collect_correspondences(
     # One correspondence per (query keypoint, 3D point); a keypoint may keep several 3D points
     # (as hloc does) and RANSAC decides.
     pairs = np.unique(np.stack([kp, rw], axis=1), axis=0) if len(kp) else np.zeros((0, 2), np.int64)
-    return pairs[:, 0], pairs[:, 1], all_matches
+    return pairs[:, 0], pairs[:, 1]
+
+
+# Nearest references for the second pose: facing within this angle of the first pose.
+NEAR_MAX_ANGLE_DEG = 30.0
+
+
+def nearest_references(pose: Pose, names: list[str], poses: dict[str, Pose], k: int) -> list[str]:
+    """The k of ``names`` whose camera centres are nearest to ``pose``'s, preferring those whose
+    optical axis is within NEAR_MAX_ANGLE_DEG of its (then the rest, by distance)."""
+    c, a = pose.center, pose.viewing_direction
+    dist = np.array([np.linalg.norm(poses[n].center - c) for n in names])
+    facing = np.array([float(poses[n].viewing_direction @ a) >= np.cos(np.radians(NEAR_MAX_ANGLE_DEG)) for n in names])
+    order = np.lexsort((dist, ~facing))  # facing first, then by distance; stable for ties
+    return [names[i] for i in order[:k]]
+
+
+def resolve_config(config: LocalizeConfig, lmap: LocalizationMap) -> LocalizeConfig:
+    """``config`` with concrete query features (the map's when None) and matcher (for that feature type).
+
+    Raises:
+        LimlocError: the query extractor differs from the one the map was built with.
+    """
+    features = config.features or lmap.feature_config or FeatureConfig()
+    if lmap.feature_config is not None and features.name != lmap.feature_config.name:
+        raise LimlocError(
+            f"map features are {lmap.feature_config.name} but queries would use {features.name}: "
+            "localize with the map's feature type (drop --features)"
+        )
+    return replace(config, features=features, matcher=resolve_matcher(config.matcher, features.name))
 
 
 class Localizer:
-    """Holds a map and its retrieval index; localizes one query at a time."""
+    """Holds a map and its retrieval index; localizes one query at a time.
+
+    ``self.config`` is the resolved configuration (:func:`resolve_config`).
+    """
 
     def __init__(self, lmap: LocalizationMap, config: LocalizeConfig = LocalizeConfig()):
         self.map = lmap
+        config = resolve_config(config, lmap)
         self.config = config
         self.index: RetrievalIndex | None = None
         if config.retrieval == "vocab":
@@ -272,12 +337,21 @@ class Localizer:
         t2 = time.perf_counter()
         p2d, p3d = features.keypoints[kp], self.map.xyz[rows]
         est = estimate_pose(p2d, p3d, camera, self.config)
+        k = self.config.nearest_refs
+        if est.pose is not None and 0 < k < len(retrieved):
+            near = nearest_references(est.pose, [r for r, _ in retrieved], self.map.poses, k)
+            kp2, rows2 = correspondences_of(matches, self.map, near)
+            if len(kp2) >= self.config.min_correspondences:
+                est2 = estimate_pose(features.keypoints[kp2], self.map.xyz[rows2], camera, self.config)
+                if est2.pose is not None:
+                    kp, rows, est = kp2, rows2, est2
+                    p2d, p3d = features.keypoints[kp], self.map.xyz[rows]
         timings["pnp"] = time.perf_counter() - t2
         ok = est.pose is not None and len(est.inliers) == len(kp)
         inl = est.inliers if ok else np.zeros(len(kp), bool)
         return QueryResult(
             name, est.pose, est.reason, retrieved, {r: len(m) for r, m in matches.items()},
-            len(kp), est.num_inliers, time.perf_counter() - t0, timings, p2d[inl], p3d[inl],
+            len(kp), est.num_inliers, time.perf_counter() - t0, timings, p2d[inl], p3d[inl], matches,
         )
 
     def localize_image(self, name: str, image: np.ndarray, camera: Camera,
@@ -387,6 +461,8 @@ def export_hloc(out_dir: str | os.PathLike, map_dir: str | os.PathLike | None, l
 
     out_dir/features.h5 (references + queries), matches.h5 (query-reference pairs),
     pairs-query.txt, queries_with_intrinsics.txt, and sfm/ (the map's model) when map_dir is given.
+    The matches are the localizer's own (QueryResult.pair_matches) where the results carry them,
+    else recomputed with ``matcher`` (``auto``: the map's feature type).
     """
     from .mapio import write_features_h5
 
@@ -397,11 +473,15 @@ def export_hloc(out_dir: str | os.PathLike, map_dir: str | os.PathLike | None, l
         raise LimlocError(f"{out}: query names also name references: {sorted(clash)[:3]}")
     write_features_h5(out / "features.h5", {**lmap.features, **query_features})
     pairs, matches = [], {}
+    matcher = resolve_matcher(matcher, lmap.feature_name)
     for r in results:
         for ref, _ in r.retrieved:
             pairs.append((r.name, ref))
             q, f = query_features[r.name], lmap.features[ref]
-            matches[(r.name, ref)] = (match_descriptors(q.descriptors, f.descriptors, matcher), len(q), len(f))
+            m = (r.pair_matches or {}).get(ref)
+            if m is None:
+                m = match_features(q, f, matcher)
+            matches[(r.name, ref)] = (m, len(q), len(f))
     mpath = out / "matches.h5"
     if mpath.exists():
         mpath.unlink()

@@ -1,4 +1,11 @@
-"""Local feature matching (mutual nearest neighbour + ratio test) and hloc's matches.h5.
+"""Local feature matching (mutual nearest neighbour + ratio test, LightGlue) and hloc's matches.h5.
+
+Matchers: ``nn`` (mutual nearest neighbour + Lowe's ratio, numpy), ``lightglue`` (ALIKED and DISK
+checkpoints) and ``lighterglue`` (XFeat), the last two from the optional learned extra
+(:mod:`limloc.learned`). ``auto`` (the default) takes the extractor's own matcher: ``nn`` for
+SIFT, ``lightglue`` for ALIKED and DISK, ``lighterglue`` for XFeat (:func:`default_matcher`).
+:func:`resolve_matcher` turns ``auto`` into a concrete config for a feature type once, and
+:func:`match_features` runs it on two :class:`~limloc.features.Features`.
 
 hloc's ``matches.h5`` holds one group per image pair, named by :func:`names_to_pair`, with
 ``matches0 (N0,)`` (index into image 1's keypoints, -1 for unmatched) and
@@ -9,7 +16,7 @@ older flat ``name0_name1`` groups; both are written and read here by ``separator
 from __future__ import annotations
 
 import os
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -22,24 +29,80 @@ CHUNK_ROWS = 2048
 NORM_SPREAD = 1e-4
 
 
+MATCHERS = ("auto", "nn", "lightglue", "lighterglue")
+# Learned matcher -> the feature types it has checkpoints for.
+GLUE_FEATURES = {"lightglue": ("aliked", "disk"), "lighterglue": ("xfeat",)}
+
+
 @dataclass(frozen=True)
 class MatcherConfig:
-    """Nearest-neighbour matching of float descriptors (L2 distance).
+    """How two images' features are matched.
 
-    ratio: Lowe's ratio test on distances (best / second best < ratio); None disables it.
-    mutual: keep only mutual nearest neighbours.
-    max_distance: absolute L2 distance bound on the best match; None disables it.
+    name: one of MATCHERS; ``auto`` takes the feature type's default (:func:`default_matcher`).
+    ratio: (nn) Lowe's ratio test on distances (best / second best < ratio); None disables it.
+    mutual: (nn) keep only mutual nearest neighbours.
+    max_distance: (nn) absolute L2 distance bound on the best match; None disables it.
+    features: (lightglue, lighterglue) the feature type whose checkpoint is used; set by
+        :func:`resolve_matcher` from the map's or the extractor's feature type.
+    filter_threshold: (lightglue) minimum match confidence (the reference 0.1).
+    depth_confidence, width_confidence: (lightglue) early stopping and point pruning, -1
+        disables; None takes the checkpoint's reference setting.
     """
 
     ratio: float | None = 0.8
     mutual: bool = True
     max_distance: float | None = None
+    name: str = "auto"
+    features: str | None = None
+    filter_threshold: float = 0.1
+    depth_confidence: float | None = None
+    width_confidence: float | None = None
 
     def __post_init__(self):
+        if self.name not in MATCHERS:
+            raise LimlocError(f"unknown matcher {self.name!r} (use {', '.join(MATCHERS)})")
         if self.ratio is not None and not (0.0 < self.ratio <= 1.0):
             raise LimlocError(f"matcher ratio must be in (0, 1], got {self.ratio}")
         if self.max_distance is not None and self.max_distance <= 0:
             raise LimlocError(f"matcher max_distance must be positive, got {self.max_distance}")
+        if not (0.0 <= self.filter_threshold < 1.0):
+            raise LimlocError(f"matcher filter_threshold must be in [0, 1), got {self.filter_threshold}")
+        for k in ("depth_confidence", "width_confidence"):
+            v = getattr(self, k)
+            if v is not None and not (v == -1 or 0.0 < v < 1.0):
+                raise LimlocError(f"matcher {k} must be -1 (off) or in (0, 1), got {v}")
+        if self.name in GLUE_FEATURES and self.features is not None and self.features not in GLUE_FEATURES[self.name]:
+            raise LimlocError(
+                f"matcher {self.name} has weights for {', '.join(GLUE_FEATURES[self.name])} features, "
+                f"not {self.features}"
+            )
+
+
+def default_matcher(feature_name: str | None) -> str:
+    """The matcher a feature type is matched with by default (``nn`` for SIFT and unknown types)."""
+    for matcher, feats in GLUE_FEATURES.items():
+        if feature_name in feats:
+            return matcher
+    return "nn"
+
+
+def resolve_matcher(config: MatcherConfig, feature_name: str | None) -> MatcherConfig:
+    """A concrete matcher config (name != auto; ``features`` set for learned matchers).
+
+    Args:
+        feature_name: the extractor that produced the features to be matched (None: unknown, SIFT-like).
+    Raises:
+        LimlocError: a learned matcher asked for features it has no checkpoint for.
+    """
+    name = default_matcher(feature_name) if config.name == "auto" else config.name
+    if name in GLUE_FEATURES:
+        feats = config.features or feature_name
+        if feats not in GLUE_FEATURES[name]:
+            raise LimlocError(
+                f"matcher {name} has weights for {', '.join(GLUE_FEATURES[name])} features, not {feats or 'unknown'}"
+            )
+        return replace(config, name=name, features=feats)
+    return replace(config, name=name, features=None)
 
 
 @dataclass(frozen=True)
@@ -116,6 +179,8 @@ def match_descriptors(d0: np.ndarray, d1: np.ndarray, config: MatcherConfig = Ma
     Returns:
         Matches with pairs (K, 2) = (index in d0, index in d1), sorted by the index in d0.
     """
+    if config.name in GLUE_FEATURES:
+        raise LimlocError(f"matcher {config.name} needs keypoints and image sizes: use match_features")
     d0 = np.ascontiguousarray(d0, dtype=np.float32)
     d1 = np.ascontiguousarray(d1, dtype=np.float32)
     if d0.ndim != 2 or d1.ndim != 2 or d0.shape[1] != d1.shape[1]:
@@ -135,6 +200,32 @@ def match_descriptors(d0: np.ndarray, d1: np.ndarray, config: MatcherConfig = Ma
     idx = np.flatnonzero(keep)
     pairs = np.stack([idx, nn[idx]], axis=1).astype(np.int64)
     return Matches(pairs, (1.0 - ratio[idx]).astype(np.float32))
+
+
+def match_features(f0, f1, config: MatcherConfig = MatcherConfig(), feature_name: str | None = None) -> Matches:
+    """Match two images' features.
+
+    Args:
+        f0, f1: :class:`limloc.features.Features` of images 0 and 1 (keypoints with pixel centres at
+            integers, descriptors (N, D), image_size (W, H)).
+        config: a matcher config; ``auto`` is resolved with ``feature_name``.
+        feature_name: the extractor of both feature sets (needed for ``auto`` and learned matchers
+            unless ``config.features`` is set).
+    Returns:
+        Matches with pairs (K, 2) = (index in f0, index in f1), sorted by the index in f0, scores in [0, 1]
+        (nn: 1 - distance ratio; LightGlue: match confidence).
+    """
+    if config.name == "auto" or (config.name in GLUE_FEATURES and config.features is None):
+        config = resolve_matcher(config, feature_name)
+    if config.name not in GLUE_FEATURES:
+        return match_descriptors(f0.descriptors, f1.descriptors, config)
+    from .learned import glue_match
+
+    pairs, scores = glue_match(
+        f0.keypoints, f0.descriptors, f0.image_size, f1.keypoints, f1.descriptors, f1.image_size,
+        config.features, config.filter_threshold, config.depth_confidence, config.width_confidence,
+    )
+    return Matches(pairs, scores)
 
 
 # ---------------------------------------------------------------------------- hloc files

@@ -141,6 +141,18 @@ def test_evaluation_end_to_end_on_demo_scene(demo_eval, demo_dataset):
     assert "| limloc (sift) |" in md and "0.01m/1°" in md and "2D→3D ratio" in md
 
 
+def test_limloc_beats_image_only_on_demo(demo_eval):
+    """On exact geometry the LiDAR map is the more accurate one: its keypoints' 3D points (refined
+    onto their rays) are closer to the truth than triangulated ones, more keypoints have one, and
+    the queries localize more precisely."""
+    _, res = demo_eval
+    lim, img = res["methods"]["limloc"], res["methods"]["image-only"]
+    assert lim["keypoint_error"]["median_m"] < 0.5 * img["keypoint_error"]["median_m"]
+    assert lim["keypoint_error"]["pct_below"]["1cm"] > img["keypoint_error"]["pct_below"]["1cm"]
+    assert lim["lift_ratio"] > img["lift_ratio"] + 0.2
+    assert lim["median_t_m"] < img["median_t_m"] and lim["median_r_deg"] <= img["median_r_deg"]
+
+
 def test_localize_cli_on_demo_map(demo_eval, demo_dataset, tmp_path):
     out, res = demo_eval
     map_dir = res["methods"]["limloc"]["map_dir"]

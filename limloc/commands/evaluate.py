@@ -8,11 +8,26 @@ from .reduce import add_rir_arguments, rir_config_from_args
 
 def register(sub) -> None:
     from ..evaluate import METHODS
+    from ..features import EXTRACTORS, FeatureConfig
+    from ..matching import MATCHERS
+    from ..localize import LocalizeConfig
 
     p = sub.add_parser("evaluate", help="build each method's map, localize the queries, score against ground truth")
     p.add_argument("dataset", help="dataset directory with query ground truth")
     p.add_argument("out", help="output directory: results.json, results.md, recall.png, error_cdf.png, maps/, runs/")
-    p.add_argument("--features", default="sift", help="feature extractor for every method")
+    p.add_argument("--features", default="sift",
+                   help=f"comma-separated extractors from {','.join(sorted(EXTRACTORS))}; each method runs once per "
+                        "extractor, keyed <method>+<extractor> in results.json when several are given "
+                        "(aliked, disk, xfeat need the learned extra: make test-learned)")
+    p.add_argument("--max-keypoints", type=int, default=FeatureConfig().max_keypoints,
+                   help=f"keypoints per image, strongest first (default {FeatureConfig().max_keypoints})")
+    p.add_argument("--matcher", choices=MATCHERS, default="auto",
+                   help="auto: each extractor's own (nn for sift, lightglue for aliked/disk, lighterglue for xfeat)")
+    p.add_argument("--nearest-refs", type=int, default=LocalizeConfig().nearest_refs,
+                   help="re-estimate each pose from this many matched references nearest to the first estimate "
+                        f"(0: off; default {LocalizeConfig().nearest_refs})")
+    p.add_argument("--ransac-px", type=float, default=LocalizeConfig().ransac_max_error_px,
+                   help=f"PnP RANSAC threshold in pixels (default {LocalizeConfig().ransac_max_error_px:g})")
     p.add_argument("--methods", default=",".join(METHODS), help=f"comma-separated subset of {','.join(METHODS)}")
     p.add_argument("--degrade", action="store_true",
                    help="also localize on the LiM-Loc map with keypoints removed (20/50/80 %%) and points shifted (1/3/10/20 cm)")
@@ -25,15 +40,25 @@ def register(sub) -> None:
 
 
 def run(args) -> int:
-    from ..evaluate import EvalConfig, format_markdown, run_evaluation
+    from ..evaluate import EvalConfig, format_markdown, parse_features, run_evaluation
+    from ..features import FeatureConfig, require_extractor
+    from ..localize import LocalizeConfig
+    from ..matching import MatcherConfig, resolve_matcher
 
     methods = [m.strip() for m in args.methods.split(",") if m.strip()]
+    features = parse_features(args.features)
+    for f in features:  # a missing learned extra or an impossible matcher fails here, before any work
+        require_extractor(f)
+        resolve_matcher(MatcherConfig(name=args.matcher), f)
     config = EvalConfig(max_queries=args.max_queries, reference_every=args.reference_every,
-                        rir=rir_config_from_args(args, prefix="rir-"))
+                        rir=rir_config_from_args(args, prefix="rir-"),
+                        features=FeatureConfig(max_keypoints=args.max_keypoints),
+                        localize=LocalizeConfig(matcher=MatcherConfig(name=args.matcher), nearest_refs=args.nearest_refs,
+                                                ransac_max_error_px=args.ransac_px))
     from ..rerun_log import recording
 
     with recording(args.rerun, args.rerun_serve) as log:
-        results = run_evaluation(args.dataset, args.out, methods, config, progress=True, features=args.features,
+        results = run_evaluation(args.dataset, args.out, methods, config, progress=True, features=features,
                                  degrade=args.degrade, rerun=log)
     print(format_markdown(results))
     return 0

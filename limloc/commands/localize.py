@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from ..localize import LocalizeConfig
+from ..matching import MATCHERS
 
 DEFAULTS = LocalizeConfig()
 
@@ -16,9 +17,16 @@ def register(sub) -> None:
                    help="vocab: VLAD on local features; poses: nearest references to the query's pose in "
                         "query/extrinsics.json (debugging)")
     p.add_argument("--top-k", type=int, default=DEFAULTS.top_k, help="references retrieved per query")
+    p.add_argument("--nearest-refs", type=int, default=DEFAULTS.nearest_refs,
+                   help="re-estimate the pose from this many matched references nearest to the first estimate "
+                        f"(0: off; default {DEFAULTS.nearest_refs})")
     p.add_argument("--ransac-px", type=float, default=DEFAULTS.ransac_max_error_px, help="PnP RANSAC threshold in pixels")
     p.add_argument("--features", default=None,
-                   help="feature extractor (default: the one recorded in MAPDIR/stats.json, else sift)")
+                   help="feature extractor (default: the one recorded in MAPDIR/stats.json, else sift); "
+                        "it must be the map's")
+    p.add_argument("--matcher", choices=MATCHERS, default="auto",
+                   help="auto: the map's feature type's own (nn for sift, lightglue for aliked/disk, "
+                        "lighterglue for xfeat)")
     p.add_argument("--max-queries", type=int, default=None, help="localize only the first N queries (by name)")
     p.add_argument("--rerun", metavar="PATH.rrd", help="record every query (poses, inliers, errors) for the rerun viewer")
     p.add_argument("--rerun-serve", action="store_true", help="stream to a rerun viewer on 127.0.0.1")
@@ -42,11 +50,16 @@ def _run(args, log) -> int:
     from ..evaluate import load_localization_map
     from ..localize import Localizer, export_hloc, localize_queries, map_feature_config, write_run
 
-    features = map_feature_config(args.map) or DEFAULTS.features
+    from ..features import FeatureConfig, require_extractor
+    from ..matching import MatcherConfig
+
+    features = map_feature_config(args.map)
     if args.features is not None:
-        features = replace(features, name=args.features)
-    config = LocalizeConfig(retrieval=args.retrieval, top_k=args.top_k, ransac_max_error_px=args.ransac_px,
-                            features=features)
+        features = replace(features or FeatureConfig(), name=args.features)
+    require_extractor((features or FeatureConfig()).name)  # a missing learned extra fails before any work
+    config = LocalizeConfig(retrieval=args.retrieval, top_k=args.top_k, nearest_refs=args.nearest_refs,
+                            ransac_max_error_px=args.ransac_px,
+                            features=features, matcher=MatcherConfig(name=args.matcher))
     ds = load_dataset(args.dataset)
     if not ds.queries:
         raise LimlocError(f"{ds.root}: no query images")
@@ -55,12 +68,14 @@ def _run(args, log) -> int:
     queries = sorted(ds.queries, key=lambda q: q.name)[: args.max_queries]
     lmap = load_localization_map(args.map)
     loc = Localizer(lmap, config)
+    config = loc.config  # resolved: the map's features and their matcher
     if log is not None:
         log.log_cloud(lmap.xyz, None)
     run_, qfeats = localize_queries(lmap, queries, config, localizer=loc, progress=True,
                                     on_query=log.log_query_result if log is not None else None)
     write_run(args.out, run_, {"map": str(args.map), "dataset": str(ds.root), "retrieval": args.retrieval,
-                               "top_k": args.top_k, "ransac_px": args.ransac_px})
+                               "top_k": args.top_k, "nearest_refs": args.nearest_refs, "ransac_px": args.ransac_px,
+                               "features": config.features.name, "matcher": config.matcher.name})
     if args.export_hloc:
         export_hloc(args.export_hloc, args.map, lmap, qfeats, {q.name: q.camera for q in queries},
                     run_.results, config.matcher)

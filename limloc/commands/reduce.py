@@ -15,11 +15,14 @@ def add_rir_arguments(p, prefix: str = "") -> None:
     p.add_argument(f"--{prefix}up-axis", type=int, choices=(0, 1, 2), default=DEFAULTS.up_axis, help="world up axis for --grid 2d")
     p.add_argument(f"--{prefix}cos", type=float, default=DEFAULTS.cos_threshold, help="shooting-direction cosine threshold")
     p.add_argument(f"--{prefix}min-inliers", type=int, default=DEFAULTS.min_inliers, help="pose-verified match threshold")
+    p.add_argument(f"--{prefix}min-overlap", type=float, default=DEFAULTS.min_overlap,
+                   help="pose-verified matches as a fraction of the smaller image's keypoints")
 
 
 def rir_config_from_args(args, prefix: str = "") -> RIRConfig:
     g = lambda k: getattr(args, prefix.replace("-", "_") + k)  # noqa: E731
-    return RIRConfig(cell_size=g("cell"), grid=g("grid"), up_axis=g("up_axis"), cos_threshold=g("cos"), min_inliers=g("min_inliers"))
+    return RIRConfig(cell_size=g("cell"), grid=g("grid"), up_axis=g("up_axis"), cos_threshold=g("cos"),
+                     min_inliers=g("min_inliers"), min_overlap=g("min_overlap"))
 
 
 def register(sub) -> None:
@@ -39,6 +42,7 @@ def run(args) -> int:
     print(
         f"kept {report['kept_count']} of {report['images']} reference images "
         f"({100 * report['kept_fraction']:.1f} %), {report['cells']} cells, "
-        f"{report['pairs_matched']} pairs matched, {report['seconds']:.1f} s -> {args.out}"
+        f"{report['pairs_matched']} pairs matched, {report['seconds']:.1f} s "
+        f"(features {report['timings']['features']:.1f} s, matching {report['timings']['matching']:.1f} s) -> {args.out}"
     )
     return 0
