@@ -3,18 +3,28 @@
 The map is divided into a regular grid. Inside a cell every pair of reference images (i, j)
 gets a *global* metric C_ij, the cosine similarity of their shooting directions (optical axes
 in the world), and a *local* metric F_ij, the number of matches between them that agree with
-the known relative pose. A pair is redundant when C_ij >= cos_threshold and
-F_ij >= min_inliers; of a redundant pair the image with fewer keypoints goes.
+the known relative pose, also kept relative to the smaller image as the overlap
+O_ij = F_ij / min(n_i, n_j) (n: keypoints matched), which does not depend on how textured the
+place is. A pair is redundant when C_ij >= cos_threshold, F_ij >= min_inliers and
+O_ij >= min_overlap; of a redundant pair the image with fewer keypoints goes.
 
-The metrics are computed once (:func:`compute_pair_metrics`) and thresholded many times
-(:func:`select`), so an interactive slider can re-run the selection in microseconds.
+Selection is greedy: images are visited from most to fewest keypoints and an image is removed
+when it is redundant with an already kept image, so every removed image has a kept partner in
+its own cell whose view covers it (a cell is never emptied) and the kept images are pairwise
+non-redundant.
+
+The metrics of all pairs are computed once (:func:`compute_pair_metrics`) and thresholded many
+times (:func:`select`), so an interactive slider can re-run the selection in milliseconds. A
+single selection (:func:`reduce_views`) matches only the pairs the greedy visit asks about
+(an image against the kept images that could explain its removal), with the same result.
 """
 
 from __future__ import annotations
 
 import json
 import os
-from dataclasses import asdict, dataclass, field
+import time
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Callable, Sequence
 
@@ -34,26 +44,29 @@ class RIRConfig:
     cell_size: grid cell edge in metres.
     grid: "3d" cells, or "2d" cells over the ground plane (the axis ``up_axis`` is ignored).
     up_axis: world axis pointing up (0, 1, 2) for the 2d grid.
-    cos_threshold: C_ij threshold (cosine of the angle between optical axes).
-    min_inliers: F_ij threshold (pose-verified matches).
+    cos_threshold: C_ij threshold (cosine of the angle between optical axes; 0.95 is 18 deg).
+    min_inliers: F_ij threshold (pose-verified matches), a floor for weakly textured images.
+    min_overlap: O_ij threshold, the fraction of the smaller image's keypoints that match the
+        other image and agree with the known relative pose.
     epipolar_px: a match is an inlier when its epipolar error is below this.
-    match_min_cos: pairs whose C_ij is below this are never matched (they can never be
-        redundant for any cos_threshold >= match_min_cos); bounds the matching cost.
+    match_min_cos: :func:`compute_pair_metrics` never matches pairs whose C_ij is below this
+        (they can never be redundant for any cos_threshold >= match_min_cos); bounds the cost.
     max_keypoints: strongest keypoints per image used for F_ij (matching cost).
     """
 
     cell_size: float = 2.0
     grid: str = "3d"
     up_axis: int = 2
-    cos_threshold: float = 0.9
+    cos_threshold: float = 0.95
     min_inliers: int = 100
+    min_overlap: float = 0.25
     epipolar_px: float = 4.0
     match_min_cos: float = 0.5
     max_keypoints: int = 2048
     matcher: MatcherConfig = field(default_factory=MatcherConfig)
 
     def __post_init__(self):
-        check_thresholds(self.cos_threshold, self.min_inliers)
+        check_thresholds(self.cos_threshold, self.min_inliers, self.min_overlap)
         if not (np.isfinite(self.cell_size) and self.cell_size > 0):
             raise LimlocError(f"RIR cell size must be a positive number of metres, got {self.cell_size}")
         if self.grid not in ("2d", "3d"):
@@ -68,11 +81,13 @@ class RIRConfig:
             raise LimlocError(f"RIR max_keypoints must be positive, got {self.max_keypoints}")
 
 
-def check_thresholds(cos_threshold: float, min_inliers: float) -> None:
+def check_thresholds(cos_threshold: float, min_inliers: float, min_overlap: float = 0.0) -> None:
     if not (np.isfinite(cos_threshold) and -1.0 <= cos_threshold <= 1.0):
         raise LimlocError(f"RIR cos threshold must be in [-1, 1], got {cos_threshold}")
     if not (np.isfinite(min_inliers) and min_inliers >= 0):
         raise LimlocError(f"RIR min inliers must be a non-negative number, got {min_inliers}")
+    if not (np.isfinite(min_overlap) and 0.0 <= min_overlap <= 1.0):
+        raise LimlocError(f"RIR min overlap must be in [0, 1], got {min_overlap}")
 
 
 @dataclass(frozen=True)
@@ -81,8 +96,13 @@ class PairMetrics:
 
     names: (N,) image names. cells: (N,) int64 cell id per image. keypoints: (N,) int64.
     i, j: (P,) int64 image indices of the pairs sharing a cell (i < j).
-    cos: (P,) float64 C_ij. inliers: (P,) int64 F_ij (-1 where not matched: C_ij < match_min_cos).
+    cos: (P,) float64 C_ij. inliers: (P,) int64 F_ij (-1 where not matched).
     match_min_cos: the lowest cos_threshold these metrics can answer exactly.
+    overlap: (P,) float64 O_ij = F_ij / min(n_i, n_j) with n the keypoints matched (-1 where
+        not matched); None derives it from ``keypoints``.
+    only_for: None when every pair with C_ij >= match_min_cos is matched; otherwise the one
+        (cos_threshold, min_inliers, min_overlap) the pairs were matched for
+        (:func:`reduce_views`), the only thresholds :func:`select` accepts then.
     """
 
     names: tuple[str, ...]
@@ -93,6 +113,12 @@ class PairMetrics:
     cos: np.ndarray
     inliers: np.ndarray
     match_min_cos: float
+    overlap: np.ndarray | None = None
+    only_for: tuple[float, float, float] | None = None
+
+    def __post_init__(self):
+        if self.overlap is None:
+            object.__setattr__(self, "overlap", pair_overlap(self.inliers, self.keypoints, self.i, self.j))
 
 
 @dataclass(frozen=True)
@@ -104,6 +130,7 @@ class Selection:
     removals: tuple[dict, ...]
     cos_threshold: float
     min_inliers: int
+    min_overlap: float = 0.0
 
     @property
     def kept_names(self) -> list[str]:
@@ -112,6 +139,14 @@ class Selection:
     @property
     def removed_names(self) -> list[str]:
         return [n for n, k in zip(self.names, self.kept) if not k]
+
+
+def pair_overlap(inliers: np.ndarray, keypoints: np.ndarray, i: np.ndarray, j: np.ndarray) -> np.ndarray:
+    """O_ij = F_ij / min(n_i, n_j): (P,) float64, -1 where F_ij is -1 (not matched)."""
+    inliers = np.asarray(inliers)
+    n = np.minimum(np.asarray(keypoints)[i], np.asarray(keypoints)[j]) if len(inliers) else np.zeros(0)
+    out = np.where(inliers >= 0, inliers / np.maximum(n, 1), -1.0)
+    return np.asarray(out, np.float64).reshape(-1)
 
 
 def cell_ids(centers: np.ndarray, cell_size: float, grid: str = "3d", up_axis: int = 2) -> np.ndarray:
@@ -158,13 +193,8 @@ def verified_matches(f0: Features, f1: Features, v0: View, v1: View, config: RIR
     return int((err < config.epipolar_px).sum())
 
 
-def compute_pair_metrics(
-    views: Sequence[View],
-    features: dict[str, Features],
-    config: RIRConfig = RIRConfig(),
-    progress: Callable[[int, int], None] | None = None,
-) -> PairMetrics:
-    """Compute C_ij for every same-cell pair and F_ij for those with C_ij >= match_min_cos."""
+def _pair_geometry(views: Sequence[View], features: dict[str, Features], config: RIRConfig):
+    """Checks, then (names, cells, i, j, cos, reduced features, matched keypoint counts)."""
     if not views:
         raise LimlocError("RIR needs at least one reference image")
     missing = [v.name for v in views if v.name not in features]
@@ -173,69 +203,103 @@ def compute_pair_metrics(
     if any(v.pose is None for v in views):
         raise LimlocError("RIR: every reference image needs a pose")
     names = tuple(v.name for v in views)
+    if len(set(names)) != len(names):
+        raise LimlocError("RIR: reference image names must be unique")
     centers = np.stack([v.pose.center for v in views])
     dirs = np.stack([v.pose.viewing_direction for v in views])
     cells = cell_ids(centers, config.cell_size, config.grid, config.up_axis)
     i, j = same_cell_pairs(cells)
     cos = np.einsum("ij,ij->i", dirs[i], dirs[j]) if len(i) else np.zeros(0)
+    reduced = {n: keep_strongest(features[n], config.max_keypoints) for n in names}
+    used = np.array([len(reduced[n]) for n in names], np.int64)
+    return names, cells, i, j, np.asarray(cos, np.float64), reduced, used
+
+
+def compute_pair_metrics(
+    views: Sequence[View],
+    features: dict[str, Features],
+    config: RIRConfig = RIRConfig(),
+    progress: Callable[[int, int], None] | None = None,
+) -> PairMetrics:
+    """C_ij for every same-cell pair, F_ij and O_ij for those with C_ij >= match_min_cos."""
+    names, cells, i, j, cos, reduced, used = _pair_geometry(views, features, config)
     inliers = np.full(len(i), -1, np.int64)
     todo = np.flatnonzero(cos >= config.match_min_cos)
-    reduced = {n: keep_strongest(features[n], config.max_keypoints) for n in names}
     for step, p in enumerate(todo):
         a, b = views[i[p]], views[j[p]]
         inliers[p] = verified_matches(reduced[a.name], reduced[b.name], a, b, config)
         if progress is not None:
             progress(step + 1, len(todo))
     keypoints = np.array([len(features[n]) for n in names], np.int64)
-    return PairMetrics(names, cells, keypoints, i, j, cos, inliers, config.match_min_cos)
+    return PairMetrics(names, cells, keypoints, i, j, cos, inliers, config.match_min_cos,
+                       pair_overlap(inliers, used, i, j))
 
 
-def select(metrics: PairMetrics, cos_threshold: float, min_inliers: float) -> Selection:
-    """Threshold cached metrics.
+def greedy_order(names: Sequence[str], keypoints: np.ndarray) -> list[int]:
+    """Visit order: more keypoints first, then name, so "fewer keypoints" is a strict order."""
+    return sorted(range(len(names)), key=lambda k: (-int(keypoints[k]), names[k]))
 
-    Images are visited from most to fewest keypoints (ties by name); an image is removed when
-    it forms a redundant pair with an image that is kept and has more keypoints. So every
-    removed image is covered by a kept one in its own cell (a cell is never emptied), and
-    kept images are pairwise non-redundant. Deterministic.
+
+def _greedy(names, keypoints, i, j, cos, cos_threshold: float, redundant: Callable[[int], bool]):
+    """The greedy visit shared by :func:`select` and :func:`reduce_views`.
+
+    An image is compared with the kept images that have more keypoints and share its cell with
+    C_ij >= cos_threshold, most similar direction first; the first redundant one (``redundant(p)``
+    for pair index p) removes it. Returns kept (N,) bool and [(removed, partner, pair)].
     """
-    check_thresholds(cos_threshold, min_inliers)
+    n = len(names)
+    candidates: list[list[tuple[int, int]]] = [[] for _ in range(n)]
+    for p in np.flatnonzero(cos >= cos_threshold).tolist():
+        a, b = int(i[p]), int(j[p])
+        candidates[a].append((b, p))
+        candidates[b].append((a, p))
+    order = greedy_order(names, keypoints)
+    rank = np.empty(n, np.int64)
+    rank[order] = np.arange(n)
+    kept = np.ones(n, bool)
+    removed = []
+    for k in order:
+        stronger = sorted(((q, p) for q, p in candidates[k] if rank[q] < rank[k] and kept[q]),
+                          key=lambda x: (-cos[x[1]], rank[x[0]]))
+        for q, p in stronger:
+            if redundant(p):
+                kept[k] = False
+                removed.append((k, q, p))
+                break
+    return kept, removed
+
+
+def _removal(metrics: PairMetrics, k: int, q: int, p: int) -> dict:
+    return {
+        "removed": metrics.names[k],
+        "kept_partner": metrics.names[q],
+        "cos": round(float(metrics.cos[p]), 6),
+        "inliers": int(metrics.inliers[p]),
+        "overlap": round(float(metrics.overlap[p]), 4),
+        "keypoints_removed": int(metrics.keypoints[k]),
+        "keypoints_partner": int(metrics.keypoints[q]),
+        "cell": int(metrics.cells[k]),
+    }
+
+
+def select(metrics: PairMetrics, cos_threshold: float, min_inliers: float, min_overlap: float = 0.0) -> Selection:
+    """Threshold cached metrics (see the module docstring for the greedy rule). Deterministic."""
+    check_thresholds(cos_threshold, min_inliers, min_overlap)
     if cos_threshold < metrics.match_min_cos - 1e-12:
         raise LimlocError(
             f"RIR cos threshold {cos_threshold} is below {metrics.match_min_cos}, the lowest value "
             "the cached metrics were computed for"
         )
-    n = len(metrics.names)
-    redundant = (metrics.cos >= cos_threshold) & (metrics.inliers >= min_inliers)
-    ri, rj = metrics.i[redundant], metrics.j[redundant]
-    rc, rf = metrics.cos[redundant], metrics.inliers[redundant]
-    partners: list[list[tuple[int, float, int]]] = [[] for _ in range(n)]
-    for a, b, c, f in zip(ri.tolist(), rj.tolist(), rc.tolist(), rf.tolist()):
-        partners[a].append((b, c, f))
-        partners[b].append((a, c, f))
-    # Rank: more keypoints first, then name, so "fewer keypoints" is a strict order.
-    order = sorted(range(n), key=lambda k: (-int(metrics.keypoints[k]), metrics.names[k]))
-    rank = np.empty(n, np.int64)
-    rank[order] = np.arange(n)
-    kept = np.ones(n, bool)
-    removals = []
-    for k in order:
-        stronger = [(p, c, f) for p, c, f in partners[k] if rank[p] < rank[k] and kept[p]]
-        if stronger:
-            # The most similar kept partner explains the removal.
-            p, c, f = max(stronger, key=lambda x: (x[2], x[1], -rank[x[0]]))
-            kept[k] = False
-            removals.append(
-                {
-                    "removed": metrics.names[k],
-                    "kept_partner": metrics.names[p],
-                    "cos": round(float(c), 6),
-                    "inliers": int(f),
-                    "keypoints_removed": int(metrics.keypoints[k]),
-                    "keypoints_partner": int(metrics.keypoints[p]),
-                    "cell": int(metrics.cells[k]),
-                }
-            )
-    return Selection(metrics.names, kept, tuple(removals), float(cos_threshold), int(min_inliers))
+    if metrics.only_for is not None and not np.allclose(metrics.only_for, (cos_threshold, min_inliers, min_overlap)):
+        raise LimlocError(
+            f"RIR metrics were matched for the thresholds {metrics.only_for} only; "
+            "compute_pair_metrics gives metrics for any threshold"
+        )
+    ok = (metrics.inliers >= 0) & (metrics.inliers >= min_inliers) & (metrics.overlap >= min_overlap)
+    kept, removed = _greedy(metrics.names, metrics.keypoints, metrics.i, metrics.j, metrics.cos, cos_threshold,
+                            lambda p: bool(ok[p]))
+    removals = tuple(_removal(metrics, k, q, p) for k, q, p in removed)
+    return Selection(metrics.names, kept, removals, float(cos_threshold), int(min_inliers), float(min_overlap))
 
 
 def thin_uniformly(names: Sequence[str], count: int) -> list[str]:
@@ -247,10 +311,12 @@ def thin_uniformly(names: Sequence[str], count: int) -> list[str]:
     return [names[i] for i in idx]
 
 
-def selection_report(selection: Selection, metrics: PairMetrics, config: RIRConfig, seconds: float) -> dict:
+def selection_report(selection: Selection, metrics: PairMetrics, config: RIRConfig, seconds: float,
+                     timings: dict[str, float] | None = None) -> dict:
     cfg = asdict(config)
     cfg["cos_threshold"], cfg["min_inliers"] = selection.cos_threshold, selection.min_inliers
-    return {
+    cfg["min_overlap"] = selection.min_overlap
+    out = {
         "config": cfg,
         "images": len(selection.names),
         "kept_count": int(selection.kept.sum()),
@@ -260,9 +326,12 @@ def selection_report(selection: Selection, metrics: PairMetrics, config: RIRConf
         "pairs_in_cells": int(len(metrics.i)),
         "pairs_matched": int((metrics.inliers >= 0).sum()),
         "seconds": round(seconds, 3),
-        "kept": selection.kept_names,
-        "removed": list(selection.removals),
     }
+    if timings is not None:
+        out["timings"] = {k: round(v, 3) for k, v in timings.items()}
+    out["kept"] = selection.kept_names
+    out["removed"] = list(selection.removals)
+    return out
 
 
 def write_json_atomic(path: str | os.PathLike, data: dict) -> Path:
@@ -278,13 +347,51 @@ def write_json_atomic(path: str | os.PathLike, data: dict) -> Path:
 def extract_reference_features(
     views: Sequence[View], config: FeatureConfig = FeatureConfig(), progress: bool = True
 ) -> dict[str, Features]:
-    """Local features of every view (the images are read from disk one at a time)."""
+    """Local features of every view, from the grayscale image as the map build reads it."""
     from tqdm import tqdm
 
     out = {}
     for v in tqdm(views, desc="features", unit="img", disable=not progress, leave=False):
-        out[v.name] = extract_features(v.load_image(), config)
+        out[v.name] = extract_features(v.load_image(grayscale=True), config, what=str(v.image_path))
     return out
+
+
+def lazy_pair_metrics(
+    views: Sequence[View],
+    features: dict[str, Features],
+    config: RIRConfig = RIRConfig(),
+    progress: Callable[[int, int], None] | None = None,
+) -> tuple[Selection, PairMetrics]:
+    """One selection at the config's thresholds, matching only the pairs the greedy visit asks
+    about; same result as ``select(compute_pair_metrics(...), ...)``.
+
+    Returns:
+        The selection and the metrics with F_ij of the matched pairs only (``only_for`` set).
+    """
+    names, cells, i, j, cos, reduced, used = _pair_geometry(views, features, config)
+    inliers = np.full(len(i), -1, np.int64)
+    overlap = np.full(len(i), -1.0)
+    total = int((cos >= config.cos_threshold).sum())
+    done = [0]
+
+    def redundant(p: int) -> bool:
+        if inliers[p] < 0:
+            a, b = views[i[p]], views[j[p]]
+            inliers[p] = verified_matches(reduced[a.name], reduced[b.name], a, b, config)
+            overlap[p] = inliers[p] / max(min(used[i[p]], used[j[p]]), 1)
+            done[0] += 1
+            if progress is not None:
+                progress(done[0], total)
+        return bool(inliers[p] >= config.min_inliers and overlap[p] >= config.min_overlap)
+
+    keypoints = np.array([len(features[n]) for n in names], np.int64)
+    kept, removed = _greedy(names, keypoints, i, j, cos, config.cos_threshold, redundant)
+    thresholds = (config.cos_threshold, float(config.min_inliers), config.min_overlap)
+    metrics = PairMetrics(names, cells, keypoints, i, j, cos, inliers, config.cos_threshold, overlap, thresholds)
+    removals = tuple(_removal(metrics, k, q, p) for k, q, p in removed)
+    selection = Selection(names, kept, removals, float(config.cos_threshold), int(config.min_inliers),
+                          float(config.min_overlap))
+    return selection, metrics
 
 
 def reduce_views(
@@ -294,25 +401,24 @@ def reduce_views(
     feature_config: FeatureConfig = FeatureConfig(),
     progress: bool = True,
 ) -> tuple[Selection, PairMetrics, dict]:
-    """RIR over reference views: (selection, cached metrics, JSON-ready report)."""
-    import time
+    """RIR over reference views: (selection, metrics of the matched pairs, JSON-ready report).
 
+    The report's ``timings`` split the cost into feature extraction and pair matching.
+    """
     from tqdm import tqdm
 
-    from dataclasses import replace
-
     t0 = time.perf_counter()
-    # One selection needs only the pairs that can pass its own cos threshold: match no others.
-    config = replace(config, match_min_cos=max(config.match_min_cos, config.cos_threshold))
     if features is None:
         features = extract_reference_features(views, feature_config, progress)
+    t1 = time.perf_counter()
     bar = tqdm(desc="RIR pairs", unit="pair", disable=not progress, leave=False)
 
     def tick(done: int, total: int) -> None:
         bar.total = total
         bar.update(done - bar.n)
 
-    metrics = compute_pair_metrics(views, features, config, tick)
+    selection, metrics = lazy_pair_metrics(views, features, config, tick)
     bar.close()
-    selection = select(metrics, config.cos_threshold, config.min_inliers)
-    return selection, metrics, selection_report(selection, metrics, config, time.perf_counter() - t0)
+    t2 = time.perf_counter()
+    timings = {"features": t1 - t0, "matching": t2 - t1}
+    return selection, metrics, selection_report(selection, metrics, config, t2 - t0, timings)

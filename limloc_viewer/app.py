@@ -58,6 +58,7 @@ class Gui:
     cell_size: viser.GuiSliderHandle
     cos_threshold: viser.GuiSliderHandle
     min_inliers: viser.GuiSliderHandle
+    min_overlap: viser.GuiSliderHandle
     rir_info: viser.GuiMarkdownHandle
     query: viser.GuiDropdownHandle
     localize: viser.GuiButtonHandle
@@ -97,6 +98,8 @@ def build_gui(server: viser.ViserServer, model: ViewerModel) -> Gui:
         cell_size = g.add_slider("Cell size (m)", 0.25, 10.0, 0.25, RIRConfig.cell_size)
         cos_threshold = g.add_slider("Cos threshold", RIRConfig.match_min_cos, 1.0, 0.01, RIRConfig.cos_threshold)
         min_inliers = g.add_slider("Min inliers", 0, 1000, 5, RIRConfig.min_inliers)
+        min_overlap = g.add_slider("Min overlap", 0.0, 1.0, 0.01, RIRConfig.min_overlap,
+                                   hint="verified matches / keypoints of the smaller image")
         rir_info = g.add_markdown("")
     with g.add_folder("Query"):
         query = g.add_dropdown("Query", queries, initial_value=queries[0])
@@ -104,7 +107,7 @@ def build_gui(server: viser.ViserServer, model: ViewerModel) -> Gui:
         localize_info = g.add_markdown("" if model.queries else "the dataset has no queries")
     return Gui(status, scene_info, show_cloud, show_hidden, show_shell, reference, counters, panel, legend,
                blend, mode, hpr_exponent, s_min, s_max, max_px, keypoint, pixel, nearest, keypoint_info,
-               cell_size, cos_threshold, min_inliers, rir_info, query, localize, localize_info)
+               cell_size, cos_threshold, min_inliers, min_overlap, rir_info, query, localize, localize_info)
 
 
 @dataclass
@@ -195,7 +198,8 @@ class ViewerApp:
         g = self.gui
         g.reference.on_update(lambda _: self._reset_keypoint())
         for h in (g.show_cloud, g.show_hidden, g.show_shell, g.reference, g.blend, g.mode, g.hpr_exponent,
-                  g.s_min, g.s_max, g.max_px, g.keypoint, g.cell_size, g.cos_threshold, g.min_inliers):
+                  g.s_min, g.s_max, g.max_px, g.keypoint, g.cell_size, g.cos_threshold, g.min_inliers,
+                  g.min_overlap):
             h.on_update(lambda _: self.request_sync())
         g.nearest.on_click(lambda _: self.pick_nearest_keypoint())
         g.localize.on_click(lambda _: self.localize_selected())
@@ -349,7 +353,8 @@ class ViewerApp:
 
     def _sync_rir(self, messages: list[str]) -> None:
         g, st = self.gui, self.state
-        params = RIRParams(float(g.cell_size.value), float(g.cos_threshold.value), int(g.min_inliers.value))
+        params = RIRParams(float(g.cell_size.value), float(g.cos_threshold.value), int(g.min_inliers.value),
+                           float(g.min_overlap.value))
         if params == st.rir:
             return
         metrics = self.model.cached_metrics(params.cell_size)

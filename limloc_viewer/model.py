@@ -72,6 +72,7 @@ class RIRParams:
     cell_size: float = RIRConfig.cell_size
     cos_threshold: float = RIRConfig.cos_threshold
     min_inliers: int = RIRConfig.min_inliers
+    min_overlap: float = RIRConfig.min_overlap
 
 
 @dataclass(frozen=True)
@@ -436,7 +437,7 @@ class ViewerModel:
 
     @staticmethod
     def selection(metrics: PairMetrics, params: RIRParams) -> Selection:
-        return select(metrics, params.cos_threshold, params.min_inliers)
+        return select(metrics, params.cos_threshold, params.min_inliers, params.min_overlap)
 
     # ------------------------------------------------------------------ localization
 

@@ -9,7 +9,17 @@ from limloc.camera import Camera, Pose
 from limloc.dataset import View
 from limloc.errors import LimlocError
 from limloc.features import Features
-from limloc.reduction import RIRConfig, cell_ids, compute_pair_metrics, same_cell_pairs, select, thin_uniformly
+from limloc.reduction import (
+    PairMetrics,
+    RIRConfig,
+    cell_ids,
+    compute_pair_metrics,
+    lazy_pair_metrics,
+    reduce_views,
+    same_cell_pairs,
+    select,
+    thin_uniformly,
+)
 
 CAM = Camera("PINHOLE", 640, 480, (500.0, 500.0, 320.0, 240.0))
 RNG = np.random.default_rng(0)
@@ -114,7 +124,59 @@ def test_stricter_thresholds_never_remove_more():
         if prev is not None:
             assert all(k >= p for k, p in zip(kept, prev))  # stricter cos: never fewer kept
         prev = kept
+        by_overlap = [int(select(metrics, cos, 0, o).kept.sum()) for o in (0.0, 0.1, 0.2, 0.4, 0.7, 1.0)]
+        assert by_overlap == sorted(by_overlap)  # stricter overlap: never fewer kept
     assert select(metrics, 0.3, 0).kept.sum() < len(metrics.names) == select(metrics, 1.0, 10**9).kept.sum()
+
+
+def test_overlap_is_relative_to_the_smaller_image():
+    # b turns about 17 degrees: part of the smaller image is not seen by the other.
+    metrics, _, feats = run([("a", [0, 0, 0], [1, 0, 0], 1.0, 1), ("b", [0, 0, 0], [1, 0.3, 0], 0.9, 2)])
+    o = metrics.overlap[0]
+    small = min(len(feats["a"]), len(feats["b"]))
+    assert o == pytest.approx(metrics.inliers[0] / small) and 0.3 < o < 0.9
+    assert not select(metrics, 0.9, 0, o).kept.all()
+    assert select(metrics, 0.9, 0, min(o + 0.01, 1.0)).kept.all()
+    # Without an explicit overlap it is derived from the keypoint counts.
+    m2 = PairMetrics(metrics.names, metrics.cells, np.array([1000, 400]), metrics.i, metrics.j,
+                     metrics.cos, np.array([100]), metrics.match_min_cos)
+    assert m2.overlap.tolist() == [0.25]
+
+
+def test_partial_view_of_a_wider_image_is_not_redundant_by_overlap():
+    # b turns 30 degrees away: many absolute inliers remain, but only part of the view is shared.
+    metrics, _, _ = run([("a", [0, 0, 0], [1, 0, 0], 1.0, 1), ("b", [0, 0, 0], [1, 0.58, 0], 0.95, 2)],
+                        RIRConfig(match_min_cos=0.5))
+    assert metrics.inliers[0] >= 100 and metrics.overlap[0] < 0.5
+    assert not select(metrics, 0.8, 100, 0.0).kept.all()
+    assert select(metrics, 0.8, 100, 0.5).kept.all()
+
+
+def test_single_selection_matches_only_what_it_needs_and_agrees_with_select():
+    specs = sweep_specs()
+    pairs = [view_and_features(*s) for s in specs]
+    views = [v for v, _ in pairs]
+    feats = {v.name: f for v, f in pairs}
+    full = compute_pair_metrics(views, feats, RIRConfig(cell_size=2.0, match_min_cos=0.3))
+    for cos, f, o in [(0.3, 0, 0.0), (0.6, 50, 0.0), (0.8, 100, 0.2), (0.9, 50, 0.5), (0.95, 400, 0.0)]:
+        cfg = RIRConfig(cell_size=2.0, cos_threshold=cos, min_inliers=f, min_overlap=o)
+        lazy_sel, lazy = lazy_pair_metrics(views, feats, cfg)
+        eager = select(full, cos, f, o)
+        assert lazy_sel.kept_names == eager.kept_names and lazy_sel.removals == eager.removals
+        assert (lazy.inliers >= 0).sum() <= (full.cos >= cos).sum()
+        matched = lazy.inliers >= 0
+        assert (lazy.inliers[matched] == full.inliers[matched]).all()
+        # The partial metrics answer their own thresholds only.
+        assert select(lazy, cos, f, o).kept_names == eager.kept_names
+        with pytest.raises(LimlocError, match="thresholds"):
+            select(lazy, cos, f + 1, o)
+    # A loose selection matches far fewer pairs than all that pass its cos threshold.
+    _, lazy = lazy_pair_metrics(views, feats, RIRConfig(cell_size=2.0, cos_threshold=0.3, min_inliers=0))
+    assert (lazy.inliers >= 0).sum() < (full.cos >= 0.3).sum()
+    sel, _, report = reduce_views(views, RIRConfig(cell_size=2.0, cos_threshold=0.6, min_inliers=50, min_overlap=0.0),
+                                  features=feats, progress=False)
+    assert sel.kept_names == select(full, 0.6, 50, 0.0).kept_names
+    assert set(report["timings"]) == {"features", "matching"} and report["kept"] == sel.kept_names
 
 
 def test_every_removed_image_has_a_kept_partner_and_no_cell_empties():
@@ -147,6 +209,9 @@ def test_deterministic_and_order_independent():
         ({"cell_size": 0.0}, "cell size"),
         ({"cell_size": float("inf")}, "cell size"),
         ({"grid": "4d"}, "grid"),
+        ({"min_overlap": 1.5}, "min overlap"),
+        ({"min_overlap": -0.1}, "min overlap"),
+        ({"min_overlap": float("nan")}, "min overlap"),
     ],
 )
 def test_invalid_parameters_rejected(kwargs, message):

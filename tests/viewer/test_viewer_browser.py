@@ -114,8 +114,8 @@ def test_rir_threshold_changes_kept_count(page, app):
     kept_now = wait_until(lambda: li_number(page, "kept"), 20, "the kept count in the page")
     # A threshold on the slider's grid that keeps a different number of images.
     target = next(c for c in np.round(np.arange(0.5, 1.0001, 0.01), 2)
-                  if int(select(metrics, c, app.gui.min_inliers.value).kept.sum()) != kept_now)
-    want = int(select(metrics, target, app.gui.min_inliers.value).kept.sum())
+                  if int(select(metrics, c, app.gui.min_inliers.value, app.gui.min_overlap.value).kept.sum()) != kept_now)
+    want = int(select(metrics, target, app.gui.min_inliers.value, app.gui.min_overlap.value).kept.sum())
     type_value(page, "Cos threshold", target)
     wait_until(lambda: li_number(page, "kept") == want, 20, f"the page to show {want} kept images")
     assert int(app.state.selection.kept.sum()) == want
