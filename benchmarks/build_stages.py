@@ -19,7 +19,6 @@ import argparse
 import json
 import os
 import sys
-import time
 from dataclasses import replace
 from pathlib import Path
 
@@ -31,6 +30,7 @@ from limloc import build  # noqa: E402
 from limloc.build import BuildConfig, process_reference_stages, resolve_spacing  # noqa: E402
 from limloc.dataset import load_dataset  # noqa: E402
 from limloc.visibility import compute_visibility  # noqa: E402
+from visibility_speed import Clock  # noqa: E402  (the sibling benchmark script)
 
 # Stage name -> the limloc.build attributes whose calls it sums.
 STAGES = {
@@ -41,17 +41,6 @@ STAGES = {
     "ground_truth": ("frustum_counts", "lift_errors"),
 }
 VIS_STEPS = ("cull", "shell", "hpr")
-
-
-class Clock:
-    """Wall and CPU seconds of a block."""
-
-    def __enter__(self):
-        self.w, self.c = time.perf_counter(), time.process_time()
-        return self
-
-    def __exit__(self, *exc):
-        self.wall, self.cpu = time.perf_counter() - self.w, time.process_time() - self.c
 
 
 def timed(fn, stage: str, sink: dict):

@@ -48,8 +48,16 @@ def test_limloc_not_behind_image_only_at_fine_thresholds(realdata_eval):
     assert lim["median_t_m"] <= img["median_t_m"] + 0.002
 
 
-@pytest.mark.xfail(reason="measured +8 points at (1 cm, 1 deg) and 0-2 elsewhere: both maps reach the data's "
-                   "ground-truth floor", strict=False)
+def test_limloc_leads_image_only_at_the_finest_threshold(realdata_eval):
+    """A floor well below the measured lead, so that a re-import's run-to-run changes pass."""
+    _, res = realdata_eval
+    lim, img = res["methods"]["limloc"], res["methods"]["image-only"]
+    gaps = {k: lim["recall"][k] - img["recall"][k] for k in FINE}
+    assert max(gaps.values()) >= 12.0, gaps
+
+
+@pytest.mark.xfail(reason="the issue's +20 points: measured +22 at (1 cm, 1 deg) (80 vs 58 %), one query above "
+                   "the target; kept non-strict since a fresh import can move a query", strict=False)
 def test_limloc_leads_image_only_by_20_points(realdata_eval):
     _, res = realdata_eval
     lim, img = res["methods"]["limloc"], res["methods"]["image-only"]
@@ -57,8 +65,8 @@ def test_limloc_leads_image_only_by_20_points(realdata_eval):
     assert max(gaps.values()) >= 20.0, gaps
 
 
-@pytest.mark.xfail(reason="one room with few occluders: No-HPR measured level with LiM-Loc (the virtual "
-                   "image's nearest-point rendering already hides most occluded points)", strict=False)
+@pytest.mark.xfail(reason="one room with few occluders: No-HPR measured 4 points below LiM-Loc at (1 cm, 1 deg) "
+                   "(76 vs 80 %) and level elsewhere: two queries, about the run-to-run variation", strict=False)
 def test_no_hpr_below_limloc(realdata_eval):
     _, res = realdata_eval
     lim, nohpr = res["methods"]["limloc"], res["methods"]["no-hpr"]
