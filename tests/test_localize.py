@@ -224,3 +224,22 @@ def test_map_round_trip_and_hloc_export(scene_map, tmp_path):
     assert (name, model, int(w), int(h)) == (qname, "PINHOLE", 320, 240)
     np.testing.assert_allclose(np.array(params, float), CAM.params)
     assert (out / "sfm" / "images.bin").is_file()
+
+
+def test_nearest_references_prefer_close_cameras_facing_the_same_way():
+    from limloc.localize import nearest_references
+
+    query = look_at((0.0, 0.0, 1.5), (3.0, 0.0, 1.5))  # looking along +x
+    poses = {
+        "near_back": look_at((0.1, 0.0, 1.5), (-3.0, 0.0, 1.5)),   # closest, but facing away
+        "near": look_at((0.3, 0.1, 1.5), (3.0, 0.5, 1.5)),
+        "mid": look_at((0.8, 0.0, 1.5), (3.0, 0.0, 1.5)),
+        "far": look_at((3.0, 2.0, 1.5), (6.0, 2.0, 1.5)),
+    }
+    names = list(poses)
+    assert nearest_references(query, names, poses, 2) == ["near", "mid"]
+    assert nearest_references(query, names, poses, 4) == ["near", "mid", "far", "near_back"]
+    with pytest.raises(LimlocError, match="nearest_refs"):
+        LocalizeConfig(nearest_refs=-1)
+    with pytest.raises(LimlocError, match="nearest_refs"):
+        LocalizeConfig(nearest_refs=1.5)
