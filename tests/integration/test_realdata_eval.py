@@ -48,26 +48,18 @@ def test_limloc_not_behind_image_only_at_fine_thresholds(realdata_eval):
     assert lim["median_t_m"] <= img["median_t_m"] + 0.002
 
 
-def test_limloc_leads_image_only_at_the_finest_threshold(realdata_eval):
-    """A floor well below the measured lead, so that a re-import's run-to-run changes pass."""
-    _, res = realdata_eval
-    lim, img = res["methods"]["limloc"], res["methods"]["image-only"]
-    gaps = {k: lim["recall"][k] - img["recall"][k] for k in FINE}
-    assert max(gaps.values()) >= 12.0, gaps
-
-
-@pytest.mark.xfail(reason="the issue's +20 points: measured +22 at (1 cm, 1 deg) (80 vs 58 %), one query above "
-                   "the target; kept non-strict since a fresh import can move a query", strict=False)
 def test_limloc_leads_image_only_by_20_points(realdata_eval):
+    """The issue's target at the finest threshold that separates the maps (measured: +22 at
+    (1 cm, 1 deg), 80 vs 58 %, on a cached and on a fresh import)."""
     _, res = realdata_eval
     lim, img = res["methods"]["limloc"], res["methods"]["image-only"]
     gaps = {k: lim["recall"][k] - img["recall"][k] for k in FINE}
     assert max(gaps.values()) >= 20.0, gaps
 
 
-@pytest.mark.xfail(reason="one room with few occluders: No-HPR measured 4 points below LiM-Loc at (1 cm, 1 deg) "
-                   "(76 vs 80 %) and level elsewhere: two queries, about the run-to-run variation", strict=False)
 def test_no_hpr_below_limloc(realdata_eval):
+    """Measured 76 vs 80 % at (1 cm, 1 deg), level elsewhere: one room with few occluders, where the
+    splatted virtual image already hides most of what HPR removes."""
     _, res = realdata_eval
     lim, nohpr = res["methods"]["limloc"], res["methods"]["no-hpr"]
     assert sum(nohpr["recall"][k] for k in FINE) < sum(lim["recall"][k] for k in FINE)
