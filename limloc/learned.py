@@ -16,11 +16,19 @@ Conventions at this boundary:
   so the features do not depend on whether a caller loaded the image in colour or in grayscale
   (the map builders load grayscale; the viewer and RIR load colour).
 - Keypoints come back float32 with pixel centres at integer coordinates (the project's
-  convention). kornia's ALIKED, DISK and XFeat already report them so (DISK: integer pixels;
-  ALIKED: ``(W - 1) (k + 1) / 2`` of ``align_corners=True`` grids; XFeat: resize-aware pixel
-  centres); only our own downscaling of large images maps them back, through pixel centres:
-  ``x = (x' + 0.5) * W / W' - 0.5``. ``tests/test_learned.py`` pins this with mirrored and shifted
-  images.
+  convention). kornia's ALIKED, DISK and XFeat already report them so: each keypoint is a
+  score-map index (plus, for ALIKED, a soft-argmax residual in ``[-r, r]``) at full resolution;
+  ALIKED's ``[-1, 1]`` coordinates are ``2 x / (W - 1) - 1`` and are mapped back by
+  ``(W - 1) (k + 1) / 2``, the identity on indices (the same as the authors' port, keypoint for
+  keypoint); XFeat's pixels of its resize to multiples of 32 go through pixel centres. Only our own
+  downscaling of large images maps them back, also through pixel centres:
+  ``x = (x' + 0.5) * W / W' - 0.5``. No constant correction is applied: under a zoom, where a
+  convention offset ``b`` shows as ``(1/s - 1) b``, ALIKED's is below 0.15 px; DISK's and XFeat's
+  are about 0.4 px (learned placement: they disagree with what camera rolls imply). The networks
+  are not mirror- or rotation-equivariant (ALIKED's keypoints sit about 1.5 px to one side, in
+  image axes, of what they fire on, so a mirrored image moves them by about 3 px), which makes
+  mirror tests unfit for this. ``tests/test_learned.py`` pins the zoom offsets, the reprojection of
+  matches through exact depth, and one-pixel shifts.
 - Models run on CPU in float32, under ``torch.inference_mode``, loaded once per process per
   setting (``functools.lru_cache``). Torch threads: ``LIMLOC_TORCH_THREADS``, else half the CPUs
   this process may run on (:func:`torch_threads`).

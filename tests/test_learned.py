@@ -274,6 +274,82 @@ def test_downscaled_extraction_maps_back_through_pixel_centres(name):
     assert np.all(np.abs(np.median(off, axis=0)) < 0.05), np.median(off, axis=0)
 
 
+# Implied constant offset b (reported = true + b, px) under a pixel-centre-aligned zoom, per axis, as
+# the demo images give. SIFT's is OpenCV's (its doubled first octave is
+# halved without the half-pixel shift); a half-pixel slip in our conversion would move any of these by 0.5.
+# The learned detectors are not rotation- or mirror-equivariant (their keypoints sit up to ~1.5 px to a
+# fixed side of the structure they fire on), so mirror and rotation tests do not measure a convention.
+ZOOM_OFFSET = {"sift": (0.25, 0.25), "aliked": (-0.05, -0.13), "disk": (0.35, 0.5), "xfeat": (-0.45, -0.45)}
+
+
+def zoom_offset(name: str, scale: float) -> np.ndarray:
+    """Median implied offset b (2,) of extractor ``name`` between demo images and their ``scale`` resize."""
+    import cv2
+
+    from limloc.features import FeatureConfig, extract_features
+
+    cfg = FeatureConfig(name=name, max_keypoints=1024, resize_max=None)
+    offs = []
+    for img in (demo_gray("ref_003.jpg"), demo_gray("ref_014.jpg")):
+        h, w = img.shape
+        w2, h2 = round(w * scale), round(h * scale)
+        k = extract_features(img, cfg).keypoints.astype(np.float64)
+        kz = extract_features(cv2.resize(img, (w2, h2), interpolation=cv2.INTER_LINEAR), cfg).keypoints
+        back = (kz.astype(np.float64) + 0.5) / [w2 / w, h2 / h] - 0.5  # through pixel centres
+        off, frac = nearest_offsets(k, back, 1.5)
+        assert frac > 0.2, frac  # xfeat repeats least
+        offs.append(off)
+    return np.median(np.concatenate(offs), axis=0) / (1.0 / scale - 1.0)  # back - k = (1/s - 1) b
+
+
+@needs_learned
+@pytest.mark.parametrize("name", ("sift",) + LEARNED)
+@pytest.mark.parametrize("scale", (1.3, 0.77))
+def test_keypoint_pixel_convention_under_zoom(name, scale):
+    """A constant offset of the pixel convention shows under zoom as (1/s - 1) b; pinned per model (ZOOM_OFFSET)."""
+    b = zoom_offset(name, scale)
+    tol = 0.06 if name == "sift" else 0.2
+    assert np.all(np.abs(b - ZOOM_OFFSET[name]) < tol), b
+
+
+@needs_learned
+@pytest.mark.parametrize("name", ("sift",) + LEARNED)
+def test_matched_keypoints_reproject_without_offset(name):
+    """Ground truth: reference keypoints lifted with the exact depth and projected into the other view land on
+    their LightGlue (nn for sift) matches, with no systematic offset."""
+    from limloc.dataset import load_dataset
+    from limloc.features import FeatureConfig, extract_features
+    from limloc.matching import match_features
+
+    refs = {v.name: v for v in load_dataset(DEMO).references}
+    cfg = FeatureConfig(name=name, max_keypoints=1024)
+    res = []
+    for na, nb in (("ref_000.jpg", "ref_001.jpg"), ("ref_010.jpg", "ref_011.jpg")):
+        a, b = refs[na], refs[nb]
+        fa, fb = (extract_features(v.load_image(grayscale=True), cfg) for v in (a, b))
+        m = match_features(fa, fb, MatcherConfig(), name)
+        ka, kb = fa.keypoints[m.pairs[:, 0]].astype(np.float64), fb.keypoints[m.pairs[:, 1]].astype(np.float64)
+        depth = a.load_depth()
+        # bilinear depth at the keypoint, away from depth edges (where it mixes two surfaces)
+        x0, y0 = np.floor(ka).astype(int).T
+        inside = (x0 >= 0) & (y0 >= 0) & (x0 < depth.shape[1] - 1) & (y0 < depth.shape[0] - 1)
+        x0, y0, ka, kb = x0[inside], y0[inside], ka[inside], kb[inside]
+        quad = np.stack([depth[y0, x0], depth[y0, x0 + 1], depth[y0 + 1, x0], depth[y0 + 1, x0 + 1]], 1)
+        fx, fy = ka[:, 0] - x0, ka[:, 1] - y0
+        z = (quad[:, 0] * (1 - fx) * (1 - fy) + quad[:, 1] * fx * (1 - fy) + quad[:, 2] * (1 - fx) * fy
+             + quad[:, 3] * fx * fy)
+        smooth = (quad.min(1) > 0) & (quad.max(1) - quad.min(1) < 0.02)
+        xyz_cam = a.camera.unproject(ka[smooth]) * z[smooth, None]
+        world = (xyz_cam - a.pose.t) @ a.pose.R  # R^T (x - t)
+        uv, ok = b.camera.project(b.pose.transform(world))
+        r = kb[smooth][ok] - uv[ok]
+        res.append(r[np.linalg.norm(r, axis=1) < 2.0])
+    r = np.concatenate(res)
+    assert len(r) > 150, len(r)
+    assert np.all(np.abs(np.median(r, axis=0)) < 0.1), np.median(r, axis=0)
+    assert np.median(np.linalg.norm(r, axis=1)) < (1.0 if name == "xfeat" else 0.6)  # xfeat: coarser
+
+
 # ---------------------------------------------------------------------------- matching
 
 
