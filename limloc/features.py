@@ -155,9 +155,16 @@ def to_gray(image: np.ndarray) -> np.ndarray:
     return image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
 
 
+# OpenCV's SIFT detects on a 2x upsampled first octave and halves those coordinates without the
+# half-pixel shift, so its keypoints sit +0.25 px off in both axes (measured under zoom, rotation,
+# mirroring and camera roll on the demo scene: 0.25 every time).
+SIFT_OFFSET_PX = 0.25
+
+
 @register_extractor("sift")
 def extract_sift(image: np.ndarray, config: FeatureConfig) -> Features:
-    """OpenCV SIFT; keypoints are OpenCV's (pixel centres at integers), scores its responses."""
+    """OpenCV SIFT; keypoints in our convention (pixel centres at integers: OpenCV's minus
+    SIFT_OFFSET_PX), scores its responses."""
     import cv2
 
     gray = to_gray(image)
@@ -172,7 +179,7 @@ def extract_sift(image: np.ndarray, config: FeatureConfig) -> Features:
     size = (gray.shape[1], gray.shape[0])
     if not kps:
         return empty_features(128, size)
-    kp = cv2.KeyPoint_convert(kps).astype(np.float32).reshape(-1, 2)
+    kp = (cv2.KeyPoint_convert(kps).reshape(-1, 2) - SIFT_OFFSET_PX).astype(np.float32)
     scores = np.array([k.response for k in kps], dtype=np.float32)
     desc = root_sift(desc) if config.root_sift else desc.astype(np.float32)
     return Features(kp, desc, scores, size)

@@ -183,3 +183,29 @@ def test_h5_errors(tmp_path):
         h["a.png/descriptors"] = np.zeros((8, 5), np.float32)
     with pytest.raises(LimlocError, match="descriptors"):
         read_features_h5(path)
+
+
+@pytest.mark.parametrize("scale", (1.5, 0.7))
+def test_sift_keypoints_follow_the_pixel_centre_convention_under_zoom(demo_dataset, scale):
+    """A constant convention offset b shows between an image and its resize as (1/s - 1) b once
+    the resized keypoints are mapped back through pixel centres; OpenCV's own SIFT has b = +0.25 px
+    in both axes (halved upsampled octave), which extract_sift removes."""
+    from scipy.spatial import cKDTree
+
+    from limloc.features import FeatureConfig, extract_features
+
+    cfg = FeatureConfig(max_keypoints=1500)
+    offs = []
+    for name in ("ref_003.jpg", "ref_014.jpg"):
+        img = cv2.imread(str(demo_dataset / "reference" / "images" / name), cv2.IMREAD_GRAYSCALE)
+        h, w = img.shape
+        w2, h2 = round(w * scale), round(h * scale)
+        k = extract_features(img, cfg).keypoints.astype(np.float64)
+        kz = extract_features(cv2.resize(img, (w2, h2), interpolation=cv2.INTER_LINEAR), cfg).keypoints
+        back = (kz.astype(np.float64) + 0.5) / [w2 / w, h2 / h] - 0.5
+        d, i = cKDTree(back).query(k)
+        ok = d < 1.5
+        assert ok.mean() > 0.2
+        offs.append(back[i[ok]] - k[ok])
+    b = np.median(np.concatenate(offs), axis=0) / (1.0 / scale - 1.0)
+    assert np.all(np.abs(b) < 0.06), b

@@ -279,7 +279,7 @@ def test_downscaled_extraction_maps_back_through_pixel_centres(name):
 # halved without the half-pixel shift); a half-pixel slip in our conversion would move any of these by 0.5.
 # The learned detectors are not rotation- or mirror-equivariant (their keypoints sit up to ~1.5 px to a
 # fixed side of the structure they fire on), so mirror and rotation tests do not measure a convention.
-ZOOM_OFFSET = {"sift": (0.25, 0.25), "aliked": (-0.05, -0.13), "disk": (0.35, 0.5), "xfeat": (-0.45, -0.45)}
+ZOOM_OFFSET = {"sift": (0.0, 0.0), "aliked": (-0.05, -0.13), "disk": (0.35, 0.5), "xfeat": (-0.45, -0.45)}
 
 
 def zoom_offset(name: str, scale: float) -> np.ndarray:
