@@ -13,7 +13,7 @@ Measured on every third reference (9 of 26) with :mod:`limloc.synthetic`:
   few millimetres to a centimetre beside the ray on this 1.9 cm cloud).
 
 Measured with the defaults: 99.4 % of the points behind another object and 98.1 % of all hidden
-points absent; 99.1 % of lifted points within 1 mm of the surface's plane, 99.0 % within 1 mm of
+points absent; 99.0 % of lifted points within 1 mm of the surface's plane, 98.9 % within 1 mm of
 the true point. What is left sits on silhouettes, where the true edge lies somewhere between the
 last point of the front surface and the first of the one behind.
 """
@@ -89,6 +89,6 @@ def test_lifted_points_on_the_true_surface(measured):
 
 
 @pytest.mark.xfail(reason="open: about 1 % of lifted keypoints sit on silhouettes, where a sampled "
-                   "cloud cannot tell which surface the ray hits (measured 98.99 %)", strict=False)
+                   "cloud cannot tell which surface the ray hits (measured 98.9 %)", strict=False)
 def test_every_lifted_point_within_1mm_of_the_true_point(measured):
     assert measured["point_1mm"] >= 0.99, measured

@@ -49,8 +49,8 @@ def test_limloc_not_behind_image_only_at_fine_thresholds(realdata_eval):
 
 
 def test_limloc_leads_image_only_by_20_points(realdata_eval):
-    """The issue's target at the finest threshold that separates the maps (measured: +22 at
-    (1 cm, 1 deg), 80 vs 58 %, on a cached and on a fresh import)."""
+    """The issue's target at the finest threshold that separates the maps (measured: +20 at
+    (1 cm, 1 deg), 76 vs 56 %)."""
     _, res = realdata_eval
     lim, img = res["methods"]["limloc"], res["methods"]["image-only"]
     gaps = {k: lim["recall"][k] - img["recall"][k] for k in FINE}
@@ -58,8 +58,8 @@ def test_limloc_leads_image_only_by_20_points(realdata_eval):
 
 
 def test_no_hpr_below_limloc(realdata_eval):
-    """Measured 76 vs 80 % at (1 cm, 1 deg), level elsewhere: one room with few occluders, where the
-    splatted virtual image already hides most of what HPR removes."""
+    """Measured 98 vs 100 % at (3-10 cm, 1 deg), level elsewhere: one room with few occluders, where
+    the splatted virtual image already hides most of what HPR removes."""
     _, res = realdata_eval
     lim, nohpr = res["methods"]["limloc"], res["methods"]["no-hpr"]
     assert sum(nohpr["recall"][k] for k in FINE) < sum(lim["recall"][k] for k in FINE)
