@@ -401,9 +401,9 @@ class RerunLogger:
         cloud = self._xyz if xyz is None else xyz
         if cloud is not None and cfg.max_lift_lines:
             lifted = np.flatnonzero(result.point_idx >= 0)
-            sel = lifted[_even(len(lifted), cfg.max_lift_lines)]
-            # The map's points: refined onto the rays where the build refined them.
-            ends = result.xyz[sel] if getattr(result, "xyz", None) is not None else np.asarray(cloud)[result.point_idx[sel]]
+            pick = _even(len(lifted), cfg.max_lift_lines)
+            sel = lifted[pick]
+            ends = result.points(cloud)[pick]  # the map's points (refined where the build refined them)
             strips = np.stack([np.broadcast_to(pose.center, ends.shape), ends], axis=1).astype(np.float32)
             self.rec.log(f"world/lifts/{name}", rr.LineStrips3D(strips, class_ids=fates[sel], radii=-0.5))
         self.rec.log("metrics/image/lift_ratio", rr.Scalars(result.lift_ratio))
