@@ -282,7 +282,7 @@ def triangulate_map(views, features: dict[str, Features], config: BaselineConfig
     st.pairs = len(pairs)
     t1 = time.perf_counter()
     pm = []
-    matcher = resolve_matcher(config.matcher, config.features.name)
+    matcher = resolve_matcher(config.matcher, config.features)
     it = pairs.tolist()
     if progress:
         from tqdm import tqdm

@@ -89,6 +89,11 @@ class FeatureConfig:
         reference threshold 0.2 leaves about 480 keypoints on a 640 x 480 Kinect image, too few for
         LiM-Loc: on 7-Scenes redkitchen it localized worse than SIFT.
     xfeat_threshold: XFeat's heatmap threshold (the reference 0.05).
+    superpoint_weights: path of the SuperPoint weight file (``superpoint_v1.pth`` layout); required
+        for ``superpoint``, whose weights are not shipped (nothing is downloaded).
+    superpoint_lightglue_weights: path of the LightGlue checkpoint trained on SuperPoint
+        (``superpoint_lightglue.pth``); required to match superpoint features with LightGlue. Kept
+        here, with the features, so that a map's stats.json records both files for localization.
     """
 
     name: str = "sift"
@@ -101,6 +106,8 @@ class FeatureConfig:
     resize_max: int | None = 1024
     aliked_threshold: float = 0.0
     xfeat_threshold: float = 0.05
+    superpoint_weights: str | None = None
+    superpoint_lightglue_weights: str | None = None
 
     def __post_init__(self):
         mk = self.max_keypoints
@@ -113,6 +120,10 @@ class FeatureConfig:
             v = getattr(self, k)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not (0.0 <= v < 1.0):
                 raise LimlocError(f"{k} must be in [0, 1), got {v}")
+        for k in ("superpoint_weights", "superpoint_lightglue_weights"):
+            v = getattr(self, k)
+            if v is not None and (not isinstance(v, str) or not v):
+                raise LimlocError(f"{k} must be a file path or None, got {v!r}")
         if self.name not in EXTRACTORS:
             raise LimlocError(
                 f"unknown feature extractor {self.name!r} (known: {', '.join(sorted(EXTRACTORS))})"
@@ -192,6 +203,7 @@ def _register_learned(name: str) -> None:
         kp, desc, scores = extract_learned(
             image, name, int(config.max_keypoints), config.resize_max,
             aliked_threshold=float(config.aliked_threshold), xfeat_threshold=float(config.xfeat_threshold),
+            superpoint_weights=config.superpoint_weights,
         )
         return Features(kp, desc, scores, (image.shape[1], image.shape[0]))
 
@@ -209,14 +221,20 @@ def is_learned(name: str) -> bool:
     return name in LEARNED_EXTRACTORS
 
 
-def require_extractor(name: str) -> None:
-    """Raise the one-line LimlocError of a missing learned extra before any work starts."""
+def require_extractor(name: str, config: "FeatureConfig | None" = None) -> None:
+    """Raise the one-line LimlocError of a missing learned extra (or, with ``config``, of a missing
+    user-supplied weight file) before any work starts."""
     if name not in EXTRACTORS:
         raise LimlocError(f"unknown feature extractor {name!r} (known: {', '.join(sorted(EXTRACTORS))})")
     if is_learned(name):
-        from .learned import require
+        from .learned import require, user_weights_file
 
         require()
+        if name == "superpoint" and config is not None:
+            user_weights_file(config.superpoint_weights, "SuperPoint", "--superpoint-weights")
+            if config.superpoint_lightglue_weights is not None:
+                user_weights_file(config.superpoint_lightglue_weights, "superpoint LightGlue",
+                                  "--superpoint-lightglue-weights")
 
 
 def empty_features(dim: int, image_size: tuple[int, int]) -> Features:

@@ -243,7 +243,7 @@ def collect_correspondences(
         kp_idx (K,) int64 query keypoint index, rows (K,) int64 rows of lmap.xyz, unique pairs;
         {ref name: Matches} (all matches, lifted or not).
     """
-    matcher = resolve_matcher(matcher, lmap.feature_name)
+    matcher = resolve_matcher(matcher, lmap.feature_config or lmap.feature_name)
     all_matches = {ref: match_features(query_features, lmap.features[ref], matcher) for ref in ref_names}
     kp, rows = correspondences_of(all_matches, lmap, ref_names)
     return kp, rows, all_matches
@@ -293,7 +293,7 @@ def resolve_config(config: LocalizeConfig, lmap: LocalizationMap) -> LocalizeCon
             f"map features are {lmap.feature_config.name} but queries would use {features.name}: "
             "localize with the map's feature type (drop --features)"
         )
-    return replace(config, features=features, matcher=resolve_matcher(config.matcher, features.name))
+    return replace(config, features=features, matcher=resolve_matcher(config.matcher, features))
 
 
 class Localizer:
@@ -473,7 +473,7 @@ def export_hloc(out_dir: str | os.PathLike, map_dir: str | os.PathLike | None, l
         raise LimlocError(f"{out}: query names also name references: {sorted(clash)[:3]}")
     write_features_h5(out / "features.h5", {**lmap.features, **query_features})
     pairs, matches = [], {}
-    matcher = resolve_matcher(matcher, lmap.feature_name)
+    matcher = resolve_matcher(matcher, lmap.feature_config or lmap.feature_name)
     for r in results:
         for ref, _ in r.retrieved:
             pairs.append((r.name, ref))

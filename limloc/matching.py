@@ -31,7 +31,7 @@ NORM_SPREAD = 1e-4
 
 MATCHERS = ("auto", "nn", "lightglue", "lighterglue")
 # Learned matcher -> the feature types it has checkpoints for.
-GLUE_FEATURES = {"lightglue": ("aliked", "disk"), "lighterglue": ("xfeat",)}
+GLUE_FEATURES = {"lightglue": ("aliked", "disk", "superpoint"), "lighterglue": ("xfeat",)}
 
 
 @dataclass(frozen=True)
@@ -47,6 +47,8 @@ class MatcherConfig:
     filter_threshold: (lightglue) minimum match confidence (the reference 0.1).
     depth_confidence, width_confidence: (lightglue) early stopping and point pruning, -1
         disables; None takes the checkpoint's reference setting.
+    weights: (lightglue) a checkpoint file instead of the shipped one; required for superpoint
+        (:func:`resolve_matcher` takes it from the features' ``superpoint_lightglue_weights``).
     """
 
     ratio: float | None = 0.8
@@ -57,6 +59,7 @@ class MatcherConfig:
     filter_threshold: float = 0.1
     depth_confidence: float | None = None
     width_confidence: float | None = None
+    weights: str | None = None
 
     def __post_init__(self):
         if self.name not in MATCHERS:
@@ -86,14 +89,18 @@ def default_matcher(feature_name: str | None) -> str:
     return "nn"
 
 
-def resolve_matcher(config: MatcherConfig, feature_name: str | None) -> MatcherConfig:
+def resolve_matcher(config: MatcherConfig, features) -> MatcherConfig:
     """A concrete matcher config (name != auto; ``features`` set for learned matchers).
 
     Args:
-        feature_name: the extractor that produced the features to be matched (None: unknown, SIFT-like).
+        features: the extractor that produced the features to be matched: its name, or its
+            :class:`limloc.features.FeatureConfig` (which also names user-supplied LightGlue
+            weights); None: unknown, SIFT-like.
     Raises:
-        LimlocError: a learned matcher asked for features it has no checkpoint for.
+        LimlocError: a learned matcher asked for features it has no checkpoint for, or for
+            superpoint without a checkpoint file.
     """
+    feature_name = getattr(features, "name", features)
     name = default_matcher(feature_name) if config.name == "auto" else config.name
     if name in GLUE_FEATURES:
         feats = config.features or feature_name
@@ -101,8 +108,14 @@ def resolve_matcher(config: MatcherConfig, feature_name: str | None) -> MatcherC
             raise LimlocError(
                 f"matcher {name} has weights for {', '.join(GLUE_FEATURES[name])} features, not {feats or 'unknown'}"
             )
-        return replace(config, name=name, features=feats)
-    return replace(config, name=name, features=None)
+        weights = config.weights
+        if weights is None and feats == "superpoint":
+            weights = getattr(features, "superpoint_lightglue_weights", None)
+            if weights is None:
+                raise LimlocError("superpoint LightGlue weights are not shipped and never downloaded: "
+                                  "pass --superpoint-lightglue-weights PATH (or --matcher nn)")
+        return replace(config, name=name, features=feats, weights=weights)
+    return replace(config, name=name, features=None, weights=None)
 
 
 @dataclass(frozen=True)
@@ -224,6 +237,7 @@ def match_features(f0, f1, config: MatcherConfig = MatcherConfig(), feature_name
     pairs, scores = glue_match(
         f0.keypoints, f0.descriptors, f0.image_size, f1.keypoints, f1.descriptors, f1.image_size,
         config.features, config.filter_threshold, config.depth_confidence, config.width_confidence,
+        config.weights,
     )
     return Matches(pairs, scores)
 

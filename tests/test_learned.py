@@ -68,7 +68,7 @@ def test_default_matchers_and_resolution():
 def test_bad_matcher_configs():
     with pytest.raises(LimlocError, match="unknown matcher"):
         MatcherConfig(name="superglue")
-    with pytest.raises(LimlocError, match="weights for aliked, disk features, not sift"):
+    with pytest.raises(LimlocError, match="weights for aliked, disk, superpoint features, not sift"):
         resolve_matcher(MatcherConfig(name="lightglue"), "sift")
     with pytest.raises(LimlocError, match="not xfeat"):
         MatcherConfig(name="lightglue", features="xfeat")
@@ -94,7 +94,7 @@ def test_cli_rejects_impossible_feature_and_matcher_choices(tmp_path, capsys):
     from limloc.cli import main
 
     assert main(["evaluate", str(DEMO), str(tmp_path / "e"), "--features", "sift", "--matcher", "lightglue"]) == 2
-    assert "matcher lightglue has weights for aliked, disk features, not sift" in capsys.readouterr().err
+    assert "matcher lightglue has weights for aliked, disk, superpoint features, not sift" in capsys.readouterr().err
     assert main(["evaluate", str(DEMO), str(tmp_path / "e"), "--features", "sift,orb"]) == 2
     assert "unknown feature extractors ['orb']" in capsys.readouterr().err
     assert not (tmp_path / "e").exists()

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-
+from .build_map import add_weight_arguments, weights_from_args
 from .reduce import add_rir_arguments, rir_config_from_args
 
 
@@ -18,11 +18,12 @@ def register(sub) -> None:
     p.add_argument("--features", default="sift",
                    help=f"comma-separated extractors from {','.join(sorted(EXTRACTORS))}; each method runs once per "
                         "extractor, keyed <method>+<extractor> in results.json when several are given "
-                        "(aliked, disk, xfeat need the learned extra: make test-learned)")
+                        "(aliked, disk, xfeat, superpoint need the learned extra: make test-learned; superpoint "
+                        "also --superpoint-weights and --superpoint-lightglue-weights)")
     p.add_argument("--max-keypoints", type=int, default=FeatureConfig().max_keypoints,
                    help=f"keypoints per image, strongest first (default {FeatureConfig().max_keypoints})")
     p.add_argument("--matcher", choices=MATCHERS, default="auto",
-                   help="auto: each extractor's own (nn for sift, lightglue for aliked/disk, lighterglue for xfeat)")
+                   help="auto: each extractor's own (nn for sift, lightglue for aliked/disk/superpoint, lighterglue for xfeat)")
     p.add_argument("--nearest-refs", type=int, default=LocalizeConfig().nearest_refs,
                    help="re-estimate each pose from this many matched references nearest to the first estimate "
                         f"(0: off; default {LocalizeConfig().nearest_refs})")
@@ -34,12 +35,15 @@ def register(sub) -> None:
     p.add_argument("--max-queries", type=int, default=None, help="evaluate only the first N queries (by name)")
     p.add_argument("--reference-every", type=int, default=1, help="use every N-th reference image (by name)")
     add_rir_arguments(p, prefix="rir-")
+    add_weight_arguments(p)
     p.add_argument("--rerun", metavar="PATH.rrd", help="record the LiM-Loc map's build and its queries for rerun")
     p.add_argument("--rerun-serve", action="store_true", help="stream to a rerun viewer on 127.0.0.1")
     p.set_defaults(func=run)
 
 
 def run(args) -> int:
+    from dataclasses import replace
+
     from ..evaluate import EvalConfig, format_markdown, parse_features, run_evaluation
     from ..features import FeatureConfig, require_extractor
     from ..localize import LocalizeConfig
@@ -47,12 +51,13 @@ def run(args) -> int:
 
     methods = [m.strip() for m in args.methods.split(",") if m.strip()]
     features = parse_features(args.features)
-    for f in features:  # a missing learned extra or an impossible matcher fails here, before any work
-        require_extractor(f)
-        resolve_matcher(MatcherConfig(name=args.matcher), f)
+    template = FeatureConfig(max_keypoints=args.max_keypoints, **weights_from_args(args))
+    for f in features:  # a missing learned extra, weight file or an impossible matcher fails here, before any work
+        require_extractor(f, replace(template, name=f))
+        resolve_matcher(MatcherConfig(name=args.matcher), replace(template, name=f))
     config = EvalConfig(max_queries=args.max_queries, reference_every=args.reference_every,
                         rir=rir_config_from_args(args, prefix="rir-"),
-                        features=FeatureConfig(max_keypoints=args.max_keypoints),
+                        features=template,
                         localize=LocalizeConfig(matcher=MatcherConfig(name=args.matcher), nearest_refs=args.nearest_refs,
                                                 ransac_max_error_px=args.ransac_px))
     from ..rerun_log import recording

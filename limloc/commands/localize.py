@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from ..localize import LocalizeConfig
 from ..matching import MATCHERS
+from .build_map import add_weight_arguments, weights_from_args
 
 DEFAULTS = LocalizeConfig()
 
@@ -25,8 +26,9 @@ def register(sub) -> None:
                    help="feature extractor (default: the one recorded in MAPDIR/stats.json, else sift); "
                         "it must be the map's")
     p.add_argument("--matcher", choices=MATCHERS, default="auto",
-                   help="auto: the map's feature type's own (nn for sift, lightglue for aliked/disk, "
+                   help="auto: the map's feature type's own (nn for sift, lightglue for aliked/disk/superpoint, "
                         "lighterglue for xfeat)")
+    add_weight_arguments(p)
     p.add_argument("--max-queries", type=int, default=None, help="localize only the first N queries (by name)")
     p.add_argument("--rerun", metavar="PATH.rrd", help="record every query (poses, inliers, errors) for the rerun viewer")
     p.add_argument("--rerun-serve", action="store_true", help="stream to a rerun viewer on 127.0.0.1")
@@ -51,15 +53,17 @@ def _run(args, log) -> int:
     from ..localize import Localizer, export_hloc, localize_queries, map_feature_config, write_run
 
     from ..features import FeatureConfig, require_extractor
-    from ..matching import MatcherConfig
+    from ..matching import MatcherConfig, resolve_matcher
 
     features = map_feature_config(args.map)
     if args.features is not None:
         features = replace(features or FeatureConfig(), name=args.features)
-    require_extractor((features or FeatureConfig()).name)  # a missing learned extra fails before any work
+    features = replace(features or FeatureConfig(), **weights_from_args(args, features))  # the flags override the map's
+    require_extractor(features.name, features)  # a missing learned extra or weight file fails before any work
+    matcher = MatcherConfig(name=args.matcher)
+    resolve_matcher(matcher, features)
     config = LocalizeConfig(retrieval=args.retrieval, top_k=args.top_k, nearest_refs=args.nearest_refs,
-                            ransac_max_error_px=args.ransac_px,
-                            features=features, matcher=MatcherConfig(name=args.matcher))
+                            ransac_max_error_px=args.ransac_px, features=features, matcher=matcher)
     ds = load_dataset(args.dataset)
     if not ds.queries:
         raise LimlocError(f"{ds.root}: no query images")
