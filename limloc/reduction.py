@@ -8,19 +8,34 @@ O_ij = F_ij / min(n_i, n_j) (n: keypoints matched), which does not depend on how
 place is. A pair is redundant when C_ij >= cos_threshold, F_ij >= min_inliers and
 O_ij >= min_overlap; of a redundant pair the image with fewer keypoints goes.
 
-Selection is greedy: images are visited from most to fewest keypoints and an image is removed
-when it is redundant with an already kept image, so every removed image has a kept partner in
-its own cell whose view covers it (a cell is never emptied) and the kept images are pairwise
-non-redundant.
+Two greedy, deterministic selections; in both every removed image has a kept partner in its own
+cell with which it is redundant (so a cell is never emptied and no image that is the only view of
+some region, by these metrics, goes):
+
+- ``cover`` (default): a small dominating set of the redundancy graph. Repeatedly keep the image
+  that covers the most images not yet covered (itself and its redundant partners), more
+  keypoints first on ties; an image never kept is removed, its partner the first kept image that
+  covered it. Redundancy is a local notion, so chains matter: under ``pairwise`` an image removed
+  by a neighbour stops covering anything, and the kept set drifts towards textured images with
+  gaps between them; ``cover`` keeps the images central to their neighbourhoods. On 7-Scenes
+  redkitchen (225 references) it kept fewer images than ``pairwise`` at the same thresholds and
+  localized better than uniform thinning to the same count (see the README). It needs F_ij of
+  every same-cell pair with C_ij >= cos_threshold.
+- ``pairwise``: the paper's rule read literally. Images are visited from most to fewest
+  keypoints and an image is removed when it is redundant with an already kept image, so of a
+  redundant pair the image with fewer keypoints goes and the kept images are pairwise
+  non-redundant.
 
 The metrics of all pairs are computed once (:func:`compute_pair_metrics`) and thresholded many
 times (:func:`select`), so an interactive slider can re-run the selection in milliseconds. A
-single selection (:func:`reduce_views`) matches only the pairs the greedy visit asks about
-(an image against the kept images that could explain its removal), with the same result.
+single selection (:func:`reduce_views`) matches only the pairs it can use: with ``pairwise``
+those the greedy visit asks about (an image against the kept images that could explain its
+removal), with ``cover`` the same-cell pairs with C_ij >= cos_threshold.
 """
 
 from __future__ import annotations
 
+import heapq
 import json
 import os
 import time
@@ -52,6 +67,7 @@ class RIRConfig:
     match_min_cos: :func:`compute_pair_metrics` never matches pairs whose C_ij is below this
         (they can never be redundant for any cos_threshold >= match_min_cos); bounds the cost.
     max_keypoints: strongest keypoints per image used for F_ij (matching cost).
+    selection: ``cover`` or ``pairwise`` (module docstring).
     """
 
     cell_size: float = 2.0
@@ -59,14 +75,16 @@ class RIRConfig:
     up_axis: int = 2
     cos_threshold: float = 0.95
     min_inliers: int = 100
-    min_overlap: float = 0.25
+    min_overlap: float = 0.33
     epipolar_px: float = 4.0
     match_min_cos: float = 0.5
     max_keypoints: int = 2048
     matcher: MatcherConfig = field(default_factory=MatcherConfig)
+    selection: str = "cover"
 
     def __post_init__(self):
         check_thresholds(self.cos_threshold, self.min_inliers, self.min_overlap)
+        check_selection(self.selection)
         if not (np.isfinite(self.cell_size) and self.cell_size > 0):
             raise LimlocError(f"RIR cell size must be a positive number of metres, got {self.cell_size}")
         if self.grid not in ("2d", "3d"):
@@ -79,6 +97,14 @@ class RIRConfig:
             raise LimlocError(f"RIR match_min_cos must be in [-1, 1], got {self.match_min_cos}")
         if self.max_keypoints <= 0:
             raise LimlocError(f"RIR max_keypoints must be positive, got {self.max_keypoints}")
+
+
+SELECTIONS = ("cover", "pairwise")
+
+
+def check_selection(selection: str) -> None:
+    if selection not in SELECTIONS:
+        raise LimlocError(f"RIR selection must be one of {', '.join(SELECTIONS)}, got {selection!r}")
 
 
 def check_thresholds(cos_threshold: float, min_inliers: float, min_overlap: float = 0.0) -> None:
@@ -131,6 +157,7 @@ class Selection:
     cos_threshold: float
     min_inliers: int
     min_overlap: float = 0.0
+    selection: str = "cover"
 
     @property
     def kept_names(self) -> list[str]:
@@ -269,6 +296,48 @@ def _greedy(names, keypoints, i, j, cos, cos_threshold: float, redundant: Callab
     return kept, removed
 
 
+def _cover(names, keypoints, i, j, redundant: np.ndarray):
+    """Greedy dominating set of the graph whose edges are the pairs ``redundant`` ((P,) bool).
+
+    Lazy evaluation: a candidate's gain (images it would newly cover) only shrinks, so a popped
+    entry whose gain is still current is the best one. Ties: more keypoints, then name.
+    Returns kept (N,) bool and [(removed, partner, pair)] in the order images were covered.
+    """
+    n = len(names)
+    partners: list[list[tuple[int, int]]] = [[] for _ in range(n)]
+    for p in np.flatnonzero(redundant).tolist():
+        a, b = int(i[p]), int(j[p])
+        partners[a].append((b, p))
+        partners[b].append((a, p))
+    covered = np.zeros(n, bool)
+    kept = np.zeros(n, bool)
+    order = greedy_order(names, keypoints)  # the tie-break, as a rank
+    rank = np.empty(n, np.int64)
+    rank[order] = np.arange(n)
+
+    def gain(k: int) -> int:
+        return int(not covered[k]) + sum(1 for q, _ in partners[k] if not covered[q])
+
+    heap = [(-gain(k), int(rank[k]), k) for k in range(n)]
+    heapq.heapify(heap)
+    by = {}
+    while heap and not covered.all():
+        g, r, k = heapq.heappop(heap)
+        now = gain(k)
+        if now != -g:
+            if now > 0:
+                heapq.heappush(heap, (-now, r, k))
+            continue
+        kept[k] = True
+        covered[k] = True
+        for q, p in sorted(partners[k], key=lambda x: rank[x[0]]):
+            if not covered[q]:
+                covered[q] = True
+                by[q] = (k, p)
+    removed = [(q, k, p) for q, (k, p) in by.items() if not kept[q]]
+    return kept, removed
+
+
 def _removal(metrics: PairMetrics, k: int, q: int, p: int) -> dict:
     return {
         "removed": metrics.names[k],
@@ -282,24 +351,33 @@ def _removal(metrics: PairMetrics, k: int, q: int, p: int) -> dict:
     }
 
 
-def select(metrics: PairMetrics, cos_threshold: float, min_inliers: float, min_overlap: float = 0.0) -> Selection:
-    """Threshold cached metrics (see the module docstring for the greedy rule). Deterministic."""
+def select(metrics: PairMetrics, cos_threshold: float, min_inliers: float, min_overlap: float = 0.0,
+           selection: str = "cover") -> Selection:
+    """Threshold cached metrics (see the module docstring for the two greedy rules). Deterministic."""
     check_thresholds(cos_threshold, min_inliers, min_overlap)
+    check_selection(selection)
     if cos_threshold < metrics.match_min_cos - 1e-12:
         raise LimlocError(
             f"RIR cos threshold {cos_threshold} is below {metrics.match_min_cos}, the lowest value "
             "the cached metrics were computed for"
         )
+    if metrics.only_for is not None and selection == "cover":
+        raise LimlocError("RIR metrics matched for one pairwise selection cannot answer a cover selection; "
+                          "compute_pair_metrics gives metrics for any threshold")
     if metrics.only_for is not None and not np.allclose(metrics.only_for, (cos_threshold, min_inliers, min_overlap)):
         raise LimlocError(
             f"RIR metrics were matched for the thresholds {metrics.only_for} only; "
             "compute_pair_metrics gives metrics for any threshold"
         )
     ok = (metrics.inliers >= 0) & (metrics.inliers >= min_inliers) & (metrics.overlap >= min_overlap)
-    kept, removed = _greedy(metrics.names, metrics.keypoints, metrics.i, metrics.j, metrics.cos, cos_threshold,
-                            lambda p: bool(ok[p]))
+    if selection == "cover":
+        kept, removed = _cover(metrics.names, metrics.keypoints, metrics.i, metrics.j, ok & (metrics.cos >= cos_threshold))
+    else:
+        kept, removed = _greedy(metrics.names, metrics.keypoints, metrics.i, metrics.j, metrics.cos, cos_threshold,
+                                lambda p: bool(ok[p]))
     removals = tuple(_removal(metrics, k, q, p) for k, q, p in removed)
-    return Selection(metrics.names, kept, removals, float(cos_threshold), int(min_inliers), float(min_overlap))
+    return Selection(metrics.names, kept, removals, float(cos_threshold), int(min_inliers), float(min_overlap),
+                     selection)
 
 
 def thin_uniformly(names: Sequence[str], count: int) -> list[str]:
@@ -362,12 +440,18 @@ def lazy_pair_metrics(
     config: RIRConfig = RIRConfig(),
     progress: Callable[[int, int], None] | None = None,
 ) -> tuple[Selection, PairMetrics]:
-    """One selection at the config's thresholds, matching only the pairs the greedy visit asks
-    about; same result as ``select(compute_pair_metrics(...), ...)``.
+    """One selection at the config's thresholds, matching only the pairs it can use; same result
+    as ``select(compute_pair_metrics(...), ...)``.
+
+    ``cover`` matches every same-cell pair with C_ij >= cos_threshold (its metrics then answer
+    any threshold from there up); ``pairwise`` only those its greedy visit asks about.
 
     Returns:
-        The selection and the metrics with F_ij of the matched pairs only (``only_for`` set).
+        The selection and the metrics of the matched pairs (``pairwise``: ``only_for`` set).
     """
+    if config.selection == "cover":
+        metrics = compute_pair_metrics(views, features, replace(config, match_min_cos=config.cos_threshold), progress)
+        return select(metrics, config.cos_threshold, config.min_inliers, config.min_overlap, "cover"), metrics
     names, cells, i, j, cos, reduced, used = _pair_geometry(views, features, config)
     inliers = np.full(len(i), -1, np.int64)
     overlap = np.full(len(i), -1.0)
@@ -390,7 +474,7 @@ def lazy_pair_metrics(
     metrics = PairMetrics(names, cells, keypoints, i, j, cos, inliers, config.cos_threshold, overlap, thresholds)
     removals = tuple(_removal(metrics, k, q, p) for k, q, p in removed)
     selection = Selection(names, kept, removals, float(config.cos_threshold), int(config.min_inliers),
-                          float(config.min_overlap))
+                          float(config.min_overlap), "pairwise")
     return selection, metrics
 
 

@@ -114,19 +114,21 @@ def sweep_scene(specs=None):
     return run(specs or sweep_specs(), RIRConfig(cell_size=2.0, match_min_cos=0.3))
 
 
-def test_stricter_thresholds_never_remove_more():
+@pytest.mark.parametrize("selection", ["cover", "pairwise"])
+def test_stricter_thresholds_never_remove_more(selection):
     metrics, _, _ = sweep_scene()
     assert (metrics.inliers >= 0).sum() >= 10
     prev = None
     for cos in np.linspace(0.3, 1.0, 15):
-        kept = [int(select(metrics, cos, f).kept.sum()) for f in (0, 50, 100, 200, 400, 10**9)]
+        kept = [int(select(metrics, cos, f, 0.0, selection).kept.sum()) for f in (0, 50, 100, 200, 400, 10**9)]
         assert kept == sorted(kept)  # stricter inlier threshold: never fewer kept
         if prev is not None:
             assert all(k >= p for k, p in zip(kept, prev))  # stricter cos: never fewer kept
         prev = kept
-        by_overlap = [int(select(metrics, cos, 0, o).kept.sum()) for o in (0.0, 0.1, 0.2, 0.4, 0.7, 1.0)]
+        by_overlap = [int(select(metrics, cos, 0, o, selection).kept.sum()) for o in (0.0, 0.1, 0.2, 0.4, 0.7, 1.0)]
         assert by_overlap == sorted(by_overlap)  # stricter overlap: never fewer kept
-    assert select(metrics, 0.3, 0).kept.sum() < len(metrics.names) == select(metrics, 1.0, 10**9).kept.sum()
+    assert select(metrics, 0.3, 0, 0.0, selection).kept.sum() < len(metrics.names) == \
+        select(metrics, 1.0, 10**9, 0.0, selection).kept.sum()
 
 
 def test_overlap_is_relative_to_the_smaller_image():
@@ -152,40 +154,86 @@ def test_partial_view_of_a_wider_image_is_not_redundant_by_overlap():
     assert select(metrics, 0.8, 100, 0.5).kept.all()
 
 
-def test_single_selection_matches_only_what_it_needs_and_agrees_with_select():
-    specs = sweep_specs()
-    pairs = [view_and_features(*s) for s in specs]
-    views = [v for v, _ in pairs]
-    feats = {v.name: f for v, f in pairs}
+def sweep_views():
+    pairs = [view_and_features(*s) for s in sweep_specs()]
+    return [v for v, _ in pairs], {v.name: f for v, f in pairs}
+
+
+def test_single_pairwise_selection_matches_only_what_it_needs_and_agrees_with_select():
+    views, feats = sweep_views()
     full = compute_pair_metrics(views, feats, RIRConfig(cell_size=2.0, match_min_cos=0.3))
     for cos, f, o in [(0.3, 0, 0.0), (0.6, 50, 0.0), (0.8, 100, 0.2), (0.9, 50, 0.5), (0.95, 400, 0.0)]:
-        cfg = RIRConfig(cell_size=2.0, cos_threshold=cos, min_inliers=f, min_overlap=o)
+        cfg = RIRConfig(cell_size=2.0, cos_threshold=cos, min_inliers=f, min_overlap=o, selection="pairwise")
         lazy_sel, lazy = lazy_pair_metrics(views, feats, cfg)
-        eager = select(full, cos, f, o)
+        eager = select(full, cos, f, o, "pairwise")
         assert lazy_sel.kept_names == eager.kept_names and lazy_sel.removals == eager.removals
         assert (lazy.inliers >= 0).sum() <= (full.cos >= cos).sum()
         matched = lazy.inliers >= 0
         assert (lazy.inliers[matched] == full.inliers[matched]).all()
-        # The partial metrics answer their own thresholds only.
-        assert select(lazy, cos, f, o).kept_names == eager.kept_names
+        # The partial metrics answer their own thresholds only, and no cover selection.
+        assert select(lazy, cos, f, o, "pairwise").kept_names == eager.kept_names
         with pytest.raises(LimlocError, match="thresholds"):
-            select(lazy, cos, f + 1, o)
+            select(lazy, cos, f + 1, o, "pairwise")
+        with pytest.raises(LimlocError, match="cover"):
+            select(lazy, cos, f, o, "cover")
     # A loose selection matches far fewer pairs than all that pass its cos threshold.
-    _, lazy = lazy_pair_metrics(views, feats, RIRConfig(cell_size=2.0, cos_threshold=0.3, min_inliers=0))
+    _, lazy = lazy_pair_metrics(views, feats, RIRConfig(cell_size=2.0, cos_threshold=0.3, min_inliers=0,
+                                                        selection="pairwise"))
     assert (lazy.inliers >= 0).sum() < (full.cos >= 0.3).sum()
-    sel, _, report = reduce_views(views, RIRConfig(cell_size=2.0, cos_threshold=0.6, min_inliers=50, min_overlap=0.0),
-                                  features=feats, progress=False)
-    assert sel.kept_names == select(full, 0.6, 50, 0.0).kept_names
+    sel, _, report = reduce_views(views, RIRConfig(cell_size=2.0, cos_threshold=0.6, min_inliers=50, min_overlap=0.0,
+                                                   selection="pairwise"), features=feats, progress=False)
+    assert sel.kept_names == select(full, 0.6, 50, 0.0, "pairwise").kept_names
     assert set(report["timings"]) == {"features", "matching"} and report["kept"] == sel.kept_names
+    assert report["config"]["selection"] == "pairwise"
 
 
-def test_every_removed_image_has_a_kept_partner_and_no_cell_empties():
+def test_single_cover_selection_matches_the_pairs_above_its_cos_and_agrees_with_select():
+    views, feats = sweep_views()
+    full = compute_pair_metrics(views, feats, RIRConfig(cell_size=2.0, match_min_cos=0.3))
+    for cos, f, o in [(0.3, 0, 0.0), (0.6, 50, 0.0), (0.8, 100, 0.2), (0.9, 50, 0.5)]:
+        cfg = RIRConfig(cell_size=2.0, cos_threshold=cos, min_inliers=f, min_overlap=o)
+        sel, m = lazy_pair_metrics(views, feats, cfg)
+        eager = select(full, cos, f, o)
+        assert sel.selection == eager.selection == "cover"
+        assert sel.kept_names == eager.kept_names and sel.removals == eager.removals
+        assert ((m.inliers >= 0) == (m.cos >= cos)).all()  # exactly the pairs it can use
+        # Those metrics answer any stricter threshold.
+        assert select(m, min(cos + 0.05, 1.0), f + 10, o).kept_names == select(full, min(cos + 0.05, 1.0), f + 10, o).kept_names
+    sel, _, report = reduce_views(views, RIRConfig(cell_size=2.0, cos_threshold=0.6, min_inliers=50), features=feats,
+                                  progress=False)
+    assert sel.kept_names == select(full, 0.6, 50, RIRConfig().min_overlap).kept_names
+    assert report["config"]["selection"] == "cover"
+
+
+def test_cover_keeps_no_more_than_pairwise_and_covers_every_removed_image():
     metrics, _, _ = sweep_scene()
-    sel = select(metrics, 0.5, 50)
     names = list(metrics.names)
+    ok = (metrics.inliers >= 0)
+    for cos, f in [(0.3, 0), (0.5, 50), (0.7, 100), (0.9, 200)]:
+        cover, pairwise = select(metrics, cos, f), select(metrics, cos, f, 0.0, "pairwise")
+        assert cover.kept.sum() <= pairwise.kept.sum()
+        assert len(cover.removals) == (~cover.kept).sum()
+        for r in cover.removals:
+            a, b = sorted((names.index(r["removed"]), names.index(r["kept_partner"])))
+            p = np.flatnonzero((metrics.i == a) & (metrics.j == b))[0]
+            assert cover.kept[names.index(r["kept_partner"])] and not cover.kept[names.index(r["removed"])]
+            assert ok[p] and metrics.cos[p] >= cos and metrics.inliers[p] >= f
+    # Somewhere on this chain of partial redundancies the cover is strictly smaller.
+    assert any(select(metrics, c, f).kept.sum() < select(metrics, c, f, 0.0, "pairwise").kept.sum()
+               for c in (0.3, 0.5, 0.7) for f in (0, 50, 100))
+
+
+@pytest.mark.parametrize("selection", ["cover", "pairwise"])
+def test_every_removed_image_has_a_kept_partner_and_no_cell_empties(selection):
+    metrics, _, _ = sweep_scene()
+    sel = select(metrics, 0.5, 50, 0.0, selection)
+    names = list(metrics.names)
+    assert len(sel.removals) == (~sel.kept).sum() > 0
     for r in sel.removals:
         assert sel.kept[names.index(r["kept_partner"])]
-        assert r["cos"] >= 0.5 and r["inliers"] >= 50 and r["keypoints_partner"] >= r["keypoints_removed"]
+        assert r["cos"] >= 0.5 and r["inliers"] >= 50
+        if selection == "pairwise":  # the paper's rule: of a redundant pair the image with fewer keypoints goes
+            assert r["keypoints_partner"] >= r["keypoints_removed"]
     for c in np.unique(metrics.cells):
         assert sel.kept[metrics.cells == c].any()
 
@@ -212,6 +260,7 @@ def test_deterministic_and_order_independent():
         ({"min_overlap": 1.5}, "min overlap"),
         ({"min_overlap": -0.1}, "min overlap"),
         ({"min_overlap": float("nan")}, "min overlap"),
+        ({"selection": "random"}, "selection must be one of cover, pairwise"),
     ],
 )
 def test_invalid_parameters_rejected(kwargs, message):

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from ..dataset import load_dataset
-from ..reduction import RIRConfig, reduce_views, write_json_atomic
+from ..reduction import SELECTIONS, RIRConfig, reduce_views, write_json_atomic
 
 DEFAULTS = RIRConfig()
 
@@ -17,12 +17,15 @@ def add_rir_arguments(p, prefix: str = "") -> None:
     p.add_argument(f"--{prefix}min-inliers", type=int, default=DEFAULTS.min_inliers, help="pose-verified match threshold")
     p.add_argument(f"--{prefix}min-overlap", type=float, default=DEFAULTS.min_overlap,
                    help="pose-verified matches as a fraction of the smaller image's keypoints")
+    p.add_argument(f"--{prefix}selection", choices=SELECTIONS, default=DEFAULTS.selection,
+                   help="cover: keep the fewest images that cover every removed one (default); pairwise: the "
+                        "paper's rule, of each redundant pair the image with fewer keypoints goes")
 
 
 def rir_config_from_args(args, prefix: str = "") -> RIRConfig:
     g = lambda k: getattr(args, prefix.replace("-", "_") + k)  # noqa: E731
     return RIRConfig(cell_size=g("cell"), grid=g("grid"), up_axis=g("up_axis"), cos_threshold=g("cos"),
-                     min_inliers=g("min_inliers"), min_overlap=g("min_overlap"))
+                     min_inliers=g("min_inliers"), min_overlap=g("min_overlap"), selection=g("selection"))
 
 
 def register(sub) -> None:
