@@ -383,9 +383,8 @@ def run_evaluation(dataset_path: str | os.PathLike, out: str | os.PathLike, meth
             key = method_key(m, fname, several)
             log(f"[{key}] building map")
             hook = rerun.on_build_result if key == recorded else None
-            map_dir, map_s = build_method_map(m, ds, out / "maps" / key, fcfg, progress, subsets.get(m), hook)
-            if m == "limloc-rir":
-                map_s += rir_s  # the reduction is part of building that map
+            map_dir, build_s = build_method_map(m, ds, out / "maps" / key, fcfg, progress, subsets.get(m), hook)
+            map_s = build_s + rir_s if m == "limloc-rir" else build_s  # the reduction is part of building that map
             lmap = load_localization_map(map_dir)
             maps[key] = lmap
             log(f"[{key}] map: {len(lmap.names)} images, {len(lmap.xyz)} points ({map_s:.1f} s); localizing")
@@ -407,6 +406,7 @@ def run_evaluation(dataset_path: str | os.PathLike, out: str | os.PathLike, meth
                 "lift_ratio": analysis["lift_ratio"],
                 "points3d": analysis["points3d"],
                 "map_seconds": round(map_s, 3),
+                "build_seconds": round(build_s, 3),
                 "query_seconds_median": round(float(np.median(run.seconds)), 4),
                 "extract_seconds_median": round(float(np.median(list(extract_s.values()))), 4),
                 "retrieval_recall": retrieval_recall(run.results, lmap, queries, fcfg.overlap_min),
@@ -496,6 +496,14 @@ def _threshold_label(key: str) -> str:
     return f"{t}/{d[:-3]}°"
 
 
+def _map_time(e: dict) -> str:
+    """Map time, split into build + reduction where a reduction ran first."""
+    build = e.get("build_seconds", e["map_seconds"])
+    if e["map_seconds"] - build > 0.05:
+        return f"{e['map_seconds']:.1f} ({build:.1f} + RIR {e['map_seconds'] - build:.1f})"
+    return f"{e['map_seconds']:.1f}"
+
+
 def format_markdown(results: dict) -> str:
     keys = [k for k, _, _ in THRESHOLDS]
     lines = [f"# Evaluation: {results['dataset']}", "", f"{results['queries']} queries.", ""]
@@ -517,7 +525,7 @@ def format_markdown(results: dict) -> str:
               "|---|---|---|---|---|---|---|---|---|"]
     for m, e in results["methods"].items():
         lines.append(f"| {m} | {e['reference_images']} | {e['keypoints_per_image']:.0f} | {e['lifted_per_image']:.0f} | "
-                     f"{100 * e['lift_ratio']:.1f} | {e['points3d']} | {e['map_seconds']:.1f} | "
+                     f"{100 * e['lift_ratio']:.1f} | {e['points3d']} | {_map_time(e)} | "
                      f"{e['query_seconds_median']:.3f} | {_fmt(e['retrieval_recall'])} |")
     ke = {m: e["keypoint_error"] for m, e in results["methods"].items() if "keypoint_error" in e}
     if ke:

@@ -123,7 +123,7 @@ def test_evaluation_end_to_end_on_demo_scene(demo_eval, demo_dataset):
     for m, e in res["methods"].items():
         assert set(e["recall"]) == {k for k, _, _ in THRESHOLDS}
         for k in ("features", "median_t_m", "median_r_deg", "localized", "reference_images", "lift_ratio",
-                  "map_seconds", "query_seconds_median", "retrieval_recall", "keypoint_error"):
+                  "map_seconds", "build_seconds", "query_seconds_median", "retrieval_recall", "keypoint_error"):
             assert k in e, k
         assert e["features"] == "sift" and e["reference_images"] == 26
         assert e["localized"] == 5 and e["recall"]["5cm_5deg"] == 100.0
@@ -198,4 +198,10 @@ def test_rir_methods_on_demo(demo_dataset, tmp_path):
     assert res["methods"]["limloc-rir"]["reference_images"] == kept == res["methods"]["thin"]["reference_images"]
     stats = json.loads((tmp_path / "maps" / "limloc-rir" / "stats.json").read_text())
     assert sorted(stats["images"]) == sorted(rir["kept"])
-    assert "Reference Image Reduction kept" in (tmp_path / "results.md").read_text()
+    md = (tmp_path / "results.md").read_text()
+    assert "Reference Image Reduction kept" in md
+    # limloc-rir's map time includes the reduction; thin's is its build alone.
+    r, t = res["methods"]["limloc-rir"], res["methods"]["thin"]
+    assert r["map_seconds"] == pytest.approx(r["build_seconds"] + res["rir"]["seconds"], abs=2e-3)
+    assert t["map_seconds"] == t["build_seconds"]
+    assert f"+ RIR {r['map_seconds'] - r['build_seconds']:.1f})" in md
