@@ -26,6 +26,10 @@ some region, by these metrics, goes):
   redundant pair the image with fewer keypoints goes and the kept images are pairwise
   non-redundant.
 
+Neither greedy is exactly monotone in its thresholds (set cover and independent sets are not): on
+the 225-image 7-Scenes import, 25 of 4,564 neighbouring threshold steps keep one image fewer at the
+stricter step with ``cover`` (10 with ``pairwise``), never more than one.
+
 The metrics of all pairs are computed once (:func:`compute_pair_metrics`) and thresholded many
 times (:func:`select`), so an interactive slider can re-run the selection in milliseconds. A
 single selection (:func:`reduce_views`) matches only the pairs it can use: with ``pairwise``
