@@ -202,21 +202,28 @@ def _load_user_state(path: Path, what: str) -> dict:
     return state
 
 
-def _fit_state(model, state: dict, path: Path, what: str, anchor: str) -> dict:
-    """``state`` with the prefix before ``anchor`` (e.g. ``module.``) removed, checked against ``model``."""
-    hits = [k for k in state if k.endswith(anchor)]
+def _fit_state(model, state: dict, path: Path, what: str, anchor: str | None = None,
+               derived: frozenset = frozenset()) -> dict:
+    """The entries of ``state`` that ``model`` has, checked for presence and shape.
+
+    anchor: a parameter name; a prefix before it (e.g. ``module.``) is removed from every key.
+    derived: the model's entries a checkpoint may lack (buffers computed at load).
+    what: the checkpoint's noun phrase in errors ("not <what>", "<what> of another shape").
+    """
+    hits = [k for k in state if anchor is not None and k.endswith(anchor)]
     if hits:
         prefix = hits[0][: -len(anchor)]
         state = {k[len(prefix):]: v for k, v in state.items() if k.startswith(prefix)}
     own = model.state_dict()
-    missing = sorted(set(own) - set(state))
+    missing = sorted(set(own) - set(state) - derived)
     if missing:
-        raise LimlocError(f"{path}: not {what} weights (lacks {', '.join(missing[:3])})")
-    wrong = [k for k in own if tuple(state[k].shape) != tuple(own[k].shape)]
+        raise LimlocError(f"{path}: not {what} (lacks {', '.join(missing[:3])})")
+    fitted = {k: state[k] for k in own if k in state}  # extra entries (e.g. DISK's log_assignment.*.r) go
+    wrong = [k for k in fitted if tuple(fitted[k].shape) != tuple(own[k].shape)]
     if wrong:
-        raise LimlocError(f"{path}: {what} weights of another shape ({wrong[0]}: "
-                          f"{tuple(state[wrong[0]].shape)}, expected {tuple(own[wrong[0]].shape)})")
-    return {k: state[k] for k in own}
+        raise LimlocError(f"{path}: {what} of another shape ({wrong[0]}: "
+                          f"{tuple(fitted[wrong[0]].shape)}, expected {tuple(own[wrong[0]].shape)})")
+    return fitted
 
 
 # ---------------------------------------------------------------------------- models (cached)
@@ -262,7 +269,7 @@ def superpoint_model(path: str, mtime_ns: int):
 
     model = SuperPointNet()
     p = Path(path)
-    model.load_state_dict(_fit_state(model, _load_user_state(p, "SuperPoint"), p, "SuperPoint", "conv1a.weight"))
+    model.load_state_dict(_fit_state(model, _load_user_state(p, "SuperPoint"), p, "SuperPoint weights", "conv1a.weight"))
     return model.eval()
 
 
@@ -288,16 +295,8 @@ def glue_model(features: str, filter_threshold: float, depth_confidence: float, 
     for i in range(arch["n_layers"]):  # the older checkpoints name the layers self_attn.i / cross_attn.i
         state = {k.replace(f"self_attn.{i}.", f"transformers.{i}.self_attn.")
                   .replace(f"cross_attn.{i}.", f"transformers.{i}.cross_attn."): v for k, v in state.items()}
-    own = set(model.state_dict())
-    state = {k: v for k, v in state.items() if k in own}  # DISK's file has unused log_assignment.*.r
-    missing = own - set(state) - {"confidence_thresholds"}  # a derived buffer
-    if missing:
-        raise LimlocError(f"{source}: not a {features} LightGlue checkpoint (lacks {', '.join(sorted(missing)[:3])})")
-    shapes = model.state_dict()
-    wrong = [k for k in state if tuple(state[k].shape) != tuple(shapes[k].shape)]
-    if wrong:
-        raise LimlocError(f"{source}: {features} LightGlue checkpoint of another shape ({wrong[0]}: "
-                          f"{tuple(state[wrong[0]].shape)}, expected {tuple(shapes[wrong[0]].shape)})")
+    state = _fit_state(model, state, source, f"a {features} LightGlue checkpoint",
+                       derived=frozenset({"confidence_thresholds"}))
     model.load_state_dict(state, strict=False)
     return model.eval()
 
