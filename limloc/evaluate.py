@@ -322,7 +322,7 @@ def run_evaluation(dataset_path: str | os.PathLike, out: str | os.PathLike, meth
 
     names = parse_features(features if features is not None else [config.features.name])
     for f in names:
-        require_extractor(f, replace(config.features, name=f))
+        require_extractor(replace(config.features, name=f))
     if degrade is not None:
         config = replace(config, degrade=degrade)
     methods = list(methods)

@@ -221,9 +221,11 @@ def is_learned(name: str) -> bool:
     return name in LEARNED_EXTRACTORS
 
 
-def require_extractor(name: str, config: "FeatureConfig | None" = None) -> None:
-    """Raise the one-line LimlocError of a missing learned extra (or, with ``config``, of a missing
-    user-supplied weight file) before any work starts."""
+def require_extractor(features: "str | FeatureConfig") -> None:
+    """Raise the one-line LimlocError of a missing learned extra (or, given a FeatureConfig, of a
+    missing user-supplied weight file) before any work starts."""
+    config = features if isinstance(features, FeatureConfig) else None
+    name = features.name if config is not None else features
     if name not in EXTRACTORS:
         raise LimlocError(f"unknown feature extractor {name!r} (known: {', '.join(sorted(EXTRACTORS))})")
     if is_learned(name):

@@ -130,9 +130,9 @@ def test_weight_files_are_checked_with_one_line_errors(weights, tmp_path):
     with pytest.raises(LimlocError, match="--superpoint-weights"):
         extract_features(img, FeatureConfig(name="superpoint"))
     with pytest.raises(LimlocError, match="--superpoint-weights"):
-        require_extractor("superpoint", FeatureConfig(name="superpoint"))
+        require_extractor(FeatureConfig(name="superpoint"))
     with pytest.raises(LimlocError, match="not found"):
-        require_extractor("superpoint", FeatureConfig(name="superpoint", superpoint_weights=str(tmp_path / "none.pth")))
+        require_extractor(FeatureConfig(name="superpoint", superpoint_weights=str(tmp_path / "none.pth")))
     garbage = tmp_path / "garbage.pth"
     garbage.write_bytes(b"not a checkpoint")
     foreign = tmp_path / "foreign.pth"

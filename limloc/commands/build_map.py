@@ -111,7 +111,7 @@ def config_from_args(args) -> BuildConfig:
 
 def run(args) -> int:
     config = config_from_args(args)
-    require_extractor(config.features.name, config.features)  # a missing extra or weight file fails first
+    require_extractor(config.features)  # a missing extra or weight file fails first
     check_run_options(args.workers, args.executor, args.scheduler)
     from ..rerun_log import recording
 

@@ -53,8 +53,9 @@ def run(args) -> int:
     features = parse_features(args.features)
     template = FeatureConfig(max_keypoints=args.max_keypoints, **weights_from_args(args))
     for f in features:  # a missing learned extra, weight file or an impossible matcher fails here, before any work
-        require_extractor(f, replace(template, name=f))
-        resolve_matcher(MatcherConfig(name=args.matcher), replace(template, name=f))
+        fcfg = replace(template, name=f)
+        require_extractor(fcfg)
+        resolve_matcher(MatcherConfig(name=args.matcher), fcfg)
     config = EvalConfig(max_queries=args.max_queries, reference_every=args.reference_every,
                         rir=rir_config_from_args(args, prefix="rir-"),
                         features=template,

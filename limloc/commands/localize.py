@@ -59,7 +59,7 @@ def _run(args, log) -> int:
     if args.features is not None:
         features = replace(features or FeatureConfig(), name=args.features)
     features = replace(features or FeatureConfig(), **weights_from_args(args, features))  # the flags override the map's
-    require_extractor(features.name, features)  # a missing learned extra or weight file fails before any work
+    require_extractor(features)  # a missing learned extra or weight file fails before any work
     matcher = MatcherConfig(name=args.matcher)
     resolve_matcher(matcher, features)
     config = LocalizeConfig(retrieval=args.retrieval, top_k=args.top_k, nearest_refs=args.nearest_refs,
