@@ -18,9 +18,9 @@ some region, by these metrics, goes):
   covered it. Redundancy is a local notion, so chains matter: under ``pairwise`` an image removed
   by a neighbour stops covering anything, and the kept set drifts towards textured images with
   gaps between them; ``cover`` keeps the images central to their neighbourhoods. On 7-Scenes
-  redkitchen (225 references) it kept fewer images than ``pairwise`` at the same thresholds and
-  localized better than uniform thinning to the same count (see the README). It needs F_ij of
-  every same-cell pair with C_ij >= cos_threshold.
+  redkitchen (225 references) it kept fewer images than ``pairwise`` at the same thresholds and,
+  at equal counts, localized better than ``pairwise`` and about as well as uniform thinning (see
+  the README). It needs F_ij of every same-cell pair with C_ij >= cos_threshold.
 - ``pairwise``: the paper's rule read literally. Images are visited from most to fewest
   keypoints and an image is removed when it is redundant with an already kept image, so of a
   redundant pair the image with fewer keypoints goes and the kept images are pairwise
@@ -271,6 +271,23 @@ def greedy_order(names: Sequence[str], keypoints: np.ndarray) -> list[int]:
     return sorted(range(len(names)), key=lambda k: (-int(keypoints[k]), names[k]))
 
 
+def _rank(names: Sequence[str], keypoints: np.ndarray) -> np.ndarray:
+    """(N,) int64 position of each image in :func:`greedy_order`."""
+    rank = np.empty(len(names), np.int64)
+    rank[greedy_order(names, keypoints)] = np.arange(len(names))
+    return rank
+
+
+def _neighbours(n: int, i: np.ndarray, j: np.ndarray, mask: np.ndarray) -> list[list[tuple[int, int]]]:
+    """Per image, [(other image, pair index)] of the pairs selected by ``mask`` ((P,) bool)."""
+    out: list[list[tuple[int, int]]] = [[] for _ in range(n)]
+    for p in np.flatnonzero(mask).tolist():
+        a, b = int(i[p]), int(j[p])
+        out[a].append((b, p))
+        out[b].append((a, p))
+    return out
+
+
 def _greedy(names, keypoints, i, j, cos, cos_threshold: float, redundant: Callable[[int], bool]):
     """The greedy visit shared by :func:`select` and :func:`reduce_views`.
 
@@ -279,17 +296,11 @@ def _greedy(names, keypoints, i, j, cos, cos_threshold: float, redundant: Callab
     for pair index p) removes it. Returns kept (N,) bool and [(removed, partner, pair)].
     """
     n = len(names)
-    candidates: list[list[tuple[int, int]]] = [[] for _ in range(n)]
-    for p in np.flatnonzero(cos >= cos_threshold).tolist():
-        a, b = int(i[p]), int(j[p])
-        candidates[a].append((b, p))
-        candidates[b].append((a, p))
-    order = greedy_order(names, keypoints)
-    rank = np.empty(n, np.int64)
-    rank[order] = np.arange(n)
+    candidates = _neighbours(n, i, j, cos >= cos_threshold)
+    rank = _rank(names, keypoints)
     kept = np.ones(n, bool)
     removed = []
-    for k in order:
+    for k in greedy_order(names, keypoints):
         stronger = sorted(((q, p) for q, p in candidates[k] if rank[q] < rank[k] and kept[q]),
                           key=lambda x: (-cos[x[1]], rank[x[0]]))
         for q, p in stronger:
@@ -308,16 +319,10 @@ def _cover(names, keypoints, i, j, redundant: np.ndarray):
     Returns kept (N,) bool and [(removed, partner, pair)] in the order images were covered.
     """
     n = len(names)
-    partners: list[list[tuple[int, int]]] = [[] for _ in range(n)]
-    for p in np.flatnonzero(redundant).tolist():
-        a, b = int(i[p]), int(j[p])
-        partners[a].append((b, p))
-        partners[b].append((a, p))
+    partners = _neighbours(n, i, j, redundant)
     covered = np.zeros(n, bool)
     kept = np.zeros(n, bool)
-    order = greedy_order(names, keypoints)  # the tie-break, as a rank
-    rank = np.empty(n, np.int64)
-    rank[order] = np.arange(n)
+    rank = _rank(names, keypoints)  # the tie-break
 
     def gain(k: int) -> int:
         return int(not covered[k]) + sum(1 for q, _ in partners[k] if not covered[q])
@@ -325,7 +330,8 @@ def _cover(names, keypoints, i, j, redundant: np.ndarray):
     heap = [(-gain(k), int(rank[k]), k) for k in range(n)]
     heapq.heapify(heap)
     by = {}
-    while heap and not covered.all():
+    left = n  # images not yet covered
+    while left:
         g, r, k = heapq.heappop(heap)
         now = gain(k)
         if now != -g:
@@ -333,10 +339,12 @@ def _cover(names, keypoints, i, j, redundant: np.ndarray):
                 heapq.heappush(heap, (-now, r, k))
             continue
         kept[k] = True
+        left -= int(not covered[k])
         covered[k] = True
         for q, p in sorted(partners[k], key=lambda x: rank[x[0]]):
             if not covered[q]:
                 covered[q] = True
+                left -= 1
                 by[q] = (k, p)
     removed = [(q, k, p) for q, (k, p) in by.items() if not kept[q]]
     return kept, removed
