@@ -236,8 +236,13 @@ def test_render_virtual_image(xyz, camera, pose, spacing, occlusion, data):
         assert np.all(vimg.depth[~occ] == 0)
 
 
+# Array elements must be exactly representable in the array's dtype (hypothesis rejects 1e30 in
+# a float32 array): the extremes are float32 values, not float64 literals.
+F32 = np.finfo(np.float32)
+F32_EXTREMES = [float(v) for v in np.array([np.nan, np.inf, -np.inf, 1e30, -1e30, F32.max, -F32.max,
+                                            F32.smallest_subnormal, -F32.tiny], np.float32)]
 KEYPOINTS = hnp.arrays(np.float32, st.tuples(st.integers(0, 30), st.just(2)),
-                       elements=st.floats(-50, 80, width=32) | st.sampled_from([np.nan, np.inf, -np.inf, 1e30, -1e30]))
+                       elements=st.floats(-50, 80, width=32) | st.sampled_from(F32_EXTREMES))
 
 
 @FUZZ
