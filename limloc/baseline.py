@@ -2,12 +2,18 @@
 
 Steps: reference pairs from poses (nearby centres, similar viewing directions, a cap per image);
 the same features and matcher as LiM-Loc (``auto``: nearest neighbour for SIFT, LightGlue for the
-learned features); epipolar verification of each pair's matches with
-the known relative pose; tracks from the pairwise matches (connected components over
-(image, keypoint) nodes); multi-view DLT per track, vectorised over all tracks, with a few
-rounds of dropping observations whose reprojection error is large; then tracks with too
-small a triangulation angle or points behind a camera are dropped. The map is written with
-:func:`limloc.mapio.write_reference_map`, so the same localizer runs on both maps.
+learned features); epipolar verification of each pair's matches with the known relative pose
+(:func:`match_pairs`, shared by both triangulators); then one of
+
+- ``colmap`` (:mod:`limloc.triangulation`): COLMAP's own point triangulator through pycolmap, the
+  step hloc's triangulation runs, with COLMAP's filters and a point-only bundle adjustment;
+- ``dlt``: tracks from the pairwise matches (connected components over (image, keypoint) nodes),
+  multi-view DLT per track, vectorised over all tracks, with a few rounds of dropping observations
+  whose reprojection error is large; then tracks with too small a triangulation angle or points
+  behind a camera are dropped.
+
+The map is written with :func:`limloc.mapio.write_reference_map`, so the same localizer runs on
+both maps, plus hloc's ``pairs.txt`` and ``matches.h5`` (and COLMAP's ``database.db``).
 """
 
 from __future__ import annotations
@@ -23,6 +29,11 @@ from .errors import LimlocError
 from .features import FeatureConfig, Features, extract_features
 from .geometry import epipolar_errors_px
 from .matching import MatcherConfig, Matches, match_features, resolve_matcher
+from .triangulation import PairMatches
+
+TRIANGULATORS = ("colmap", "dlt")
+PAIRS_FILE = "pairs.txt"
+MATCHES_FILE = "matches.h5"
 
 
 @dataclass(frozen=True)
@@ -30,13 +41,19 @@ class BaselineConfig:
     """Image-only triangulation parameters.
 
     features, matcher: as for LiM-Loc; ``auto`` matches with the feature type's own matcher.
+    triangulator: ``colmap`` (COLMAP's point triangulator, :mod:`limloc.triangulation`) or ``dlt``
+        (our multi-view DLT below).
+    bundle_adjust: ``colmap`` only: COLMAP's point-only bundle adjustment (poses held) and filters.
 
     pairs_per_image: nearest references (by centre distance) matched with each image.
     max_pair_angle_deg: viewing directions of a pair differ by at most this.
     max_pair_distance_m: centre distance bound for a pair (None: no bound).
     max_epipolar_px: Sampson error bound of a verified match under the known poses.
-    max_reproj_px: reprojection error bound of a kept observation.
-    min_tri_angle_deg: largest angle between the rays of a track at its point (COLMAP: 1.5).
+    max_reproj_px: ``dlt``: reprojection error bound of a kept observation.
+    min_tri_angle_deg: ``dlt``: largest angle between the rays of a track at its point (COLMAP: 1.5).
+    refine_rounds: ``dlt``: rounds of dropping each track's worst observation.
+
+    ``colmap`` keeps COLMAP's own thresholds (4 px, 1.5 deg, tracks of three or more images).
     """
 
     features: FeatureConfig = FeatureConfig()
@@ -48,8 +65,12 @@ class BaselineConfig:
     max_reproj_px: float = 4.0
     min_tri_angle_deg: float = 1.5
     refine_rounds: int = 4
+    triangulator: str = "colmap"
+    bundle_adjust: bool = True
 
     def __post_init__(self):
+        if self.triangulator not in TRIANGULATORS:
+            raise LimlocError(f"unknown triangulator {self.triangulator!r} (use {', '.join(TRIANGULATORS)})")
         if self.pairs_per_image < 1:
             raise LimlocError(f"baseline pairs_per_image must be >= 1, got {self.pairs_per_image}")
         for k in ("max_pair_angle_deg", "max_epipolar_px", "max_reproj_px"):
@@ -249,12 +270,16 @@ def triangulate_tracks(tracks: Tracks, keypoints: list[np.ndarray], cameras: lis
 
 @dataclass
 class BaselineStats:
+    triangulator: str = ""
     reference_images: int = 0
     pairs: int = 0
     raw_matches: int = 0
     verified_matches: int = 0
     tracks: int = 0
     points: int = 0
+    observations: int = 0
+    mean_track_length: float = 0.0
+    mean_reprojection_px: float = 0.0
     keypoints_per_image: float = 0.0
     lifted_per_image: float = 0.0
     lift_ratio: float = 0.0
@@ -262,60 +287,117 @@ class BaselineStats:
     timings: dict = field(default_factory=dict)
 
 
-def triangulate_map(views, features: dict[str, Features], config: BaselineConfig = BaselineConfig(),
-                    progress: bool = False):
-    """Image-only map in memory.
+def match_pairs(views, features: dict[str, Features], config: BaselineConfig = BaselineConfig(),
+                progress: bool = False) -> list[PairMatches]:
+    """Reference pairs from the poses, matched and verified with the known relative poses.
 
-    Args:
-        views: reference views (name, camera, pose).
-        features: {name: Features} for every view.
-        progress: a progress bar over the matched pairs.
     Returns:
-        (points_xyz (P, 3), point_of_keypoint {name: (N,) int64}, BaselineStats).
+        One PairMatches per pair of :func:`pairs_from_poses` (indices into ``views``).
     """
-    t0 = time.perf_counter()
-    st = BaselineStats(reference_images=len(views))
     poses = [v.pose for v in views]
-    cams = [v.camera for v in views]
-    feats = [features[v.name] for v in views]
     pairs = pairs_from_poses(poses, config.pairs_per_image, config.max_pair_angle_deg, config.max_pair_distance_m)
-    st.pairs = len(pairs)
-    t1 = time.perf_counter()
-    pm = []
     matcher = resolve_matcher(config.matcher, config.features)
     it = pairs.tolist()
     if progress:
         from tqdm import tqdm
 
         it = tqdm(it, desc=f"match pairs ({matcher.name})", unit="pair")
+    out = []
     for i, j in it:
-        m = match_features(feats[i], feats[j], matcher)
-        st.raw_matches += len(m)
-        m = verify_matches(m, feats[i].keypoints, feats[j].keypoints, cams[i], cams[j], poses[i], poses[j],
+        fi, fj = features[views[i].name], features[views[j].name]
+        m = match_features(fi, fj, matcher)
+        v = verify_matches(m, fi.keypoints, fj.keypoints, views[i].camera, views[j].camera, poses[i], poses[j],
                            config.max_epipolar_px)
-        st.verified_matches += len(m)
-        pm.append((i, j, m.pairs))
-    t2 = time.perf_counter()
-    tracks = build_tracks([len(f) for f in feats], pm)
-    xyz, valid, inlier = triangulate_tracks(tracks, [f.keypoints for f in feats], cams, poses, config)
-    t3 = time.perf_counter()
-    st.tracks = tracks.num_tracks
+        out.append(PairMatches(i, j, m.pairs.astype(np.int64), v.pairs.astype(np.int64)))
+    return out
+
+
+def triangulate_dlt(views, features: dict[str, Features], pairs: list[PairMatches],
+                    config: BaselineConfig = BaselineConfig()) -> tuple[np.ndarray, dict[str, np.ndarray], int]:
+    """Tracks + multi-view DLT -> (xyz (P, 3), {name: (N,) point index or -1}, number of tracks)."""
+    feats = [features[v.name] for v in views]
+    tracks = build_tracks([len(f) for f in feats], [(p.i, p.j, p.verified) for p in pairs])
+    xyz, valid, inlier = triangulate_tracks(tracks, [f.keypoints for f in feats], [v.camera for v in views],
+                                            [v.pose for v in views], config)
     point_of_track = np.full(tracks.num_tracks, -1, np.int64)
     point_of_track[valid] = np.arange(int(valid.sum()))
-    st.points = int(valid.sum())
     pok = {v.name: np.full(len(f), -1, np.int64) for v, f in zip(views, feats)}
     obs_pt = np.where(inlier, point_of_track[tracks.track], -1)
     for i, v in enumerate(views):
         sel = tracks.image == i
         pok[v.name][tracks.keypoint[sel]] = obs_pt[sel]
-    n_kp = np.array([len(f) for f in feats], float)
+    return xyz[valid], pok, tracks.num_tracks
+
+
+def reprojection_errors_px(views, features: dict[str, Features], xyz: np.ndarray,
+                           point_of_keypoint: dict[str, np.ndarray]) -> np.ndarray:
+    """(M,) pixel distance between each observation's keypoint and its point's projection (inf behind)."""
+    errs = [np.zeros(0)]
+    for v in views:
+        idx = point_of_keypoint[v.name]
+        has = np.flatnonzero(idx >= 0)
+        if not len(has):
+            continue
+        uv, ok = v.camera.project(v.pose.transform(xyz[idx[has]]))
+        e = np.linalg.norm(uv - features[v.name].keypoints[has].astype(np.float64), axis=1)
+        errs.append(np.where(ok, e, np.inf))
+    return np.concatenate(errs)
+
+
+def triangulate_map(views, features: dict[str, Features], config: BaselineConfig = BaselineConfig(),
+                    progress: bool = False, pairs: list[PairMatches] | None = None,
+                    database: str | os.PathLike | None = None):
+    """Image-only map in memory.
+
+    Args:
+        views: reference views (name, camera, pose).
+        features: {name: Features} for every view.
+        progress: a progress bar over the matched pairs.
+        pairs: matched pairs from :func:`match_pairs` (default: matched here).
+        database: ``colmap``: keep COLMAP's database at this path.
+    Returns:
+        (points_xyz (P, 3), point_of_keypoint {name: (N,) int64}, BaselineStats, colours (P, 3) uint8 or None).
+    """
+    if len(views) < 2:
+        raise LimlocError(f"image-only triangulation needs at least two reference images, got {len(views)}")
+    t0 = time.perf_counter()
+    st = BaselineStats(triangulator=config.triangulator, reference_images=len(views))
+    if pairs is None:
+        pairs = match_pairs(views, features, config, progress)
+    st.pairs = len(pairs)
+    st.raw_matches = int(sum(len(p.raw) for p in pairs))
+    st.verified_matches = int(sum(len(p.verified) for p in pairs))
+    t1 = time.perf_counter()
+    colors = None
+    if config.triangulator == "colmap":
+        from .triangulation import triangulate_colmap
+
+        xyz, colors, pok, _ = triangulate_colmap(views, {v.name: features[v.name].keypoints for v in views}, pairs,
+                                                 bundle_adjust=config.bundle_adjust, database=database)
+        st.tracks = len(xyz)
+    else:
+        xyz, pok, st.tracks = triangulate_dlt(views, features, pairs, config)
+    t2 = time.perf_counter()
+    st.points = len(xyz)
+    err = reprojection_errors_px(views, features, xyz, pok)
+    st.observations = len(err)
+    st.mean_track_length = float(len(err) / max(len(xyz), 1))
+    st.mean_reprojection_px = float(np.mean(err)) if len(err) else 0.0
+    n_kp = np.array([len(features[v.name]) for v in views], float)
     n_lift = np.array([int((pok[v.name] >= 0).sum()) for v in views], float)
     st.keypoints_per_image = float(n_kp.mean()) if len(n_kp) else 0.0
     st.lifted_per_image = float(n_lift.mean()) if len(n_lift) else 0.0
     st.lift_ratio = float(n_lift.sum() / max(n_kp.sum(), 1))
-    st.timings = {"pairs": t1 - t0, "matching": t2 - t1, "triangulation": t3 - t2}
+    st.timings = {"matching": t1 - t0, "triangulation": t2 - t1}
     st.seconds = time.perf_counter() - t0
-    return xyz[valid], pok, st
+    return xyz, pok, st, colors
+
+
+def write_pairs(path: str | os.PathLike, views, pairs: list[PairMatches]) -> None:
+    """hloc's pairs file: one ``name0 name1`` line per matched pair."""
+    from pathlib import Path
+
+    Path(path).write_text("".join(f"{views[p.i].name} {views[p.j].name}\n" for p in pairs))
 
 
 def build_baseline_map(dataset, out: str | os.PathLike, config: BaselineConfig = BaselineConfig(),
@@ -323,13 +405,27 @@ def build_baseline_map(dataset, out: str | os.PathLike, config: BaselineConfig =
                        progress: bool = False) -> BaselineStats:
     """Extract features (unless given) for all references, triangulate and write the map.
 
+    The map directory holds ``sfm/``, ``features.h5``, ``stats.json``, hloc's ``pairs.txt`` and
+    ``matches.h5`` (the raw matches of every pair), and for ``colmap`` the ``database.db`` that
+    COLMAP triangulated from (raw matches and the verified two-view geometries).
+
     Returns:
         BaselineStats (also written to out/stats.json); seconds include extraction.
     """
+    import tempfile
+    from pathlib import Path
+
     from .mapio import write_reference_map
+    from .matching import write_matches_h5
 
     t0 = time.perf_counter()
     views = list(dataset.references)
+    if len(views) < 2:
+        raise LimlocError(f"{dataset.root}: image-only triangulation needs at least two reference images, "
+                          f"got {len(views)}")
+    out = Path(out)
+    if out.exists() and not overwrite:
+        raise LimlocError(f"{out}: output exists (pass --overwrite to replace it)")
     feats = dict(features or {})
     it = [v for v in views if v.name not in feats]
     if progress:
@@ -339,11 +435,24 @@ def build_baseline_map(dataset, out: str | os.PathLike, config: BaselineConfig =
     for v in it:
         feats[v.name] = extract_features(v.load_image(grayscale=True), config.features, what=str(v.image_path))
     t_ext = time.perf_counter() - t0
-    xyz, pok, st = triangulate_map(views, feats, config, progress=progress)
-    st.timings = {"extract": t_ext, **st.timings}
-    st.seconds = time.perf_counter() - t0
-    stats = asdict(st)
-    stats["config"] = json.loads(json.dumps(asdict(config)))
-    write_reference_map(out, views, feats, xyz, pok, overwrite=overwrite,
-                        extra_files={"stats.json": json.dumps(stats, indent=1)})
+    with tempfile.TemporaryDirectory(prefix="limloc-baseline-") as tmp:
+        tmp = Path(tmp)
+        pairs = match_pairs(views, feats, config, progress)
+        database = tmp / "database.db" if config.triangulator == "colmap" else None
+        xyz, pok, st, colors = triangulate_map(views, feats, config, progress=progress, pairs=pairs,
+                                               database=database)
+        st.timings = {"extract": t_ext, **st.timings}
+        write_pairs(tmp / PAIRS_FILE, views, pairs)
+        write_matches_h5(tmp / MATCHES_FILE, {
+            (views[p.i].name, views[p.j].name): (Matches(p.raw, np.ones(len(p.raw), np.float32)),
+                                                 len(feats[views[p.i].name]), len(feats[views[p.j].name]))
+            for p in pairs})
+        st.seconds = time.perf_counter() - t0
+        stats = asdict(st)
+        stats["config"] = json.loads(json.dumps(asdict(config)))
+        moved = {PAIRS_FILE: tmp / PAIRS_FILE, MATCHES_FILE: tmp / MATCHES_FILE}
+        if database is not None:
+            moved["database.db"] = database
+        write_reference_map(out, views, feats, xyz, pok, point_colors=colors, overwrite=overwrite,
+                            extra_files={"stats.json": json.dumps(stats, indent=1)}, extra_paths=moved)
     return st

@@ -1,7 +1,9 @@
 """Evaluation: build each method's map, localize every query, compare with ground truth.
 
 Methods: ``limloc`` (LiM-Loc, default build), ``no-hpr`` (LiM-Loc with visibility mode
-``none``), ``image-only`` (triangulation from known poses, :mod:`limloc.baseline`). Every map is
+``none``), ``image-only`` (triangulation from known poses, :mod:`limloc.baseline`, with its default
+triangulator), ``image-only-colmap`` and ``image-only-dlt`` (the same with COLMAP's point
+triangulator or our multi-view DLT), ``limloc-rir`` and ``thin`` (reduced reference sets). Every map is
 localized by the same :class:`limloc.localize.Localizer` with the same query features.
 ``features`` may name several extractors (``sift,aliked``): every method then runs once per
 feature type, keyed ``<method>+<features>`` in results.json (one feature type keeps the plain
@@ -31,7 +33,10 @@ from .features import EXTRACTORS, FeatureConfig, Features, extract_features, req
 from .localize import LocalizationMap, LocalizeConfig, Localizer, QueryResult, write_run
 from .reduction import RIRConfig, reduce_views, thin_uniformly
 
-METHODS = ("limloc", "image-only", "no-hpr", "limloc-rir", "thin")
+METHODS = ("limloc", "image-only", "no-hpr", "limloc-rir", "thin", "image-only-colmap", "image-only-dlt")
+DEFAULT_METHODS = METHODS[:5]
+# The image-only maps: ``image-only`` uses BaselineConfig's default triangulator, the others name theirs.
+IMAGE_ONLY_METHODS = {"image-only": None, "image-only-colmap": "colmap", "image-only-dlt": "dlt"}
 # Methods whose reference set comes from Reference Image Reduction (thin: same count, uniform).
 RIR_METHODS = ("limloc-rir", "thin")
 # (key, metres, degrees): the paper's seven thresholds, then (5 cm, 5 deg).
@@ -225,8 +230,10 @@ def build_method_map(method: str, dataset, out: Path, config: EvalConfig,
         if method == "no-hpr":
             cfg = replace(cfg, visibility=VisibilityConfig(mode="none"))
         build_map(dataset, out, cfg, progress=progress, overwrite=True, names=names, on_result=on_result)
-    elif method == "image-only":
+    elif method in IMAGE_ONLY_METHODS:
         bcfg = config.baseline or BaselineConfig(features=config.features)
+        if IMAGE_ONLY_METHODS[method] is not None:
+            bcfg = replace(bcfg, triangulator=IMAGE_ONLY_METHODS[method])
         build_baseline_map(dataset, out, bcfg, overwrite=True, progress=progress)
     else:
         raise LimlocError(f"unknown method {method!r} (use {', '.join(METHODS)})")
@@ -294,7 +301,7 @@ def method_key(method: str, feature: str, several: bool) -> str:
     return f"{method}+{feature}" if several else method
 
 
-def run_evaluation(dataset_path: str | os.PathLike, out: str | os.PathLike, methods=METHODS,
+def run_evaluation(dataset_path: str | os.PathLike, out: str | os.PathLike, methods=DEFAULT_METHODS,
                    config: EvalConfig = EvalConfig(), progress: bool = False, features=None,
                    degrade: bool | None = None, rerun=None) -> dict:
     """Build, localize and score every method for every feature type; write results.json, results.md, plots.
@@ -413,6 +420,8 @@ def run_evaluation(dataset_path: str | os.PathLike, out: str | os.PathLike, meth
                 "failures": _failure_counts(run.results),
                 "map_dir": str(map_dir),
             }
+            if m in IMAGE_ONLY_METHODS:
+                entry["triangulator"] = json.loads((map_dir / "stats.json").read_text())["triangulator"]
             if ds.has_depth:
                 e = keypoint_3d_errors(lmap, ds.references)
                 kp_errors[key] = e
@@ -504,9 +513,43 @@ def _map_time(e: dict) -> str:
     return f"{e['map_seconds']:.1f}"
 
 
+def image_only_strength(entry: dict) -> tuple[float, float]:
+    """Sort key, larger is stronger: mean recall over THRESHOLDS, then the smaller median translation error."""
+    mean = float(np.mean([entry["recall"][k] for k, _, _ in THRESHOLDS]))
+    return mean, -(entry["median_t_m"] if entry["median_t_m"] is not None else np.inf)
+
+
+def image_only_verdict(results: dict) -> str | None:
+    """One sentence naming the stronger of the image-only maps (per feature type), when several ran."""
+    # One entry per (feature, triangulator); the method naming its triangulator wins over plain image-only.
+    groups: dict[str, dict[str, tuple[str, dict]]] = {}
+    for key, e in results["methods"].items():
+        if e.get("method") in IMAGE_ONLY_METHODS and e.get("triangulator"):
+            per = groups.setdefault(e["features"], {})
+            if e["triangulator"] not in per or IMAGE_ONLY_METHODS[e["method"]] is not None:
+                per[e["triangulator"]] = (key, e)
+    parts = []
+    for feature, per in groups.items():
+        entries = list(per.values())
+        if len(entries) < 2:
+            continue
+        key, best = max(entries, key=lambda ke: image_only_strength(ke[1]))
+        def said(e):
+            t = "-" if e["median_t_m"] is None else f"{100 * e['median_t_m']:.2f} cm"
+            return f"{image_only_strength(e)[0]:.1f} % (median {t})"
+
+        others = ", ".join(f"{k} {said(e)}" for k, e in entries if k != key)
+        parts.append(f"{key} ({best.get('triangulator')}) is the stronger image-only map for {feature}: mean recall "
+                     f"over the thresholds {said(best)} against {others}.")
+    return " ".join(parts) or None
+
+
 def format_markdown(results: dict) -> str:
     keys = [k for k, _, _ in THRESHOLDS]
     lines = [f"# Evaluation: {results['dataset']}", "", f"{results['queries']} queries.", ""]
+    verdict = image_only_verdict(results)
+    if verdict:
+        lines += [verdict, ""]
     if "rir" in results:
         r = results["rir"]
         lines += [f"Reference Image Reduction kept {r['kept_count']} of {r['images']} reference images "

@@ -153,6 +153,26 @@ def read_features_h5(
         return {n: _read_group(f, path, n, with_descriptors) for n in names}
 
 
+def read_reference_features(path: str | os.PathLike, views: Sequence) -> dict[str, Features]:
+    """Features of every view from an hloc features.h5, checked to belong to these views.
+
+    Raises LimlocError when a view has no group in the file or its stored image size is not the
+    view's camera size (a file of another dataset, or of resized images).
+    """
+    path = Path(path)
+    have = set(list_h5_names(path))
+    missing = [v.name for v in views if v.name not in have]
+    if missing:
+        raise LimlocError(f"{path}: no features for image {missing[0]!r} ({len(missing)} of {len(views)} "
+                          f"reference images missing: a file of another dataset?)")
+    feats = read_features_h5(path, [v.name for v in views])
+    for v in views:
+        if tuple(feats[v.name].image_size) != tuple(v.camera.size):
+            raise LimlocError(f"{path}[{v.name!r}]: image_size {list(feats[v.name].image_size)} differs from the "
+                              f"camera's {list(v.camera.size)}")
+    return feats
+
+
 # ---------------------------------------------------------------------------- writing maps
 
 
@@ -236,6 +256,8 @@ def build_reconstruction(
     for p, s, e in zip(pts.tolist(), starts.tolist(), ends.tolist()):
         track = pycolmap.Track([pycolmap.TrackElement(oi[j], ok[j]) for j in range(s, e)])
         rec.add_point3D(xyz[p], track, no_color if colors is None else colors[p])
+    # Each Point3D's mean reprojection error, as COLMAP's points3D files carry it.
+    rec.update_point_3d_errors()
     return rec
 
 
@@ -274,8 +296,13 @@ class MapWriter:
         point_of_keypoint: Mapping[str, np.ndarray],
         point_colors: np.ndarray | None = None,
         extra_files: Mapping[str, str] | None = None,
+        extra_paths: Mapping[str, str | os.PathLike] | None = None,
     ) -> Path:
-        """Write sfm/ and the extra files, then move the map into place. Returns out_dir."""
+        """Write sfm/ and the extra files, move the extra paths in, then move the map into place.
+
+        extra_files: {relative path: text}; extra_paths: {relative path: existing file}, moved.
+        Returns out_dir.
+        """
         extra = set(self.keypoints) - {v.name for v in views}
         if extra:
             raise LimlocError(f"{self.out}: features of {sorted(extra)[0]!r} have no view")
@@ -287,6 +314,10 @@ class MapWriter:
             p = self.tmp / rel
             p.parent.mkdir(parents=True, exist_ok=True)
             p.write_text(text)
+        for rel, src in (extra_paths or {}).items():
+            p = self.tmp / rel
+            p.parent.mkdir(parents=True, exist_ok=True)
+            shutil.move(os.fspath(src), p)
         if self.out.exists():
             shutil.rmtree(self.out)
         os.replace(self.tmp, self.out)
@@ -316,6 +347,7 @@ def write_reference_map(
     point_colors: np.ndarray | None = None,
     overwrite: bool = False,
     extra_files: Mapping[str, str] | None = None,
+    extra_paths: Mapping[str, str | os.PathLike] | None = None,
 ) -> Path:
     """Write a map directory (``sfm/`` + ``features.h5``), never half-written.
 
@@ -328,6 +360,7 @@ def write_reference_map(
         point_colors: (P, 3) uint8 or None.
         overwrite: replace an existing out_dir.
         extra_files: {relative path: text} written into the map too (e.g. stats.json).
+        extra_paths: {relative path: existing file} moved into the map (e.g. matches.h5).
     Returns:
         out_dir. Everything goes to a temporary sibling directory renamed when complete.
     """
@@ -340,7 +373,7 @@ def write_reference_map(
     with MapWriter(out_dir, overwrite) as w:
         for v in views:
             w.add_features(v.name, features[v.name])
-        return w.finish(views, points_xyz, point_of_keypoint, point_colors, extra_files)
+        return w.finish(views, points_xyz, point_of_keypoint, point_colors, extra_files, extra_paths)
 
 
 # ---------------------------------------------------------------------------- loading maps

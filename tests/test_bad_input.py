@@ -117,7 +117,7 @@ def bug(reason: str, raises: type[BaseException]):
     return pytest.mark.xfail(strict=True, raises=raises, reason=reason)
 
 
-ALL = ("info", "build-map", "reduce", "localize")
+ALL = ("info", "build-map", "reduce", "localize", "triangulate")
 CLOUD = ("info", "build-map")  # reduce and localize never read the cloud
 
 # name: (corruption, commands, expected message fragment, marks)
@@ -215,6 +215,8 @@ def argv_for(command: str, ds: Path, work: Path, map_dir: Path | None) -> tuple[
         return ["build-map", str(ds), str(work / "map"), "--quiet"], work / "map"
     if command == "reduce":
         return ["reduce", str(ds), str(work / "reduce.json")], work / "reduce.json"
+    if command == "triangulate":
+        return ["triangulate", str(ds), str(work / "tri"), "--quiet"], work / "tri"
     return ["localize", str(map_dir), str(ds), str(work / "loc")], work / "loc"
 
 

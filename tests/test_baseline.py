@@ -116,7 +116,7 @@ def test_image_only_map_on_rendered_scene():
         name = f"r{i}.png"
         views.append(View(name, None, CAM, p))
         feats[name] = extract_features(render(scene, CAM, p, supersample=1).image, FeatureConfig(max_keypoints=1500))
-    xyz, pok, st = triangulate_map(views, feats, BaselineConfig(pairs_per_image=4))
+    xyz, pok, st, _ = triangulate_map(views, feats, BaselineConfig(pairs_per_image=4))
     assert st.pairs == 10 and st.points > 200 and 0 < st.lift_ratio < 1
     # Compare each lifted keypoint of image 0 with the surface point under it.
     v0 = views[0]

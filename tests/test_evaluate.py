@@ -1,4 +1,5 @@
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -111,7 +112,8 @@ def demo_eval(demo_dataset, tmp_path_factory):
     out = tmp_path_factory.mktemp("eval")
     # Fewer keypoints than the default keep this test to a minute or so on two cores.
     cfg = EvalConfig(features=FeatureConfig(max_keypoints=1500), max_queries=5)
-    res = run_evaluation(demo_dataset, out, methods=["limloc", "image-only"], config=cfg)
+    res = run_evaluation(demo_dataset, out, methods=["limloc", "image-only", "image-only-colmap", "image-only-dlt"],
+                         config=cfg)
     return out, res
 
 
@@ -119,7 +121,7 @@ def test_evaluation_end_to_end_on_demo_scene(demo_eval, demo_dataset):
     out, res = demo_eval
     on_disk = json.loads((out / "results.json").read_text())
     assert on_disk == json.loads(json.dumps(res))
-    assert res["queries"] == 5 and set(res["methods"]) == {"limloc", "image-only"}
+    assert res["queries"] == 5 and set(res["methods"]) == {"limloc", "image-only", "image-only-colmap", "image-only-dlt"}
     for m, e in res["methods"].items():
         assert set(e["recall"]) == {k for k, _, _ in THRESHOLDS}
         for k in ("features", "median_t_m", "median_r_deg", "localized", "reference_images", "lift_ratio",
@@ -141,16 +143,38 @@ def test_evaluation_end_to_end_on_demo_scene(demo_eval, demo_dataset):
     assert "| limloc (sift) |" in md and "0.01m/1°" in md and "2D→3D ratio" in md
 
 
+def test_both_image_only_maps_in_one_table(demo_eval):
+    """image-only takes the default triangulator; the explicit methods name theirs; results.md names the stronger."""
+    from limloc.baseline import BaselineConfig
+    from limloc.evaluate import image_only_strength
+
+    out, res = demo_eval
+    m = res["methods"]
+    assert m["image-only"]["triangulator"] == BaselineConfig().triangulator
+    assert m["image-only-colmap"]["triangulator"] == "colmap" and m["image-only-dlt"]["triangulator"] == "dlt"
+    default = m[f"image-only-{BaselineConfig().triangulator}"]
+    assert m["image-only"]["points3d"] == default["points3d"]  # the same map, built twice
+    stats = json.loads((Path(m["image-only-colmap"]["map_dir"]) / "stats.json").read_text())
+    assert stats["triangulator"] == "colmap" and stats["points"] == m["image-only-colmap"]["points3d"]
+    assert (Path(m["image-only-colmap"]["map_dir"]) / "database.db").is_file()
+    best = max(("image-only-colmap", "image-only-dlt"), key=lambda k: image_only_strength(m[k]))
+    md = (out / "results.md").read_text()
+    assert f"{best} ({m[best]['triangulator']}) is the stronger image-only map for sift" in md
+    assert "| image-only-colmap (sift) |" in md and "| image-only-dlt (sift) |" in md
+
+
 def test_limloc_beats_image_only_on_demo(demo_eval):
     """On exact geometry the LiDAR map is the more accurate one: its keypoints' 3D points (refined
     onto their rays) are closer to the truth than triangulated ones, more keypoints have one, and
     the queries localize more precisely."""
     _, res = demo_eval
-    lim, img = res["methods"]["limloc"], res["methods"]["image-only"]
-    assert lim["keypoint_error"]["median_m"] < 0.5 * img["keypoint_error"]["median_m"]
-    assert lim["keypoint_error"]["pct_below"]["1cm"] > img["keypoint_error"]["pct_below"]["1cm"]
-    assert lim["lift_ratio"] > img["lift_ratio"] + 0.2
-    assert lim["median_t_m"] < img["median_t_m"] and lim["median_r_deg"] <= img["median_r_deg"]
+    lim = res["methods"]["limloc"]
+    for key in ("image-only-colmap", "image-only-dlt"):
+        img = res["methods"][key]
+        assert lim["keypoint_error"]["median_m"] < 0.5 * img["keypoint_error"]["median_m"], key
+        assert lim["keypoint_error"]["pct_below"]["1cm"] > img["keypoint_error"]["pct_below"]["1cm"], key
+        assert lim["lift_ratio"] > img["lift_ratio"] + 0.2, key
+        assert lim["median_t_m"] < img["median_t_m"] and lim["median_r_deg"] <= img["median_r_deg"], key
 
 
 def test_localize_cli_on_demo_map(demo_eval, demo_dataset, tmp_path):

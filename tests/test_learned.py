@@ -474,7 +474,7 @@ def test_baseline_matches_with_lightglue():
     views = sorted(load_dataset(DEMO).references, key=lambda v: v.name)[:4]
     cfg = BaselineConfig(features=FeatureConfig(name="aliked", max_keypoints=512), pairs_per_image=2)
     feats = {v.name: extract_features(v.load_image(grayscale=True), cfg.features) for v in views}
-    xyz, pok, st = triangulate_map(views, feats, cfg)
+    xyz, pok, st, _ = triangulate_map(views, feats, cfg)
     pairs = pairs_from_poses([v.pose for v in views], 2, cfg.max_pair_angle_deg)
     f = [feats[v.name] for v in views]
     glue = sum(len(match_features(f[i], f[j], MatcherConfig(), "aliked")) for i, j in pairs.tolist())

@@ -7,7 +7,7 @@ from .reduce import add_rir_arguments, rir_config_from_args
 
 
 def register(sub) -> None:
-    from ..evaluate import METHODS
+    from ..evaluate import DEFAULT_METHODS, METHODS
     from ..features import EXTRACTORS, FeatureConfig
     from ..matching import MATCHERS
     from ..localize import LocalizeConfig
@@ -29,7 +29,9 @@ def register(sub) -> None:
                         f"(0: off; default {LocalizeConfig().nearest_refs})")
     p.add_argument("--ransac-px", type=float, default=LocalizeConfig().ransac_max_error_px,
                    help=f"PnP RANSAC threshold in pixels (default {LocalizeConfig().ransac_max_error_px:g})")
-    p.add_argument("--methods", default=",".join(METHODS), help=f"comma-separated subset of {','.join(METHODS)}")
+    p.add_argument("--methods", default=",".join(DEFAULT_METHODS),
+                   help=f"comma-separated subset of {','.join(METHODS)} (default {','.join(DEFAULT_METHODS)}); "
+                        "image-only uses the default triangulator, image-only-colmap / image-only-dlt name theirs")
     p.add_argument("--degrade", action="store_true",
                    help="also localize on the LiM-Loc map with keypoints removed (20/50/80 %%) and points shifted (1/3/10/20 cm)")
     p.add_argument("--max-queries", type=int, default=None, help="evaluate only the first N queries (by name)")
