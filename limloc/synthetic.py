@@ -680,6 +680,55 @@ def yaw_pitch_pose(eye, yaw_deg: float, pitch_deg: float) -> Pose:
     return look_at(eye, np.asarray(eye, dtype=np.float64) + f)
 
 
+def perturb_pose(pose: Pose, dt_m: float, dr_deg: float, seed: int = 0) -> Pose:
+    """``pose`` moved by exactly dt_m (camera centre, random direction) and turned by exactly
+    dr_deg (about a random axis through the centre): a registration error of known size."""
+    rng = np.random.default_rng(seed)
+    axis, shift = rng.normal(size=3), rng.normal(size=3)
+    axis /= np.linalg.norm(axis)
+    shift *= dt_m / np.linalg.norm(shift)
+    a = np.deg2rad(dr_deg)
+    K = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
+    dR = np.eye(3) + np.sin(a) * K + (1 - np.cos(a)) * K @ K  # Rodrigues
+    R = dR @ pose.R
+    return Pose(R, -R @ (pose.center + shift))
+
+
+def write_perturbed_dataset(src: str | os.PathLike, out: str | os.PathLike,
+                            perturb: dict[str, tuple[float, float]], seed: int = 0) -> Path:
+    """A copy of a native dataset whose listed reference poses carry known errors.
+
+    perturb: {reference name: (dt_m, dr_deg)} applied with :func:`perturb_pose` (seeded per name).
+    Images and depth maps are linked, not copied; the true extrinsics go to
+    ``reference/extrinsics_true.json`` beside the perturbed ``extrinsics.json``.
+    """
+    import shutil
+    import zlib
+
+    src, out = Path(src), Path(out)
+    if out.exists():
+        raise LimlocError(f"{out}: output exists")
+    shutil.copytree(src, out, ignore=shutil.ignore_patterns("images", "depth", "pointcloud.*"))
+    for f in src.glob("pointcloud.*"):
+        (out / f.name).symlink_to(f.resolve())
+    for split in ("reference", "query"):
+        for sub in ("images", "depth"):
+            if (src / split / sub).is_dir():
+                (out / split / sub).symlink_to((src / split / sub).resolve())
+    path = out / "reference" / "extrinsics.json"
+    extr = json.loads(path.read_text())
+    unknown = sorted(set(perturb) - set(extr))
+    if unknown:
+        raise LimlocError(f"{path}: no reference named {unknown[0]!r} to perturb")
+    (out / "reference" / "extrinsics_true.json").write_text(json.dumps(extr, indent=1))
+    for name, (dt, dr) in perturb.items():
+        pose = Pose.from_world_from_cam(np.asarray(extr[name]["world_from_cam"], np.float64))
+        moved = perturb_pose(pose, dt, dr, seed=seed + zlib.crc32(name.encode()))
+        extr[name] = {"world_from_cam": moved.world_from_cam().tolist()}
+    path.write_text(json.dumps(extr, indent=1))
+    return out
+
+
 # ---------------------------------------------------------------------------- demo scene
 
 
