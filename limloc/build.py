@@ -214,12 +214,14 @@ def process_reference_image(
 
 def process_reference_stages(
     view, xyz: np.ndarray, config: BuildConfig = BuildConfig(), with_ground_truth: bool = True,
-    spacing: float | None = None, keep_shelled: bool = True,
+    spacing: float | None = None, keep_shelled: bool = True, features: Features | None = None,
 ):
     """:func:`process_reference_image` (same arguments) that also returns the stage outputs.
 
     keep_shelled: fill the Visibility's ``shelled`` points (False: skip compressing every frustum
         point when nothing will look at them; the result is the same).
+    features: the image's features when already extracted with ``config.features`` (a re-lift
+        after a pose change); None extracts them.
 
     Returns:
         (ImageResult, limloc.visibility.Visibility, limloc.virtual_image.VirtualImage).
@@ -228,7 +230,8 @@ def process_reference_stages(
         raise LimlocError(f"{view.image_path}: reference image has no pose")
     t0 = time.perf_counter()
     times = {}
-    feats = extract_features(view.load_image(grayscale=True), config.features, what=str(view.image_path))
+    feats = features if features is not None else extract_features(view.load_image(grayscale=True), config.features,
+                                                                      what=str(view.image_path))
     if feats.image_size != view.camera.size:
         raise LimlocError(
             f"{view.image_path}: image is {feats.image_size[0]}x{feats.image_size[1]} "
@@ -743,6 +746,7 @@ def build_map(
     checkpoint: bool = False,
     resume: bool = False,
     on_result=None,
+    extra_stats: dict | None = None,
 ) -> dict:
     """Build a LiM-Loc map of the dataset's reference images into ``out_dir``.
 
@@ -765,6 +769,7 @@ def build_map(
             order with the ImageResult (descriptors included), the limloc.visibility.Visibility
             (its ``shelled`` dropped in worker processes) and the VirtualImage; both are None for
             results reused from a checkpoint.
+        extra_stats: more top-level entries for stats.json (e.g. ``pose_refinement``).
     Returns:
         The stats dict, also written to out_dir/stats.json: ``images`` {name: {keypoints, lifted,
         lift_ratio, visible_points, frustum_points, seconds, timings (seconds per step)}},
@@ -788,14 +793,14 @@ def build_map(
     client = connect_dask(scheduler) if executor == "dask" else None
     try:
         return _build(dataset, views, out, config, progress, overwrite, workers, executor, client, checkpoint,
-                      resume, on_result, t0)
+                      resume, on_result, t0, extra_stats or {})
     finally:
         if client is not None:
             client.close()
 
 
 def _build(dataset, views, out, config, progress, overwrite, workers, executor, client, checkpoint, resume,
-           on_result, t0) -> dict:
+           on_result, t0, extra_stats) -> dict:
     from tqdm import tqdm
 
     from .mapio import MapWriter
@@ -863,6 +868,7 @@ def _build(dataset, views, out, config, progress, overwrite, workers, executor, 
         stats["virtual_image"] = {"spacing": spacing, "spacing_estimated": estimated}
         stats["run"] = {"executor": executor, "workers": runner.workers if runner is not None else 0,
                         "reused": reused, "computed": len(views) - reused}
+        stats.update(extra_stats)
         writer.finish(views, points, pok, colors, {"stats.json": json.dumps(stats, indent=1)})
     # Now that the map is in place, record the full time including writing (atomic replace).
     stats["timings"]["write"] = time.perf_counter() - t_write

@@ -303,6 +303,47 @@ class DatasetWriter:
         return False
 
 
+def write_with_reference_poses(src: str | os.PathLike, out: str | os.PathLike, poses: dict[str, Pose],
+                               extra_files: dict[str, str] | None = None, overwrite: bool = False) -> Path:
+    """A dataset like ``src`` whose listed reference poses are replaced (cam_from_world).
+
+    The JSON files are copied and ``reference/extrinsics.json`` rewritten; images, depth maps and
+    the cloud are symbolic links to ``src``'s (absolute), so nothing large is copied.
+    extra_files: {relative path: text} written too (a report). Written into a temporary sibling
+    and renamed when complete.
+    """
+    src, out = Path(src).resolve(), Path(out)
+    path = src / "reference" / "extrinsics.json"
+    extr = _read_json(path)
+    unknown = sorted(set(poses) - set(extr))
+    if unknown:
+        raise LimlocError(f"{path}: no reference named {unknown[0]!r}")
+    if out.exists() and not overwrite:
+        raise LimlocError(f"{out}: output exists (pass --overwrite to replace it)")
+    tmp = out.with_name(f".{out.name}.partial")
+    shutil.rmtree(tmp, ignore_errors=True)
+    try:
+        shutil.copytree(src, tmp, ignore=shutil.ignore_patterns("images", "depth", "pointcloud.*"))
+        for f in src.glob("pointcloud.*"):
+            (tmp / f.name).symlink_to(f.resolve())
+        for split in SPLITS:
+            for sub in ("images", "depth"):
+                if (src / split / sub).is_dir():
+                    (tmp / split / sub).symlink_to((src / split / sub).resolve())
+        for name, pose in poses.items():
+            extr[name] = {"world_from_cam": pose.world_from_cam().tolist()}
+        (tmp / "reference" / "extrinsics.json").write_text(json.dumps(extr, indent=1))
+        for rel, text in (extra_files or {}).items():
+            (tmp / rel).parent.mkdir(parents=True, exist_ok=True)
+            (tmp / rel).write_text(text)
+        if out.exists():
+            shutil.rmtree(out)
+        os.replace(tmp, out)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    return out
+
+
 def summary(ds: Dataset) -> dict:
     """Counts, cloud size/extent, camera models, ground truth presence."""
     cloud = ds.cloud

@@ -699,34 +699,21 @@ def write_perturbed_dataset(src: str | os.PathLike, out: str | os.PathLike,
     """A copy of a native dataset whose listed reference poses carry known errors.
 
     perturb: {reference name: (dt_m, dr_deg)} applied with :func:`perturb_pose` (seeded per name).
-    Images and depth maps are linked, not copied; the true extrinsics go to
-    ``reference/extrinsics_true.json`` beside the perturbed ``extrinsics.json``.
+    Images, depth maps and the cloud are linked (:func:`limloc.dataset.write_with_reference_poses`);
+    the true extrinsics go to ``reference/extrinsics_true.json`` beside the perturbed ones.
     """
-    import shutil
     import zlib
 
-    src, out = Path(src), Path(out)
-    if out.exists():
-        raise LimlocError(f"{out}: output exists")
-    shutil.copytree(src, out, ignore=shutil.ignore_patterns("images", "depth", "pointcloud.*"))
-    for f in src.glob("pointcloud.*"):
-        (out / f.name).symlink_to(f.resolve())
-    for split in ("reference", "query"):
-        for sub in ("images", "depth"):
-            if (src / split / sub).is_dir():
-                (out / split / sub).symlink_to((src / split / sub).resolve())
-    path = out / "reference" / "extrinsics.json"
-    extr = json.loads(path.read_text())
-    unknown = sorted(set(perturb) - set(extr))
+    from .dataset import load_dataset, write_with_reference_poses
+
+    src = Path(src)
+    refs = {v.name: v.pose for v in load_dataset(src, check_images=False).references}
+    unknown = sorted(set(perturb) - set(refs))
     if unknown:
-        raise LimlocError(f"{path}: no reference named {unknown[0]!r} to perturb")
-    (out / "reference" / "extrinsics_true.json").write_text(json.dumps(extr, indent=1))
-    for name, (dt, dr) in perturb.items():
-        pose = Pose.from_world_from_cam(np.asarray(extr[name]["world_from_cam"], np.float64))
-        moved = perturb_pose(pose, dt, dr, seed=seed + zlib.crc32(name.encode()))
-        extr[name] = {"world_from_cam": moved.world_from_cam().tolist()}
-    path.write_text(json.dumps(extr, indent=1))
-    return out
+        raise LimlocError(f"{src}: no reference named {unknown[0]!r} to perturb")
+    moved = {n: perturb_pose(refs[n], dt, dr, seed=seed + zlib.crc32(n.encode())) for n, (dt, dr) in perturb.items()}
+    true = (src / "reference" / "extrinsics.json").read_text()
+    return write_with_reference_poses(src, out, moved, {"reference/extrinsics_true.json": true})
 
 
 # ---------------------------------------------------------------------------- demo scene

@@ -233,13 +233,19 @@ def test_demo_scene_regenerates_identically(demo_dataset, room):
     assert json.loads((demo_dataset / "scene.json").read_text()) == room.to_json()
     refs, queries = syn.demo_poses(room)
     for split, prefix, poses in (("reference", "ref", refs), ("query", "query", queries)):
-        expect = {f"{prefix}_{i:03d}.jpg": {"world_from_cam": p.world_from_cam().tolist()}
-                  for i, p in enumerate(poses)}
-        assert (demo_dataset / split / "extrinsics.json").read_text() == json.dumps(expect, indent=1)
+        stored = json.loads((demo_dataset / split / "extrinsics.json").read_text())
+        assert list(stored) == [f"{prefix}_{i:03d}.jpg" for i in range(len(poses))]
+        # numpy releases differ in the last bit of sin/cos, so the poses agree to rounding, not
+        # to the byte (writing is byte-identical within one install: the test below).
+        for name, p in zip(stored, poses):
+            np.testing.assert_allclose(np.array(stored[name]["world_from_cam"]), p.world_from_cam(), rtol=0, atol=1e-12)
     xyz, rgb = syn.sample_cloud(room, syn.DEMO_CLOUD_SPACING, syn.DEMO_SEED)
     stored = load_cloud(demo_dataset / "pointcloud.ply")
     np.testing.assert_array_equal(stored.xyz, xyz)
-    np.testing.assert_array_equal(stored.rgb, rgb)
+    # Colours come from texel lookups: a last-bit difference moves a few samples across a texel
+    # edge (measured with numpy 2.4.6: 0.37 % of points); a changed texture changes most of them.
+    differ = np.any(stored.rgb != rgb, axis=1)
+    assert differ.mean() < 0.01, differ.mean()
 
 
 def test_scene_dataset_writing_is_byte_identical(tmp_path):

@@ -82,6 +82,13 @@ def register(sub) -> None:
     r = p.add_argument_group("Reference Image Reduction (build from the kept images only)")
     r.add_argument("--rir", action="store_true", help="run RIR first; the removals go to OUT/rir.json")
     add_rir_arguments(r, prefix="rir-")
+    from .refine_poses import add_refine_arguments
+
+    q = p.add_argument_group("pose repair (re-estimate every reference pose against the cloud first)")
+    q.add_argument("--refine-poses", action="store_true",
+                   help="refine the reference poses (as limloc refine-poses) and build with them; stats.json "
+                        "records how far each moved under pose_refinement")
+    add_refine_arguments(q, prefix="refine-")
     g = p.add_argument_group("running the build (the map does not depend on these)")
     g.add_argument("--workers", type=int, default=1,
                    help="reference images built in parallel by this many local processes (default 1)")
@@ -130,9 +137,22 @@ def run(args) -> int:
                                                     feature_config=config.features, progress=not args.quiet)
             names = selection.kept_names
             print(f"RIR kept {rir_report['kept_count']} of {rir_report['images']} reference images", file=sys.stderr)
+        extra = {}
+        if args.refine_poses:
+            from ..pose_refine import refine_poses, refinement_report
+            from .refine_poses import refine_config_from_args
+
+            refs = [v for v in dataset.references if names is None or v.name in set(names)]
+            log = None if args.quiet else (lambda m: print(m, file=sys.stderr, flush=True))
+            ref = refine_poses(refs, dataset.cloud.xyz, config, refine_config_from_args(args, "refine-"),
+                               progress=not args.quiet, log=log)
+            dataset = replace(dataset, references=tuple(replace(v, pose=ref.poses.get(v.name, v.pose))
+                                                        for v in dataset.references))
+            extra["pose_refinement"] = refinement_report(ref)
         stats = build_map(dataset, args.out, config, progress=not args.quiet, overwrite=args.overwrite,
                           workers=args.workers, executor=args.executor, scheduler=args.scheduler,
-                          checkpoint=True, resume=args.resume, on_result=on_result, names=names)
+                          checkpoint=True, resume=args.resume, on_result=on_result, names=names,
+                          extra_stats=extra)
         if rir_report is not None:
             from ..reduction import write_json_atomic
 

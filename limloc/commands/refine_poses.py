@@ -1,0 +1,78 @@
+"""limloc refine-poses DATASET OUT_DATASET"""
+
+from __future__ import annotations
+
+import json
+import sys
+
+
+def add_refine_arguments(p, prefix: str = "") -> None:
+    """The refinement's settings; shared with build-map --refine-poses."""
+    from ..pose_refine import RefineConfig
+
+    c = RefineConfig()
+    p.add_argument(f"--{prefix}neighbors", type=int, default=c.neighbors,
+                   help=f"pose neighbours whose lifted points localize each image (default {c.neighbors})")
+    p.add_argument(f"--{prefix}ransac-px", type=float, default=c.ransac_px,
+                   help=f"PnP RANSAC threshold in pixels (default {c.ransac_px:g})")
+    p.add_argument(f"--{prefix}max-rounds", type=int, default=c.max_rounds,
+                   help=f"rounds of re-localization and re-lifting (default {c.max_rounds})")
+
+
+def refine_config_from_args(args, prefix: str = ""):
+    from ..pose_refine import RefineConfig
+
+    p = prefix.replace("-", "_")
+    return RefineConfig(neighbors=getattr(args, f"{p}neighbors"), ransac_px=getattr(args, f"{p}ransac_px"),
+                        max_rounds=getattr(args, f"{p}max_rounds"))
+
+
+def register(sub) -> None:
+    p = sub.add_parser(
+        "refine-poses",
+        help="re-estimate every reference pose against the cloud and write a dataset with the repaired poses",
+        description="Lift every reference image, re-localize each on its pose neighbours' lifted points "
+        "(PnP and pycolmap's pose refinement), re-lift the images that moved, and repeat until no pose moves "
+        "more than the tolerance. OUT_DATASET links the images, depth maps and cloud of DATASET and holds the "
+        "repaired reference/extrinsics.json and pose_refinement.json (how far each pose moved).",
+    )
+    p.add_argument("dataset", help="dataset directory in the native format")
+    p.add_argument("out", help="dataset directory to write")
+    add_refine_arguments(p)
+    p.add_argument("--features", default=None, help="local features for matching (default: build-map's)")
+    p.add_argument("--overwrite", action="store_true", help="replace OUT if it exists")
+    p.add_argument("--quiet", action="store_true", help="no progress")
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    from dataclasses import replace
+    from pathlib import Path
+
+    from ..build import BuildConfig
+    from ..dataset import load_dataset, write_with_reference_poses
+    from ..features import require_extractor
+    from ..pose_refine import refine_poses, refinement_report
+
+    config = refine_config_from_args(args)
+    build = BuildConfig()
+    if args.features:
+        build = replace(build, features=replace(build.features, name=args.features))
+    require_extractor(build.features)
+    out = Path(args.out)
+    if out.exists() and not args.overwrite:
+        from ..errors import LimlocError
+
+        raise LimlocError(f"{out}: output exists (pass --overwrite to replace it)")
+    ds = load_dataset(args.dataset)
+    log = None if args.quiet else (lambda m: print(m, file=sys.stderr, flush=True))
+    ref = refine_poses(ds.references, ds.cloud.xyz, build, config, progress=not args.quiet, log=log)
+    report = refinement_report(ref)
+    write_with_reference_poses(ds.root, out, ref.poses, {"pose_refinement.json": json.dumps(report, indent=1)},
+                               overwrite=args.overwrite)
+    s = report["summary"]
+    print(f"{out}: {len(ref.poses)} reference poses refined in {ref.rounds} rounds "
+          f"({'converged' if ref.converged else 'not converged'}, {report['failed']} kept unrefined); moved median "
+          f"{1000 * s['median_dt_m']:.1f} mm / {s['median_dr_deg']:.3f} deg, max {1000 * s['max_dt_m']:.1f} mm / "
+          f"{s['max_dr_deg']:.3f} deg; {ref.seconds:.1f} s")
+    return 0

@@ -1,0 +1,103 @@
+"""Reference pose repair against the cloud (limloc.pose_refine, `limloc refine-poses`,
+`limloc build-map --refine-poses`) on the demo scene with known registration errors."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from limloc.camera import Pose, pose_error
+from limloc.dataset import load_dataset
+from limloc.pose_refine import localize_on_neighbours, neighbour_medians
+from limloc.synthetic import write_perturbed_dataset
+
+PERTURBED = {"ref_004.jpg": (0.02, 0.5), "ref_012.jpg": (0.05, 2.0), "ref_019.jpg": (0.03, 1.0)}
+
+
+def cli(*args):
+    return subprocess.run([sys.executable, "-m", "limloc.cli", *map(str, args)], capture_output=True, text=True,
+                          timeout=900)
+
+
+def true_poses(demo_dataset) -> dict[str, Pose]:
+    return {v.name: v.pose for v in load_dataset(demo_dataset).references}
+
+
+@pytest.fixture(scope="module")
+def runs(demo_dataset, tmp_path_factory):
+    """build-map --refine-poses on the perturbed demo; refine-poses on the exact one."""
+    root = tmp_path_factory.mktemp("refine")
+    ds = write_perturbed_dataset(demo_dataset, root / "ds", PERTURBED)
+    r = cli("build-map", ds, root / "map", "--quiet", "--refine-poses")
+    assert r.returncode == 0, r.stderr
+    r2 = cli("refine-poses", demo_dataset, root / "exact", "--quiet")
+    assert r2.returncode == 0, r2.stderr
+    return root, r2.stdout
+
+
+def test_perturbed_poses_come_back(runs, demo_dataset):
+    from limloc.mapio import load_map
+
+    root, _ = runs
+    truth = true_poses(demo_dataset)
+    m = load_map(root / "map")
+    for n, p in truth.items():
+        dt, dr = pose_error(m.pose(n), p)
+        if n in PERTURBED:
+            assert dt < 0.002 and dr < 0.05, (n, dt, dr)
+        else:
+            assert dt < 0.001 and dr < 0.02, (n, dt, dr)
+    stats = json.loads((root / "map" / "stats.json").read_text())
+    pr = stats["pose_refinement"]
+    assert pr["converged"] and pr["failed"] == 0 and set(pr["images"]) == set(truth)
+    # How far each pose moved: the perturbation, for the perturbed ones.
+    for n, (dt, dr) in PERTURBED.items():
+        assert pr["images"][n]["dt_m"] == pytest.approx(dt, abs=0.002)
+        assert pr["images"][n]["dr_deg"] == pytest.approx(dr, abs=0.05)
+    assert max(e["dt_m"] for n, e in pr["images"].items() if n not in PERTURBED) < 0.001
+
+
+def test_refinement_is_a_function_of_the_data(runs, demo_dataset):
+    """From the perturbed start and from the exact one, the same poses."""
+    from limloc.mapio import load_map
+
+    root, stdout = runs
+    m = load_map(root / "map")
+    exact = {v.name: v.pose for v in load_dataset(root / "exact").references}
+    for n, p in exact.items():
+        dt, dr = pose_error(m.pose(n), p)
+        assert dt < 0.001 and dr < 0.02, (n, dt, dr)
+    report = json.loads((root / "exact" / "pose_refinement.json").read_text())
+    assert report["converged"] and report["summary"]["max_dt_m"] < 0.001
+    assert "poses refined" in stdout and "converged" in stdout
+    # The written dataset links the source's images and cloud and is a complete dataset.
+    ds = load_dataset(root / "exact")
+    assert len(ds.references) == 26 and len(ds.queries) == 10 and ds.has_depth
+    assert (root / "exact" / "pointcloud.ply").is_symlink()
+
+
+def test_a_neighbour_with_a_wrong_pose_does_not_outvote_the_rest():
+    """Neighbour 0 has most correspondences but points shifted 5 cm: the vote by neighbour keeps the others."""
+    from limloc.camera import Camera
+    from limloc.localize import LocalizeConfig
+    from limloc.synthetic import look_at
+
+    cam = Camera("PINHOLE", 640, 480, (500.0, 500.0, 320.0, 240.0))
+    pose = look_at([1.0, 1.0, 1.5], [3.0, 3.0, 1.2])
+    rng = np.random.default_rng(0)
+    pts = np.array([3.0, 3.0, 1.2]) + rng.uniform(-0.8, 0.8, (1200, 3))
+    kp = cam.project(pose.transform(pts))[0]
+    src = np.repeat([0, 1, 2, 3], [600, 200, 200, 200])
+    wrong = pts.copy()
+    wrong[src == 0] += [0.05, 0.0, 0.0]
+    pnp = LocalizeConfig(ransac_max_error_px=12.0, min_inliers=30, min_correspondences=30)
+    est, keep = localize_on_neighbours(kp, wrong, src, 4, cam, pnp)
+    assert keep.tolist() == [False, True, True, True]
+    dt, dr = pose_error(est.pose, pose)
+    assert dt < 1e-4 and dr < 1e-3
+    med = neighbour_medians(np.arange(6.0), np.array([0, 0, 1, 1, 1, 1]), 3)
+    assert med[0] == 0.5 and med[1] == 3.5 and np.isinf(med[2])
