@@ -124,6 +124,16 @@ def neighbour_medians(residual: np.ndarray, src: np.ndarray, n_near: int) -> np.
     return med
 
 
+def neighbour_score(pose, kp: np.ndarray, pts: np.ndarray, src: np.ndarray, n_near: int, camera) -> float:
+    """How well a pose fits an image's neighbours: the lower median over the neighbours of their
+    correspondences' median reprojection residual (px; inf without any)."""
+    from .qa import lower_median, reprojection_residuals
+
+    med = neighbour_medians(reprojection_residuals(pts, kp, camera, pose), src, n_near)
+    v = lower_median([m for m in med if np.isfinite(m)])
+    return np.inf if v is None else v
+
+
 def localize_on_neighbours(kp: np.ndarray, pts: np.ndarray, src: np.ndarray, n_near: int, camera, pnp,
                            factor: float = 2.0, floor_px: float = 0.5):
     """A pose that most neighbours agree with, then PnP on the neighbours that agree with it.
@@ -137,7 +147,7 @@ def localize_on_neighbours(kp: np.ndarray, pts: np.ndarray, src: np.ndarray, n_n
     (n_near,) bool of kept neighbours.
     """
     from .localize import PoseEstimate, estimate_pose
-    from .qa import lower_median, reprojection_residuals
+    from .qa import reprojection_residuals
 
     cands = []
     for i in range(n_near):
@@ -150,8 +160,7 @@ def localize_on_neighbours(kp: np.ndarray, pts: np.ndarray, src: np.ndarray, n_n
         return estimate_pose(kp, pts, camera, pnp), np.ones(n_near, bool)
 
     def score(pose):
-        med = neighbour_medians(reprojection_residuals(pts, kp, camera, pose), src, n_near)
-        return lower_median([m for m in med if np.isfinite(m)])
+        return neighbour_score(pose, kp, pts, src, n_near, camera)
 
     best = min(cands, key=score)
     med = neighbour_medians(reprojection_residuals(pts, kp, camera, best), src, n_near)
@@ -215,6 +224,15 @@ def refine_poses(views, xyz: np.ndarray, build_config, config: RefineConfig = Re
             near = neighbours(n, poses, config.neighbors, config.max_angle_deg)
             kp, pts, src = correspondences(n, near, lifted, matches)
             est, _ = localize_on_neighbours(kp, pts, src, len(near), by_name[n].camera, pnp)
+            if est.pose is not None:
+                # A move must fit the neighbours better than the current pose does: with neighbours
+                # that are themselves moving, this keeps the rounds from chasing each other.
+                cam = by_name[n].camera
+                if neighbour_score(est.pose, kp, pts, src, len(near), cam) >= \
+                        neighbour_score(poses[n], kp, pts, src, len(near), cam):
+                    inliers[n] = est.num_inliers
+                    new[n] = poses[n]
+                    continue
             if est.pose is None:
                 failed[n] = est.reason
                 new[n] = poses[n]

@@ -213,9 +213,11 @@ def ground_truth_metrics(lmap, views) -> dict[str, dict]:
 
 
 def run_qa(map_dir: str | os.PathLike, dataset_path: str | os.PathLike, out: str | os.PathLike,
-           config: QAConfig = QAConfig(), overwrite: bool = False, progress: bool = False) -> dict:
+           config: QAConfig = QAConfig(), overwrite: bool = False, progress: bool = False, rerun=None) -> dict:
     """Score every reference image of a map; write OUT/qa.json, qa.md, consistency.png and worst/*.png.
 
+    rerun: an open limloc.rerun_log.RerunLogger: every reference with its residual arrows and
+        scores on the ``image`` timeline (map order).
     Returns the qa.json dict. OUT is written into a temporary sibling and renamed when complete.
     """
     from .baseline import pairs_from_poses
@@ -251,6 +253,13 @@ def run_qa(map_dir: str | os.PathLike, dataset_path: str | os.PathLike, out: str
         if n in gt:
             images[n]["ground_truth"] = gt[n]
     worst = worst_order(images)
+    counted = [p for p in pairs if len(p.kp_a) >= config.min_matches]
+    if rerun is not None:
+        from dataclasses import replace
+
+        for i, n in enumerate(names):
+            view = replace(refs[n], pose=lmap.poses[n])
+            rerun.log_qa_image(i, view, images[n], residual_arrows(n, lmap, [p for p in counted if n in (p.a, p.b)]))
     report = {
         "map": str(map_dir), "dataset": str(ds.root), "score": SCORE, "worst": worst,
         "images": images,
@@ -264,11 +273,9 @@ def run_qa(map_dir: str | os.PathLike, dataset_path: str | os.PathLike, out: str
     tmp.mkdir(parents=True)
     try:
         plot_consistency(images, worst, tmp / "consistency.png")
-        by_name = {(p.a, p.b): p for p in pairs}
         for n in worst[: config.worst]:
             if images[n]["pairs"]:
-                draw_residuals(refs[n], lmap, [p for k, p in by_name.items() if n in k and len(p.kp_a) >= config.min_matches],
-                               tmp / "worst" / f"{n}.png")
+                draw_residuals(refs[n], lmap, [p for p in counted if n in (p.a, p.b)], tmp / "worst" / f"{n}.png")
         report["seconds"]["total"] = round(time.perf_counter() - t0, 3)
         (tmp / "qa.json").write_text(json.dumps(report, indent=1))
         (tmp / "qa.md").write_text(format_markdown(report))
@@ -343,25 +350,42 @@ def plot_consistency(images: dict[str, dict], worst: list[str], path: Path) -> N
     plt.close(fig)
 
 
-def draw_residuals(view, lmap, pairs: list[PairResidual], path: Path, scale: float = 5.0) -> None:
-    """The photo with an arrow per match: from the keypoint to its neighbour's lifted point's
-    projection, lengths scaled by ``scale``, coloured by residual."""
+def residual_arrows(name: str, lmap, pairs: list[PairResidual]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """For image ``name``: (K, 2) its matched keypoints, (K, 2) the vectors to where its neighbours'
+    lifted points project in it, (K,) their lengths (px); over the given pairs."""
+    kps = lmap.features[name].keypoints
+    start, vec = [np.zeros((0, 2))], [np.zeros((0, 2))]
+    for p in pairs:
+        mine, other_kp = (p.kp_a, p.kp_b) if p.a == name else (p.kp_b, p.kp_a)
+        other = p.b if p.a == name else p.a
+        xyz = lmap.xyz[lmap.point_rows[other][other_kp]]
+        uv, ok = lmap.cameras[name].project(lmap.poses[name].transform(xyz))
+        k = kps[mine][ok].astype(np.float64)
+        start.append(k)
+        vec.append(uv[ok] - k)
+    start, vec = np.concatenate(start), np.concatenate(vec)
+    return start, vec, np.linalg.norm(vec, axis=1)
+
+
+def draw_residuals(view, lmap, pairs: list[PairResidual], path: Path, max_arrows: int = 400,
+                   median_arrow_px: float = 25.0) -> None:
+    """The photo with arrows from keypoints to where the neighbours' matched lifted points project,
+    at most ``max_arrows`` (evenly picked), scaled so the median arrow is about ``median_arrow_px``
+    long (1x to 50x), coloured by residual (yellow 0, red 10 px and more)."""
     plt = _plt()
     img = view.load_image()
     fig, ax = plt.subplots(figsize=(8, 8 * img.shape[0] / img.shape[1]))
     ax.imshow(img)
-    kps = lmap.features[view.name].keypoints
-    for p in pairs:
-        mine, other_kp = (p.kp_a, p.kp_b) if p.a == view.name else (p.kp_b, p.kp_a)
-        other = p.b if p.a == view.name else p.a
-        xyz = lmap.xyz[lmap.point_rows[other][other_kp]]
-        uv, ok = lmap.cameras[view.name].project(lmap.poses[view.name].transform(xyz))
-        k = kps[mine][ok].astype(np.float64)
-        d = (uv[ok] - k) * scale
-        r = np.linalg.norm(uv[ok] - k, axis=1)
-        ax.quiver(k[:, 0], k[:, 1], d[:, 0], d[:, 1], r, angles="xy", scale_units="xy", scale=1, cmap="autumn_r",
-                  width=0.002, clim=(0, 10))
-    ax.set_title(f"{view.name}: residuals against its neighbours' points (x{scale:g})", fontsize=9)
+    k, d, r = residual_arrows(view.name, lmap, pairs)
+    pick = np.linspace(0, len(k) - 1, min(len(k), max_arrows)).astype(int) if len(k) else np.zeros(0, int)
+    k, d, r = k[pick], d[pick], r[pick]
+    fin = np.isfinite(r)
+    scale = float(np.clip(median_arrow_px / max(np.median(r[fin]), 1e-9), 1.0, 50.0)) if fin.any() else 1.0
+    if len(k):
+        ax.quiver(k[:, 0], k[:, 1], scale * d[:, 0], scale * d[:, 1], r, angles="xy", scale_units="xy", scale=1,
+                  cmap="autumn_r", width=0.002, clim=(0, 10))
+    ax.set_title(f"{view.name}: residuals against its neighbours' points (arrows x{scale:.0f}, "
+                 f"median {np.median(r[fin]) if fin.any() else float('nan'):.2f} px)", fontsize=9)
     ax.axis("off")
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)

@@ -16,7 +16,9 @@ Entity tree (rerun's structure-from-motion layout; children of a camera live in 
     world/queries/<name>/estimate[/image] Transform3D + Pinhole (+ image, inlier Points2D)
     world/queries/<name>/gt[/image]       Transform3D + Pinhole (+ image when no estimate)
     world/queries/<name>/inliers          Points3D, world frame
+    world/refs/<name>/image/residuals     Arrows2D, limloc qa: keypoint -> neighbours' lifted points
     metrics/image/{lift_ratio,visible_points,seconds}   Scalars on timeline ``image``
+    metrics/image/{consistency_px,consistency_m}        Scalars on timeline ``image`` (limloc qa)
     metrics/query/{error_t,error_r,inliers}             Scalars on timeline ``query``
 
 Names are escaped with ``rerun.escape_entity_path_part`` (a ``/`` in an image name does not nest).
@@ -223,6 +225,12 @@ def keypoint_fates(
     return fates
 
 
+def _residual_colors(residual_px: np.ndarray, full_px: float = 10.0) -> np.ndarray:
+    """(K, 3) uint8: yellow for agreeing points, red at ``full_px`` and beyond."""
+    t = np.clip(np.nan_to_num(np.asarray(residual_px, np.float64), nan=full_px, posinf=full_px) / full_px, 0, 1)
+    return np.stack([np.full_like(t, 255), 255 * (1 - t), np.zeros_like(t)], axis=1).astype(np.uint8)
+
+
 def _rerun_intrinsics(camera: Camera) -> np.ndarray:
     """(3, 3) K in rerun's pixel convention (centres at +0.5, like COLMAP)."""
     K = camera.K()
@@ -375,15 +383,8 @@ class RerunLogger:
         rr, cfg = self._rr, self.config
         cam, pose = view.camera, view.pose
         name = rr.escape_entity_path_part(result.name)
-        ent = f"world/refs/{name}"
+        ent = self._log_camera(result.name, cam, pose)
         self._refs[name] = result.lift_ratio
-        # Pose and intrinsics are static: every reference frustum shows at any time cursor.
-        self.rec.log(ent, rr.Transform3D(translation=pose.t, mat3x3=pose.R,
-                                         relation=rr.TransformRelation.ChildFromParent), static=True)
-        self.rec.log(ent + "/image", rr.Pinhole(
-            image_from_camera=_rerun_intrinsics(cam), resolution=[cam.width, cam.height],
-            camera_xyz=rr.ViewCoordinates.RDF, image_plane_distance=self._frustum, color=REF_COLOR),
-            static=True)
         self._at("image", index)
         self._log_image(ent + "/image", view, image)
         if virtual_depth is not None and cfg.depth:
@@ -409,6 +410,43 @@ class RerunLogger:
         self.rec.log("metrics/image/lift_ratio", rr.Scalars(result.lift_ratio))
         self.rec.log("metrics/image/visible_points", rr.Scalars(result.visible_points))
         self.rec.log("metrics/image/seconds", rr.Scalars(result.seconds))
+
+    def _log_camera(self, name: str, cam: Camera, pose: Pose) -> str:
+        """A reference's pose and intrinsics, static (every frustum shows at any time cursor). Returns its entity."""
+        rr = self._rr
+        ent = f"world/refs/{rr.escape_entity_path_part(name)}"
+        self.rec.log(ent, rr.Transform3D(translation=pose.t, mat3x3=pose.R,
+                                         relation=rr.TransformRelation.ChildFromParent), static=True)
+        self.rec.log(ent + "/image", rr.Pinhole(
+            image_from_camera=_rerun_intrinsics(cam), resolution=[cam.width, cam.height],
+            camera_xyz=rr.ViewCoordinates.RDF, image_plane_distance=self._frustum, color=REF_COLOR),
+            static=True)
+        return ent
+
+    def log_qa_image(self, index: int, view, scores: dict, arrows: tuple[np.ndarray, np.ndarray, np.ndarray]
+                     ) -> None:
+        """One reference's map QA (limloc.qa) at ``image = index``: its photo, residual arrows and scores.
+
+        Args:
+            view: its limloc.dataset.View (at the map's pose).
+            scores: its qa.json entry (consistency_px, consistency_m, ...).
+            arrows: limloc.qa.residual_arrows: (K, 2) keypoints, (K, 2) to the neighbours' points'
+                projections, (K,) residual px.
+        """
+        rr = self._rr
+        ent = self._log_camera(view.name, view.camera, view.pose)
+        score = scores.get("consistency_px")
+        self._refs[rr.escape_entity_path_part(view.name)] = -(score or 0.0)  # the blueprint focuses the worst
+        self._at("image", index)
+        self._log_image(ent + "/image", view, None)
+        start, vec, res = arrows
+        if len(start):
+            self.rec.log(ent + "/image/residuals", rr.Arrows2D(
+                origins=np.asarray(start, np.float32) + np.float32(COLMAP_PIXEL_OFFSET),
+                vectors=np.asarray(vec, np.float32), colors=_residual_colors(res)))
+        for key in ("consistency_px", "consistency_m"):
+            if scores.get(key) is not None:
+                self.rec.log(f"metrics/image/{key}", rr.Scalars(float(scores[key])))
 
     def on_build_result(self, index: int, view, result, visibility, vimg) -> None:
         """build_map's per-image hook: log_reference from the stage outputs.

@@ -29,7 +29,7 @@ def perturbed(demo_dataset, tmp_path_factory):
     ds = write_perturbed_dataset(demo_dataset, root / "ds", PERTURBED)
     r = cli("build-map", ds, root / "map", "--quiet")
     assert r.returncode == 0, r.stderr
-    r = cli("qa", root / "map", ds, root / "qa", "--quiet")
+    r = cli("qa", root / "map", ds, root / "qa", "--quiet", "--rerun", root / "qa.rrd")
     assert r.returncode == 0, r.stderr
     return root, json.loads((root / "qa" / "qa.json").read_text()), r.stdout
 
@@ -78,6 +78,25 @@ def test_qa_files_and_schema(perturbed):
     md = (out / "qa.md").read_text()
     assert md.index("ref_012.jpg") < md.index("ref_000.jpg") and "lift error vs depth" in md
     assert qa["score"].startswith("consistency_px")
+
+
+def test_rerun_recording_carries_the_scores(perturbed):
+    """The per-image scores on the image timeline (map order) and the residual arrows, read back
+    with rerun's own reader."""
+    import rerun as rr
+    from test_rerun_log import read_rrd
+
+    from limloc.mapio import load_map
+
+    root, qa, _ = perturbed
+    data = read_rrd(root / "qa.rrd")
+    names = load_map(root / "map").names
+    e = data["/metrics/image/consistency_px"]
+    assert e["image"] == list(range(len(names)))
+    np.testing.assert_allclose([v[0] for v in e["Scalars:scalars"]], [qa["images"][n]["consistency_px"] for n in names])
+    worst = rr.escape_entity_path_part(qa["worst"][0])
+    arrows = data[f"/world/refs/{worst}/image/residuals"]
+    assert sum(len(v) for v in arrows["Arrows2D:vectors"]) >= qa["images"][qa["worst"][0]]["matches"]
 
 
 def test_map_and_dataset_that_do_not_belong_together(perturbed, tmp_path):

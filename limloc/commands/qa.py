@@ -25,17 +25,21 @@ def register(sub) -> None:
     p.add_argument("--min-matches", type=int, default=c.min_matches,
                    help=f"lifted verified matches a pair needs to count (default {c.min_matches})")
     p.add_argument("--worst", type=int, default=c.worst, help=f"worst images drawn (default {c.worst})")
-    p.add_argument("--overwrite", action="store_true", help="replace OUT if it exists")
+    p.add_argument("--rerun", metavar="PATH.rrd", help="record every reference with its residuals and scores for rerun")
+    p.add_argument("--overwrite", action="store_true", help="replace OUT (and the --rerun file) if it exists")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
 
 
 def run(args) -> int:
     from ..qa import QAConfig, run_qa
+    from ..rerun_log import recording
 
     config = QAConfig(neighbors=args.neighbors, max_angle_deg=args.max_angle, min_matches=args.min_matches,
                       worst=args.worst)
-    report = run_qa(args.map, args.dataset, args.out, config, overwrite=args.overwrite, progress=not args.quiet)
+    with recording(args.rerun, overwrite=args.overwrite) as log:
+        report = run_qa(args.map, args.dataset, args.out, config, overwrite=args.overwrite, progress=not args.quiet,
+                        rerun=log)
     s = report["summary"]
     worst = ", ".join(f"{n} ({report['images'][n]['consistency_px']:.2f} px)" for n in report["worst"][:5]
                       if report["images"][n]["consistency_px"] is not None)
