@@ -7,7 +7,10 @@ correspondences for it, and pycolmap's PnP RANSAC with its robust pose-only refi
 (:func:`limloc.localize.estimate_pose`) gives its new pose. The image's own lifted points are not
 used, so the estimate does not depend on where its pose started. Images that moved more than the
 tolerance are lifted again with their new pose, and the rounds repeat until no pose moves more than
-the tolerance. An image whose PnP fails keeps its pose, with the reason recorded.
+the tolerance. An image whose PnP fails keeps its pose, with the reason recorded; so does one
+whose refined pose fits its neighbours' final points worse than its start pose (``reverted``).
+Each image's fit is the lower median over its neighbours of their matches' median reprojection
+residual (:func:`neighbour_score`), reported before and after (``score_start_px``, ``score_px``).
 """
 
 from __future__ import annotations
@@ -242,13 +245,16 @@ def refine_poses(views, xyz: np.ndarray, build_config, config: RefineConfig = Re
                 new[n] = est.pose
         steps = {n: pose_error(new[n], poses[n]) for n in poses}
         moving = [n for n, (dt, dr) in steps.items() if dt > config.tol_m or dr > config.tol_deg]
+        far = max(steps, key=lambda k: steps[k][1])
         history.append({"round": rounds, "moved": len(moving),
                         "max_dt_m": max(dt for dt, _ in steps.values()),
-                        "max_dr_deg": max(dr for _, dr in steps.values())})
+                        "max_dr_deg": steps[far][1], "max_dr_image": far,
+                        "median_dr_deg": float(np.median([dr for _, dr in steps.values()]))})
         if log is not None:
             h = history[-1]
             log(f"round {rounds}: {h['moved']} poses moved more than the tolerance "
-                f"(largest {1000 * h['max_dt_m']:.2f} mm, {h['max_dr_deg']:.3f} deg)")
+                f"(largest {1000 * h['max_dt_m']:.2f} mm, {h['max_dr_deg']:.3f} deg: {far}; median "
+                f"{h['median_dr_deg']:.3f} deg)")
         poses = new
         if not moving:
             converged = True
@@ -256,10 +262,26 @@ def refine_poses(views, xyz: np.ndarray, build_config, config: RefineConfig = Re
         for n in moving:
             lifted[n] = lift_image(replace(by_name[n], pose=poses[n]), xyz, build_config, spacing,
                                    lifted[n].features)
+    # The final poses against the final points: a pose that fits its neighbours worse than the one
+    # it started from (an image the rounds dragged along with wrong neighbours) goes back.
+    scores, reverted = {}, []
+    for n in poses:
+        near = neighbours(n, poses, config.neighbors, config.max_angle_deg)
+        kp, pts, src = correspondences(n, near, lifted, matches)
+        cam = by_name[n].camera
+        final, first = (neighbour_score(p, kp, pts, src, len(near), cam) for p in (poses[n], start[n]))
+        if first < final:
+            reverted.append(n)
+            poses[n] = start[n]
+        best = min(first, final)
+        scores[n] = {"score_start_px": first if np.isfinite(first) else None,
+                     "score_px": best if np.isfinite(best) else None}
     moved = {}
     for n in poses:
         dt, dr = pose_error(poses[n], start[n])
-        moved[n] = {"dt_m": dt, "dr_deg": dr}
+        moved[n] = {"dt_m": dt, "dr_deg": dr, **scores[n], **({"reverted": True} if n in reverted else {})}
+    if log is not None and reverted:
+        log(f"{len(reverted)} poses fit their neighbours worse than at the start and keep their start pose")
     return Refinement(poses, moved, failed, rounds, history, converged, time.perf_counter() - t0, inliers)
 
 
@@ -272,6 +294,7 @@ def refinement_report(ref: Refinement) -> dict:
                    for n, m in ref.moved.items()},
         "rounds": ref.rounds, "converged": ref.converged, "history": ref.history,
         "failed": len(ref.failed), "seconds": round(ref.seconds, 3),
+        "reverted": sum(1 for m in ref.moved.values() if m.get("reverted")),
         "summary": {"median_dt_m": float(np.median(dt)), "max_dt_m": float(dt.max()),
                     "median_dr_deg": float(np.median(dr)), "max_dr_deg": float(dr.max())},
     }

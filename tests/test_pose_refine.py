@@ -59,6 +59,10 @@ def test_perturbed_poses_come_back(runs, demo_dataset):
         assert pr["images"][n]["dt_m"] == pytest.approx(dt, abs=0.002)
         assert pr["images"][n]["dr_deg"] == pytest.approx(dr, abs=0.05)
     assert max(e["dt_m"] for n, e in pr["images"].items() if n not in PERTURBED) < 0.001
+    # Their fit to the neighbours' final points, before and after: pixels to a fraction of one.
+    for n in PERTURBED:
+        e = pr["images"][n]
+        assert e["score_start_px"] > 3.0 and e["score_px"] < 0.5 and not e.get("reverted")
 
 
 def test_refinement_is_a_function_of_the_data(runs, demo_dataset):

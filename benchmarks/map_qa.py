@@ -1,0 +1,70 @@
+"""Cost of map QA (`limloc qa`) and of pose refinement (`limloc refine-poses`) on one dataset.
+
+    python benchmarks/map_qa.py --map MAP --dataset DATASET \
+        [--json benchmarks/results/map_qa.json] [--md benchmarks/results/map_qa.md]
+
+QA runs on the given map (built from DATASET); refinement on DATASET's references (its lifting is
+the build's per-image stage, timed inside). Wall-clock on this machine, with the load average.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from limloc.build import BuildConfig  # noqa: E402
+from limloc.dataset import load_dataset  # noqa: E402
+from limloc.pose_refine import refine_poses, refinement_report  # noqa: E402
+from limloc.qa import run_qa  # noqa: E402
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--map", required=True)
+    p.add_argument("--dataset", required=True)
+    p.add_argument("--skip-refine", action="store_true")
+    p.add_argument("--json", default="benchmarks/results/map_qa.json")
+    p.add_argument("--md", default="benchmarks/results/map_qa.md")
+    args = p.parse_args(argv)
+    ds = load_dataset(args.dataset)
+    n = len(ds.references)
+    with tempfile.TemporaryDirectory() as tmp:
+        t0 = time.perf_counter()
+        qa = run_qa(args.map, args.dataset, Path(tmp) / "qa")
+        qa_s = time.perf_counter() - t0
+    row = {"images": n, "qa_s": round(qa_s, 2), "qa_s_per_image": round(qa_s / n, 3),
+           "qa_median_consistency_px": qa["summary"].get("consistency_px_p50")}
+    if not args.skip_refine:
+        t0 = time.perf_counter()
+        ref = refine_poses(ds.references, ds.cloud.xyz, BuildConfig())
+        row.update({"refine_s": round(time.perf_counter() - t0, 2), "refine_s_per_image": round(ref.seconds / n, 3),
+                    "refine_rounds": ref.rounds, "refine_converged": ref.converged,
+                    "refine_summary": refinement_report(ref)["summary"]})
+    report = {"dataset": str(ds.root), "map": args.map, **row,
+              "machine": {"cpus": os.cpu_count(), "load_avg": os.getloadavg(), "python": platform.python_version()},
+              "date": time.strftime("%Y-%m-%d")}
+    lines = [f"# Map QA and pose refinement cost: {ds.root.name}, {n} references", "",
+             f"{report['machine']['cpus']} CPUs, load {report['machine']['load_avg'][0]:.2f}, {report['date']}.", "",
+             "| step | seconds | per image |", "|---|---|---|",
+             f"| limloc qa | {row['qa_s']:.1f} | {row['qa_s_per_image']:.3f} |"]
+    if "refine_s" in row:
+        lines.append(f"| refine-poses ({row['refine_rounds']} rounds, lifting included) | {row['refine_s']:.1f} | "
+                     f"{row['refine_s_per_image']:.3f} |")
+    text = "\n".join(lines) + "\n"
+    for path, body in ((args.json, json.dumps(report, indent=1)), (args.md, text)):
+        Path(path).parent.mkdir(parents=True, exist_ok=True)
+        Path(path).write_text(body)
+    print(text)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
