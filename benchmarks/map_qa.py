@@ -10,7 +10,6 @@ the build's per-image stage, timed inside). Wall-clock on this machine, with the
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
 import sys
@@ -19,9 +18,11 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from limloc.build import BuildConfig  # noqa: E402
 from limloc.dataset import load_dataset  # noqa: E402
+from report import write_report  # noqa: E402
 from limloc.pose_refine import refine_poses, refinement_report  # noqa: E402
 from limloc.qa import run_qa  # noqa: E402
 
@@ -58,11 +59,7 @@ def main(argv=None) -> int:
     if "refine_s" in row:
         lines.append(f"| refine-poses ({row['refine_rounds']} rounds, lifting included) | {row['refine_s']:.1f} | "
                      f"{row['refine_s_per_image']:.3f} |")
-    text = "\n".join(lines) + "\n"
-    for path, body in ((args.json, json.dumps(report, indent=1)), (args.md, text)):
-        Path(path).parent.mkdir(parents=True, exist_ok=True)
-        Path(path).write_text(body)
-    print(text)
+    write_report(args.json, args.md, report, "\n".join(lines) + "\n")
     return 0
 
 

@@ -12,7 +12,6 @@ and `limloc evaluate`'s image-only maps spend. Wall-clock on this machine, with 
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
 import sys
@@ -22,9 +21,11 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from limloc.baseline import BaselineConfig, match_pairs, triangulate_map  # noqa: E402
 from limloc.dataset import load_dataset  # noqa: E402
+from report import write_report  # noqa: E402
 from limloc.features import extract_features  # noqa: E402
 
 VARIANTS = (("dlt", True), ("colmap", True), ("colmap", False))
@@ -77,11 +78,7 @@ def main(argv=None) -> int:
         lines.append(f"| {r['triangulator']} | {ba} | {r['triangulation_s']:.2f} | "
                      f"{r['map_s']:.1f} | {r['map_vs_dlt']:.2f}x | {r['points']} | {r['mean_track_length']:.2f} | "
                      f"{r['mean_reprojection_px']:.2f} | {100 * r['lift_ratio']:.1f} % |")
-    text = "\n".join(lines) + "\n"
-    for path, body in ((args.json, json.dumps(report, indent=1)), (args.md, text)):
-        Path(path).parent.mkdir(parents=True, exist_ok=True)
-        Path(path).write_text(body)
-    print(text)
+    write_report(args.json, args.md, report, "\n".join(lines) + "\n")
     return 0
 
 

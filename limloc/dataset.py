@@ -318,12 +318,10 @@ def write_with_reference_poses(src: str | os.PathLike, out: str | os.PathLike, p
     unknown = sorted(set(poses) - set(extr))
     if unknown:
         raise LimlocError(f"{path}: no reference named {unknown[0]!r}")
-    if out.exists() and not overwrite:
-        raise LimlocError(f"{out}: output exists (pass --overwrite to replace it)")
-    tmp = out.with_name(f".{out.name}.partial")
-    shutil.rmtree(tmp, ignore_errors=True)
-    try:
-        shutil.copytree(src, tmp, ignore=shutil.ignore_patterns("images", "depth", "pointcloud.*"))
+    from .atomic import atomic_directory
+
+    with atomic_directory(out, overwrite) as tmp:
+        shutil.copytree(src, tmp, ignore=shutil.ignore_patterns("images", "depth", "pointcloud.*"), dirs_exist_ok=True)
         for f in src.glob("pointcloud.*"):
             (tmp / f.name).symlink_to(f.resolve())
         for split in SPLITS:
@@ -336,11 +334,6 @@ def write_with_reference_poses(src: str | os.PathLike, out: str | os.PathLike, p
         for rel, text in (extra_files or {}).items():
             (tmp / rel).parent.mkdir(parents=True, exist_ok=True)
             (tmp / rel).write_text(text)
-        if out.exists():
-            shutil.rmtree(out)
-        os.replace(tmp, out)
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
     return out
 
 

@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import json
 import os
-import shutil
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -268,10 +267,9 @@ def run_qa(map_dir: str | os.PathLike, dataset_path: str | os.PathLike, out: str
         "config": json.loads(json.dumps(asdict(config))),
         "seconds": {"matching": round(t1 - t0, 3)},
     }
-    tmp = out.with_name(f".{out.name}.partial")
-    shutil.rmtree(tmp, ignore_errors=True)
-    tmp.mkdir(parents=True)
-    try:
+    from .atomic import atomic_directory
+
+    with atomic_directory(out, overwrite) as tmp:
         plot_consistency(images, worst, tmp / "consistency.png")
         for n in worst[: config.worst]:
             if images[n]["pairs"]:
@@ -279,11 +277,6 @@ def run_qa(map_dir: str | os.PathLike, dataset_path: str | os.PathLike, out: str
         report["seconds"]["total"] = round(time.perf_counter() - t0, 3)
         (tmp / "qa.json").write_text(json.dumps(report, indent=1))
         (tmp / "qa.md").write_text(format_markdown(report))
-        if out.exists():
-            shutil.rmtree(out)
-        os.replace(tmp, out)
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
     return report
 
 
