@@ -85,7 +85,12 @@ def test_canvas_is_not_blank(page):
     canvas = page.locator("canvas").first
 
     def variance():
-        img = np.asarray(Image.open(io.BytesIO(canvas.screenshot())).convert("L"), np.float64)
+        # The page clipped to the canvas: an element screenshot first waits for the element to be
+        # "stable", which a canvas that keeps redrawing on two loaded cores may not be in time.
+        box = canvas.bounding_box()
+        if not box or box["width"] < 1 or box["height"] < 1:
+            return False
+        img = np.asarray(Image.open(io.BytesIO(page.screenshot(clip=box))).convert("L"), np.float64)
         return img.var() > 50.0
 
     wait_until(variance, 30, "the scene canvas to show the cloud")
