@@ -3,7 +3,7 @@
     python benchmarks/build_stages.py [--dataset out/cache/7scenes-redkitchen] [--every 4]
         [--json out/bench/build_stages.json]
 
-Runs the build's per-image function (limloc.build.process_reference_stages, default BuildConfig,
+Runs the build's per-image function (limloc.stages.run_reference, default BuildConfig,
 ground truth on) on every N-th reference image in this process, after one warm-up image (the
 cloud's spatial index). Each stage function the build calls is timed where the build calls it
 (wall and process CPU seconds): features, visibility (split into cull / shell / hpr from its own
@@ -26,17 +26,17 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from limloc import build  # noqa: E402
-from limloc.build import BuildConfig, process_reference_stages, resolve_spacing  # noqa: E402
+from limloc import stages as build  # noqa: E402  (the stage functions are timed where run_reference calls them)
+from limloc.stages import BuildConfig, resolve_spacing, run_reference  # noqa: E402
 from limloc.dataset import load_dataset  # noqa: E402
 from limloc.visibility import compute_visibility  # noqa: E402
 from visibility_speed import Clock  # noqa: E402  (the sibling benchmark script)
 
-# Stage name -> the limloc.build attributes whose calls it sums.
+# Stage name -> the limloc.stages attributes whose calls it sums.
 STAGES = {
     "features": ("extract_features",),
     "visibility": ("visibility_and_frustum",),
-    "render": ("render_for_build",),
+    "render": ("render_virtual_image",),
     "lift": ("lift_keypoints", "refine_on_surface"),
     "ground_truth": ("frustum_counts", "lift_errors"),
 }
@@ -86,7 +86,7 @@ def main(argv=None) -> int:
     for i, view in enumerate(views):
         sink.clear()
         with Clock() as c:
-            _, vis, _ = process_reference_stages(view, xyz, config, True, spacing, keep_shelled=False)
+            vis = run_reference(view, xyz, config, True, spacing, keep_shelled=False).visibility
         row = {k: {"wall": v[0], "cpu": v[1]} for k, v in sink.items()}
         row["other"] = {"wall": c.wall - sum(v[0] for v in sink.values()),
                         "cpu": c.cpu - sum(v[1] for v in sink.values())}

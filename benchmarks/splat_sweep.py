@@ -29,7 +29,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from limloc.build import lift_errors  # noqa: E402
+from limloc.stages import lift_errors  # noqa: E402
 from limloc.dataset import load_dataset  # noqa: E402
 from limloc.features import FeatureConfig, extract_features  # noqa: E402
 from limloc.lift import LiftConfig, lift_keypoints  # noqa: E402

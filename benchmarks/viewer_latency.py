@@ -86,7 +86,7 @@ def main(argv=None) -> int:
         startup = time.perf_counter() - t0
         g, m = app.gui, app.model
         rv = app.state.view
-        print(f"dataset {ds}: {len(m.xyz):,} points, reference {rv.name} with {len(rv.frustum.idx):,} "
+        print(f"dataset {ds}: {len(m.xyz):,} points, reference {rv.name} with {rv.counters['frustum_points']:,} "
               f"frustum points; start-up {startup:.1f} s", flush=True)
         sweeps = [
             ("HPR exponent", g.hpr_exponent, [2.0, 2.5, 3.5, 1.5, 2.75][: max(args.repeats, 1) + 2]),
@@ -126,7 +126,7 @@ def main(argv=None) -> int:
     args.out.parent.mkdir(parents=True, exist_ok=True)
     result = {
         "dataset": str(args.dataset or ("7scenes import" if (REAL / "reference").is_dir() else f"demo geometry, {args.points} points")),
-        "cloud_points": len(m.xyz), "reference": rv.name, "frustum_points": len(rv.frustum.idx),
+        "cloud_points": len(m.xyz), "reference": rv.name, "frustum_points": rv.counters["frustum_points"],
         "preview_points": m.preview_points, "display_points": len(m.display_idx), "startup_s": round(startup, 2),
         "cpus": os.cpu_count(), "load_average": os.getloadavg(), "rows": rows,
     }

@@ -99,7 +99,10 @@ def read_depth(path: Path) -> np.ndarray:
     return d.astype(np.float32) / 1000.0
 
 
-def _read_json(path: Path) -> dict:
+def read_json(path: Path, what: str = "a JSON object keyed by image name") -> dict:
+    """A JSON object from a file; LimlocError naming the file when it is missing, unreadable,
+    malformed or not an object (``what`` says what was expected)."""
+    path = Path(path)
     if not path.is_file():
         raise LimlocError(f"{path}: file not found")
     try:
@@ -113,7 +116,7 @@ def _read_json(path: Path) -> dict:
     except (json.JSONDecodeError, UnicodeDecodeError) as e:
         raise LimlocError(f"{path}: malformed JSON ({e})") from e
     if not isinstance(data, dict):
-        raise LimlocError(f"{path}: expected a JSON object keyed by image name")
+        raise LimlocError(f"{path}: expected {what}")
     return data
 
 
@@ -182,9 +185,9 @@ def _image_size(path: Path) -> tuple[int, int]:
 
 def _load_split(root: Path, split: str, need_poses: bool, check_images: bool) -> tuple[View, ...]:
     base = root / split
-    intr = _read_json(base / "intrinsics.json")
+    intr = read_json(base / "intrinsics.json")
     extr_path = base / "extrinsics.json"
-    extr = _read_json(extr_path) if (need_poses or extr_path.exists()) else {}
+    extr = read_json(extr_path) if (need_poses or extr_path.exists()) else {}
     views = []
     for name in sorted(intr):
         check_image_name(name, base / "intrinsics.json")
@@ -314,7 +317,7 @@ def write_with_reference_poses(src: str | os.PathLike, out: str | os.PathLike, p
     """
     src, out = Path(src).resolve(), Path(out)
     path = src / "reference" / "extrinsics.json"
-    extr = _read_json(path)
+    extr = read_json(path)
     unknown = sorted(set(poses) - set(extr))
     if unknown:
         raise LimlocError(f"{path}: no reference named {unknown[0]!r}")

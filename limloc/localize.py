@@ -170,15 +170,31 @@ class QueryResult:
     inliers: int
     seconds: float
     timings: dict[str, float] = field(default_factory=dict)
-    # Inlier correspondences for drawing: (K, 2) keypoints (centres at integers), (K, 3) world points.
-    inlier_points2d: np.ndarray | None = field(default=None, repr=False, compare=False)
-    inlier_points3d: np.ndarray | None = field(default=None, repr=False, compare=False)
+    # The 2D-3D correspondences of the pose (after the nearest-reference stage, when it was used):
+    # (K,) query keypoint indices, (K, 2) their pixels (centres at integers), (K, 3) world points
+    # and (K,) bool PnP inlier mask (all False without a pose).
+    keypoint_idx: np.ndarray | None = field(default=None, repr=False, compare=False)
+    points2d: np.ndarray | None = field(default=None, repr=False, compare=False)
+    points3d: np.ndarray | None = field(default=None, repr=False, compare=False)
+    inlier_mask: np.ndarray | None = field(default=None, repr=False, compare=False)
     # {reference: Matches} of the query against each retrieved reference (for the hloc export).
     pair_matches: dict[str, Matches] | None = field(default=None, repr=False, compare=False)
+    # The references whose matches gave the pose (the nearest ones when the second stage was used).
+    pose_references: tuple[str, ...] = ()
 
     @property
     def success(self) -> bool:
         return self.pose is not None
+
+    @property
+    def inlier_points2d(self) -> np.ndarray | None:
+        """(I, 2) pixels of the inlier correspondences."""
+        return None if self.points2d is None else self.points2d[self.inlier_mask]
+
+    @property
+    def inlier_points3d(self) -> np.ndarray | None:
+        """(I, 3) world points of the inlier correspondences."""
+        return None if self.points3d is None else self.points3d[self.inlier_mask]
 
     def to_json(self) -> dict:
         d = {
@@ -337,6 +353,7 @@ class Localizer:
         t2 = time.perf_counter()
         p2d, p3d = features.keypoints[kp], self.map.xyz[rows]
         est = estimate_pose(p2d, p3d, camera, self.config)
+        used = tuple(r for r, _ in retrieved)
         k = self.config.nearest_refs
         if est.pose is not None and 0 < k < len(retrieved):
             near = nearest_references(est.pose, [r for r, _ in retrieved], self.map.poses, k)
@@ -344,14 +361,14 @@ class Localizer:
             if len(kp2) >= self.config.min_correspondences:
                 est2 = estimate_pose(features.keypoints[kp2], self.map.xyz[rows2], camera, self.config)
                 if est2.pose is not None:
-                    kp, rows, est = kp2, rows2, est2
+                    kp, rows, est, used = kp2, rows2, est2, tuple(near)
                     p2d, p3d = features.keypoints[kp], self.map.xyz[rows]
         timings["pnp"] = time.perf_counter() - t2
         ok = est.pose is not None and len(est.inliers) == len(kp)
         inl = est.inliers if ok else np.zeros(len(kp), bool)
         return QueryResult(
             name, est.pose, est.reason, retrieved, {r: len(m) for r, m in matches.items()},
-            len(kp), est.num_inliers, time.perf_counter() - t0, timings, p2d[inl], p3d[inl], matches,
+            len(kp), est.num_inliers, time.perf_counter() - t0, timings, kp, p2d, p3d, inl, matches, used,
         )
 
     def localize_image(self, name: str, image: np.ndarray, camera: Camera,
@@ -370,13 +387,15 @@ def map_feature_config(map_dir: str | os.PathLike) -> FeatureConfig | None:
     """The feature configuration a map was built with (its stats.json), None when not recorded."""
     from dataclasses import fields
 
+    from .dataset import read_json
+
     path = Path(map_dir) / "stats.json"
     if not path.is_file():
         return None
-    try:
-        cfg = json.loads(path.read_text()).get("config", {}).get("features")
-    except (json.JSONDecodeError, UnicodeDecodeError, AttributeError) as e:
-        raise LimlocError(f"{path}: malformed JSON ({e})") from e
+    config = read_json(path, "a map's stats object").get("config", {})
+    if not isinstance(config, dict):
+        raise LimlocError(f"{path}: config must be an object, got {type(config).__name__}")
+    cfg = config.get("features")
     if cfg is None:
         return None
     if not isinstance(cfg, dict):

@@ -1,7 +1,7 @@
 """Reference pose repair against the cloud: each reference is re-localized on its neighbours' lifted points.
 
 Every reference image is lifted with the build's own per-image stage
-(:func:`limloc.build.process_reference_stages`). Then, in rounds: each image's keypoints are
+(:func:`limloc.stages.run_reference`). Then, in rounds: each image's keypoints are
 matched with its pose neighbours' (the map's matcher); the neighbours' lifted points give 2D-3D
 correspondences for it, and pycolmap's PnP RANSAC with its robust pose-only refinement
 (:func:`limloc.localize.estimate_pose`) gives its new pose. The image's own lifted points are not
@@ -82,10 +82,10 @@ class Refinement:
 
 def lift_image(view, xyz: np.ndarray, build_config, spacing, features: Features | None = None) -> Lifted:
     """The build's per-image stage at the view's pose -> Lifted (features kept for re-lifts)."""
-    from .build import process_reference_stages
+    from .stages import run_reference
 
-    r, _, _ = process_reference_stages(view, xyz, build_config, with_ground_truth=False, spacing=spacing,
-                                       keep_shelled=False, features=features)
+    r = run_reference(view, xyz, build_config, with_ground_truth=False, spacing=spacing, keep_shelled=False,
+                      features=features).result()
     pts = np.full((len(r.point_idx), 3), np.nan)
     hit = r.point_idx >= 0
     pts[hit] = r.points(xyz)
@@ -185,7 +185,7 @@ def refine_poses(views, xyz: np.ndarray, build_config, config: RefineConfig = Re
         spacing: the cloud spacing for splatting (limloc.build.resolve_spacing), estimated when None.
         log: optional callable(str) for one line per round.
     """
-    from .build import resolve_spacing
+    from .stages import resolve_spacing
     from .localize import LocalizeConfig
 
     t0 = time.perf_counter()

@@ -197,7 +197,7 @@ def check_map_matches_dataset(lmap, dataset, map_dir) -> None:
 
 def ground_truth_metrics(lmap, views) -> dict[str, dict]:
     """Per image with a depth map: median / p90 distance of its lifted points to the depth back-projection."""
-    from .build import lift_errors
+    from .stages import lift_errors
 
     out = {}
     for v in views:

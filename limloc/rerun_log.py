@@ -10,7 +10,7 @@ Entity tree (rerun's structure-from-motion layout; children of a camera live in 
     world/refs/<name>                     Transform3D cam_from_world (ChildFromParent), static
     world/refs/<name>/image               Pinhole (+ EncodedImage JPEG at image=i)
     world/refs/<name>/image/virtual_image DepthImage (uint16 millimetres)
-    world/refs/<name>/image/keypoints     Points2D, class id = fate (FATES)
+    world/refs/<name>/image/keypoints     Points2D, class id = fate id (limloc.fates, label = its key)
     world/refs/<name>/visible             Points3D in the camera frame (capped)
     world/lifts/<name>                    LineStrips3D camera centre -> lifted point (capped)
     world/queries/<name>/estimate[/image] Transform3D + Pinhole (+ image, inlier Points2D)
@@ -42,21 +42,7 @@ import numpy as np
 
 from .camera import COLMAP_PIXEL_OFFSET, Camera, Pose, pose_error
 from .errors import LimlocError
-from .lift import LIFT_AMBIGUOUS, LIFT_DIRECT, LIFT_NEAREST, LIFT_NONE
-
-# Keypoint fate -> (class id, label, RGB). "hidden": not lifted, but a cloud point that the
-# visibility step removed lies within the lift radius (only known when hidden points are given).
-FATE_DIRECT, FATE_NEAREST, FATE_NONE, FATE_AMBIGUOUS, FATE_HIDDEN = 1, 2, 3, 4, 5
-FATES = {
-    FATE_DIRECT: ("lifted (direct)", (40, 220, 60)),
-    FATE_NEAREST: ("lifted (nearest)", (170, 230, 40)),
-    FATE_NONE: ("none", (230, 40, 40)),
-    FATE_AMBIGUOUS: ("ambiguous", (255, 150, 0)),
-    FATE_HIDDEN: ("hidden", (170, 60, 230)),
-}
-_FATE_OF_REASON = {LIFT_DIRECT: FATE_DIRECT, LIFT_NEAREST: FATE_NEAREST, LIFT_NONE: FATE_NONE,
-                   LIFT_AMBIGUOUS: FATE_AMBIGUOUS}
-LIFTED_FATES = (FATE_DIRECT, FATE_NEAREST)
+from .fates import FATES
 
 REF_COLOR, EST_COLOR, GT_COLOR = (90, 140, 255), (255, 140, 0), (40, 200, 80)
 
@@ -71,7 +57,6 @@ class RerunConfig:
     max_inlier_points: per query, inlier correspondences.
     jpeg_quality: for images given as arrays or stored in another format (JPEG files go as-is).
     depth: log the virtual image as a uint16 millimetre depth image.
-    hidden_radius_px: a non-lifted keypoint is "hidden" when a hidden point projects this close.
     frustum_size: image plane distance of the drawn frusta in metres; None: 3 % of the cloud's
         diagonal (0.3 m before log_cloud).
     port: gRPC port of the loopback server (serve mode).
@@ -83,7 +68,6 @@ class RerunConfig:
     max_inlier_points: int = 5_000
     jpeg_quality: int = 80
     depth: bool = True
-    hidden_radius_px: float = 2.5
     frustum_size: float | None = None
     port: int = 9876
     seed: int = 0
@@ -95,8 +79,6 @@ class RerunConfig:
                 raise LimlocError(f"rerun {name} must be an integer >= 0, got {v}")
         if not 1 <= self.jpeg_quality <= 100:
             raise LimlocError(f"rerun jpeg_quality must be in [1, 100], got {self.jpeg_quality}")
-        if not np.isfinite(self.hidden_radius_px) or self.hidden_radius_px < 0:
-            raise LimlocError(f"rerun hidden_radius_px must be >= 0, got {self.hidden_radius_px}")
         if self.frustum_size is not None and not (np.isfinite(self.frustum_size) and self.frustum_size > 0):
             raise LimlocError(f"rerun frustum_size must be > 0, got {self.frustum_size}")
         if not 1 <= int(self.port) <= 65535:
@@ -149,82 +131,6 @@ def _even(n: int, cap: int) -> np.ndarray:
     return np.linspace(0, n - 1, cap).round().astype(np.int64)
 
 
-def _disc_offsets(radius: float) -> np.ndarray:
-    """(K, 2) int64 integer offsets within radius (at least the pixel itself)."""
-    r = int(np.ceil(radius))
-    g = np.arange(-r, r + 1)
-    du, dv = np.meshgrid(g, g)
-    off = np.stack([du.ravel(), dv.ravel()], axis=1)
-    return off[(off**2).sum(axis=1) <= radius**2 + 1e-9]
-
-
-def _project_pixels(xyz: np.ndarray, camera: Camera, pose: Pose) -> np.ndarray:
-    """(K, 2) int64 pixels (column, row) inside the image of the points in front of the camera.
-
-    float32 for pinhole cameras: only a pixel mask is wanted, and this runs on every hidden
-    frustum point (~300k per 7-Scenes image).
-    """
-    from .virtual_image import pixel_of
-
-    w, h = camera.size
-    if not camera.is_pinhole:
-        uv, ok = camera.project(pose.transform(xyz))
-        pix = pixel_of(uv[ok])
-    else:
-        K = camera.K()
-        # Per-axis sums, not a BLAS gemm: threads gain nothing on (N,3)x(3,3) and stall under load.
-        X = np.asarray(xyz, np.float32)
-        R, t = pose.R.astype(np.float32), pose.t.astype(np.float32)
-        x, y, z = (X[:, 0] * R[i, 0] + X[:, 1] * R[i, 1] + X[:, 2] * R[i, 2] + t[i] for i in range(3))
-        front = z > 1e-6
-        x, y, z = x[front], y[front], z[front]
-        pix = np.empty((len(z), 2), np.int64)
-        pix[:, 0] = np.floor(np.float32(K[0, 0]) * x / z + np.float32(K[0, 2] + 0.5))
-        pix[:, 1] = np.floor(np.float32(K[1, 1]) * y / z + np.float32(K[1, 2] + 0.5))
-    inside = (pix[:, 0] >= 0) & (pix[:, 0] < w) & (pix[:, 1] >= 0) & (pix[:, 1] < h)
-    return pix[inside]
-
-
-def keypoint_fates(
-    keypoints: np.ndarray, reason: np.ndarray, point_idx: np.ndarray | None = None,
-    camera: Camera | None = None, pose: Pose | None = None, hidden_xyz: np.ndarray | None = None,
-    radius_px: float = 2.5,
-) -> np.ndarray:
-    """(N,) uint16 fate class ids (FATES) per keypoint.
-
-    Args:
-        keypoints: (N, 2) pixel coordinates (centres at integers). reason: (N,) uint8 LIFT_* codes.
-        point_idx: (N,) int64 cloud index, -1 none; when given it decides lifted or not (the map's
-            truth), the reason only which kind.
-        hidden_xyz: (H, 3) world points the visibility step removed from the frustum; with the
-            camera and pose, FATE_NONE keypoints with one of them within radius_px become FATE_HIDDEN.
-    """
-    fates = np.full(len(reason), FATE_NONE, np.uint16)
-    for code, fate in _FATE_OF_REASON.items():
-        fates[reason == code] = fate
-    if point_idx is not None:
-        lifted = np.asarray(point_idx) >= 0
-        fates[~lifted & np.isin(fates, LIFTED_FATES)] = FATE_NONE
-        fates[lifted & ~np.isin(fates, LIFTED_FATES)] = FATE_NEAREST
-    none = np.flatnonzero(fates == FATE_NONE)
-    if hidden_xyz is None or camera is None or pose is None or len(none) == 0 or len(hidden_xyz) == 0:
-        return fates
-    from .virtual_image import pixel_of
-
-    w, h = camera.size
-    occupied = np.zeros((h, w), bool)
-    pix = _project_pixels(np.asarray(hidden_xyz), camera, pose)
-    occupied[pix[:, 1], pix[:, 0]] = True
-    kp = pixel_of(np.asarray(keypoints)[none])
-    off = _disc_offsets(radius_px)
-    cols = kp[:, None, 0] + off[None, :, 0]
-    rows = kp[:, None, 1] + off[None, :, 1]
-    valid = (cols >= 0) & (cols < w) & (rows >= 0) & (rows < h)
-    hit = (valid & occupied[rows.clip(0, h - 1), cols.clip(0, w - 1)]).any(axis=1)
-    fates[none[hit]] = FATE_HIDDEN
-    return fates
-
-
 def _residual_colors(residual_px: np.ndarray, full_px: float = 10.0) -> np.ndarray:
     """(K, 3) uint8: yellow for agreeing points, red at ``full_px`` and beyond."""
     t = np.clip(np.nan_to_num(np.asarray(residual_px, np.float64), nan=full_px, posinf=full_px) / full_px, 0, 1)
@@ -262,7 +168,7 @@ class RerunLogger:
         self._closed = False
         self.rec.log("world", rr.AnnotationContext(
             [rr.ClassDescription(info=rr.AnnotationInfo(id=k, label=lab, color=col))
-             for k, (lab, col) in FATES.items()]), static=True)
+             for k, lab, col in ((f.id, f.key, f.color) for f in FATES)]), static=True)
 
     # ------------------------------------------------------------------ lifecycle
 
@@ -366,18 +272,16 @@ class RerunLogger:
 
     def log_reference(
         self, index: int, view, result, visible_xyz: np.ndarray | None = None,
-        virtual_depth: np.ndarray | None = None, image: np.ndarray | None = None,
-        hidden_xyz: np.ndarray | None = None, xyz: np.ndarray | None = None,
+        virtual_depth: np.ndarray | None = None, image: np.ndarray | None = None, xyz: np.ndarray | None = None,
     ) -> None:
         """One reference image of a map build, at ``image = index``.
 
         Args:
             view: its limloc.dataset.View (name, camera, cam_from_world pose, image path).
-            result: its limloc.build.ImageResult (keypoints, point_idx, reason, counts, seconds).
+            result: its limloc.stages.ImageResult (keypoints, point_idx, fates, counts, seconds).
             visible_xyz: (K, 3) world points kept by visibility (capped at max_visible_points).
             virtual_depth: (H, W) float32 metres, 0 empty (the virtual image's depth).
             image: (H, W, 3) uint8 RGB; None reads view.image_path (JPEG files are not re-encoded).
-            hidden_xyz: (F, 3) world frustum points removed by visibility: marks "hidden" keypoints.
             xyz: (P, 3) the full cloud for the lift lines; default the one given to log_cloud.
         """
         rr, cfg = self._rr, self.config
@@ -390,7 +294,9 @@ class RerunLogger:
         if virtual_depth is not None and cfg.depth:
             self._log_depth(ent + "/image/virtual_image", virtual_depth)
         kp = np.asarray(result.features.keypoints, np.float32)
-        fates = keypoint_fates(kp, result.reason, result.point_idx, cam, pose, hidden_xyz, cfg.hidden_radius_px)
+        if result.fates is None:
+            raise LimlocError(f"rerun: {result.name}: the result carries no keypoint fates")
+        fates = np.asarray(result.fates, np.uint16)
         self.rec.log(ent + "/image/keypoints",
                      rr.Points2D(kp + np.float32(COLMAP_PIXEL_OFFSET), class_ids=fates, radii=-2.0))
         if visible_xyz is not None:
@@ -448,26 +354,24 @@ class RerunLogger:
             if scores.get(key) is not None:
                 self.rec.log(f"metrics/image/{key}", rr.Scalars(float(scores[key])))
 
-    def on_build_result(self, index: int, view, result, visibility, vimg) -> None:
+    def on_build_result(self, index: int, view, result, stages) -> None:
         """build_map's per-image hook: log_reference from the stage outputs.
 
         Args:
-            result: limloc.build.ImageResult. visibility: its limloc.visibility.Visibility.
-            vimg: its limloc.virtual_image.VirtualImage. The cloud is the one given to log_cloud.
+            result: limloc.stages.ImageResult. stages: its limloc.stages.ReferenceStages (None for
+                an image reused from a checkpoint). The cloud is the one given to log_cloud.
         """
         if self._xyz is None:
             raise LimlocError("rerun: log_cloud must come before on_build_result")
-        if visibility is None or vimg is None:
+        if stages is None:
             # Images reused from a checkpoint come without their stage outputs.
             self.log_reference(index, view, result)
             return
-        vis_idx = visibility.visible_idx
+        vis_idx = stages.visibility.visible_idx
         # Subsample the indices before gathering: only the kept rows are copied.
         keep = _subsample(len(vis_idx), self.config.max_visible_points, self._rng)
         vis_idx = vis_idx if keep is None else vis_idx[keep]
-        hidden = visibility.frustum_idx[~visibility.visible]
-        self.log_reference(index, view, result, self._xyz[vis_idx], vimg.depth,
-                           hidden_xyz=self._xyz[hidden])
+        self.log_reference(index, view, result, self._xyz[vis_idx], stages.vimg.depth)
 
     def log_query_result(self, index: int, view, result) -> None:
         """localize's per-query hook, from a limloc.localize.QueryResult (its inlier arrays,

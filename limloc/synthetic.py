@@ -258,14 +258,12 @@ def save_scene(path: str | os.PathLike, scene: Scene) -> None:
 
 def load_scene(path: str | os.PathLike) -> Scene:
     """Read a scene.json (e.g. ``assets/demo_scene/scene.json``)."""
+    from .dataset import read_json
+
     path = Path(path)
     if not path.is_file():
         raise LimlocError(f"{path}: scene file not found")
-    try:
-        data = json.loads(path.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise LimlocError(f"{path}: malformed JSON ({e})") from e
-    return Scene.from_json(data, str(path))
+    return Scene.from_json(read_json(path, "a scene object"), str(path))
 
 
 # ---------------------------------------------------------------------------- textures

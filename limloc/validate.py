@@ -30,7 +30,7 @@ import numpy as np
 
 from .camera import Camera, Pose
 from .cloud import load_cloud
-from .dataset import _image_size, _read_json, find_cloud, parse_camera, parse_pose, read_depth
+from .dataset import _image_size, read_json, find_cloud, parse_camera, parse_pose, read_depth
 from .errors import LimlocError
 
 # Messages listed per kind of check; the rest are counted.
@@ -121,7 +121,7 @@ def _duplicate_keys(path: Path) -> list[str]:
     try:
         pairs = json.loads(path.read_text(), object_pairs_hook=lambda p: p)
     except Exception:
-        return []  # _read_json reports unreadable files
+        return []  # read_json reports unreadable files
     if not isinstance(pairs, list):
         return []
     seen, dup = set(), []
@@ -182,12 +182,12 @@ def _check_intrinsics(c: _Collector, where: str, cam: Camera) -> None:
 def _load_split(c: _Collector, root: Path, split: str, need_poses: bool, check_images: bool) -> list[_Entry]:
     base = root / split
     intr_path, extr_path = base / "intrinsics.json", base / "extrinsics.json"
-    intr = c.run("json", str(intr_path), _read_json, intr_path)
+    intr = c.run("json", str(intr_path), read_json, intr_path)
     if intr is None:
         return []
     extr: dict = {}
     if need_poses or extr_path.exists():
-        extr = c.run("json", str(extr_path), _read_json, extr_path)
+        extr = c.run("json", str(extr_path), read_json, extr_path)
         if extr is None:
             extr = {}
             need_poses = False  # already reported; no per-image "no pose" on top

@@ -21,10 +21,13 @@ import numpy as np
 import viser
 
 from limloc.errors import LimlocError
+from limloc.fates import BY_ID, FATES
 from limloc.reduction import RIRConfig, Selection
+from limloc.stages import BuildConfig
 
 from . import draw
-from .model import FATES, MODES, Localization, ReferenceView, RIRParams, ViewerModel, ViewParams, camera_scale, fov_aspect
+from .model import (COUNTERS, DEFAULT_UPLOAD_FOV_DEG, decode_upload, display_indices, upload_camera, MODES, Localization, ReferenceView, RIRParams, ViewerModel, camera_scale,
+                    counter_diffs, counter_value, edit_config, fov_aspect)
 
 log = logging.getLogger("limloc_viewer")
 
@@ -42,6 +45,8 @@ class Gui:
     show_hidden: viser.GuiCheckboxHandle
     show_shell: viser.GuiCheckboxHandle
     reference: viser.GuiDropdownHandle
+    built_state: viser.GuiMarkdownHandle
+    reset: viser.GuiButtonHandle
     counters: viser.GuiMarkdownHandle
     panel: viser.GuiImageHandle
     legend: viser.GuiMarkdownHandle
@@ -59,9 +64,13 @@ class Gui:
     cos_threshold: viser.GuiSliderHandle
     min_inliers: viser.GuiSliderHandle
     min_overlap: viser.GuiSliderHandle
+    rir_compute: viser.GuiButtonHandle
     rir_info: viser.GuiMarkdownHandle
     query: viser.GuiDropdownHandle
     localize: viser.GuiButtonHandle
+    upload_focal: viser.GuiNumberHandle
+    upload_fov: viser.GuiSliderHandle
+    upload: viser.GuiUploadButtonHandle
     localize_info: viser.GuiMarkdownHandle
 
 
@@ -70,25 +79,31 @@ def build_gui(server: viser.ViserServer, model: ViewerModel) -> Gui:
     refs = list(model.refs)
     queries = list(model.queries) or ["(no queries)"]
     blank = np.zeros((48, 64, 3), np.uint8)
+    cfg = model.map_config
+    vis, lift = cfg.visibility, cfg.lift
     status = g.add_markdown("")
     with g.add_folder("Scene", expand_by_default=False):
         scene_info = g.add_markdown("")
+        g.add_markdown(draw.scene_legend_md())
         show_cloud = g.add_checkbox("Show cloud", True)
-        show_hidden = g.add_checkbox("Show hidden", True, hint="frustum points culled as hidden")
+        show_hidden = g.add_checkbox("Show removed", True, hint="frustum points removed by visibility")
         show_shell = g.add_checkbox("Show shell", True, hint="the shell-compressed cloud, drawn around the camera")
     with g.add_folder("Reference"):
         reference = g.add_dropdown("Reference", refs, initial_value=refs[0])
+        built_state = g.add_markdown("")
+        reset = g.add_button("Reset to map", disabled=True, hint="the map's recorded configuration")
         counters = g.add_markdown("")
         panel = g.add_image(blank, format="jpeg", jpeg_quality=85)
-        legend = g.add_markdown(" ".join(
-            f"<span style='color:rgb{draw.FATE_COLORS[k]}'>&#9679;</span> {v}" for k, v in FATES.items()))
+        legend = g.add_markdown(draw.fate_legend_md())
         blend = g.add_slider("Depth blend", 0.0, 1.0, 0.05, 0.5, hint="virtual image over the reference image")
     with g.add_folder("Visibility"):
-        mode = g.add_dropdown("Visibility mode", list(MODES), initial_value="shell-hpr")
-        hpr_exponent = g.add_slider("HPR exponent", 0.0, 6.0, 0.05, 3.0, hint="R = s_max * 10^k")
-        s_min = g.add_slider("s_min", 0.1, 10.0, 0.1, 1.0, hint="inner shell radius")
-        s_max = g.add_slider("s_max", 0.2, 20.0, 0.1, 2.0, hint="outer shell radius")
-        max_px = g.add_slider("max_px", 0.0, 5.0, 0.1, 1.5, hint="lift: largest keypoint-to-pixel distance")
+        mode = g.add_dropdown("Visibility mode", list(MODES), initial_value=vis.mode)
+        hpr_exponent = g.add_slider("HPR exponent", 0.0, 6.0, 0.05, _clip(vis.hpr_exponent, 0.0, 6.0),
+                                    hint="R = s_max * 10^k")
+        s_min = g.add_slider("s_min", 0.1, 10.0, 0.1, _clip(vis.s_min, 0.1, 10.0), hint="inner shell radius")
+        s_max = g.add_slider("s_max", 0.2, 20.0, 0.1, _clip(vis.s_max, 0.2, 20.0), hint="outer shell radius")
+        max_px = g.add_slider("max_px", 0.0, 5.0, 0.1, _clip(lift.max_px, 0.0, 5.0),
+                              hint="lift: largest keypoint-to-pixel distance")
     with g.add_folder("Keypoint"):
         keypoint = g.add_number("Keypoint index", -1, min=-1, step=1, hint="-1: none")
         pixel = g.add_text("Pixel u, v", "", hint="e.g. 320, 240")
@@ -100,14 +115,31 @@ def build_gui(server: viser.ViserServer, model: ViewerModel) -> Gui:
         min_inliers = g.add_slider("Min inliers", 0, 1000, 5, RIRConfig.min_inliers)
         min_overlap = g.add_slider("Min overlap", 0.0, 1.0, 0.01, RIRConfig.min_overlap,
                                    hint="verified matches / keypoints of the smaller image")
-        rir_info = g.add_markdown("")
+        rir_compute = g.add_button("Compute RIR metrics", hint="match every same-cell pair (slow on big maps)")
+        rir_info = g.add_markdown("not computed: press *Compute RIR metrics*")
     with g.add_folder("Query"):
         query = g.add_dropdown("Query", queries, initial_value=queries[0])
         localize = g.add_button("Localize", disabled=not model.queries)
+        upload_focal = g.add_number("Photo focal (px)", 0.0, min=0.0, step=1.0,
+                                    hint="focal length of the photo in pixels; 0: from the field of view")
+        upload_fov = g.add_slider("Photo FOV (deg)", 20.0, 120.0, 1.0, DEFAULT_UPLOAD_FOV_DEG,
+                                  hint="horizontal field of view, used when the focal length is 0")
+        upload = g.add_upload_button("Localize a photo", mime_type="image/*",
+                                     hint="a JPEG or PNG that is not in the dataset")
         localize_info = g.add_markdown("" if model.queries else "the dataset has no queries")
-    return Gui(status, scene_info, show_cloud, show_hidden, show_shell, reference, counters, panel, legend,
-               blend, mode, hpr_exponent, s_min, s_max, max_px, keypoint, pixel, nearest, keypoint_info,
-               cell_size, cos_threshold, min_inliers, min_overlap, rir_info, query, localize, localize_info)
+    return Gui(status, scene_info, show_cloud, show_hidden, show_shell, reference, built_state, reset, counters,
+               panel, legend, blend, mode, hpr_exponent, s_min, s_max, max_px, keypoint, pixel, nearest,
+               keypoint_info, cell_size, cos_threshold, min_inliers, min_overlap, rir_compute, rir_info, query,
+               localize, upload_focal, upload_fov, upload, localize_info)
+
+
+def _clip(x: float, lo: float, hi: float) -> float:
+    return float(min(max(x, lo), hi))
+
+
+# The GUI controls of a BuildConfig: (handle name, config section, field, slider step).
+CONTROLS = (("hpr_exponent", "visibility", "hpr_exponent", 0.05), ("s_min", "visibility", "s_min", 0.1),
+            ("s_max", "visibility", "s_max", 0.1), ("max_px", "lift", "max_px", 0.1))
 
 
 @dataclass
@@ -122,6 +154,7 @@ class Drawn:
     rir: RIRParams | None = None
     selection: Selection | None = None
     rir_pending: set = field(default_factory=set)
+    rir_requested: bool = False
     colors: dict = field(default_factory=dict)
     retrieved: frozenset = frozenset()
     localization: Localization | None = None
@@ -131,6 +164,32 @@ class Drawn:
 
 def _fmt_pct(x: float | None) -> str:
     return "n/a" if x is None else f"{100 * x:.1f} %"
+
+
+def _fmt(label: str, v) -> str:
+    """A counter as the panel writes it."""
+    if v is None:
+        return "n/a"
+    if label in ("lift ratio", "visibility precision", "visibility recall"):
+        return _fmt_pct(v)
+    if label == "lift error median":
+        return f"{100 * v:.2f} cm"
+    return f"{int(v):,}"
+
+
+def _delta(label: str, diffs: dict) -> str:
+    """' (+38)' / ' (-0.02)' against the map, '' when unchanged."""
+    if label not in diffs:
+        return ""
+    a, b = diffs[label]
+    if a is None or b is None:
+        return f" (map: {_fmt(label, b)})"
+    d = a - b
+    if label in ("lift ratio", "visibility precision", "visibility recall"):
+        return f" ({d:+.2f})"
+    if label == "lift error median":
+        return f" ({100 * d:+.2f} cm)"
+    return f" ({int(d):+,})"
 
 
 def _node(name: str) -> str:
@@ -144,8 +203,8 @@ class ViewerApp:
     def __init__(self, dataset_path=None, map_dir=None, host: str = "127.0.0.1", port: int = 8080,
                  max_points: int = 300_000, cache_dir=None, build_map: bool | None = None,
                  prepare: bool = True, preview_points: int | None = None):
-        """prepare: at start, draw thumbnails, prepare the map (build_map: None = for the demo scene
-        only) and compute RIR metrics, on a worker thread. False leaves RIR metrics to the caller."""
+        """prepare: at start, draw thumbnails and prepare the map for localization (build_map: None =
+        for the demo scene only), on a worker thread. RIR metrics are computed when asked for."""
         dataset_path = Path(dataset_path) if dataset_path is not None else DEMO_SCENE
         extra = {} if preview_points is None else {"preview_points": preview_points}
         self.model = ViewerModel(dataset_path, map_dir, max_points, cache_dir, **extra)
@@ -203,9 +262,26 @@ class ViewerApp:
             h.on_update(lambda _: self.request_sync())
         g.nearest.on_click(lambda _: self.pick_nearest_keypoint())
         g.localize.on_click(lambda _: self.localize_selected())
+        g.reset.on_click(lambda _: self.reset_to_map())
+        g.rir_compute.on_click(lambda _: self.request_rir())
+        g.upload.on_upload(lambda _: self.localize_upload())
 
     def _reset_keypoint(self) -> None:
         self.gui.keypoint.value = -1
+
+    def reset_to_map(self) -> None:
+        """Every control back to the map's recorded configuration."""
+        g, cfg = self.gui, self.model.map_config
+        with self.server.atomic():
+            g.mode.value = cfg.visibility.mode
+            for handle, section, name, _ in CONTROLS:
+                getattr(g, handle).value = float(getattr(getattr(cfg, section), name))
+        self.request_sync()
+
+    def request_rir(self) -> None:
+        self.state.rir_requested = True
+        self.state.rir = None
+        self.request_sync()
 
     def request_sync(self) -> None:
         """Reconcile now, or leave it to the reconcile already running (coalesced)."""
@@ -244,6 +320,13 @@ class ViewerApp:
         except LimlocError as e:
             self._show_messages([str(e)])
 
+    def localize_upload(self) -> None:
+        """Localize the uploaded photo on the open map (a failure is a reason in the panel)."""
+        f = self.gui.upload.value
+        self.gui.localize_info.content = f"localizing the photo **{f.name}**…"
+        self._localize_jobs.submit(self._upload_job, f.name, f.content, float(self.gui.upload_focal.value),
+                                   float(self.gui.upload_fov.value))
+
     def localize_selected(self) -> None:
         name = self.gui.query.value
         if name not in self.model.queries:
@@ -275,22 +358,36 @@ class ViewerApp:
             log.warning("%s", m)
         self.gui.status.content = "\n\n".join(f"**⚠** {m}" for m in messages)
 
-    def view_params(self) -> ViewParams:
-        g = self.gui
-        return ViewParams(g.reference.value, g.mode.value, float(g.hpr_exponent.value), float(g.s_min.value),
-                          float(g.s_max.value), float(g.max_px.value))
+    def view_config(self) -> BuildConfig:
+        """The controls as a BuildConfig: the map's, with what the controls changed replaced.
+
+        A control within half a step of the map's value keeps the map's exact value (sliders snap
+        to their step). Raises LimlocError for invalid values (e.g. s_min >= s_max)."""
+        g, cfg = self.gui, self.model.map_config
+        values = {}
+        for handle, section, name, step in CONTROLS:
+            v, mapped = float(getattr(g, handle).value), float(getattr(getattr(cfg, section), name))
+            values[handle] = mapped if abs(v - mapped) < step / 2 else v
+        return edit_config(cfg, g.mode.value, **values)
+
+    def view_key(self) -> tuple[str, BuildConfig]:
+        return self.gui.reference.value, self.view_config()
 
     def _sync_reference(self, messages: list[str]) -> None:
         g, st = self.gui, self.state
-        params = self.view_params()
-        stale = st.view is None or st.view.params != params
-        if stale or (st.view.preview and not self._needs_preview(params)):
+        try:
+            name, config = self.view_key()
+        except LimlocError as e:
+            messages.append(f"{e} (showing the last valid result)")
+            name = config = None
+        stale = config is not None and (st.view is None or (st.view.name, st.view.config) != (name, config))
+        if stale or (config is not None and st.view.preview and not self._needs_preview(name, config)):
             try:
                 full = self._full
-                if full is not None and full.params == params:
+                if full is not None and (full.name, full.config) == (name, config):
                     rv = full  # computed by the worker, with its own timings
                 else:
-                    rv = self.model.reference_view(params, self.model.needs_preview(params))
+                    rv = self.model.reference_view(name, config, self._needs_preview(name, config))
             except LimlocError as e:
                 messages.append(f"{e} (showing the last valid result)")
                 rv = None
@@ -301,12 +398,12 @@ class ViewerApp:
                 rv.timings["draw"] = time.perf_counter() - t0
                 st.panel_key = st.keypoint_key = st.toggles = None
                 if rv.preview:
-                    self._full_jobs.submit(self._full_resolution_job, params)
+                    self._full_jobs.submit(self._full_resolution_job, name, config)
         rv = st.view
         if rv is None:
             return
-        if rv.params == params and int(rv.visibility.visible.sum()) == 0:
-            messages.append(f"{rv.name}: empty visible set ({len(rv.visibility.frustum_idx)} frustum points)")
+        if (rv.name, rv.config) == (name, config) and rv.counters["visible_points"] == 0:
+            messages.append(f"{rv.name}: empty visible set ({rv.counters['frustum_points']} frustum points)")
         toggles = (g.show_cloud.value, g.show_hidden.value, g.show_shell.value)
         if toggles != st.toggles:
             self._cloud.visible = toggles[0]
@@ -322,34 +419,44 @@ class ViewerApp:
         if panel_key != st.panel_key:
             if st.layers is None or st.layers[0] is not rv:
                 img = self.model.image(rv.name)
-                st.layers = (rv, draw.panel_layers(img, rv.vimg.depth, rv.features.keypoints, rv.fates))
+                st.layers = (rv, draw.panel_layers(img, rv.stages.vimg.depth, rv.features.keypoints, rv.fates))
             g.panel.image = draw.compose_panel(st.layers[1], float(g.blend.value), kp if kp >= 0 else None)
             st.panel_key = panel_key
         if (id(rv), kp) != st.keypoint_key:
             self._draw_keypoint(rv, kp)
             st.keypoint_key = (id(rv), kp)
         g.counters.content = self._counters_md(rv)
+        g.built_state.content = self._built_state_md(rv)
+        g.reset.disabled = config is None or config == self.model.map_config
 
     def _counters_md(self, rv: ReferenceView) -> str:
-        c = rv.counters
+        """The reference's numbers: the map's own when as built, else each with its change against the map."""
         t = rv.timings
-        steps = ", ".join(f"{k} {1000 * t[k]:.0f} ms" for k in ("shell", "hpr", "zbuffer", "virtual image", "lift", "draw") if k in t)
+        steps = ", ".join(f"{k} {1000 * t[k]:.0f} ms" for k in ("features", "visibility", "render", "lift", "draw")
+                          if k in t)
+        shown = rv.baseline if rv.as_built else rv.counters
+        diffs = {} if rv.as_built else counter_diffs(rv.counters, rv.baseline)
         lines = []
         if rv.preview:
-            lines.append(f"- **preview** on {len(rv.frustum.preview_rows):,} of {len(rv.frustum.idx):,} frustum "
-                         "points; the full result follows")
-        lines += [
-            f"- frustum points: **{c['frustum points']}**",
-            f"- visible points: **{c['visible points']}**",
-            f"- keypoints: **{c['keypoints']}**",
-            f"- lifted: **{c['lifted']}**",
-            f"- lift ratio: **{_fmt_pct(c['lift ratio'])}**",
-        ]
-        if rv.frustum.truth is not None:
-            lines.append(f"- visibility precision: **{_fmt_pct(c['visibility precision'])}**, "
-                         f"recall: **{_fmt_pct(c['visibility recall'])}**")
+            lines.append(f"- **preview** on {self.model.preview_points:,} frustum points; the exact result follows")
+        for label, path in COUNTERS:
+            v = counter_value(shown, path)
+            if v is None:
+                continue
+            lines.append(f"- {label}: **{_fmt(label, v)}**" + _delta(label, diffs))
+        fates = shown.get("fates", {})
+        for f in FATES:
+            if f.key in fates:
+                lines.append(f"- <span style='color:rgb{f.color}'>&#9679;</span> fate {f.key}: **{fates[f.key]:,}**"
+                             + _delta(f.key, diffs))
         lines.append(f"- last recompute: **{1000 * (t['recompute'] + t.get('draw', 0)):.0f} ms** ({steps})")
         return "\n".join(lines)
+
+    def _built_state_md(self, rv: ReferenceView) -> str:
+        source = f"`{self.model.map_dir}`" if self.model.map_stats is not None else "a default `build-map`"
+        if rv.as_built:
+            return f"**as built** — the numbers of {source}"
+        return f"**edited** — changes against {source} in brackets; *Reset to map* restores it"
 
     def _sync_rir(self, messages: list[str]) -> None:
         g, st = self.gui, self.state
@@ -359,8 +466,8 @@ class ViewerApp:
             return
         metrics = self.model.cached_metrics(params.cell_size)
         if metrics is None:
-            if not self.prepare:
-                g.rir_info.content = "RIR metrics not computed"
+            if not st.rir_requested:
+                g.rir_info.content = "not computed: press *Compute RIR metrics*"
                 return
             if params.cell_size not in st.rir_pending:
                 st.rir_pending.add(params.cell_size)
@@ -422,42 +529,39 @@ class ViewerApp:
             if q.pose is not None:
                 self._add_frustum(f"/queries/{_node(q.name)}/gt", q, draw.QUERY_GT, 0.8)
         self._visible = self._hidden = self._shell = None
-        self._ray = self._point = None
+        self._kp_nodes: list = []
         self._loc_nodes: list = []
 
-    def _add_frustum(self, path: str, view, color, size: float = 1.0, pose=None):
-        fov, aspect = fov_aspect(view.camera)
+    def _add_frustum(self, path: str, view, color, size: float = 1.0, pose=None, camera=None):
+        fov, aspect = fov_aspect(camera if camera is not None else view.camera)
         wxyz, pos = draw.wxyz_position(pose if pose is not None else view.pose)
         return self.server.scene.add_camera_frustum(path, fov, aspect, scale=self.scale * size, color=color,
                                                     wxyz=wxyz, position=pos, thickness=2.0,
                                                     thickness_units="screen")
 
     def _draw_visibility(self, rv: ReferenceView) -> None:
-        """Visible and hidden frustum points in the world, and the shell around the camera."""
-        scene, fr = self.server.scene, rv.frustum
+        """Visible and removed frustum points in the world (a display sample), and the shell around the camera."""
+        scene, visibility = self.server.scene, rv.stages.visibility
         v = self.model.refs[rv.name]
-        m = len(fr.idx)
-        entry = np.full(m, -1, np.int64)  # frustum row -> visibility entry
-        entry[rv.rows] = np.arange(len(rv.rows))
-        rows = fr.display_rows[entry[fr.display_rows] >= 0]
-        vis = rv.visibility.visible[entry[rows]]
+        rows = display_indices(len(visibility.frustum_idx), self.model.max_points, seed=1)
+        vis = visibility.visible[rows]
         centre = v.pose.center
         # Positions relative to the camera keep float16 precise.
-        pts = (self.model.xyz[fr.idx[rows]] - centre).astype(np.float16)
+        pts = (self.model.xyz[visibility.frustum_idx[rows]] - centre).astype(np.float16)
         size = self.point_size * 1.6
         self._visible = scene.add_point_cloud("/visibility/visible", pts[vis], draw.VISIBLE, point_size=size,
                                               position=centre, precision="float16")
         self._hidden = scene.add_point_cloud("/visibility/hidden", pts[~vis], draw.HIDDEN, point_size=size,
                                              position=centre, precision="float16",
                                              visible=bool(self.gui.show_hidden.value))
-        if rv.visibility.shelled is None:
+        if visibility.shelled is None:
             if self._shell is not None:
                 self._shell.remove()
                 self._shell = None
             return
-        shelled = rv.visibility.shelled[entry[rows]]
+        shelled = visibility.shelled[rows]
         # Only the ratio s_min/s_max matters: draw the outer radius at a size readable in the scene.
-        k = 3.0 * self.scale / float(rv.params.s_max)
+        k = 3.0 * self.scale / float(rv.config.visibility.s_max)
         colors = np.where(vis[:, None], np.array(draw.VISIBLE, np.uint8), np.array(draw.HIDDEN, np.uint8))
         wxyz, pos = draw.wxyz_position(v.pose)
         self._shell = scene.add_point_cloud("/visibility/shell", (shelled * k).astype(np.float16), colors,
@@ -465,34 +569,60 @@ class ViewerApp:
                                             visible=bool(self.gui.show_shell.value))
 
     def _draw_keypoint(self, rv: ReferenceView, kp: int) -> None:
+        """One keypoint's occlusion story: its ray, the frustum points near the ray (visible /
+        removed by visibility), the cloud point it took, its map point, the depth ground truth."""
         g, scene = self.gui, self.server.scene
-        for h in (self._ray, self._point):
-            if h is not None:
-                h.remove()
-        self._ray = self._point = None
+        for h in self._kp_nodes:
+            h.remove()
+        self._kp_nodes = []
         if kp < 0:
             g.keypoint_info.content = "pick a keypoint by index, or type a pixel and press *Nearest keypoint*"
             return
         info = self.model.keypoint_info(rv, kp)
         v = self.model.refs[rv.name]
         c = v.pose.center
-        if info.point_world is not None:
-            end = info.point_world
+        fr = rv.stages.frustum
+        if info.point is not None:
+            end = info.point
         else:
-            far = float(np.percentile(rv.frustum.points_cam[:, 2], 95)) if len(rv.frustum.idx) else 3 * self.scale
+            far = float(np.percentile(fr.z, 95)) if fr is not None and len(fr.z) else 3 * self.scale
             end = draw.image_plane_points(v.camera, v.pose, np.array([info.uv]), far)[0]
-        self._ray = scene.add_line_segments("/lift/ray", np.array([[c, end]]), draw.RAY, thickness=3.0,
-                                            thickness_units="screen")
-        if info.point_world is not None:
-            self._point = scene.add_icosphere("/lift/point", radius=self.point_size * 2.5, color=draw.RAY,
-                                              position=info.point_world)
-        lines = [f"keypoint **{kp}** at ({info.uv[0]:.1f}, {info.uv[1]:.1f}): **{FATES[info.fate]}** ({info.reason})"]
+        add = self._kp_nodes.append
+        add(scene.add_line_segments("/lift/ray", np.array([[c, end]]), draw.RAY, thickness=3.0,
+                                    thickness_units="screen"))
+        if fr is not None:
+            near = np.flatnonzero(np.hypot(fr.u - info.uv[0], fr.v - info.uv[1]) <= draw.RAY_NEAR_PX)
+            vis = rv.stages.visibility.visible[near]
+            pts = self.model.xyz[fr.idx[near]]
+            for path, sel, color in (("/lift/near_visible", vis, draw.VISIBLE), ("/lift/near_removed", ~vis, draw.HIDDEN)):
+                if sel.any():
+                    add(scene.add_point_cloud(path, pts[sel].astype(np.float32), color,
+                                              point_size=self.point_size * 2.2))
+        if info.cloud_point is not None:
+            add(scene.add_icosphere("/lift/cloud_point", radius=self.point_size * 2.5, color=draw.RAY,
+                                    position=info.cloud_point))
+            add(scene.add_icosphere("/lift/map_point", radius=self.point_size * 1.5, color=draw.MAP_POINT,
+                                    position=info.point))
+        if info.gt_depth is not None:
+            gt = draw.image_plane_points(v.camera, v.pose, np.array([info.uv]), info.gt_depth)[0]
+            add(scene.add_icosphere("/lift/ground_truth", radius=self.point_size * 1.5, color=draw.GROUND_TRUTH,
+                                    position=gt))
+        lines = [f"keypoint **{kp}** at ({info.uv[0]:.1f}, {info.uv[1]:.1f}): **{info.fate_label}** "
+                 f"(`{BY_ID[info.fate].key}`, lift {info.reason})"]
         if info.point_idx >= 0:
-            lines.append(f"- point #{info.point_idx}, depth **{info.depth:.3f} m**")
+            which = "the map's Point3D" if rv.as_built else "its point under the edited config"
+            lines.append(f"- cloud point #{info.point_idx}, {info.pixel_px:.2f} px from the keypoint; "
+                         f"{which} at depth **{info.depth:.3f} m**")
         if info.gt_depth is not None:
             err = info.depth_error
             lines.append(f"- ground-truth depth {info.gt_depth:.3f} m" +
                          (f", error **{100 * err:+.1f} cm**" if err is not None else ""))
+        if info.observers:
+            more = f" (+{len(info.observers) - 8} more)" if len(info.observers) > 8 else ""
+            lines.append(f"- also observed by {len(info.observers)}: {', '.join(info.observers[:8])}{more}")
+        lines.append(f"- near the ray (<= {draw.RAY_NEAR_PX:g} px): visible points in "
+                     f"<span style='color:rgb{draw.VISIBLE}'>this colour</span>, removed ones in "
+                     f"<span style='color:rgb{draw.HIDDEN}'>this</span>")
         g.keypoint_info.content = "\n".join(lines)
 
     def _draw_localization(self, loc: Localization) -> None:
@@ -500,20 +630,23 @@ class ViewerApp:
         for h in self._loc_nodes:
             h.remove()
         self._loc_nodes = []
-        v = self.model.queries[loc.name]
-        base = f"/queries/{_node(loc.name)}"
+        v = self.model.queries.get(loc.name)  # None for an uploaded photo
+        base = f"/queries/{_node(loc.name)}" if v is not None else "/upload"
         if loc.pose is not None:
-            self._loc_nodes.append(self._add_frustum(f"{base}/estimate", v, draw.QUERY_EST, 0.8, pose=loc.pose))
-        anchor = loc.pose if loc.pose is not None else v.pose
-        if anchor is not None and loc.inliers.any():
-            kp = loc.keypoints[loc.inliers]
-            start = draw.image_plane_points(v.camera, anchor, kp, self.scale * 0.8)
-            seg = np.stack([start, loc.points[loc.inliers]], axis=1)
+            self._loc_nodes.append(self._add_frustum(f"{base}/estimate", v, draw.QUERY_EST, 0.8, pose=loc.pose,
+                                                     camera=loc.camera))
+        anchor = loc.pose if loc.pose is not None else (v.pose if v is not None else None)
+        res = loc.result
+        mask = res.inlier_mask if res.inlier_mask is not None else np.zeros(0, bool)
+        if anchor is not None and mask.any():
+            # The Localizer's own inliers, from the image plane to their map points.
+            start = draw.image_plane_points(loc.camera, anchor, res.points2d[mask], self.scale * 0.8)
+            seg = np.stack([start, res.points3d[mask]], axis=1)
             self._loc_nodes.append(scene.add_line_segments(f"{base}/inliers", seg, draw.INLIER, thickness=1.0,
                                                            thickness_units="screen"))
         st.localization = loc
         st.retrieved = frozenset(n for n, _ in loc.retrieved)
-        n_in = int(loc.inliers.sum())
+        n_in = int(mask.sum())
         lines = [f"query **{loc.name}**: "]
         if loc.pose is None:
             lines[0] += f"**not localized** — {loc.reason}"
@@ -521,25 +654,25 @@ class ViewerApp:
             lines[0] += f"error **{loc.error[0]:.1f} cm / {loc.error[1]:.2f} deg**"
         else:
             lines[0] += "localized (no ground truth to compare)"
-        lines.append(f"- inliers {n_in} of {len(loc.inliers)} 2D-3D correspondences")
+        lines.append(f"- inliers {n_in} of {len(mask)} 2D-3D correspondences")
         lines.append(f"- retrieved: {', '.join(n for n, _ in loc.retrieved[:10])}")
         lines.append(f"- {loc.seconds:.2f} s")
         self.gui.localize_info.content = "\n".join(lines)
 
-    def _needs_preview(self, params: ViewParams) -> bool:
+    def _needs_preview(self, name: str, config: BuildConfig) -> bool:
         try:
-            return self.model.needs_preview(params)
+            return self.model.needs_preview(name, config)
         except LimlocError:
             return False
 
     # ------------------------------------------------------------------ slow jobs (worker threads)
 
-    def _full_resolution_job(self, params: ViewParams) -> None:
+    def _full_resolution_job(self, name: str, config: BuildConfig) -> None:
         """The exact result after a preview, unless the controls have moved on."""
-        if self.view_params() != params:
-            return
         try:
-            self._full = self.model.reference_view(params)
+            if self.view_key() != (name, config):
+                return
+            self._full = self.model.reference_view(name, config)
         except Exception:
             log.exception("full-resolution visibility failed")
             return
@@ -576,6 +709,25 @@ class ViewerApp:
         except Exception as e:
             log.exception("map preparation failed")
             self.gui.localize_info.content = f"**⚠** map failed: {e}"
+
+    def _upload_job(self, name: str, content: bytes, focal_px: float, fov_deg: float) -> None:
+        try:
+            image = decode_upload(name, content)
+            camera = upload_camera(image.shape[1], image.shape[0], focal_px, fov_deg)
+            if not self.model.map_ready:
+                self.model.localizer(progress=lambda msg: setattr(
+                    self.gui.localize_info, "content", f"localizing the photo: {msg}…"))
+            loc = self.model.localize_image(name, image, camera)
+            with self._lock, self.server.atomic():
+                self._draw_localization(loc)
+                self._sync_frustum_colors()
+        except LimlocError as e:
+            self.gui.localize_info.content = f"**⚠** photo not localized: {e}"
+        except Exception as e:
+            log.exception("photo localization failed")
+            self.gui.localize_info.content = f"**⚠** photo localization failed: {e.__class__.__name__}: {e}"
+        finally:
+            self.request_sync()
 
     def _localize_job(self, name: str) -> None:
         try:

@@ -8,26 +8,45 @@ import numpy as np
 
 from limloc.camera import Camera, Pose
 
-from .model import FATE_AMBIGUOUS, FATE_HIDDEN, FATE_LIFTED, FATE_NO_POINT
+from limloc.fates import FATE_REMOVED, FATES
 
-# RGB colours.
-KEPT = (60, 140, 230)
-REMOVED = (150, 150, 150)
+# RGB colours, one meaning each (LEGEND). Keypoints are coloured by their fate (limloc.fates); a
+# frustum point removed by visibility has the colour of the fate it causes.
+KEPT = (200, 200, 200)
+REMOVED = (100, 100, 100)
 SELECTED = (255, 150, 0)
 RETRIEVED = (0, 210, 210)
-QUERY_GT = (40, 190, 70)
+QUERY_GT = (120, 220, 120)
 QUERY_EST = (220, 40, 200)
-VISIBLE = (40, 200, 80)
-HIDDEN = (230, 50, 50)
-RAY = (255, 210, 0)
-INLIER = (220, 40, 200)
-FATE_COLORS = {
-    FATE_LIFTED: (40, 220, 80),
-    FATE_NO_POINT: (255, 220, 0),
-    FATE_HIDDEN: (240, 40, 40),
-    FATE_AMBIGUOUS: (80, 160, 255),
-}
+VISIBLE = (70, 130, 255)
+HIDDEN = FATE_REMOVED.color
+RAY = (255, 255, 255)
+MAP_POINT = (255, 150, 0)
+GROUND_TRUTH = (0, 230, 230)
+INLIER = QUERY_EST
+RAY_NEAR_PX = 3.0  # frustum points this close to a picked keypoint's ray are drawn with it
+LEGEND = (
+    (KEPT, "reference frustum"), (REMOVED, "reference removed by RIR"), (SELECTED, "selected reference"),
+    (RETRIEVED, "retrieved for the last query"), (QUERY_GT, "query, ground-truth pose"),
+    (QUERY_EST, "query, estimated pose and its PnP inliers"), (VISIBLE, "frustum point kept by visibility"),
+    (HIDDEN, "frustum point removed by visibility"), (RAY, "picked keypoint's ray / the cloud point it took"),
+    (MAP_POINT, "its 3D point in the map"), (GROUND_TRUTH, "the depth ground truth's surface on its ray"),
+)
 PANEL_MAX_WIDTH = 640
+
+
+def _swatch(color) -> str:
+    return f"<span style='color:rgb{tuple(color)}'>&#9679;</span>"
+
+
+def fate_legend_md() -> str:
+    """The keypoint colours (limloc.fates), for the panel."""
+    return " ".join(f"{_swatch(f.color)} {f.key}" for f in FATES)
+
+
+def scene_legend_md() -> str:
+    """Every colour of the 3D view."""
+    return "\n".join(f"- {_swatch(c)} {label}" for c, label in LEGEND)
 
 
 def wxyz_position(pose: Pose) -> tuple[np.ndarray, np.ndarray]:
@@ -84,7 +103,7 @@ def panel_layers(image: np.ndarray, depth: np.ndarray, keypoints: np.ndarray, fa
 
     Args:
         image: (H, W, 3) uint8 RGB. depth: (H, W) virtual-image depth, 0 empty.
-        keypoints: (N, 2) pixel coordinates (centres at integers). fates: (N,) FATE_* codes.
+        keypoints: (N, 2) pixel coordinates (centres at integers). fates: (N,) limloc.fates ids.
     """
     import cv2
 
@@ -99,9 +118,9 @@ def panel_layers(image: np.ndarray, depth: np.ndarray, keypoints: np.ndarray, fa
     # Keypoints go in with 2 fractional bits (cv2's shift) for sub-pixel placement.
     kp = np.round(((np.asarray(keypoints, np.float64) + 0.5) * scale - 0.5) * 4).astype(np.int32)
     marks = np.zeros_like(image)
-    for fate, color in FATE_COLORS.items():
-        for (u, v) in kp[fates == fate]:
-            cv2.circle(marks, (int(u), int(v)), 12, color, 1, cv2.LINE_AA, shift=2)
+    for f in FATES:
+        for (u, v) in kp[fates == f.id]:
+            cv2.circle(marks, (int(u), int(v)), 12, f.color, 1, cv2.LINE_AA, shift=2)
     return PanelLayers(image, depth_rgb, occupied, marks, marks.any(axis=2), kp)
 
 

@@ -1,70 +1,58 @@
-"""The viewer's state and caches, with no GUI: what each control recomputes and what it draws.
+"""The viewer's state and caches, with no GUI: what each control recomputes and what it shows.
 
-Every pipeline step is a call into :mod:`limloc`; this module only decides what to cache:
+Every pipeline step is a call into :mod:`limloc`; this module only decides what to cache and
+which numbers to show:
 
-* per image: features; per reference: frustum cull (camera-frame points, ground-truth
-  visibility from its depth map) and the virtual image of the whole frustum (to tell hidden
-  keypoints apart);
-* per (reference, visibility config): visibility and the virtual image;
-* per (reference, visibility config, lift config): the lift;
-* per RIR cell size: pair metrics (thresholds re-select from them).
+* the map's configuration is the viewer's starting state (``--map``: the map's stats.json;
+  otherwise the defaults of ``limloc build-map``, its spacing resolved as a build resolves it); an
+  edit is a :class:`~limloc.stages.BuildConfig` made with ``dataclasses.replace``;
+* per (reference, config): the stage runner's :class:`~limloc.stages.ReferenceStages`
+  (:func:`limloc.stages.run_reference`, reusing the stages an edit does not touch);
+* the numbers of an unedited reference are the map's own (stats.json), and the 3D point of a
+  keypoint is the map's Point3D; an edited one shows its change against them;
+* localization is :class:`limloc.localize.Localizer` itself.
 """
 
 from __future__ import annotations
 
 import hashlib
-import json
 import logging
 import os
 import threading
 import time
 from collections import OrderedDict
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
 
+from limloc.build import read_map_stats
 from limloc.camera import Camera, Pose, pose_error
 from limloc.dataset import Dataset, View, load_dataset
 from limloc.errors import LimlocError
-from limloc.features import FeatureConfig, Features, extract_features
-from limloc.lift import LIFT_AMBIGUOUS, REASONS, Lift, LiftConfig, lift_keypoints
+from limloc.fates import BY_ID
+from limloc.features import Features, extract_features
+from limloc.lift import REASONS
 from limloc.reduction import PairMetrics, RIRConfig, Selection, compute_pair_metrics, select
-from limloc.virtual_image import VirtualImage, pixel_of, render_virtual_image
-from limloc.visibility import MODES, Visibility, VisibilityConfig, compute_visibility, frustum_cull, visibility_ground_truth
+from limloc.stages import BuildConfig, ReferenceStages, image_counters, resolve_config, run_reference
+from limloc.virtual_image import pixel_of
+from limloc.visibility import MODES
 
 log = logging.getLogger("limloc_viewer")
 
-# Keypoint fates, drawn in the panel.
-FATE_LIFTED, FATE_NO_POINT, FATE_HIDDEN, FATE_AMBIGUOUS = 0, 1, 2, 3
-FATES = {
-    FATE_LIFTED: "lifted",
-    FATE_NO_POINT: "no point within max_px",
-    FATE_HIDDEN: "hidden (culled by visibility)",
-    FATE_AMBIGUOUS: "ambiguous (depth edge)",
-}
 PREVIEW_POINTS = 25_000  # frustums larger than this get a preview first: HPR time grows with the points
-CACHE_ENTRIES = 8  # visibility/lift results kept per kind: enough to flick a slider back and forth
-
-
-@dataclass(frozen=True)
-class ViewParams:
-    """What the reference panel shows: the GUI's visibility and lift controls."""
-
-    reference: str
-    mode: str = "shell-hpr"
-    hpr_exponent: float = 3.0
-    s_min: float = 1.0
-    s_max: float = 2.0
-    max_px: float = 1.5
-
-    def visibility_config(self) -> VisibilityConfig:
-        """Raises LimlocError for invalid combinations (e.g. s_min >= s_max)."""
-        return VisibilityConfig(mode=self.mode, s_min=float(self.s_min), s_max=float(self.s_max),
-                                hpr_exponent=float(self.hpr_exponent))
-
-    def lift_config(self) -> LiftConfig:
-        return LiftConfig(max_px=float(self.max_px))
+CACHE_ENTRIES = 8  # stage results kept: enough to flick a slider back and forth
+# Counters shown per reference, in order: (label, stats.json path).
+COUNTERS = (
+    ("keypoints", ("keypoints",)),
+    ("lifted", ("lifted",)),
+    ("lift ratio", ("lift_ratio",)),
+    ("frustum points", ("frustum_points",)),
+    ("visible points", ("visible_points",)),
+    ("visibility precision", ("visibility", "precision")),
+    ("visibility recall", ("visibility", "recall")),
+    ("lift error median", ("lift_error_m", "median")),
+)
 
 
 @dataclass(frozen=True)
@@ -76,71 +64,56 @@ class RIRParams:
 
 
 @dataclass(frozen=True)
-class Frustum:
-    """One reference's frustum cull, independent of the visibility parameters.
-
-    idx: (M,) cloud indices. points_cam: (M, 3). truth, valid: (M,) bool ground-truth
-    visibility from the depth map (None without one). display_rows: rows drawn (point budget).
-    preview_rows: the sample that previews run visibility on.
-    """
-
-    idx: np.ndarray
-    points_cam: np.ndarray
-    truth: np.ndarray | None
-    valid: np.ndarray | None
-    display_rows: np.ndarray
-    preview_rows: np.ndarray
-    seconds: float
-
-
-@dataclass(frozen=True)
 class ReferenceView:
-    """Everything the viewer draws for one reference under one ViewParams.
+    """What the viewer shows for one reference under one config.
 
-    rows: (M',) rows of ``frustum`` that the visibility covers (all of them in practice);
-    visibility: over the whole cloud's indices. fates: (N,) FATE_* per keypoint.
+    stages: the stage runner's result. as_built: config is the map's (the numbers are the map's).
+    counters: {stats.json key: value} of these stages (:func:`limloc.stages.image_counters`);
+    baseline: the map's entry for this image (stats.json, or the as-built stages without a map).
     """
 
     name: str
-    params: ViewParams
-    frustum: Frustum
-    rows: np.ndarray
-    visibility: Visibility
-    vimg: VirtualImage
-    features: Features
-    lift: Lift
-    fates: np.ndarray
-    precision: float | None
-    recall: float | None
+    config: BuildConfig
+    stages: ReferenceStages
+    as_built: bool
+    counters: dict
+    baseline: dict
     timings: dict[str, float]
-    preview: bool = False
 
     @property
-    def counters(self) -> dict[str, float | int | None]:
-        n = len(self.features)
-        return {
-            "frustum points": int(len(self.frustum.idx)),
-            "visible points": int(self.visibility.visible.sum()),
-            "keypoints": n,
-            "lifted": int(self.lift.lifted.sum()),
-            "lift ratio": self.lift.ratio,
-            "visibility precision": self.precision,
-            "visibility recall": self.recall,
-        }
+    def preview(self) -> bool:
+        return self.stages.preview
+
+    @property
+    def features(self) -> Features:
+        return self.stages.features
+
+    @property
+    def fates(self) -> np.ndarray:
+        return self.stages.fates
 
 
 @dataclass(frozen=True)
 class KeypointInfo:
-    """One keypoint's assignment: its ray, the point it got, depth and ground-truth error."""
+    """One keypoint's assignment: its fate, the point it got, depth and ground-truth error.
+
+    cloud_point: the cloud point it took (None when not lifted); point: its 3D point in the map
+    (the map's Point3D when as built, else the runner's refined point). pixel_px: distance from
+    the keypoint to the pixel centre of its cloud point's projection. observers: other references
+    whose keypoints share its Point3D (as built only).
+    """
 
     index: int
     uv: tuple[float, float]
     fate: int
     reason: str
     point_idx: int
-    point_world: np.ndarray | None
+    cloud_point: np.ndarray | None
+    point: np.ndarray | None
     depth: float | None
     gt_depth: float | None
+    pixel_px: float | None
+    observers: tuple[str, ...]
 
     @property
     def depth_error(self) -> float | None:
@@ -148,24 +121,36 @@ class KeypointInfo:
             return None
         return self.depth - self.gt_depth
 
+    @property
+    def fate_label(self) -> str:
+        return BY_ID[self.fate].label
+
 
 @dataclass(frozen=True)
 class Localization:
-    """One query's localization, with what is needed to draw it.
+    """One query's localization: the Localizer's QueryResult and its error against ground truth.
 
-    keypoints: (K, 2) query keypoints of the 2D-3D correspondences; points: (K, 3) their world
-    points; inliers: (K,) bool PnP inliers. error: (cm, deg) against ground truth, or None.
+    result: limloc.localize.QueryResult (pose, correspondences, inlier mask). camera: the query's.
+    error: (cm, deg) or None.
     """
 
     name: str
-    pose: Pose | None
-    reason: str | None
-    retrieved: list[tuple[str, float]]
-    keypoints: np.ndarray
-    points: np.ndarray
-    inliers: np.ndarray
+    result: object
+    camera: Camera
     error: tuple[float, float] | None
     seconds: float
+
+    @property
+    def pose(self) -> Pose | None:
+        return self.result.pose
+
+    @property
+    def reason(self) -> str | None:
+        return self.result.reason
+
+    @property
+    def retrieved(self) -> list[tuple[str, float]]:
+        return self.result.retrieved
 
 
 class _LRU:
@@ -203,21 +188,27 @@ def display_indices(n: int, budget: int, seed: int = 0) -> np.ndarray:
     return np.sort(np.random.default_rng(seed).choice(n, size=budget, replace=False))
 
 
-def precision_recall(visible: np.ndarray, truth: np.ndarray, valid: np.ndarray) -> tuple[float | None, float | None]:
-    """Visibility precision/recall over the points with a ground-truth verdict."""
-    tp = int((visible & truth & valid).sum())
-    predicted = int((visible & valid).sum())
-    actual = int((truth & valid).sum())
-    return (tp / predicted if predicted else None, tp / actual if actual else None)
+def counter_value(entry: dict, path: tuple[str, ...]):
+    """entry[path[0]][path[1]]..., None where absent."""
+    for k in path:
+        if not isinstance(entry, dict) or k not in entry:
+            return None
+        entry = entry[k]
+    return entry
 
 
-def keypoint_fates(lift: Lift, lift_all_frustum: Lift) -> np.ndarray:
-    """Lifted; hidden (a point would be there without hidden point removal); ambiguous; no point."""
-    fates = np.full(len(lift.point_idx), FATE_NO_POINT, np.uint8)
-    fates[lift.reason == LIFT_AMBIGUOUS] = FATE_AMBIGUOUS
-    fates[~lift.lifted & lift_all_frustum.lifted & (lift.reason != LIFT_AMBIGUOUS)] = FATE_HIDDEN
-    fates[lift.lifted] = FATE_LIFTED
-    return fates
+def counter_diffs(counters: dict, baseline: dict) -> dict[str, tuple]:
+    """{label: (value, map value)} for every counter (and fate) whose value differs from the map's."""
+    out = {}
+    for label, path in COUNTERS:
+        a, b = counter_value(counters, path), counter_value(baseline, path)
+        if a != b:
+            out[label] = (a, b)
+    for key, n in counters.get("fates", {}).items():
+        m = baseline.get("fates", {}).get(key)
+        if n != m:
+            out[key] = (n, m)
+    return out
 
 
 def default_cache_dir() -> Path:
@@ -235,38 +226,58 @@ def map_cache_key(ds: Dataset, config) -> str:
 
 
 class ViewerModel:
-    """Dataset, cloud, caches and the slow jobs (RIR metrics, map) behind the viewer."""
+    """Dataset, cloud, the map and the caches behind the viewer."""
 
     def __init__(self, dataset_path: str | os.PathLike, map_dir: str | os.PathLike | None = None,
                  max_points: int = 300_000, cache_dir: str | os.PathLike | None = None,
-                 feature_config: FeatureConfig = FeatureConfig(), preview_points: int = PREVIEW_POINTS):
+                 preview_points: int = PREVIEW_POINTS):
         if max_points < 1:
             raise LimlocError(f"--max-points must be positive, got {max_points}")
         self.dataset = load_dataset(dataset_path, load_points=True)
-        self.map_dir = Path(map_dir) if map_dir is not None else None
-        if self.map_dir is not None and not (self.map_dir / "sfm").is_dir():
-            raise LimlocError(f"{self.map_dir}: not a map directory (no sfm/)")
         self.cache_dir = Path(cache_dir) if cache_dir is not None else default_cache_dir()
         self.max_points = int(max_points)
         self.preview_points = int(preview_points)
-        self.feature_config = feature_config
         cloud = self.dataset.cloud
         self.xyz = cloud.xyz
         self.rgb = cloud.rgb
         self.display_idx = display_indices(len(self.xyz), self.max_points)
         self.refs = {v.name: v for v in self.dataset.references}
         self.queries = {v.name: v for v in self.dataset.queries}
-        self._features: dict[str, Features] = {}
-        self._frustums: dict[str, Frustum] = {}
+        self.map_dir = Path(map_dir) if map_dir is not None else None
+        self.map_stats: dict | None = None
+        self._lmap = None
+        if self.map_dir is not None:
+            self._open_map(self.map_dir)
+            self.config = self.map_config
+        else:
+            self.map_config = self.config = resolve_config(BuildConfig(), self.xyz)[0]
+        self.spacing = self.config.virtual_image.spacing if self.config.virtual_image.splat else None
+        self._features: dict[tuple, Features] = {}
         self._depth: dict[str, np.ndarray | None] = {}
-        self._vis = _LRU(CACHE_ENTRIES)
-        self._lift = _LRU(CACHE_ENTRIES)
-        self._lift_all = _LRU(CACHE_ENTRIES)
-        self._vimg_all: dict[str, VirtualImage] = {}
+        self._stages = _LRU(CACHE_ENTRIES)
+        self._built: dict[str, ReferenceStages] = {}
+        self._latest: dict[str, ReferenceStages] = {}
         self._metrics: dict[float, PairMetrics] = {}
         self._localizer = None
         self._image: tuple[str | None, np.ndarray | None] = (None, None)
         self._map_lock = threading.Lock()
+
+    def _open_map(self, map_dir: Path) -> None:
+        from limloc.evaluate import load_localization_map
+
+        if not (map_dir / "sfm").is_dir():
+            raise LimlocError(f"{map_dir}: not a map directory (no sfm/)")
+        self.map_stats, self.map_config = read_map_stats(map_dir)
+        lmap = load_localization_map(map_dir)
+        missing = [n for n in lmap.names if n not in self.refs]
+        if missing:
+            raise LimlocError(f"{map_dir}: image {missing[0]!r} of the map is not a reference of {self.dataset.root} "
+                              f"({len(missing)} of {len(lmap.names)}): a map of another dataset?")
+        for n in lmap.names:
+            if lmap.cameras[n].size != self.refs[n].camera.size:
+                raise LimlocError(f"{map_dir}: image {n!r} is {lmap.cameras[n].size} in the map but "
+                                  f"{self.refs[n].camera.size} in {self.dataset.root}")
+        self._lmap = lmap
 
     # ------------------------------------------------------------------ per image
 
@@ -274,16 +285,20 @@ class ViewerModel:
     def extent(self) -> tuple[np.ndarray, np.ndarray]:
         return self.dataset.cloud.extent
 
-    def features(self, view: View) -> Features:
-        """Extracted once; taken from the loaded map when it holds the image (same extractor)."""
-        f = self._features.get(view.name)
+    @property
+    def in_map(self) -> set[str]:
+        return set(self._lmap.names) if self._lmap is not None else set(self.refs)
+
+    def features(self, view: View, config: BuildConfig) -> Features:
+        """The map's features of the image when config extracts as the map did; else extracted once."""
+        if (self._lmap is not None and view.name in self._lmap.features
+                and config.features == self.map_config.features):
+            return self._lmap.features[view.name]
+        key = (view.name, config.features)
+        f = self._features.get(key)
         if f is None:
-            loc = self._localizer
-            if loc is not None and view.name in loc.map.features and loc.config.features == self.feature_config:
-                f = loc.map.features[view.name]
-            else:
-                f = extract_features(view.load_image(), self.feature_config, what=str(view.image_path))
-            self._features[view.name] = f
+            f = extract_features(view.load_image(grayscale=True), config.features, what=str(view.image_path))
+            self._features[key] = f
         return f
 
     def image(self, name: str) -> np.ndarray:
@@ -292,122 +307,113 @@ class ViewerModel:
             self._image = (name, self.refs[name].load_image())
         return self._image[1]
 
-    def has_features(self, name: str) -> bool:
-        return name in self._features
-
     def depth(self, view: View) -> np.ndarray | None:
         if view.name not in self._depth:
             self._depth[view.name] = view.load_depth()
         return self._depth[view.name]
 
-    def frustum(self, name: str) -> Frustum:
-        fr = self._frustums.get(name)
-        if fr is not None:
-            return fr
-        v = self.refs[name]
-        cfg = VisibilityConfig()
-        t0 = time.perf_counter()
-        idx, pts = frustum_cull(self.xyz, v.camera, v.pose, cfg.frustum_margin_px, cfg.near, cfg.far)
-        truth = valid = None
-        depth = self.depth(v)
-        if depth is not None:
-            uv, _ = v.camera.project(pts)
-            truth, valid = visibility_ground_truth(pts, uv, depth)
-        rows = display_indices(len(idx), self.max_points, seed=1)
-        preview = display_indices(len(idx), self.preview_points, seed=2)
-        fr = Frustum(idx, pts, truth, valid, rows, preview, time.perf_counter() - t0)
-        self._frustums[name] = fr
-        return fr
+    def has_stages(self, name: str, config: BuildConfig) -> bool:
+        return (name, config, False) in self._stages
 
-    # ------------------------------------------------------------------ the reference view
-
-    def visibility(self, name: str, cfg: VisibilityConfig, preview: bool = False):
-        """Visibility over the cached frustum (or its preview sample).
-
-        Returns (Visibility with cloud indices, frustum rows it covers, VirtualImage).
-        """
-        key = (name, cfg, preview)
-        hit = self._vis.hit(key)
+    def stages(self, name: str, config: BuildConfig, preview: bool = False) -> ReferenceStages:
+        """The stage runner on one reference, reusing the stages an edit does not change."""
+        if name not in self.refs:
+            raise LimlocError(f"no reference image named {name!r}")
+        key = (name, config, preview)
+        hit = self._stages.hit(key)
         if hit is not None:
-            return hit
-        fr = self.frustum(name)
-        v = self.refs[name]
-        sample = fr.preview_rows if preview else np.arange(len(fr.idx))
-        # The frustum points pass the cull again unchanged; only their HPR is new work.
-        sub = compute_visibility(self.xyz[fr.idx[sample]], v.camera, v.pose, cfg)
-        rows = sample[sub.frustum_idx]
-        timings = dict(sub.timings)
-        timings["cull (cached)"] = fr.seconds
-        vis = Visibility(fr.idx[rows], sub.visible, sub.shelled, timings)
-        t0 = time.perf_counter()
-        vimg = render_virtual_image(self.xyz, vis.visible_idx, v.camera, v.pose)
-        timings["virtual image"] = time.perf_counter() - t0
-        return self._vis.put(key, (vis, rows, vimg))
-
-    def needs_preview(self, params: ViewParams) -> bool:
-        """True when the full result is not cached and the frustum is larger than the preview sample."""
-        fr = self.frustum(params.reference)
-        return (len(fr.preview_rows) < len(fr.idx)
-                and (params.reference, params.visibility_config(), False) not in self._vis)
-
-    def _lift_all_frustum(self, name: str, lcfg: LiftConfig) -> Lift:
-        """The lift against every frustum point (no hidden point removal): tells hidden keypoints apart."""
-        key = (name, lcfg)
-        hit = self._lift_all.hit(key)
-        if hit is not None:
+            if not preview:
+                self._latest[name] = hit
             return hit
         v = self.refs[name]
-        if name not in self._vimg_all:
-            self._vimg_all[name] = render_virtual_image(self.xyz, self.frustum(name).idx, v.camera, v.pose)
-        return self._lift_all.put(key, lift_keypoints(self.features(v).keypoints, self._vimg_all[name], lcfg))
+        base = self._latest.get(name)  # the last exact stages of this image: what an edit leaves alone is reused
+        candidates = None
+        if preview:
+            built = self._built.get(name) or self.stages(name, self.map_config)
+            idx = built.visibility.frustum_idx
+            candidates = idx[display_indices(len(idx), self.preview_points, seed=2)]
+        spacing = config.virtual_image.spacing if config.virtual_image.splat else None
+        st = run_reference(v, self.xyz, config, with_ground_truth=True, spacing=spacing,
+                           features=self.features(v, config), reuse=base, candidates=candidates,
+                           depth=self.depth(v) if v.depth_path is not None else None)
+        if not preview:
+            self._latest[name] = st
+            if config == self.map_config:
+                self._built[name] = st
+        return self._stages.put(key, st)
 
-    def reference_view(self, params: ViewParams, preview: bool = False) -> ReferenceView:
-        """Recompute what depends on params, reusing the caches. Raises LimlocError on bad params.
+    def needs_preview(self, name: str, config: BuildConfig) -> bool:
+        """True when the exact result is not cached and the frustum is larger than the preview sample."""
+        if config == self.map_config or self.has_stages(name, config):
+            return False
+        latest = self._latest.get(name)
+        if latest is not None and latest.config.visibility == config.visibility:
+            return False  # no new visibility: the exact result is quick
+        base = self._built.get(name)
+        n = len(base.visibility.frustum_idx) if base is not None else 0
+        return n > self.preview_points
 
-        preview: run visibility on the frustum's preview sample (a fast first answer for big frustums).
-        """
-        if params.reference not in self.refs:
-            raise LimlocError(f"no reference image named {params.reference!r}")
-        vcfg, lcfg = params.visibility_config(), params.lift_config()
+    def baseline(self, name: str) -> dict:
+        """The map's numbers for this reference: its stats.json entry, or the as-built stages' without a map."""
+        if self.map_stats is not None:
+            entry = self.map_stats["images"].get(name)
+            if entry is None:
+                raise LimlocError(f"{self.map_dir}/stats.json: no entry for image {name!r}")
+            return entry
+        return image_counters(self.stages(name, self.map_config).result())
+
+    def reference_view(self, name: str, config: BuildConfig, preview: bool = False) -> ReferenceView:
+        """Recompute what depends on config, reusing the caches. Raises LimlocError on bad params."""
         t0 = time.perf_counter()
-        v = self.refs[params.reference]
-        feats = self.features(v)
-        vis, rows, vimg = self.visibility(v.name, vcfg, preview)
-        key = (v.name, vcfg, lcfg, preview)
-        t1 = time.perf_counter()
-        lift = self._lift.hit(key)
-        if lift is None:
-            lift = self._lift.put(key, lift_keypoints(feats.keypoints, vimg, lcfg))
-        lift_s = time.perf_counter() - t1
-        fates = keypoint_fates(lift, self._lift_all_frustum(v.name, lcfg))
-        fr = self.frustum(v.name)
-        precision = recall = None
-        if fr.truth is not None:
-            precision, recall = precision_recall(vis.visible, fr.truth[rows], fr.valid[rows])
-        timings = dict(vis.timings)
-        timings["lift"] = lift_s
+        st = self.stages(name, config, preview)
+        counters = image_counters(st.result())
+        timings = dict(st.timings)
         timings["recompute"] = time.perf_counter() - t0
-        return ReferenceView(v.name, params, fr, rows, vis, vimg, feats, lift, fates, precision, recall, timings,
-                             preview)
+        as_built = config == self.map_config and not preview
+        return ReferenceView(name, config, st, as_built, counters, self.baseline(name), timings)
+
+    def map_point(self, name: str, index: int) -> tuple[int, np.ndarray] | None:
+        """(row, (3,) xyz) of the map's Point3D of keypoint ``index`` of ``name``, None when it has none."""
+        lmap = self.localizer_map()
+        if lmap is None or name not in lmap.point_rows:
+            return None
+        row = int(lmap.point_rows[name][index])
+        return (row, lmap.xyz[row]) if row >= 0 else None
+
+    def observers(self, row: int, exclude: str) -> tuple[str, ...]:
+        """References with a keypoint on the map's Point3D ``row``."""
+        lmap = self.localizer_map()
+        return tuple(n for n in lmap.names if n != exclude and (lmap.point_rows[n] == row).any())
 
     def keypoint_info(self, rv: ReferenceView, index: int) -> KeypointInfo:
         if not (0 <= index < len(rv.features)):
             raise LimlocError(f"keypoint index {index} out of range (0..{len(rv.features) - 1})")
         v = self.refs[rv.name]
+        st = rv.stages
         uv = rv.features.keypoints[index].astype(np.float64)
-        pidx = int(rv.lift.point_idx[index])
-        world = depth = None
+        pidx = int(st.lift.point_idx[index])
+        cloud_pt = point = depth = pixel = None
+        observers: tuple[str, ...] = ()
         if pidx >= 0:
-            world = self.xyz[pidx].astype(np.float64)
-            depth = float(v.pose.transform(world[None])[0, 2])
+            cloud_pt = self.xyz[pidx].astype(np.float64)
+            point = st.refinement.xyz[index].astype(np.float64)
+            if rv.as_built:
+                mp = self.map_point(rv.name, index)
+                if mp is not None:
+                    point = np.asarray(mp[1], np.float64)
+                    observers = self.observers(mp[0], rv.name)
+            depth = float(v.pose.transform(point[None])[0, 2])
+            cuv, _ = v.camera.project(v.pose.transform(cloud_pt[None]))
+            pixel = float(np.hypot(*(pixel_of(cuv)[0] - uv)))
         gt = None
-        d = self.depth(v)
+        d = self.depth(v) if v.depth_path is not None else None
         if d is not None:
             c, r = pixel_of(uv[None])[0]
             if 0 <= r < d.shape[0] and 0 <= c < d.shape[1] and d[r, c] > 0:
                 gt = float(d[r, c])
         return KeypointInfo(index, (float(uv[0]), float(uv[1])), int(rv.fates[index]),
-                            REASONS.get(int(rv.lift.reason[index]), "?"), pidx, world, depth, gt)
+                            REASONS.get(int(st.lift.reason[index]), "?"), pidx, cloud_pt, point, depth, gt, pixel,
+                            observers)
 
     @staticmethod
     def nearest_keypoint(rv: ReferenceView, uv: tuple[float, float]) -> int:
@@ -419,13 +425,14 @@ class ViewerModel:
     # ------------------------------------------------------------------ RIR
 
     def pair_metrics(self, cell_size: float, progress=None) -> PairMetrics:
-        """Slow (features of every reference, then matching); cached per cell size."""
+        """Slow (every reference's features, then matching): computed when asked, cached per cell size.
+        The features are the map's (features.h5) when there is a map."""
         m = self._metrics.get(float(cell_size))
         if m is None:
             views = list(self.dataset.references)
             feats = {}
             for i, v in enumerate(views):
-                feats[v.name] = self.features(v)
+                feats[v.name] = self.features(v, self.map_config)
                 if progress:
                     progress(f"features {i + 1}/{len(views)}")
             m = compute_pair_metrics(views, feats, RIRConfig(cell_size=float(cell_size)))
@@ -445,22 +452,28 @@ class ViewerModel:
     def map_ready(self) -> bool:
         return self._localizer is not None
 
+    def localizer_map(self):
+        """The loaded map's LocalizationMap (None while no map is loaded or built)."""
+        return self._lmap
+
     def localizer(self, progress=None):
-        """The Localizer on --map, or on a map built into the cache (built once per dataset)."""
+        """The Localizer on --map, or on a map built into the cache with the viewer's defaults."""
         with self._map_lock:
             if self._localizer is None:
-                from limloc.localize import LocalizationMap, Localizer
-                from limloc.mapio import load_map
+                from limloc.evaluate import load_localization_map
+                from limloc.localize import LocalizeConfig, Localizer, map_feature_config
 
-                map_dir = self.map_dir or self._build_cached_map(progress)
-                if progress:
-                    progress(f"loading map {map_dir}")
-                self._localizer = Localizer(LocalizationMap.from_reference_map(load_map(map_dir)))
-                self.map_dir = map_dir
+                if self._lmap is None:
+                    map_dir = self._build_cached_map(progress)
+                    if progress:
+                        progress(f"loading map {map_dir}")
+                    self._lmap = load_localization_map(map_dir)
+                    self.map_dir = map_dir
+                self._localizer = Localizer(self._lmap, LocalizeConfig(features=map_feature_config(self.map_dir)))
             return self._localizer
 
     def _build_cached_map(self, progress=None) -> Path:
-        from limloc.build import BuildConfig, build_map
+        from limloc.build import build_map
 
         cfg = BuildConfig()
         out = self.cache_dir / f"map-{map_cache_key(self.dataset, cfg)}"
@@ -471,35 +484,55 @@ class ViewerModel:
             progress(f"building the map into {out}")
         log.info("building map for %s into %s", self.dataset.root, out)
         t0 = time.perf_counter()
-        stats = build_map(self.dataset, out, cfg, progress=False, overwrite=True)
+        build_map(self.dataset, out, cfg, progress=False, overwrite=True)
         log.info("map built in %.1f s", time.perf_counter() - t0)
-        meta = {"dataset": str(self.dataset.root), "seconds": round(time.perf_counter() - t0, 2)}
-        try:
-            meta["stats"] = json.loads(json.dumps(stats if isinstance(stats, dict) else asdict(stats), default=str))
-        except TypeError:
-            pass
-        (out / "viewer-build.json").write_text(json.dumps(meta, indent=1))
         return out
 
     def localize(self, name: str) -> Localization:
-        from limloc.localize import collect_correspondences, estimate_pose
-
+        """A dataset query, localized by the Localizer exactly as ``limloc localize`` does."""
         if name not in self.queries:
             raise LimlocError(f"no query image named {name!r}")
         v = self.queries[name]
+        return self.localize_image(name, v.load_image(grayscale=True), v.camera, v.pose)
+
+    def localize_image(self, name: str, image: np.ndarray, camera: Camera, gt: Pose | None = None) -> Localization:
+        """Any image (an upload): the Localizer's result, and its error when ``gt`` is given."""
         loc = self.localizer()
         t0 = time.perf_counter()
-        feats = extract_features(v.load_image(grayscale=True), loc.config.features, what=str(v.image_path))
-        # The Localizer's own steps, called one by one to keep the correspondences for drawing.
-        retrieved = loc.retrieve(feats, v.pose if loc.config.retrieval == "poses" else None)
-        kp, rows, _ = collect_correspondences(feats, loc.map, [r for r, _ in retrieved], loc.config.matcher)
-        est = estimate_pose(feats.keypoints[kp], loc.map.xyz[rows], v.camera, loc.config)
+        res, _ = loc.localize_image(name, image, camera, gt)
         err = None
-        if est.pose is not None and v.pose is not None:
-            t, r = pose_error(est.pose, v.pose)
+        if res.pose is not None and gt is not None:
+            t, r = pose_error(res.pose, gt)
             err = (100.0 * t, r)
-        return Localization(name, est.pose, est.reason if retrieved else "no retrieval candidates", retrieved,
-                            feats.keypoints[kp], loc.map.xyz[rows], est.inliers, err, time.perf_counter() - t0)
+        return Localization(name, res, camera, err, time.perf_counter() - t0)
+
+
+DEFAULT_UPLOAD_FOV_DEG = 60.0  # horizontal; a typical phone or webcam photo
+
+
+def upload_camera(width: int, height: int, focal_px: float = 0.0, fov_deg: float = DEFAULT_UPLOAD_FOV_DEG) -> Camera:
+    """A SIMPLE_PINHOLE camera for a photo of this size: the focal length in pixels when given
+    (> 0), else from the horizontal field of view; principal point at the image centre (COLMAP's
+    convention: measured from the image corner). LimlocError for impossible values."""
+    if not np.isfinite(focal_px) or focal_px < 0:
+        raise LimlocError(f"focal length must be >= 0 pixels (0: from the field of view), got {focal_px}")
+    if focal_px == 0:
+        if not (np.isfinite(fov_deg) and 1.0 <= fov_deg <= 170.0):
+            raise LimlocError(f"field of view must be in [1, 170] degrees, got {fov_deg}")
+        focal_px = (width / 2.0) / np.tan(np.radians(fov_deg) / 2.0)
+    return Camera("SIMPLE_PINHOLE", width, height, (float(focal_px), width / 2.0, height / 2.0))
+
+
+def decode_upload(name: str, content: bytes) -> np.ndarray:
+    """(H, W) uint8 grayscale of an uploaded JPEG/PNG; LimlocError naming the file when it is not one."""
+    import cv2
+
+    if not content:
+        raise LimlocError(f"{name or 'upload'}: empty file")
+    img = cv2.imdecode(np.frombuffer(content, np.uint8), cv2.IMREAD_GRAYSCALE)
+    if img is None or img.size == 0:
+        raise LimlocError(f"{name or 'upload'}: not a JPEG or PNG image")
+    return img
 
 
 def camera_scale(lo: np.ndarray, hi: np.ndarray) -> float:
@@ -513,7 +546,16 @@ def fov_aspect(camera: Camera) -> tuple[float, float]:
     return 2.0 * float(np.arctan2(camera.height / 2.0, fy)), camera.width / camera.height
 
 
+def edit_config(config: BuildConfig, mode: str, hpr_exponent: float, s_min: float, s_max: float,
+                max_px: float) -> BuildConfig:
+    """The GUI's visibility and lift controls applied to a BuildConfig (LimlocError for invalid values)."""
+    return replace(config,
+                   visibility=replace(config.visibility, mode=mode, hpr_exponent=float(hpr_exponent),
+                                      s_min=float(s_min), s_max=float(s_max)),
+                   lift=replace(config.lift, max_px=float(max_px)))
+
+
 __all__ = [
-    "FATES", "MODES", "KeypointInfo", "Localization", "ReferenceView", "RIRParams", "ViewParams",
-    "ViewerModel", "camera_scale", "fov_aspect",
+    "COUNTERS", "MODES", "KeypointInfo", "Localization", "ReferenceView", "RIRParams", "ViewerModel",
+    "camera_scale", "counter_diffs", "decode_upload", "edit_config", "fov_aspect", "upload_camera",
 ]

@@ -50,7 +50,7 @@ def main(argv=None) -> int:
         app.wait_idle(900)
         app.sync()
         rv = app.state.view
-        lifted = [int(i) for i in rv.lift.lifted.nonzero()[0]]
+        lifted = [int(i) for i in rv.stages.lift.lifted.nonzero()[0]]
         if lifted:
             app.gui.keypoint.value = lifted[len(lifted) // 2]
         with sync_playwright() as pw:

@@ -59,8 +59,11 @@ def test_stats_schema(built):
     assert json.loads((out / "stats.json").read_text()) == json.loads(json.dumps(stats))
     assert set(stats["images"]) == set(NAMES)
     for s in stats["images"].values():
-        assert set(s) == {"keypoints", "lifted", "lift_ratio", "visible_points", "frustum_points", "seconds",
-                          "timings"}
+        assert set(s) == {"keypoints", "lifted", "lift_ratio", "visible_points", "frustum_points", "fates",
+                          "visibility", "lift_error_m", "seconds", "timings"}
+        assert sum(s["fates"].values()) == s["keypoints"]
+        assert 0 < s["visibility"]["precision"] <= 1 and 0 < s["visibility"]["recall"] <= 1
+        assert s["lift_error_m"]["count"] <= s["lifted"] and s["lift_error_m"]["median"] < 0.05
         assert set(s["timings"]) == {"features", "visibility", "render", "lift", "ground_truth"}
         assert sum(s["timings"].values()) <= s["seconds"]
         assert 0 < s["lifted"] <= s["keypoints"] <= 400

@@ -15,7 +15,7 @@ import numpy as np
 import pycolmap
 import pytest
 
-from limloc import build, visibility
+from limloc import build, executors, visibility
 from limloc.build import BuildConfig, build_map
 from limloc.cli import main
 from limloc.dataset import load_dataset
@@ -91,10 +91,10 @@ def test_local_workers_give_the_sequential_map(demo, sequential, tmp_path):
     ref, ref_stats, ref_calls = sequential
     calls = []
     out = tmp_path / "map"
-    env = {k: os.environ.get(k) for k in build.SINGLE_THREAD_ENV}
+    env = {k: os.environ.get(k) for k in executors.SINGLE_THREAD_ENV}
     stats = build_map(demo, out, CONFIG, progress=False, names=NAMES, workers=2,
                       on_result=lambda *a: calls.append(a))
-    assert {k: os.environ.get(k) for k in build.SINGLE_THREAD_ENV} == env  # the workers' settings only
+    assert {k: os.environ.get(k) for k in executors.SINGLE_THREAD_ENV} == env  # the workers' settings only
     assert stats["run"] == {"executor": "local", "workers": 2, "reused": 0, "computed": 3}
     assert_same_map(ref, out)
     # The scratch cloud file of the workers is not part of the map.
@@ -102,21 +102,24 @@ def test_local_workers_give_the_sequential_map(demo, sequential, tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["map"]
     # The hook runs in the parent, in reference order, with the stage outputs (compacted).
     assert [c[0] for c in calls] == [0, 1, 2] and [c[1].name for c in calls] == NAMES
-    for (i, view, r, vis, vimg), (_, _, r0, vis0, vimg0) in zip(calls, ref_calls):
+    for (i, view, r, st), (_, _, r0, st0) in zip(calls, ref_calls):
         assert r.features.descriptors.shape == (len(r.point_idx), 128)
         np.testing.assert_array_equal(r.point_idx, r0.point_idx)
-        np.testing.assert_array_equal(vis.visible_idx, vis0.visible_idx)
-        assert vis.shelled is None and vis0.shelled is not None
-        np.testing.assert_array_equal(vimg.depth, vimg0.depth)
+        np.testing.assert_array_equal(r.fates, r0.fates)
+        np.testing.assert_array_equal(st.visibility.visible_idx, st0.visibility.visible_idx)
+        assert st.visibility.shelled is None and st0.visibility.shelled is not None
+        assert st.frustum is None and st0.frustum is not None
+        np.testing.assert_array_equal(st.vimg.depth, st0.vimg.depth)
 
 
 def test_sequential_hook(sequential):
     _, stats, calls = sequential
     assert [c[0] for c in calls] == [0, 1, 2]
-    for i, view, r, vis, vimg in calls:
-        assert view.name == r.name == NAMES[i]
-        assert len(vis.visible_idx) == r.visible_points == stats["images"][r.name]["visible_points"]
-        assert vimg.depth.shape == (view.camera.height, view.camera.width)
+    for i, view, r, st in calls:
+        assert view.name == r.name == st.name == NAMES[i]
+        assert len(st.visibility.visible_idx) == r.visible_points == stats["images"][r.name]["visible_points"]
+        assert st.vimg.depth.shape == (view.camera.height, view.camera.width)
+        assert r.fate_counts == stats["images"][r.name]["fates"]
 
 
 def test_dask_cluster_gives_the_local_map(demo, sequential, tmp_path):
@@ -144,12 +147,12 @@ def test_worker_maps_the_cloud_and_builds_its_index_once(demo, tmp_path, monkeyp
 
     monkeypatch.setattr(visibility, "LAZY_INDEX_MIN_POINTS", 0)
     monkeypatch.setattr(visibility, "build_index", counting)
-    monkeypatch.setattr(build, "_WORKER", {})
-    build._init_worker(str(npy), CONFIG, False, 0.0125, False)
-    assert isinstance(build._WORKER["xyz"], np.memmap)
-    results = [build._local_task(demo.reference(n)) for n in NAMES[:2]]
+    monkeypatch.setattr(executors, "_WORKER", {})
+    executors._init_worker(str(npy), CONFIG, False, 0.0125, False)
+    assert isinstance(executors._WORKER["xyz"], np.memmap)
+    results = [executors._local_task(demo.reference(n)) for n in NAMES[:2]]
     assert sum(built.values()) == 1
-    assert all(vis is None and vimg is None for _, vis, vimg in results)
+    assert all(stages is None for _, stages in results)
 
 
 def test_workers_share_the_parents_index(demo, tmp_path, monkeypatch):
@@ -166,9 +169,9 @@ def test_workers_share_the_parents_index(demo, tmp_path, monkeypatch):
     monkeypatch.setattr(visibility, "LAZY_INDEX_MIN_POINTS", 0)
     monkeypatch.setattr(visibility, "_INDEX_CACHE", {})
     monkeypatch.setattr(visibility, "build_index", no_build)
-    monkeypatch.setattr(build, "_WORKER", {})
-    build._init_worker(str(npy), CONFIG, False, 0.0125, False, str(tmp_path / "index"))
-    got = [build._local_task(demo.reference(n))[0] for n in NAMES[:2]]
+    monkeypatch.setattr(executors, "_WORKER", {})
+    executors._init_worker(str(npy), CONFIG, False, 0.0125, False, str(tmp_path / "index"))
+    got = [executors._local_task(demo.reference(n))[0] for n in NAMES[:2]]
     monkeypatch.setattr(visibility, "build_index", build_index)
     for r, n in zip(got, NAMES[:2]):
         want = build.process_reference_image(demo.reference(n), demo.cloud.xyz, CONFIG, False, 0.0125)
@@ -191,7 +194,7 @@ def test_bad_run_options(demo, tmp_path, capsys):
 
 def test_unreachable_scheduler(demo, tmp_path, monkeypatch):
     pytest.importorskip("distributed")
-    monkeypatch.setattr(build, "DASK_CONNECT_TIMEOUT_S", 1)
+    monkeypatch.setattr(executors, "DASK_CONNECT_TIMEOUT_S", 1)
     with pytest.raises(LimlocError, match="cannot connect"):
         build_map(demo, tmp_path / "m", CONFIG, progress=False, names=NAMES[:1], executor="dask",
                   scheduler="tcp://127.0.0.1:1")

@@ -5,12 +5,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from limloc.build import (
+from limloc.stages import (
     GT_TOL,
     GT_TOL_LOOSE,
     BuildConfig,
     frustum_counts,
-    process_reference_stages,
+    run_reference,
     visibility_counts,
 )
 from limloc.dataset import load_dataset
@@ -39,8 +39,9 @@ def test_frustum_counts_equal_visibility_counts(demo, mode):
 
 def test_stages_without_shelled_points_give_the_same_result(demo):
     view = demo.references[0]
-    a, vis_a, vimg_a = process_reference_stages(view, demo.cloud.xyz, CONFIG)
-    b, vis_b, vimg_b = process_reference_stages(view, demo.cloud.xyz, CONFIG, keep_shelled=False)
+    sa = run_reference(view, demo.cloud.xyz, CONFIG)
+    sb = run_reference(view, demo.cloud.xyz, CONFIG, keep_shelled=False)
+    (a, vis_a, vimg_a), (b, vis_b, vimg_b) = ((s.result(), s.visibility, s.vimg) for s in (sa, sb))
     assert vis_a.shelled is not None and vis_b.shelled is None
     np.testing.assert_array_equal(vis_a.visible_idx, vis_b.visible_idx)
     np.testing.assert_array_equal(a.point_idx, b.point_idx)

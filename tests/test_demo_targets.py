@@ -23,7 +23,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from limloc.build import BuildConfig, process_reference_stages, resolve_spacing
+from limloc.stages import BuildConfig, resolve_spacing, run_reference
 from limloc.dataset import load_dataset
 from limloc.synthetic import (
     load_scene,
@@ -45,7 +45,8 @@ def measured(demo_dataset):
     n = dict(hidden=0, absent=0, behind=0, behind_absent=0, lifted=0, keypoints=0)
     surf, point = [], []
     for view in ds.references[::3]:
-        r, vis, vimg = process_reference_stages(view, xyz, cfg, with_ground_truth=False, spacing=spacing)
+        st = run_reference(view, xyz, cfg, with_ground_truth=False, spacing=spacing)
+        r, vis, vimg = st.result(), st.visibility, st.vimg
         hit = r.point_idx >= 0
         kp = r.features.keypoints[hit]
         lifted = r.points(xyz)

@@ -14,14 +14,12 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from limloc.build import BuildConfig, process_reference_image
-from limloc.camera import COLMAP_PIXEL_OFFSET, Camera, Pose
+from limloc.camera import COLMAP_PIXEL_OFFSET, Pose
 from limloc.dataset import load_dataset
 from limloc.errors import LimlocError
-from limloc.lift import LIFT_DIRECT, LIFT_NONE
-from limloc.rerun_log import (FATE_AMBIGUOUS, FATE_HIDDEN, FATE_NONE, LIFTED_FATES, RerunConfig, RerunLogger,
-                              keypoint_fates)
-from limloc.virtual_image import render_virtual_image
+from limloc.fates import FATES, LIFTED_IDS, fate_counts
+from limloc.rerun_log import RerunConfig, RerunLogger
+from limloc.stages import BuildConfig, run_reference
 from limloc.visibility import compute_visibility
 
 # Small caps so that every cap is exercised on the demo scene.
@@ -58,15 +56,12 @@ def logged(demo_dataset, tmp_path_factory):
     with RerunLogger.open(out, config=CONFIG) as log:
         log.log_cloud(xyz, cloud.rgb)
         for i, view in enumerate(ds.references[:N_REFS]):
-            r = process_reference_image(view, xyz, config, with_ground_truth=False)
-            vis = compute_visibility(xyz, view.camera, view.pose, config.visibility)
-            vimg = render_virtual_image(xyz, vis.visible_idx, view.camera, view.pose)
-            hidden = vis.frustum_idx[~vis.visible]
+            st = run_reference(view, xyz, config, with_ground_truth=False)
+            r, vis = st.result(), st.visibility
             if i == 0:  # the image as an array (JPEG-encoded here)
-                log.log_reference(i, view, r, xyz[vis.visible_idx], vimg.depth, view.load_image(),
-                                  hidden_xyz=xyz[hidden])
+                log.log_reference(i, view, r, xyz[vis.visible_idx], st.vimg.depth, view.load_image())
             else:  # build_map's hook; the JPEG file goes as-is
-                log.on_build_result(i, view, r, vis, vimg)
+                log.on_build_result(i, view, r, st)
             refs.append((view, r, vis))
         queries = []
         for j, q in enumerate(ds.queries[:2]):
@@ -117,8 +112,9 @@ def test_reference_entities_and_counts(logged):
         np.testing.assert_allclose(np.array(kp["Points2D:positions"][0]),
                                    r.features.keypoints + COLMAP_PIXEL_OFFSET, atol=1e-4)
         classes = np.array(kp["Points2D:class_ids"][0])
-        assert np.isin(classes, LIFTED_FATES).sum() == r.lifted
-        assert np.isin(classes, (FATE_NONE, FATE_HIDDEN, FATE_AMBIGUOUS)).sum() == len(r.point_idx) - r.lifted
+        np.testing.assert_array_equal(classes, r.fates)
+        assert np.isin(classes, LIFTED_IDS).sum() == r.lifted
+        assert fate_counts(classes) == r.fate_counts
 
         assert len(vis.visible_idx) == r.visible_points
         assert n_instances(data[ent + "/visible"]["Points3D:positions"]) == min(r.visible_points,
@@ -172,19 +168,14 @@ def test_queries(logged):
     assert all(v is None for v in data["/metrics/query/inliers"].get("image", [None]))
 
 
-def test_keypoint_fates_hidden():
-    cam = Camera("PINHOLE", 40, 30, (30.0, 30.0, 20.0, 15.0))
-    pose = Pose.identity()
-    kp = np.array([[5.0, 5.0], [30.0, 20.0], [10.0, 10.0]], np.float32)
-    reason = np.array([LIFT_NONE, LIFT_NONE, LIFT_DIRECT], np.uint8)
-    # One hidden point projecting 1 px from the first keypoint, none near the second.
-    K = cam.K()
-    hidden = np.array([[(6.0 - K[0, 2]) / K[0, 0] * 2.0, (5.0 - K[1, 2]) / K[1, 1] * 2.0, 2.0]])
-    f = keypoint_fates(kp, reason, None, cam, pose, hidden, radius_px=1.5)
-    assert f.tolist() == [FATE_HIDDEN, FATE_NONE, LIFTED_FATES[0]]
-    assert keypoint_fates(kp, reason).tolist() == [FATE_NONE, FATE_NONE, LIFTED_FATES[0]]
-    # The point index decides lifted or not: a "direct" reason without a point is not lifted.
-    assert keypoint_fates(kp, reason, np.array([-1, -1, -1])).tolist() == [FATE_NONE] * 3
+def test_fate_classes_are_the_fate_table(logged):
+    """The annotation context is limloc.fates: one class per fate, labelled by its key, its colour."""
+    _, data, *_ = logged
+    ctx = data["/world"]["AnnotationContext:context"][0][0]
+    got = {c["class_id"]: (c["class_description"]["info"]["label"], c["class_description"]["info"]["color"])
+           for c in ctx}
+    want = {f.id: (f.key, int.from_bytes(bytes([*f.color, 255]), "big")) for f in FATES}
+    assert got == want
 
 
 def test_bad_paths_fail_before_any_work(tmp_path):
@@ -308,3 +299,20 @@ def test_evaluate_cli_records_build_and_queries(demo_dataset, tmp_path):
     assert "ref_000" in text and "ref_006" in text
     assert main(["evaluate", str(demo_dataset), str(tmp_path / "x"), "--rerun", "/nonexistent/dir/a.rrd"]) == 2
     assert not (tmp_path / "x").exists()
+
+
+def test_build_fates_in_stats_equal_the_logged_fates(demo_dataset, tmp_path):
+    """A build with the rerun hook: per image, the fate counts in stats.json are the logged class ids."""
+    from limloc.build import build_map
+
+    ds = load_dataset(demo_dataset)
+    names = [v.name for v in ds.references[:3]]
+    path = tmp_path / "build.rrd"
+    with RerunLogger.open(path, config=CONFIG) as log:
+        log.log_cloud(ds.cloud.xyz, ds.cloud.rgb)
+        stats = build_map(ds, tmp_path / "map", BuildConfig(), progress=False, names=names,
+                          on_result=log.on_build_result)
+    data = read_rrd(path)
+    for n in names:
+        classes = np.array(data[f"/world/refs/{n}/image/keypoints"]["Points2D:class_ids"][0])
+        assert fate_counts(classes) == stats["images"][n]["fates"]

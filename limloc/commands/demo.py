@@ -48,8 +48,8 @@ def run(args) -> int:
     map_dir = Path(results["methods"]["limloc"]["map_dir"])
     if not (map_dir / "sfm").is_dir():
         raise LimlocError(f"{map_dir}: the evaluation left no LiM-Loc map to view")
-    import limloc_viewer
+    from .view import serve_viewer
 
     print(f"viewer: open http://{args.host}:{args.port} (Ctrl-C to stop)")
-    limloc_viewer.serve(ds.root, map_dir=map_dir, host=args.host, port=args.port, block=True)
+    serve_viewer(ds.root, map_dir=map_dir, host=args.host, port=args.port, block=True)
     return 0

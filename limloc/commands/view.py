@@ -8,7 +8,10 @@ import logging
 def register(sub) -> None:
     p = sub.add_parser("view", help="serve the web viewer on a dataset (default: the embedded demo scene)")
     p.add_argument("dataset", nargs="?", default=None, help="dataset directory (default: assets/demo_scene)")
-    p.add_argument("--map", dest="map_dir", default=None, help="map directory for localization (else built and cached)")
+    p.add_argument("--map", dest="map_dir", default=None,
+                   help="map directory: shown as built (its stats.json config and numbers) and used for "
+                        "localization; without it the viewer uses build-map's defaults and builds a map on "
+                        "first Localize (cached)")
     p.add_argument("--host", default="127.0.0.1", help="address to listen on (default: loopback only)")
     p.add_argument("--port", type=int, default=8080)
     p.add_argument("--max-points", type=int, default=300_000, help="display budget of cloud points")
@@ -16,12 +19,18 @@ def register(sub) -> None:
     p.set_defaults(func=run)
 
 
-def run(args) -> int:
-    import limloc_viewer  # viser loads only for this command
+def serve_viewer(dataset, map_dir=None, host: str = "127.0.0.1", port: int = 8080, block: bool = True, **kwargs):
+    """Start the web viewer (limloc_viewer.serve). The one place where limloc imports the viewer
+    package, lazily: limloc itself never depends on it, and viser loads only when a viewer starts."""
+    import limloc_viewer
 
+    return limloc_viewer.serve(dataset, map_dir=map_dir, host=host, port=port, block=block, **kwargs)
+
+
+def run(args) -> int:
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
-    app = limloc_viewer.serve(args.dataset, map_dir=args.map_dir, host=args.host, port=args.port, block=False,
-                              max_points=args.max_points, cache_dir=args.cache_dir)
+    app = serve_viewer(args.dataset, map_dir=args.map_dir, host=args.host, port=args.port, block=False,
+                       max_points=args.max_points, cache_dir=args.cache_dir)
     print(f"viewer: open {app.url} (Ctrl-C to stop)", flush=True)
     try:
         import threading

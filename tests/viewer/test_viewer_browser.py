@@ -16,8 +16,19 @@ LOAD_S = 60  # first contact: the client bundle and the scene over websocket, so
 
 
 @pytest.fixture(scope="module")
-def app(demo_dataset, viewer_cache, free_port):
-    a = viewer.ViewerApp(demo_dataset, port=free_port(), cache_dir=viewer_cache)
+def built(demo_dataset, tmp_path_factory):
+    """A map of the demo scene, built as `limloc build-map` builds it (its stats.json is the truth)."""
+    from limloc.build import build_map
+    from limloc.dataset import load_dataset
+
+    out = tmp_path_factory.mktemp("browser-map") / "map"
+    stats = build_map(load_dataset(demo_dataset), out, progress=False)
+    return out, stats
+
+
+@pytest.fixture(scope="module")
+def app(demo_dataset, built, viewer_cache, free_port):
+    a = viewer.ViewerApp(demo_dataset, map_dir=built[0], port=free_port(), cache_dir=viewer_cache)
     yield a
     a.stop()
 
@@ -68,15 +79,38 @@ def wait_until(pred, timeout: float, what: str):
 def li_number(page, prefix: str) -> int | None:
     loc = page.locator("li", has_text=prefix)
     for t in loc.all_inner_texts():
-        m = re.match(rf"\s*{re.escape(prefix)}:\s*([\d,]+)", t)
+        m = re.match(rf"\W*{re.escape(prefix)}:\s*([\d,]+)", t)
         if m:
             return int(m.group(1).replace(",", ""))
     return None
 
 
+def page_counters(page) -> dict[str, int | None]:
+    """The integer counters and fate counts the page shows for the selected reference."""
+    from limloc.fates import FATES
+
+    out = {k: li_number(page, k) for k in ("keypoints", "lifted", "frustum points", "visible points")}
+    out.update({f.key: li_number(page, f"fate {f.key}") for f in FATES})
+    return out
+
+
+def stats_counters(entry: dict) -> dict[str, int]:
+    return {"keypoints": entry["keypoints"], "lifted": entry["lifted"], "frustum points": entry["frustum_points"],
+            "visible points": entry["visible_points"], **entry["fates"]}
+
+
+def choose(page, label: str, option: str) -> None:
+    """Pick an option of a dropdown control the way a user does: open it, click the option."""
+    box = page.locator(
+        f"xpath=//label[normalize-space()='{label}']/ancestor::div[contains(@class,'mantine-Flex-root')][1]"
+        "//input")
+    box.first.click()
+    page.get_by_role("option", name=option, exact=True).click()
+
+
 def test_page_connects(page):
     assert page.get_by_text("HPR exponent", exact=True).is_visible()
-    assert page.get_by_role("button", name="Localize").count() == 1
+    assert page.get_by_role("button", name="Localize", exact=True).count() == 1
 
 
 def test_canvas_is_not_blank(page):
@@ -96,25 +130,60 @@ def test_canvas_is_not_blank(page):
     wait_until(variance, 30, "the scene canvas to show the cloud")
 
 
-def test_hpr_slider_changes_visible_points(page, app):
-    wait_until(lambda: not app.state.view.preview, 120, "the full-resolution result")
-    before = app.state.view.counters["visible points"]
-    wait_until(lambda: li_number(page, "visible points") == before, 20, "the counter to show the server's count")
+def test_counters_are_the_maps_stats(page, app, built):
+    """The first reference, and two chosen in the page's dropdown: the page shows stats.json's numbers."""
+    _, stats = built
+    refs = list(app.model.refs)
+    first = refs[0]
+    wait_until(lambda: page_counters(page) == stats_counters(stats["images"][first]), 30,
+               f"the page to show {first}'s stats.json numbers")
+    assert page.get_by_text("as built", exact=False).count() >= 1
+    for name in (refs[5], refs[-1]):
+        choose(page, "Reference", name)
+        want = stats_counters(stats["images"][name])
+        wait_until(lambda: page_counters(page) == want, 30, f"the page to show {name}'s stats.json numbers {want}")
+        assert app.state.view.name == name and app.state.view.as_built
+
+
+def test_hpr_slider_edits_and_reset_restores(page, app, built):
+    _, stats = built
+    name = app.state.view.name
+    want = stats_counters(stats["images"][name])
+    wait_until(lambda: page_counters(page) == want, 30, "the as-built numbers")
     type_value(page, "HPR exponent", 0.5)
 
     def full_result():
         rv = app.state.view
-        return rv.params.hpr_exponent == 0.5 and not rv.preview and rv
+        return rv.config.visibility.hpr_exponent == 0.5 and not rv.preview and rv
     rv = wait_until(full_result, 60, "the server to recompute for exponent 0.5")
-    after = rv.counters["visible points"]
-    assert after != before
+    after = rv.counters["visible_points"]
+    assert after != want["visible points"]
     wait_until(lambda: li_number(page, "visible points") == after, 20, f"the page to show {after} visible points")
+    delta = f"({after - want['visible points']:+,})"
+    wait_until(lambda: page.locator("li", has_text="visible points").filter(has_text=delta).count() == 1, 20,
+               f"the change {delta} against the map")
+    assert page.get_by_text("edited", exact=False).count() >= 1
+    page.get_by_role("button", name="Reset to map").click()
+    wait_until(lambda: page_counters(page) == want, 30, "the map's numbers after Reset")
+    assert app.state.view.as_built
+
+
+def test_keypoint_pick_states_its_fate(page, app):
+    from limloc.fates import BY_ID
+
+    rv = app.state.view
+    k = len(rv.features) // 2
+    type_value(page, "Keypoint index", k)
+    label = BY_ID[int(rv.fates[k])].label
+    page.locator("p", has_text=f"keypoint {k} at").filter(has_text=label).first.wait_for(timeout=20_000)
 
 
 def test_rir_threshold_changes_kept_count(page, app):
     from limloc.reduction import select
 
     cell = float(app.gui.cell_size.value)
+    assert app.model.cached_metrics(cell) is None  # not computed before anyone asks
+    page.get_by_role("button", name="Compute RIR metrics").click()
     metrics = wait_until(lambda: app.model.cached_metrics(cell), 150, "RIR pair metrics")
     kept_now = wait_until(lambda: li_number(page, "kept"), 20, "the kept count in the page")
     # A threshold on the slider's grid that keeps a different number of images.
@@ -127,10 +196,33 @@ def test_rir_threshold_changes_kept_count(page, app):
 
 
 def test_localize_fills_error_readout(page, app):
-    page.get_by_role("button", name="Localize").click()
-    # Builds the demo map on the first run ever (cached in out/cache/viewer afterwards).
+    page.get_by_role("button", name="Localize", exact=True).click()
     readout = page.locator("p", has_text=re.compile(r"query .*: (error|not localized)"))
     readout.first.wait_for(timeout=240_000)
     text = readout.first.inner_text()
     assert re.search(r"error \d+(\.\d+)? cm / \d+(\.\d+)? deg", text), text
     assert app.state.localization is not None and app.state.localization.pose is not None
+
+
+def test_upload_a_photo_localizes_it(page, app):
+    """A photo given through the page (a demo query's JPEG and its focal length) gets a pose."""
+    from limloc.camera import pose_error
+
+    q = next(iter(app.model.queries.values()))
+    type_value(page, "Photo focal (px)", round(q.camera.focal_lengths[0], 3))
+    page.locator("input[type=file]").first.set_input_files(str(q.image_path))
+    readout = page.locator("p", has_text=re.compile(rf"query {re.escape(q.image_path.name)}: "))
+    readout.first.wait_for(timeout=120_000)
+    assert "localized" in readout.first.inner_text()
+    loc = app.state.localization
+    assert loc.name == q.image_path.name and loc.pose is not None
+    t, r = pose_error(loc.pose, q.pose)
+    assert t < 0.05 and r < 2.0, (t, r)
+
+
+def test_upload_of_a_non_image_is_a_reason(page, app, tmp_path):
+    bad = tmp_path / "notes.png"
+    bad.write_bytes(b"not an image")
+    page.locator("input[type=file]").first.set_input_files(str(bad))
+    page.get_by_text(re.compile("photo not localized: notes.png: not a JPEG or PNG image")).first.wait_for(
+        timeout=30_000)

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from limloc.lift import LIFT_AMBIGUOUS, LIFT_DIRECT, LIFT_NONE, Lift
 from limloc.reduction import PairMetrics
+from limloc.stages import BuildConfig, resolve_config
 
 viewer = pytest.importorskip("limloc_viewer.app")
 model_mod = pytest.importorskip("limloc_viewer.model")
@@ -23,10 +23,8 @@ def app(demo_dataset, tmp_path_factory, free_port):
 @pytest.fixture
 def fresh(app):
     """The app with its controls at the defaults and the full-resolution result drawn."""
-    g = app.gui
-    g.keypoint.value = -1
-    g.mode.value = "shell-hpr"
-    g.s_max.value, g.s_min.value, g.hpr_exponent.value, g.max_px.value = 2.0, 1.0, 3.0, 1.5
+    app.gui.keypoint.value = -1
+    app.reset_to_map()
     app.wait_idle(120)
     app.sync()
     assert app.state.view is not None and not app.state.view.preview
@@ -42,26 +40,43 @@ def test_invalid_shell_shows_message_and_keeps_state(fresh):
     fresh.gui.s_min.value = 1.0
     fresh.sync()
     assert fresh.gui.status.content == ""
-    assert fresh.state.view.params.s_min == 1.0
+    assert fresh.state.view.config.visibility.s_min == 1.0
 
 
-def test_exponent_changes_visible_count(fresh):
-    n0 = fresh.state.view.counters["visible points"]
+def test_defaults_are_build_maps(fresh):
+    """Without --map the viewer's state is a default build's config (spacing resolved as a build does)."""
+    m = fresh.model
+    assert m.map_config == resolve_config(BuildConfig(), m.xyz)[0]
+    g = fresh.gui
+    assert (g.hpr_exponent.value, g.max_px.value) == (BuildConfig().visibility.hpr_exponent, BuildConfig().lift.max_px)
+    rv = fresh.state.view
+    assert rv.as_built and rv.config == m.map_config and "as built" in g.built_state.content
+    assert g.reset.disabled
+
+
+def test_exponent_changes_visible_count_and_shows_the_change(fresh):
+    n0 = fresh.state.view.counters["visible_points"]
     fresh.gui.hpr_exponent.value = 0.5
     fresh.wait_idle(120)
     fresh.sync()
     rv = fresh.state.view
-    assert rv.params.hpr_exponent == 0.5 and not rv.preview
-    assert rv.counters["visible points"] < n0
-    assert f"visible points: **{rv.counters['visible points']}**" in fresh.gui.counters.content
+    assert rv.config.visibility.hpr_exponent == 0.5 and not rv.preview and not rv.as_built
+    n = rv.counters["visible_points"]
+    assert n < n0
+    assert f"visible points: **{n:,}** ({n - n0:+,})" in fresh.gui.counters.content
+    assert "edited" in fresh.gui.built_state.content and not fresh.gui.reset.disabled
+    fresh.reset_to_map()
+    rv = fresh.state.view
+    assert rv.as_built and rv.counters["visible_points"] == n0
+    assert f"visible points: **{n0:,}**\n" in fresh.gui.counters.content
 
 
 def test_max_px_relifts_without_new_visibility(fresh):
-    vis = fresh.state.view.visibility
+    vis = fresh.state.view.stages.visibility
     fresh.gui.max_px.value = 3.0
     rv = fresh.state.view
-    assert rv.params.max_px == 3.0
-    assert rv.visibility is vis  # cached: only the lift depends on max_px
+    assert rv.config.lift.max_px == 3.0
+    assert rv.stages.visibility is vis  # reused: only the lift depends on max_px
 
 
 def test_callback_exception_is_shown_and_server_keeps_serving(fresh, monkeypatch):
@@ -86,9 +101,10 @@ def test_nearest_keypoint_and_assignment_readout(fresh):
     assert f"keypoint **{k}**" in fresh.gui.keypoint_info.content
     assert fresh.state.keypoint_key == (id(fresh.state.view), k)
     # A lifted keypoint on the demo scene reports its depth and the ground-truth error.
-    lifted = int(np.flatnonzero(fresh.state.view.lift.lifted)[0])
+    lifted = int(np.flatnonzero(fresh.state.view.stages.lift.lifted)[0])
     fresh.gui.keypoint.value = lifted
-    assert "depth" in fresh.gui.keypoint_info.content and "error" in fresh.gui.keypoint_info.content
+    text = fresh.gui.keypoint_info.content
+    assert "depth" in text and "error" in text and "lifted" in text
 
 
 def test_bad_pixel_text_is_a_message(fresh):
@@ -112,18 +128,6 @@ def test_rir_reselects_from_cached_metrics(fresh):
     fresh.gui.cos_threshold.value = 0.7
     assert "removed: **2**" in fresh.gui.rir_info.content
     assert fresh.state.colors[names[3]] == viewer.draw.REMOVED
-
-
-def test_keypoint_fates_and_precision_recall():
-    lift = Lift(np.array([5, -1, -1, -1]), np.array([LIFT_DIRECT, LIFT_NONE, LIFT_NONE, LIFT_AMBIGUOUS], np.uint8))
-    all_frustum = Lift(np.array([5, 7, -1, 9]), np.zeros(4, np.uint8))
-    fates = model_mod.keypoint_fates(lift, all_frustum)
-    assert fates.tolist() == [model_mod.FATE_LIFTED, model_mod.FATE_HIDDEN, model_mod.FATE_NO_POINT,
-                              model_mod.FATE_AMBIGUOUS]
-    vis = np.array([1, 1, 0, 0, 1], bool)
-    truth = np.array([1, 0, 1, 0, 1], bool)
-    valid = np.array([1, 1, 1, 1, 0], bool)
-    assert model_mod.precision_recall(vis, truth, valid) == (0.5, 0.5)
 
 
 def test_view_command_is_registered():

@@ -1,0 +1,361 @@
+"""Running a build's per-image work: in this process, in local worker processes, or on a dask
+cluster, and keeping finished results in a checkpoint so an interrupted build can be resumed.
+
+None of it changes the map: :mod:`limloc.build` merges the results in reference order.
+
+* ``workers=N``: N local processes ('spawn'), each memory-mapping the cloud from a ``.npy`` written
+  once into the map's temporary directory, so the cloud is not sent with every task, and the
+  cloud's spatial index, built once by this process while the workers start. Callers of build_map
+  with workers > 1 in a script need the usual ``if __name__ == "__main__":`` guard of multiprocessing.
+* ``executor="dask"``: the same work units on a dask.distributed cluster; the cloud is broadcast
+  to the workers once, and the workers read the images and depth maps at the dataset's paths
+  (a shared filesystem, or the dataset copied to the same path on every machine) with the same
+  limloc version installed.
+* checkpoints: each finished result is stored in ``OUT.partial/`` under a key of the config, the
+  cloud, the image's camera, pose and file contents; a resumed build reuses the matching ones.
+
+A runner yields ``(i, (ImageResult, ReferenceStages or None))`` in index order; the stages come
+back (without their frustum columns and shelled points) only when a hook wants them.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+import uuid
+from pathlib import Path
+
+import numpy as np
+
+from .errors import LimlocError
+from .features import Features
+from .stages import BuildConfig, ImageResult, run_reference
+
+EXECUTORS = ("local", "dask")
+CHECKPOINT_SUFFIX = ".partial"
+# Results buffered ahead of the next one in reference order, per worker (bounds parent memory).
+WINDOW_PER_WORKER = 3
+DASK_CONNECT_TIMEOUT_S = 20
+
+
+def check_run_options(workers: int, executor: str, scheduler: str | None) -> None:
+    """Raise LimlocError for a bad ``--workers`` / ``--executor`` / ``--scheduler`` combination."""
+    if isinstance(workers, bool) or not isinstance(workers, (int, np.integer)) or workers < 1:
+        raise LimlocError(f"workers must be an integer >= 1, got {workers!r}")
+    if executor not in EXECUTORS:
+        raise LimlocError(f"unknown executor {executor!r} (known: {', '.join(EXECUTORS)})")
+    if executor == "dask" and not scheduler:
+        raise LimlocError("the dask executor needs a scheduler address (--scheduler tcp://HOST:PORT)")
+    if executor != "dask" and scheduler:
+        raise LimlocError("a scheduler address is only used with the dask executor (--executor dask)")
+
+
+def checkpoint_dir(out_dir: str | os.PathLike) -> Path:
+    """Where a build of ``out_dir`` keeps its finished per-image results: ``OUT.partial/``."""
+    out = Path(out_dir)
+    return out.with_name(out.name + CHECKPOINT_SUFFIX)
+
+
+def _hash_array(h, a: np.ndarray) -> None:
+    a = np.ascontiguousarray(a)
+    h.update(f"{a.dtype.str}{a.shape}".encode())
+    h.update(memoryview(a).cast("B"))
+
+
+def _hash_file(h, path: Path | None) -> None:
+    if path is None:
+        h.update(b"-")
+        return
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+
+
+def build_key(config: BuildConfig, xyz: np.ndarray, with_ground_truth: bool) -> str:
+    """Identity of everything a per-image result depends on besides the image itself: the code
+    version, the config (with the spacing resolved), the ground-truth switch and the (P, 3) cloud."""
+    from . import __version__
+
+    h = hashlib.sha256()
+    h.update(json.dumps({"version": __version__, "config": config.to_dict(), "gt": bool(with_ground_truth)},
+                        sort_keys=True).encode())
+    _hash_array(h, np.asarray(xyz, np.float64))
+    return h.hexdigest()
+
+
+def image_key(key: str, view, with_ground_truth: bool) -> str:
+    """Identity of one reference image's result: the build key, its name, camera, pose and the
+    bytes of its image (and depth map when ground truth is measured)."""
+    cam = view.camera
+    h = hashlib.sha256()
+    h.update(json.dumps([key, view.name, cam.model, cam.width, cam.height,
+                         [float(p) for p in cam.params]]).encode())
+    _hash_array(h, np.asarray(view.pose.R, np.float64))
+    _hash_array(h, np.asarray(view.pose.t, np.float64))
+    _hash_file(h, Path(view.image_path))
+    _hash_file(h, Path(view.depth_path) if with_ground_truth and view.depth_path is not None else None)
+    return h.hexdigest()
+
+
+class ResultStore:
+    """Finished per-image results of a build, one ``<image key>.npz`` each (written to a temporary
+    sibling and renamed, so a file that exists is complete). A changed config, cloud, pose or
+    image changes the key, so stale results are never reused."""
+
+    def __init__(self, root: Path, keep: bool):
+        self.root = Path(root)
+        if self.root.exists() and not self.root.is_dir():
+            raise LimlocError(f"{self.root}: checkpoint path exists and is not a directory")
+        if not keep:
+            shutil.rmtree(self.root, ignore_errors=True)
+        self.root.mkdir(parents=True, exist_ok=True)
+
+    def path(self, key: str) -> Path:
+        return self.root / f"{key[:40]}.npz"
+
+    def has(self, key: str) -> bool:
+        return self.path(key).is_file()
+
+    def save(self, key: str, r: ImageResult) -> None:
+        f = r.features
+        meta = {"key": key, "name": r.name, "image_size": list(f.image_size), "frustum_points": r.frustum_points,
+                "visible_points": r.visible_points, "seconds": r.seconds, "timings": r.timings,
+                "vis_counts": r.vis_counts}
+        arrays = {"keypoints": f.keypoints, "descriptors": f.descriptors, "scores": f.scores,
+                  "point_idx": r.point_idx, "reason": r.reason,
+                  "meta": np.frombuffer(json.dumps(meta).encode(), np.uint8)}
+        if r.lift_errors is not None:
+            arrays["lift_errors"] = r.lift_errors
+        if r.xyz is not None:
+            arrays["xyz"] = r.xyz
+        if r.fates is not None:
+            arrays["fates"] = r.fates
+        path = self.path(key)
+        tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+        try:
+            with open(tmp, "wb") as fh:
+                np.savez(fh, **arrays)
+            os.replace(tmp, path)
+        finally:
+            tmp.unlink(missing_ok=True)
+
+    def load(self, key: str, name: str) -> ImageResult | None:
+        """The stored result, or None when it is missing or unreadable (it is then recomputed)."""
+        try:
+            with np.load(self.path(key), allow_pickle=False) as z:
+                meta = json.loads(z["meta"].tobytes().decode())
+                if meta["key"] != key or meta["name"] != name or "fates" not in z.files:
+                    return None
+                feats = Features(z["keypoints"], z["descriptors"], z["scores"], tuple(meta["image_size"]))
+                vis = meta["vis_counts"]
+                return ImageResult(
+                    name=name, features=feats, point_idx=z["point_idx"], reason=z["reason"],
+                    frustum_points=int(meta["frustum_points"]), visible_points=int(meta["visible_points"]),
+                    seconds=float(meta["seconds"]), timings=dict(meta["timings"]),
+                    vis_counts=None if vis is None else {k: tuple(v) for k, v in vis.items()},
+                    lift_errors=z["lift_errors"] if "lift_errors" in z.files else None,
+                    xyz=z["xyz"] if "xyz" in z.files else None,
+                    fates=z["fates"],
+                )
+        except (OSError, ValueError, KeyError, LimlocError):
+            return None
+
+    def remove(self) -> None:
+        shutil.rmtree(self.root, ignore_errors=True)
+
+
+def _pack(stages, keep_stages: bool):
+    """What a worker sends back: the result, and the stages only when a hook wants them (without
+    the frustum columns and shell-compressed points, which nothing downstream reads)."""
+    return stages.result(), (stages.slim() if keep_stages else None)
+
+
+# Per-process state of a local worker, set once by _init_worker (the cloud and its spatial index
+# are memory-mapped, so all workers share one copy in the page cache).
+_WORKER: dict = {}
+
+
+# Set for the spawned workers (unless the user set them): N processes already fill the cores, and
+# idle BLAS threads spinning in one worker steal the core of the other (measured: 2x per image).
+SINGLE_THREAD_ENV = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
+
+
+def _init_worker(cloud_npy: str, config: BuildConfig, with_gt: bool, spacing: float | None,
+                 keep_stages: bool, index_dir: str | None = None) -> None:
+    import cv2
+
+    cv2.setNumThreads(1)  # OpenCV's own thread pool, for the same reason as SINGLE_THREAD_ENV
+    _WORKER.update(xyz=np.load(cloud_npy, mmap_mode="r"), config=config, with_gt=with_gt, spacing=spacing,
+                   keep_stages=keep_stages, index_dir=index_dir)
+
+
+def _local_task(view):
+    w = _WORKER
+    if w.get("index_dir"):
+        # The parent's index, written while this worker started (before any task was sent).
+        from .spatial import load_index
+        from .visibility import remember_index
+
+        remember_index(w["xyz"], load_index(w.pop("index_dir")))
+    # keep_shelled=False: _pack drops the shelled points anyway.
+    return _pack(run_reference(view, w["xyz"], w["config"], w["with_gt"], w["spacing"], keep_shelled=False),
+                 w["keep_stages"])
+
+
+def _dask_task(view, xyz, config: BuildConfig, with_gt: bool, spacing: float | None, keep_stages: bool):
+    # xyz is the worker's copy of the broadcast cloud: the same object for every task on that
+    # worker, so limloc.visibility's per-array index cache builds the index once per worker.
+    return _pack(run_reference(view, xyz, config, with_gt, spacing, keep_shelled=False), keep_stages)
+
+
+def _in_order(n: int, submit, wait_first, window: int, on_done):
+    """Run tasks 0..n-1 with at most ``window`` ahead of the next one due; yield (i, result) in
+    index order. ``submit(i)`` returns a future, ``wait_first(futures)`` the done ones;
+    ``on_done(i, result)`` sees each result as soon as it completes (any order)."""
+    running: dict = {}
+    done: dict[int, object] = {}
+    next_submit = next_yield = 0
+    while next_yield < n:
+        while next_submit < n and next_submit < next_yield + window:
+            running[submit(next_submit)] = next_submit
+            next_submit += 1
+        if next_yield not in done:
+            for fut in wait_first(list(running)):
+                i = running.pop(fut)
+                done[i] = fut.result()
+                on_done(i, done[i])
+        while next_yield in done:
+            yield next_yield, done.pop(next_yield)
+            next_yield += 1
+
+
+def make_runner(workers: int, client, n: int, args: tuple, scratch: Path):
+    """The runner for n images (None when there is nothing to compute). client: a dask Client or
+    None (local); args: (xyz, config, with_gt, spacing, keep_stages); scratch: a directory for the
+    local workers' cloud file."""
+    if n == 0:
+        return None
+    if client is not None:
+        return _DaskPool(client, *args)
+    if workers > 1 and n > 1:
+        return _LocalPool(min(workers, n), *args, scratch)
+    return _Sequential(*args)
+
+
+class _Sequential:
+    """Runs the images one after the other in this process."""
+
+    workers = 1
+
+    def __init__(self, xyz, config, with_gt, spacing, keep_stages):
+        self.args = (xyz, config, with_gt, spacing)
+        self.keep_stages = keep_stages
+
+    def run(self, views, on_done):
+        for i, view in enumerate(views):
+            st = run_reference(view, *self.args, keep_shelled=self.keep_stages)
+            out = (st.result(), st if self.keep_stages else None)
+            on_done(i, out)
+            yield i, out
+
+    def close(self):
+        pass
+
+
+class _LocalPool:
+    """Worker processes on this machine ('spawn': no inherited thread pools or locks) that map the
+    cloud from a .npy file instead of receiving it with every task."""
+
+    def __init__(self, workers, xyz, config, with_gt, spacing, keep_stages, scratch: Path):
+        import multiprocessing
+        from concurrent.futures import ProcessPoolExecutor
+
+        from .spatial import build_index, save_index
+        from .visibility import LAZY_INDEX_MIN_POINTS
+
+        self.workers = workers
+        self.npy = scratch / "cloud.npy"
+        xyz = np.ascontiguousarray(xyz, np.float64)
+        np.save(self.npy, xyz)
+        # One spatial index for all workers, memory-mapped like the cloud (as compute_visibility
+        # would build it lazily in each).
+        self.index_dir = scratch / "cloud-index" if len(xyz) >= LAZY_INDEX_MIN_POINTS else None
+        # Workers are spawned on submit and inherit the environment then: keep it until close.
+        self.env = {k: os.environ.get(k) for k in SINGLE_THREAD_ENV if k not in os.environ}
+        os.environ.update({k: "1" for k in self.env})
+        try:
+            self.pool = ProcessPoolExecutor(
+                workers, mp_context=multiprocessing.get_context("spawn"), initializer=_init_worker,
+                initargs=(str(self.npy), config, with_gt, spacing, keep_stages,
+                          None if self.index_dir is None else str(self.index_dir)))
+            # Start the workers now: their imports overlap the index build below.
+            for _ in range(workers):
+                self.pool.submit(os.getpid)
+            if self.index_dir is not None:
+                save_index(build_index(xyz), self.index_dir)
+        except BaseException:
+            self.close()
+            raise
+
+    def run(self, views, on_done):
+        from concurrent.futures import FIRST_COMPLETED, wait
+
+        yield from _in_order(len(views), lambda i: self.pool.submit(_local_task, views[i]),
+                             lambda fs: wait(fs, return_when=FIRST_COMPLETED).done,
+                             WINDOW_PER_WORKER * self.workers, on_done)
+
+    def close(self):
+        try:
+            if hasattr(self, "pool"):
+                self.pool.shutdown(wait=True, cancel_futures=True)
+        finally:
+            for k in self.env:
+                os.environ.pop(k, None)
+            self.npy.unlink(missing_ok=True)
+            if self.index_dir is not None:
+                shutil.rmtree(self.index_dir, ignore_errors=True)
+
+
+def connect_dask(scheduler: str):
+    """A dask.distributed Client of the scheduler at ``scheduler``, or LimlocError."""
+    try:
+        from distributed import Client
+    except ImportError as e:
+        raise LimlocError("the dask executor needs the 'distributed' package (pip install "
+                          "'dask[distributed]')") from e
+    try:
+        return Client(scheduler, timeout=f"{DASK_CONNECT_TIMEOUT_S}s")
+    except (OSError, TimeoutError, ValueError) as e:
+        raise LimlocError(f"cannot connect to the dask scheduler at {scheduler} ({e})") from e
+
+
+class _DaskPool:
+    """Tasks on a dask.distributed cluster. The cloud is broadcast once to every worker; images and
+    depth maps are read by the workers, so they must see the dataset at the same path."""
+
+    def __init__(self, client, xyz, config, with_gt, spacing, keep_stages):
+        self.client = client
+        n = len(client.scheduler_info(n_workers=-1).get("workers", {}))
+        self.workers = max(n, 1)  # sizes the submission window only
+        self.cloud = client.scatter(np.ascontiguousarray(xyz, np.float64), broadcast=True)
+        self.args = (config, with_gt, spacing, keep_stages)
+        self.futures: list = []
+
+    def run(self, views, on_done):
+        from distributed import wait
+
+        def submit(i):
+            fut = self.client.submit(_dask_task, views[i], self.cloud, *self.args, pure=False,
+                                     key=f"limloc-build-{i}-{uuid.uuid4().hex}")
+            self.futures.append(fut)
+            return fut
+
+        yield from _in_order(len(views), submit,
+                             lambda fs: wait(fs, return_when="FIRST_COMPLETED").done,
+                             WINDOW_PER_WORKER * self.workers, on_done)
+
+    def close(self):
+        # The client belongs to build_map, which closes it.
+        self.client.cancel([f for f in self.futures if not f.done()] + [self.cloud])

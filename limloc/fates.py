@@ -1,0 +1,149 @@
+"""Keypoint fates: what happened to each reference keypoint in a build, defined once.
+
+Every keypoint of a reference image ends in exactly one fate. The build counts them per image in
+stats.json, the viewer colours keypoints by them and the rerun log uses their ids as class ids;
+all three read this table, and the README's legend is generated from it (:func:`legend_markdown`).
+
+Decided in this order (the first that applies):
+
+1. ``outside-image``: the keypoint's pixel is not inside the image (or not finite).
+2. ``lifted-refined``: lifted, and its point was moved onto the fitted surface along its ray
+   (:func:`limloc.lift.refine_on_surface`).
+3. ``lifted``: lifted; its point is the cloud point as it is.
+4. ``depth-edge``: left unlifted because the depths around it disagree (``LIFT_AMBIGUOUS``).
+5. ``removed-by-visibility``: no visible point within ``max_px``, but a frustum point that the
+   visibility step removed projects within ``max_px`` of it: without hidden point removal it
+   would have taken that point.
+6. ``no-point``: no cloud point within ``max_px`` at all.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .errors import LimlocError
+
+
+@dataclass(frozen=True)
+class Fate:
+    """id: stable small integer (arrays, rerun class ids). key: stable name (stats.json).
+    label: what it means, for people. color: RGB. lifted: the keypoint has a 3D point."""
+
+    id: int
+    key: str
+    label: str
+    color: tuple[int, int, int]
+    lifted: bool
+
+
+FATE_LIFTED = Fate(0, "lifted", "lifted: took the cloud point at its pixel", (40, 200, 80), True)
+FATE_REFINED = Fate(1, "lifted-refined", "lifted, its point refined onto the surface", (0, 170, 200), True)
+FATE_NO_POINT = Fate(2, "no-point", "no point within max_px", (255, 215, 0), False)
+FATE_REMOVED = Fate(3, "removed-by-visibility", "its point was removed by visibility", (230, 40, 40), False)
+FATE_EDGE = Fate(4, "depth-edge", "depth-edge ambiguous: left unlifted", (255, 130, 0), False)
+FATE_OUTSIDE = Fate(5, "outside-image", "outside the valid image", (150, 150, 150), False)
+
+FATES: tuple[Fate, ...] = (FATE_LIFTED, FATE_REFINED, FATE_NO_POINT, FATE_REMOVED, FATE_EDGE, FATE_OUTSIDE)
+BY_ID = {f.id: f for f in FATES}
+BY_KEY = {f.key: f for f in FATES}
+LIFTED_IDS = tuple(f.id for f in FATES if f.lifted)
+assert [f.id for f in FATES] == list(range(len(FATES))), "fate ids index FATES"
+
+
+def _square(radius: float) -> np.ndarray:
+    """(K, 2) int64 pixel offsets of the square that holds every pixel centre within ``radius`` of
+    a point in the pixel at offset (0, 0) (the exact distance is tested by the caller)."""
+    r = int(np.ceil(radius)) + 1
+    g = np.arange(-r, r + 1)
+    du, dv = np.meshgrid(g, g)
+    return np.stack([du.ravel(), dv.ravel()], axis=1)
+
+
+def near_points(keypoints: np.ndarray, uv: np.ndarray, size: tuple[int, int], radius: float) -> np.ndarray:
+    """(N,) bool: some point of ``uv`` has its pixel centre within ``radius`` px of the keypoint.
+
+    Args:
+        keypoints: (N, 2) pixel coordinates (centres at integers), inside the image.
+        uv: (M, 2) pixel coordinates of points (centres at integers); outside ones are ignored.
+        size: (width, height).
+    """
+    from .virtual_image import pixel_of
+
+    w, h = size
+    kp = np.asarray(keypoints, np.float64).reshape(-1, 2)
+    out = np.zeros(len(kp), bool)
+    uv = np.asarray(uv, np.float64).reshape(-1, 2)
+    if not len(kp) or not len(uv):
+        return out
+    pix = pixel_of(uv[np.isfinite(uv).all(axis=1)])
+    pix = pix[(pix[:, 0] >= 0) & (pix[:, 0] < w) & (pix[:, 1] >= 0) & (pix[:, 1] < h)]
+    occupied = np.zeros((h, w), bool)
+    occupied[pix[:, 1], pix[:, 0]] = True
+    base = pixel_of(kp)
+    off = _square(radius)
+    cols = base[:, None, 0] + off[None, :, 0]
+    rows = base[:, None, 1] + off[None, :, 1]
+    inside = (cols >= 0) & (cols < w) & (rows >= 0) & (rows < h)
+    close = np.hypot(cols - kp[:, None, 0], rows - kp[:, None, 1]) <= radius + 1e-9
+    return (inside & close & occupied[rows.clip(0, h - 1), cols.clip(0, w - 1)]).any(axis=1)
+
+
+def keypoint_fates(keypoints: np.ndarray, point_idx: np.ndarray, reason: np.ndarray, refined: np.ndarray | None,
+                   removed_uv: np.ndarray, size: tuple[int, int], max_px: float) -> np.ndarray:
+    """(N,) uint8 fate id per keypoint (the order of the module docstring).
+
+    Args:
+        keypoints: (N, 2) pixel coordinates (centres at integers).
+        point_idx: (N,) int64 cloud index per keypoint, -1 not lifted (limloc.lift.Lift).
+        reason: (N,) uint8 limloc.lift LIFT_* codes.
+        refined: (N,) bool, the point was moved onto the surface (limloc.lift.Refinement); None: none was.
+        removed_uv: (M, 2) pixels of the frustum points the visibility step removed.
+        size: (width, height). max_px: the lift's radius (LiftConfig.max_px).
+    """
+    from .lift import LIFT_AMBIGUOUS
+    from .virtual_image import pixel_of
+
+    kp = np.asarray(keypoints, np.float64).reshape(-1, 2)
+    idx = np.asarray(point_idx).reshape(-1)
+    reason = np.asarray(reason).reshape(-1)
+    if not (len(kp) == len(idx) == len(reason)) or (refined is not None and len(refined) != len(kp)):
+        raise LimlocError(f"fates: {len(kp)} keypoints, {len(idx)} point indices, {len(reason)} reasons")
+    w, h = size
+    fates = np.full(len(kp), FATE_NO_POINT.id, np.uint8)
+    finite = np.isfinite(kp).all(axis=1)
+    pix = np.full((len(kp), 2), -1, np.int64)
+    pix[finite] = pixel_of(kp[finite])
+    inside = finite & (pix[:, 0] >= 0) & (pix[:, 0] < w) & (pix[:, 1] >= 0) & (pix[:, 1] < h)
+    lifted = idx >= 0
+    unlifted = inside & ~lifted & (reason != LIFT_AMBIGUOUS)
+    rows = np.flatnonzero(unlifted)
+    fates[rows[near_points(kp[rows], removed_uv, size, max_px)]] = FATE_REMOVED.id
+    fates[inside & ~lifted & (reason == LIFT_AMBIGUOUS)] = FATE_EDGE.id
+    fates[inside & lifted] = FATE_LIFTED.id
+    if refined is not None:
+        fates[inside & lifted & np.asarray(refined, bool)] = FATE_REFINED.id
+    fates[~inside] = FATE_OUTSIDE.id
+    return fates
+
+
+def fate_counts(fates: np.ndarray) -> dict[str, int]:
+    """{fate key: count} over every fate (zeros included), in table order."""
+    n = np.bincount(np.asarray(fates, np.int64).reshape(-1), minlength=len(FATES))
+    if len(n) > len(FATES):
+        raise LimlocError(f"fates: unknown fate id {len(n) - 1}")
+    return {f.key: int(n[f.id]) for f in FATES}
+
+
+def legend_markdown() -> str:
+    """The README's legend table (colour swatch as hex, key, meaning)."""
+    lines = ["| id | colour | fate | meaning |", "|---|---|---|---|"]
+    for f in FATES:
+        hexc = "#{:02x}{:02x}{:02x}".format(*f.color)
+        lines.append(f"| {f.id} | `{hexc}` | `{f.key}` | {f.label} |")
+    return "\n".join(lines)
+
+
+if __name__ == "__main__":
+    print(legend_markdown())

@@ -1,0 +1,459 @@
+"""The per-reference-image pipeline (paper sections 3.2-3.3), one stage at a time.
+
+features -> cull + shell + HPR (:mod:`limloc.visibility`) -> virtual image
+(:mod:`limloc.virtual_image`, splatted by the cloud spacing) -> lift (:mod:`limloc.lift`) ->
+refine onto the surface -> keypoint fates (:mod:`limloc.fates`) -> ground-truth metrics (when the
+reference has a depth map).
+
+:func:`run_reference` runs them all and keeps every intermediate result in a
+:class:`ReferenceStages`; given the stages of an earlier run (``reuse``), it recomputes only the
+stages whose inputs changed. The map build (:mod:`limloc.build`), the viewer, the rerun log, pose
+refinement and QA all call it: nothing else re-implements a stage. :class:`BuildConfig` is the one
+parameter object.
+
+Ground truth (reference depth maps):
+
+* visibility precision/recall of the predicted visible set over the frustum points, against the
+  depth map (truth: |z - depth| <= max(3 cm, 2 %), loose: max(6 cm, 4 %)); points on pixels
+  without depth are left out;
+* the lift error: distance between a keypoint's lifted point and the depth map's back-projection
+  at the keypoint (keypoints on pixels without depth left out).
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import asdict, dataclass, field, fields, replace
+from typing import Sequence
+
+import numpy as np
+
+from .errors import LimlocError
+from .fates import fate_counts, keypoint_fates
+from .features import FeatureConfig, Features, extract_features
+from .lift import Lift, LiftConfig, Refinement, lift_keypoints, refine_on_surface
+from .virtual_image import VirtualImage, VirtualImageConfig, estimate_spacing, pixel_of, render_virtual_image
+from .visibility import FrustumPoints, Visibility, VisibilityConfig, visibility_and_frustum, visibility_ground_truth
+
+# Ground-truth tolerances max(abs m, rel * depth): strict and loose.
+GT_TOL = (0.03, 0.02)
+GT_TOL_LOOSE = (0.06, 0.04)
+
+
+@dataclass(frozen=True)
+class BuildConfig:
+    """Every parameter of a map build."""
+
+    visibility: VisibilityConfig = field(default_factory=VisibilityConfig)
+    virtual_image: VirtualImageConfig = field(default_factory=VirtualImageConfig)
+    lift: LiftConfig = field(default_factory=LiftConfig)
+    features: FeatureConfig = field(default_factory=FeatureConfig)
+
+    def to_dict(self) -> dict:
+        return json.loads(json.dumps(asdict(self)))
+
+    @classmethod
+    def from_dict(cls, d, what: str = "config") -> "BuildConfig":
+        """The inverse of :meth:`to_dict` (a map's stats.json ``config``); LimlocError naming
+        ``what`` for unknown sections or settings and invalid values. Missing ones take the defaults."""
+        if not isinstance(d, dict):
+            raise LimlocError(f"{what}: must be an object, got {type(d).__name__}")
+        parts = {f.name: f.default_factory for f in fields(cls)}
+        unknown = set(d) - set(parts)
+        if unknown:
+            raise LimlocError(f"{what}: unknown sections {sorted(unknown)}")
+        out = {}
+        for name, factory in parts.items():
+            sub = d.get(name, {})
+            if not isinstance(sub, dict):
+                raise LimlocError(f"{what}.{name}: must be an object, got {type(sub).__name__}")
+            kind = type(factory())
+            known = {f.name for f in fields(kind)}
+            bad = set(sub) - known
+            if bad:
+                raise LimlocError(f"{what}.{name}: unknown settings {sorted(bad)}")
+            try:
+                out[name] = kind(**sub)
+            except (TypeError, ValueError, OverflowError) as e:
+                raise LimlocError(f"{what}.{name}: invalid settings ({e})") from e
+        return cls(**out)
+
+
+def resolve_spacing(xyz: np.ndarray, config: VirtualImageConfig) -> float | None:
+    """The cloud spacing the virtual images use: None without splatting, else the config's or
+    :func:`limloc.virtual_image.estimate_spacing` of the (P, 3) cloud."""
+    if not config.splat:
+        return None
+    return config.spacing if config.spacing is not None else estimate_spacing(xyz)
+
+
+def resolve_config(config: BuildConfig, xyz: np.ndarray) -> tuple[BuildConfig, float | None, bool]:
+    """The config a build of this (P, 3) cloud runs with: the spacing estimated once and recorded.
+
+    Returns:
+        (config with virtual_image.spacing set where splatting or refinement needs it, the
+        splatting spacing (None without splatting), whether the spacing was estimated).
+    """
+    spacing = resolve_spacing(xyz, config.virtual_image)
+    estimated = spacing is not None and config.virtual_image.spacing is None
+    if spacing is not None:
+        config = replace(config, virtual_image=replace(config.virtual_image, spacing=spacing))
+    elif config.lift.refine != "none" and config.virtual_image.spacing is None:
+        # Exact-pixel rendering still needs the spacing for the refinement's neighbourhoods.
+        config = replace(config, virtual_image=replace(config.virtual_image, spacing=estimate_spacing(xyz)))
+        estimated = True
+    return config, spacing, estimated
+
+
+@dataclass(frozen=True)
+class ImageResult:
+    """What one reference image contributes to the map (what the build keeps of its stages).
+
+    features: its Features (the keypoints in map order).
+    point_idx: (N,) int64 cloud index per keypoint, -1 not lifted.
+    reason: (N,) uint8 limloc.lift LIFT_* code per keypoint.
+    frustum_points, visible_points: cloud points in the frustum / kept by visibility.
+    timings: seconds per step ("features", "visibility", "render", "lift", "ground_truth").
+    vis_counts: with ground truth, {"strict"|"loose": (tp, fp, fn)} over points with depth.
+    lift_errors: with ground truth, (K,) float64 metres for lifted keypoints on pixels with depth.
+    xyz: (N, 3) float64 world point per keypoint (NaN not lifted) when the lift refines points onto
+        their rays (limloc.lift.refine_on_surface); None when every lifted keypoint takes its
+        cloud point as it is.
+    fates: (N,) uint8 limloc.fates id per keypoint.
+    """
+
+    name: str
+    features: Features
+    point_idx: np.ndarray
+    reason: np.ndarray
+    frustum_points: int
+    visible_points: int
+    seconds: float
+    timings: dict[str, float] = field(default_factory=dict)
+    vis_counts: dict[str, tuple[int, int, int]] | None = None
+    lift_errors: np.ndarray | None = None
+    xyz: np.ndarray | None = None
+    fates: np.ndarray | None = None
+
+    def points(self, cloud_xyz: np.ndarray) -> np.ndarray:
+        """(K, 3) world points of the lifted keypoints, in keypoint order."""
+        hit = self.point_idx >= 0
+        return self.xyz[hit] if self.xyz is not None else np.asarray(cloud_xyz)[self.point_idx[hit]]
+
+    @property
+    def lifted(self) -> int:
+        return int((self.point_idx >= 0).sum())
+
+    @property
+    def lift_ratio(self) -> float:
+        return self.lifted / len(self.point_idx) if len(self.point_idx) else 0.0
+
+    @property
+    def fate_counts(self) -> dict[str, int]:
+        return fate_counts(self.fates if self.fates is not None else np.zeros(0, np.uint8))
+
+
+@dataclass(frozen=True)
+class ReferenceStages:
+    """Every stage output of one reference image under one BuildConfig.
+
+    config: the config it ran with; spacing: the splatting spacing (None: exact pixels).
+    visibility: over the frustum points (its ``shelled`` None unless kept). frustum: the cull's
+        camera-frame points and pixels (None when dropped, e.g. sent back by a worker process).
+    refinement: the lifted points (refined or the cloud points) and which were refined.
+    fates: (N,) uint8 limloc.fates id per keypoint. depth: the ground-truth depth map used, or None.
+    vis_counts, lift_errors: ground truth (ImageResult), None without a depth map.
+    preview: visibility ran on a sample of the cloud (``candidates``): not the map's result.
+    """
+
+    name: str
+    config: BuildConfig
+    spacing: float | None
+    features: Features
+    visibility: Visibility
+    frustum: FrustumPoints | None
+    vimg: VirtualImage
+    lift: Lift
+    refinement: Refinement
+    fates: np.ndarray
+    vis_counts: dict[str, tuple[int, int, int]] | None
+    lift_errors: np.ndarray | None
+    timings: dict[str, float]
+    seconds: float
+    preview: bool = False
+
+    def result(self) -> ImageResult:
+        return ImageResult(
+            name=self.name, features=self.features, point_idx=self.lift.point_idx.astype(np.int64),
+            reason=self.lift.reason, frustum_points=int(len(self.visibility.frustum_idx)),
+            visible_points=int(self.visibility.visible.sum()), seconds=self.seconds, timings=dict(self.timings),
+            vis_counts=self.vis_counts, lift_errors=self.lift_errors,
+            xyz=self.refinement.xyz if self.config.lift.refine != "none" else None, fates=self.fates,
+        )
+
+    def slim(self) -> "ReferenceStages":
+        """Without the frustum columns and shelled points (what a worker process sends back)."""
+        return replace(self, frustum=None, visibility=replace(self.visibility, shelled=None))
+
+
+# ---------------------------------------------------------------------------- the stages
+
+
+def stage_features(view, config: FeatureConfig) -> Features:
+    """The reference image's features (grayscale, as every map builder reads it)."""
+    feats = extract_features(view.load_image(grayscale=True), config, what=str(view.image_path))
+    if feats.image_size != view.camera.size:
+        raise LimlocError(
+            f"{view.image_path}: image is {feats.image_size[0]}x{feats.image_size[1]} "
+            f"but the camera is {view.camera.width}x{view.camera.height}"
+        )
+    return feats
+
+
+def stage_visibility(view, xyz: np.ndarray, config: VisibilityConfig, keep_shelled: bool = True,
+                     candidates: np.ndarray | None = None) -> tuple[Visibility, FrustumPoints]:
+    """Frustum cull, shell compression and hidden point removal.
+
+    candidates: (C,) cloud indices to run on (a preview sample) instead of the whole (P, 3) cloud;
+        the returned indices are into the whole cloud either way.
+    """
+    if candidates is None:
+        return visibility_and_frustum(xyz, view.camera, view.pose, config, keep_shelled=keep_shelled)
+    cand = np.asarray(candidates, np.int64)
+    vis, fr = visibility_and_frustum(np.asarray(xyz)[cand], view.camera, view.pose, config, keep_shelled=keep_shelled)
+    return replace(vis, frustum_idx=cand[vis.frustum_idx]), replace(fr, idx=cand[fr.idx])
+
+
+def stage_render(view, xyz: np.ndarray, visibility: Visibility, config: VirtualImageConfig,
+                 spacing: float | None) -> VirtualImage:
+    """The virtual image of the visible points (splatted with ``spacing``; None: exact pixels)."""
+    if spacing is None:
+        return render_virtual_image(xyz, visibility.visible_idx, view.camera, view.pose)
+    return render_virtual_image(xyz, visibility.visible_idx, view.camera, view.pose, spacing=spacing,
+                                splat_scale=config.splat_scale, max_splat_px=config.max_splat_px,
+                                occlusion=config.occlusion, depth_band=config.depth_band)
+
+
+def stage_refine(view, xyz: np.ndarray, features: Features, lift: Lift, vimg: VirtualImage, config: BuildConfig,
+                 spacing: float | None) -> Refinement:
+    """The lifted keypoints' points, moved onto the fitted surface where config.lift.refine says so."""
+    if config.lift.refine == "none":
+        out = np.full((len(lift.point_idx), 3), np.nan)
+        hit = lift.point_idx >= 0
+        out[hit] = np.asarray(xyz)[lift.point_idx[hit]]
+        return Refinement(out, np.zeros(len(hit), bool))
+    sp = spacing if spacing is not None else resolve_spacing(xyz, replace(config.virtual_image, splat=True))
+    return refine_on_surface(features.keypoints, lift.point_idx, vimg, xyz, view.camera, view.pose, sp, config.lift)
+
+
+def stage_fates(view, features: Features, lift: Lift, refinement: Refinement, visibility: Visibility,
+                frustum: FrustumPoints, config: LiftConfig) -> np.ndarray:
+    """(N,) uint8 fate per keypoint (limloc.fates), from the lift and the removed frustum points."""
+    removed = ~visibility.visible
+    uv = np.stack([frustum.u[removed], frustum.v[removed]], axis=1)
+    return keypoint_fates(features.keypoints, lift.point_idx, lift.reason, refinement.refined, uv,
+                          view.camera.size, config.max_px)
+
+
+def stage_ground_truth(view, depth: np.ndarray, features: Features, lift: Lift, refinement: Refinement,
+                       visibility: Visibility, frustum: FrustumPoints):
+    """(vis_counts {"strict"|"loose": (tp, fp, fn)}, lift errors (K,) metres) against a depth map."""
+    if depth.shape != (view.camera.height, view.camera.width):
+        raise LimlocError(f"{view.depth_path}: depth map is {depth.shape[::-1]}, camera is {view.camera.size}")
+    # The cull's camera-frame depths and pixels: no second transform of the frustum points.
+    strict, loose = frustum_counts(frustum, visibility.visible, depth, (GT_TOL, GT_TOL_LOOSE))
+    hit = lift.point_idx >= 0
+    errors = lift_errors(features.keypoints[hit], view.pose.transform(refinement.xyz[hit]), view.camera, depth)
+    return {"strict": strict, "loose": loose}, errors
+
+
+def _same(a, b) -> bool:
+    return a is not None and b is not None and a == b
+
+
+def run_reference(
+    view, xyz: np.ndarray, config: BuildConfig = BuildConfig(), with_ground_truth: bool = True,
+    spacing: float | None = None, keep_shelled: bool = True, features: Features | None = None,
+    reuse: ReferenceStages | None = None, candidates: np.ndarray | None = None,
+    depth: np.ndarray | None = None,
+) -> ReferenceStages:
+    """Every stage for one reference image.
+
+    Args:
+        view: a limloc.dataset.View with a pose (its image and depth are read from disk).
+        xyz: (P, 3) float64 world cloud.
+        with_ground_truth: measure visibility and lift error when the view has a depth map.
+        spacing: the cloud spacing in metres for splatting (:func:`resolve_config`, once per cloud);
+            None takes config.virtual_image.spacing or, when that is None too, estimates it here.
+        keep_shelled: fill the Visibility's ``shelled`` points (False: skip compressing every
+            frustum point when nothing will look at them; the result is the same).
+        features: the image's features when already extracted with ``config.features`` (a map's
+            features.h5, a re-lift after a pose change); None extracts them.
+        reuse: the stages of an earlier run of this image (same view, pose and cloud): the stages
+            whose config did not change are taken from it.
+        candidates: (C,) cloud indices that visibility runs on (a preview); None: the whole cloud.
+        depth: the view's depth map when already read (ground truth).
+    """
+    if view.pose is None:
+        raise LimlocError(f"{view.image_path}: reference image has no pose")
+    if spacing is None:
+        spacing = resolve_spacing(xyz, config.virtual_image)
+    elif not config.virtual_image.splat:
+        spacing = None
+    if reuse is not None and reuse.name != view.name:
+        reuse = None
+    preview = candidates is not None
+    t0 = time.perf_counter()
+    times: dict[str, float] = {}
+    prev = reuse.config if reuse is not None else None
+
+    same_feats = features is None and _same(prev and prev.features, config.features)
+    if features is None:
+        features = reuse.features if same_feats else stage_features(view, config.features)
+    else:
+        same_feats = reuse is not None and reuse.features is features
+    t1 = time.perf_counter()
+    times["features"] = t1 - t0
+
+    same_vis = (not preview and reuse is not None and not reuse.preview and reuse.frustum is not None
+                and _same(prev.visibility, config.visibility)
+                and (reuse.visibility.shelled is not None or not keep_shelled))
+    if same_vis:
+        vis, frustum = reuse.visibility, reuse.frustum
+    else:
+        vis, frustum = stage_visibility(view, xyz, config.visibility, keep_shelled, candidates)
+    t2 = time.perf_counter()
+    times["visibility"] = t2 - t1
+
+    same_vimg = same_vis and _same(prev.virtual_image, config.virtual_image) and reuse.spacing == spacing
+    vimg = reuse.vimg if same_vimg else stage_render(view, xyz, vis, config.virtual_image, spacing)
+    t3 = time.perf_counter()
+    times["render"] = t3 - t2
+
+    same_lift = same_vimg and same_feats and _same(prev.lift, config.lift)
+    if same_lift:
+        lift, refinement = reuse.lift, reuse.refinement
+    else:
+        lift = lift_keypoints(features.keypoints, vimg, config.lift)
+        refinement = stage_refine(view, xyz, features, lift, vimg, config, spacing)
+    fates = stage_fates(view, features, lift, refinement, vis, frustum, config.lift)
+    t4 = time.perf_counter()
+    times["lift"] = t4 - t3
+
+    vis_counts = errors = None
+    if with_ground_truth and view.depth_path is not None:
+        if same_lift and reuse.vis_counts is not None:
+            vis_counts, errors, depth = reuse.vis_counts, reuse.lift_errors, depth
+        else:
+            depth = view.load_depth() if depth is None else depth
+            vis_counts, errors = stage_ground_truth(view, depth, features, lift, refinement, vis, frustum)
+        times["ground_truth"] = time.perf_counter() - t4
+    return ReferenceStages(view.name, config, spacing, features, vis, frustum, vimg, lift, refinement, fates,
+                           vis_counts, errors, times, time.perf_counter() - t0, preview)
+
+
+def process_reference_image(
+    view, xyz: np.ndarray, config: BuildConfig = BuildConfig(), with_ground_truth: bool = True,
+    spacing: float | None = None,
+) -> ImageResult:
+    """:func:`run_reference`'s ImageResult (pure, picklable in and out: worker processes run it)."""
+    return run_reference(view, xyz, config, with_ground_truth, spacing, keep_shelled=False).result()
+
+
+# ---------------------------------------------------------------------------- ground-truth metrics
+
+
+def visibility_counts(
+    points_cam: np.ndarray, uv: np.ndarray, predicted: np.ndarray, depth: np.ndarray, tol: tuple[float, float]
+) -> tuple[int, int, int]:
+    """(tp, fp, fn) of ``predicted`` (M,) bool against the depth map, over points with depth.
+
+    Args:
+        points_cam: (M, 3) camera-frame points; uv: (M, 2) their pixels (centres at integers).
+        depth: (H, W) metres, 0 unknown.
+    """
+    truth, valid = visibility_ground_truth(points_cam, uv, depth, *tol)
+    p, t = predicted[valid], truth[valid]
+    return int((p & t).sum()), int((p & ~t).sum()), int((~p & t).sum())
+
+
+def frustum_counts(
+    frustum, predicted: np.ndarray, depth: np.ndarray, tols: Sequence[tuple[float, float]]
+) -> list[tuple[int, int, int]]:
+    """:func:`visibility_counts` for several tolerances, from the cull's columns in one depth lookup.
+
+    Args:
+        frustum: limloc.visibility.FrustumPoints (M points, finite pixels).
+        predicted: (M,) bool; depth: (H, W) metres, 0 unknown.
+    """
+    h, w = depth.shape
+    cu = np.floor(frustum.u + 0.5).astype(np.int64)
+    cv = np.floor(frustum.v + 0.5).astype(np.int64)
+    inside = np.flatnonzero((cu >= 0) & (cu < w) & (cv >= 0) & (cv < h))
+    ref = depth[cv[inside], cu[inside]].astype(np.float64)
+    ok = (ref > 0) & np.isfinite(ref)
+    inside, ref = inside[ok], ref[ok]
+    p = predicted[inside]
+    err = np.abs(frustum.z[inside] - ref)
+    out = []
+    for abs_tol, rel_tol in tols:
+        t = err <= np.maximum(abs_tol, rel_tol * ref)
+        tp = int(np.count_nonzero(p & t))
+        out.append((tp, int(np.count_nonzero(p)) - tp, int(np.count_nonzero(t)) - tp))
+    return out
+
+
+def lift_errors(
+    keypoints: np.ndarray, points_cam: np.ndarray, camera, depth: np.ndarray
+) -> np.ndarray:
+    """Distances (K,) between lifted points and the depth map's back-projection at their keypoints.
+
+    Args:
+        keypoints: (K, 2) pixel coordinates (centres at integers) of lifted keypoints.
+        points_cam: (K, 3) their lifted points in the camera frame.
+        depth: (H, W) metres, 0 unknown; keypoints on unknown pixels are left out.
+    """
+    h, w = depth.shape
+    pix = pixel_of(keypoints)
+    inside = (pix[:, 0] >= 0) & (pix[:, 0] < w) & (pix[:, 1] >= 0) & (pix[:, 1] < h)
+    z = np.zeros(len(pix))
+    z[inside] = depth[pix[inside, 1], pix[inside, 0]]
+    ok = inside & (z > 0) & np.isfinite(z)
+    ref = camera.unproject(keypoints[ok]) * z[ok, None]
+    return np.linalg.norm(points_cam[ok] - ref, axis=1)
+
+
+def ratio(a: float, b: float) -> float | None:
+    return float(a / b) if b else None
+
+
+def image_counters(r: ImageResult) -> dict:
+    """One image's stats.json entry without timings: the numbers the viewer shows for it.
+
+    {keypoints, lifted, lift_ratio, visible_points, frustum_points, fates {key: count}}, and with
+    ground truth visibility {precision, recall} (strict tolerance) and lift_error_m {count, median}.
+    """
+    out = {
+        "keypoints": len(r.point_idx),
+        "lifted": r.lifted,
+        "lift_ratio": r.lift_ratio,
+        "visible_points": r.visible_points,
+        "frustum_points": r.frustum_points,
+        "fates": r.fate_counts,
+    }
+    if r.vis_counts is not None:
+        tp, fp, fn = r.vis_counts["strict"]
+        out["visibility"] = {"precision": ratio(tp, tp + fp), "recall": ratio(tp, tp + fn)}
+    if r.lift_errors is not None:
+        e = r.lift_errors
+        out["lift_error_m"] = {"count": int(len(e)), "median": float(np.median(e)) if len(e) else None}
+    return out
+
+
+__all__ = [
+    "GT_TOL", "GT_TOL_LOOSE", "BuildConfig", "ImageResult", "ReferenceStages", "frustum_counts", "image_counters",
+    "lift_errors", "process_reference_image", "resolve_config", "resolve_spacing", "run_reference",
+    "stage_features", "stage_fates", "stage_ground_truth", "stage_refine", "stage_render", "stage_visibility",
+    "visibility_counts",
+]
