@@ -2,9 +2,11 @@
 
 Drives the viewer's controls server-side (as a browser's websocket message would) and times
 (1) the first redraw (the callback's reconcile, a preview for big frustums) and (2) the exact
-full-resolution result. Prints a table and writes JSON.
+full-resolution result, which runs the build's own stages (splatted virtual image, refinement);
+and opening a reference (selecting it: the stage runner under the map's config). Prints a table
+and writes JSON.
 
-    .venv/bin/python benchmarks/viewer_latency.py [--dataset DIR] [--points 1000000]
+    .venv/bin/python benchmarks/viewer_latency.py [--dataset DIR] [--map MAPDIR] [--points 1000000]
 
 Without --dataset it uses the real import at out/cache/7scenes-redkitchen when present,
 else the demo scene's geometry resampled to --points points (images and poses from
@@ -66,6 +68,7 @@ def time_change(app, handle, value) -> tuple[float, float, bool]:
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--dataset", type=Path, default=None)
+    p.add_argument("--map", type=Path, default=None, help="open this map as built (limloc view --map)")
     p.add_argument("--points", type=int, default=1_000_000, help="cloud size when generating")
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--reference", default=None, help="reference image to view (default: the first)")
@@ -78,7 +81,7 @@ def main(argv=None) -> int:
     with tempfile.TemporaryDirectory() as tmp:
         ds = args.dataset or (REAL if (REAL / "reference").is_dir() else dense_demo(Path(tmp) / "dense", args.points))
         t0 = time.perf_counter()
-        app = ViewerApp(ds, port=free_port(), prepare=False, cache_dir=Path(tmp) / "cache")
+        app = ViewerApp(ds, map_dir=args.map, port=free_port(), prepare=False, cache_dir=Path(tmp) / "cache")
         if args.reference:
             app.gui.reference.value = args.reference
         app.wait_idle(600)
@@ -86,6 +89,15 @@ def main(argv=None) -> int:
         startup = time.perf_counter() - t0
         g, m = app.gui, app.model
         rv = app.state.view
+        opens = []
+        for name in list(m.refs)[1:1 + max(args.repeats, 1) + 2]:
+            t1 = time.perf_counter()
+            g.reference.value = name
+            app.wait_idle(600)
+            app.sync()
+            opens.append(time.perf_counter() - t1)
+        g.reference.value = rv.name
+        app.sync()
         print(f"dataset {ds}: {len(m.xyz):,} points, reference {rv.name} with {rv.counters['frustum_points']:,} "
               f"frustum points; start-up {startup:.1f} s", flush=True)
         sweeps = [
@@ -104,7 +116,9 @@ def main(argv=None) -> int:
             app.sync()
             sweeps.append(("RIR cos threshold", g.cos_threshold, [0.8, 0.95, 0.7, 0.85, 0.9][: max(args.repeats, 1) + 2]))
             sweeps.append(("RIR min inliers", g.min_inliers, [50, 200, 20, 150, 100][: max(args.repeats, 1) + 2]))
-        rows = []
+        rows = [{"control": "open a reference", "changes": len(opens),
+                 "first_redraw_s_median": round(statistics.median(opens), 4), "first_redraw_s_max": round(max(opens), 4),
+                 "exact_result_s_median": round(statistics.median(opens), 4), "previews": 0}]
         for label, handle, values in sweeps:
             firsts, fulls, previews = [], [], 0
             for v in values:
@@ -125,6 +139,7 @@ def main(argv=None) -> int:
               f"{r['exact_result_s_median']:>16.3f}s {r['previews']:>8}")
     args.out.parent.mkdir(parents=True, exist_ok=True)
     result = {
+        "map": str(args.map) if args.map else None,
         "dataset": str(args.dataset or ("7scenes import" if (REAL / "reference").is_dir() else f"demo geometry, {args.points} points")),
         "cloud_points": len(m.xyz), "reference": rv.name, "frustum_points": rv.counters["frustum_points"],
         "preview_points": m.preview_points, "display_points": len(m.display_idx), "startup_s": round(startup, 2),

@@ -26,7 +26,7 @@ from limloc.reduction import RIRConfig, Selection
 from limloc.stages import BuildConfig
 
 from . import draw
-from .model import (COUNTERS, DEFAULT_UPLOAD_FOV_DEG, decode_upload, display_indices, upload_camera, MODES, Localization, ReferenceView, RIRParams, ViewerModel, camera_scale,
+from .model import (COUNTERS, DEFAULT_CLOUD_POINTS, DEFAULT_FRUSTUM_POINTS, DEFAULT_UPLOAD_FOV_DEG, SORT_KEYS, rank_references, reference_table_md, decode_upload, display_indices, upload_camera, MODES, Localization, ReferenceView, RIRParams, ViewerModel, camera_scale,
                     counter_diffs, counter_value, edit_config, fov_aspect)
 
 log = logging.getLogger("limloc_viewer")
@@ -45,11 +45,17 @@ class Gui:
     show_hidden: viser.GuiCheckboxHandle
     show_shell: viser.GuiCheckboxHandle
     reference: viser.GuiDropdownHandle
+    sort_by: viser.GuiDropdownHandle
+    table: viser.GuiMarkdownHandle
     built_state: viser.GuiMarkdownHandle
     reset: viser.GuiButtonHandle
+    view_from: viser.GuiButtonHandle
     counters: viser.GuiMarkdownHandle
     panel: viser.GuiImageHandle
     legend: viser.GuiMarkdownHandle
+    layer: viser.GuiDropdownHandle
+    show_keypoints: viser.GuiCheckboxHandle
+    colour_bar: viser.GuiMarkdownHandle
     blend: viser.GuiSliderHandle
     mode: viser.GuiDropdownHandle
     hpr_exponent: viser.GuiSliderHandle
@@ -81,20 +87,31 @@ def build_gui(server: viser.ViserServer, model: ViewerModel) -> Gui:
     blank = np.zeros((48, 64, 3), np.uint8)
     cfg = model.map_config
     vis, lift = cfg.visibility, cfg.lift
-    status = g.add_markdown("")
+    status = g.add_markdown("**loading** the first reference and the cloud…")
     with g.add_folder("Scene", expand_by_default=False):
         scene_info = g.add_markdown("")
         g.add_markdown(draw.scene_legend_md())
         show_cloud = g.add_checkbox("Show cloud", True)
         show_hidden = g.add_checkbox("Show removed", True, hint="frustum points removed by visibility")
         show_shell = g.add_checkbox("Show shell", True, hint="the shell-compressed cloud, drawn around the camera")
+    with g.add_folder("References", expand_by_default=False):
+        sort_by = g.add_dropdown("Sort by", list(SORT_KEYS), initial_value="lift ratio",
+                                 hint="worst first; the Reference dropdown follows this order")
+        table = g.add_markdown("")
     with g.add_folder("Reference"):
         reference = g.add_dropdown("Reference", refs, initial_value=refs[0])
         built_state = g.add_markdown("")
         reset = g.add_button("Reset to map", disabled=True, hint="the map's recorded configuration")
+        view_from = g.add_button("View from this reference",
+                                 hint="put the 3D camera at the reference: its inspector image fills the view; "
+                                      "click a pixel there to pick a keypoint")
         counters = g.add_markdown("")
         panel = g.add_image(blank, format="jpeg", jpeg_quality=85)
         legend = g.add_markdown(draw.fate_legend_md())
+        layer = g.add_dropdown("Inspector layer", list(draw.LAYERS), initial_value="photo",
+                               hint="also drawn on the reference's image plane in 3D")
+        show_keypoints = g.add_checkbox("Keypoints", True, hint="keypoints coloured by fate")
+        colour_bar = g.add_markdown("")
         blend = g.add_slider("Depth blend", 0.0, 1.0, 0.05, 0.5, hint="virtual image over the reference image")
     with g.add_folder("Visibility"):
         mode = g.add_dropdown("Visibility mode", list(MODES), initial_value=vis.mode)
@@ -127,8 +144,8 @@ def build_gui(server: viser.ViserServer, model: ViewerModel) -> Gui:
         upload = g.add_upload_button("Localize a photo", mime_type="image/*",
                                      hint="a JPEG or PNG that is not in the dataset")
         localize_info = g.add_markdown("" if model.queries else "the dataset has no queries")
-    return Gui(status, scene_info, show_cloud, show_hidden, show_shell, reference, built_state, reset, counters,
-               panel, legend, blend, mode, hpr_exponent, s_min, s_max, max_px, keypoint, pixel, nearest,
+    return Gui(status, scene_info, show_cloud, show_hidden, show_shell, reference, sort_by, table, built_state, reset, view_from,
+               counters, panel, legend, layer, show_keypoints, colour_bar, blend, mode, hpr_exponent, s_min, s_max, max_px, keypoint, pixel, nearest,
                keypoint_info, cell_size, cos_threshold, min_inliers, min_overlap, rir_compute, rir_info, query,
                localize, upload_focal, upload_fov, upload, localize_info)
 
@@ -201,13 +218,15 @@ class ViewerApp:
     """The viewer: a viser server over a :class:`ViewerModel`."""
 
     def __init__(self, dataset_path=None, map_dir=None, host: str = "127.0.0.1", port: int = 8080,
-                 max_points: int = 300_000, cache_dir=None, build_map: bool | None = None,
-                 prepare: bool = True, preview_points: int | None = None):
+                 max_points: int = DEFAULT_CLOUD_POINTS, cache_dir=None, build_map: bool | None = None,
+                 prepare: bool = True, preview_points: int | None = None,
+                 max_frustum_points: int = DEFAULT_FRUSTUM_POINTS):
         """prepare: at start, draw thumbnails and prepare the map for localization (build_map: None =
         for the demo scene only), on a worker thread. RIR metrics are computed when asked for."""
         dataset_path = Path(dataset_path) if dataset_path is not None else DEMO_SCENE
         extra = {} if preview_points is None else {"preview_points": preview_points}
-        self.model = ViewerModel(dataset_path, map_dir, max_points, cache_dir, **extra)
+        self.model = ViewerModel(dataset_path, map_dir, max_points, cache_dir, max_frustum_points=max_frustum_points,
+                                 **extra)
         self.state = Drawn()
         self._full: ReferenceView | None = None  # the latest full-resolution result from the worker
         self._lock = threading.Lock()
@@ -229,6 +248,7 @@ class ViewerApp:
             self._prepare_jobs.submit(self._draw_thumbnails)
             if build_map if build_map is not None else self._is_demo():
                 self._prepare_jobs.submit(self._prepare_map)
+        self.sort_references()
         self.sync()
 
     # ------------------------------------------------------------------ life cycle
@@ -256,13 +276,16 @@ class ViewerApp:
     def _wire_callbacks(self) -> None:
         g = self.gui
         g.reference.on_update(lambda _: self._reset_keypoint())
-        for h in (g.show_cloud, g.show_hidden, g.show_shell, g.reference, g.blend, g.mode, g.hpr_exponent,
+        for h in (g.show_cloud, g.show_hidden, g.show_shell, g.reference, g.blend, g.layer, g.show_keypoints,
+                  g.mode, g.hpr_exponent,
                   g.s_min, g.s_max, g.max_px, g.keypoint, g.cell_size, g.cos_threshold, g.min_inliers,
                   g.min_overlap):
             h.on_update(lambda _: self.request_sync())
         g.nearest.on_click(lambda _: self.pick_nearest_keypoint())
         g.localize.on_click(lambda _: self.localize_selected())
         g.reset.on_click(lambda _: self.reset_to_map())
+        g.sort_by.on_update(lambda _: self.sort_references())
+        g.view_from.on_click(lambda e: self.view_from_reference(e.client))
         g.rir_compute.on_click(lambda _: self.request_rir())
         g.upload.on_upload(lambda _: self.localize_upload())
 
@@ -277,6 +300,19 @@ class ViewerApp:
             for handle, section, name, _ in CONTROLS:
                 getattr(g, handle).value = float(getattr(getattr(cfg, section), name))
         self.request_sync()
+
+    def sort_references(self) -> None:
+        """The reference table and the Reference dropdown, worst first by the chosen number."""
+        images = self.model.map_images()
+        g = self.gui
+        if images is None:
+            g.table.content = "open a map (`--map`) or localize once (the viewer builds one) to rank references"
+            return
+        order = rank_references(images, g.sort_by.value)
+        order += [n for n in self.model.refs if n not in images]
+        g.table.content = reference_table_md(images, order)
+        if tuple(g.reference.options) != tuple(order):
+            g.reference.options = order
 
     def request_rir(self) -> None:
         self.state.rir_requested = True
@@ -415,12 +451,20 @@ class ViewerApp:
         if kp >= len(rv.features):
             messages.append(f"keypoint index {kp} out of range (0..{len(rv.features) - 1})")
             kp = -1
-        panel_key = (id(rv), round(float(g.blend.value), 3), kp)
+        panel_key = (id(rv), round(float(g.blend.value), 3), kp, g.layer.value, bool(g.show_keypoints.value))
         if panel_key != st.panel_key:
             if st.layers is None or st.layers[0] is not rv:
-                img = self.model.image(rv.name)
-                st.layers = (rv, draw.panel_layers(img, rv.stages.vimg.depth, rv.features.keypoints, rv.fates))
-            g.panel.image = draw.compose_panel(st.layers[1], float(g.blend.value), kp if kp >= 0 else None)
+                v = self.model.refs[rv.name]
+                gt = self.model.depth(v) if v.depth_path is not None else None
+                st.layers = (rv, draw.panel_layers(self.model.image(rv.name), rv.stages.vimg.depth,
+                                                   rv.features.keypoints, rv.fates, gt))
+            if g.layer.value not in st.layers[1].layers:
+                messages.append(f"{rv.name}: no depth ground truth, so no '{g.layer.value}' layer")
+            img = draw.compose_panel(st.layers[1], float(g.blend.value), kp if kp >= 0 else None, g.layer.value,
+                                     bool(g.show_keypoints.value))
+            g.panel.image = img
+            self._draw_inspector(rv, img)
+            g.colour_bar.content = draw.colour_bar_md(st.layers[1], g.layer.value)
             st.panel_key = panel_key
         if (id(rv), kp) != st.keypoint_key:
             self._draw_keypoint(rv, kp)
@@ -454,6 +498,9 @@ class ViewerApp:
 
     def _built_state_md(self, rv: ReferenceView) -> str:
         source = f"`{self.model.map_dir}`" if self.model.map_stats is not None else "a default `build-map`"
+        if not self.model.in_map_stats(rv.name):
+            return (f"**not in the map** — {rv.name} was left out of {source}; the numbers are its "
+                    "configuration's" + ("" if rv.as_built else ", edited"))
         if rv.as_built:
             return f"**as built** — the numbers of {source}"
         return f"**edited** — changes against {source} in brackets; *Reset to map* restores it"
@@ -503,13 +550,12 @@ class ViewerApp:
         up = -np.mean([v.pose.R[1] for v in refs], axis=0)  # image "up" of the references
         scene.set_up_direction(up / np.linalg.norm(up))
         up = up / np.linalg.norm(up)
-        # Start inside the capture (a scan is seen from within): above the references' centroid,
-        # stepped back along the longest horizontal axis, looking at the cloud's centre.
-        centroid = np.mean([v.pose.center for v in refs], axis=0)
-        span = (hi - lo) - np.abs(up) * (hi - lo)
-        back = np.eye(3)[int(np.argmax(span))] * 0.3 * span.max()
-        self.server.initial_camera.position = centroid - back + up * 0.35 * float(np.abs(up) @ (hi - lo))
-        self.server.initial_camera.look_at = (lo + hi) / 2 + back * 0.5
+        # Start behind and above the first reference, looking where it looks: its frustum, its
+        # inspector image and the part of the cloud it sees frame the first view.
+        first = refs[0].pose
+        ahead = first.viewing_direction
+        self.server.initial_camera.position = first.center - ahead * 4.0 * self.scale + up * 1.5 * self.scale
+        self.server.initial_camera.look_at = first.center + ahead * 3.0 * self.scale
         idx = m.display_idx
         colors = m.rgb[idx] if m.rgb is not None else draw.height_colors(m.xyz[idx])
         self._cloud = scene.add_point_cloud("/world/cloud", m.xyz[idx].astype(np.float32), colors,
@@ -531,6 +577,9 @@ class ViewerApp:
         self._visible = self._hidden = self._shell = None
         self._kp_nodes: list = []
         self._loc_nodes: list = []
+        self._inspector = None
+        self._inspector_of: str | None = None
+        self._drawn_visibility = None
 
     def _add_frustum(self, path: str, view, color, size: float = 1.0, pose=None, camera=None):
         fov, aspect = fov_aspect(camera if camera is not None else view.camera)
@@ -540,10 +589,14 @@ class ViewerApp:
                                                     thickness_units="screen")
 
     def _draw_visibility(self, rv: ReferenceView) -> None:
-        """Visible and removed frustum points in the world (a display sample), and the shell around the camera."""
+        """Visible and removed frustum points in the world (a display sample), and the shell around the camera.
+        Nothing is sent when the visibility is the one drawn (an edit of the lift only)."""
         scene, visibility = self.server.scene, rv.stages.visibility
+        if visibility is self._drawn_visibility:
+            return
+        self._drawn_visibility = visibility
         v = self.model.refs[rv.name]
-        rows = display_indices(len(visibility.frustum_idx), self.model.max_points, seed=1)
+        rows = display_indices(len(visibility.frustum_idx), self.model.max_frustum_points, seed=1)
         vis = visibility.visible[rows]
         centre = v.pose.center
         # Positions relative to the camera keep float16 precise.
@@ -567,6 +620,53 @@ class ViewerApp:
         self._shell = scene.add_point_cloud("/visibility/shell", (shelled * k).astype(np.float16), colors,
                                             point_size=size * 0.6, wxyz=wxyz, position=pos, precision="float16",
                                             visible=bool(self.gui.show_shell.value))
+
+    def _inspector_depth(self) -> float:
+        return 1.2 * self.scale
+
+    def _draw_inspector(self, rv: ReferenceView, image: np.ndarray) -> None:
+        """The inspector image on the selected reference's image plane; a click there picks the
+        keypoint nearest the clicked pixel."""
+        v = self.model.refs[rv.name]
+        if self._inspector is not None and self._inspector_of == rv.name:
+            self._inspector.image = image
+            return
+        if self._inspector is not None:
+            self._inspector.remove()
+        wxyz, pos, w, h = draw.image_plane(v.camera, v.pose, self._inspector_depth())
+        self._inspector = self.server.scene.add_image("/inspector", image, w, h, format="jpeg", jpeg_quality=85,
+                                                      wxyz=wxyz, position=pos, cast_shadow=False,
+                                                      receive_shadow=False)
+        self._inspector_of = rv.name
+        self._inspector.on_click(lambda e, name=rv.name: self.pick_pixel(name, e.ray_origin, e.ray_direction))
+
+    def pick_pixel(self, name: str, origin, direction) -> None:
+        """A click on the inspector image: select the keypoint nearest the pixel it hit."""
+        rv = self.state.view
+        if rv is None or rv.name != name:
+            return
+        v = self.model.refs[name]
+        uv = draw.ray_pixel(v.camera, v.pose, self._inspector_depth(), origin, direction)
+        if uv is None:
+            return
+        self.gui.pixel.value = f"{uv[0]:.1f}, {uv[1]:.1f}"
+        try:
+            self.gui.keypoint.value = self.model.nearest_keypoint(rv, uv)
+        except LimlocError as e:
+            self._show_messages([str(e)])
+
+    def view_from_reference(self, client) -> None:
+        """Put a client's camera at the selected reference, looking as it looks."""
+        rv = self.state.view
+        if rv is None or client is None:
+            return
+        v = self.model.refs[rv.name]
+        fov, _ = fov_aspect(v.camera)
+        with client.atomic():
+            client.camera.fov = fov
+            client.camera.position = v.pose.center
+            client.camera.look_at = v.pose.center + v.pose.viewing_direction * self._inspector_depth()
+            client.camera.up_direction = -v.pose.R[1]
 
     def _draw_keypoint(self, rv: ReferenceView, kp: int) -> None:
         """One keypoint's occlusion story: its ray, the frustum points near the ray (visible /
@@ -630,7 +730,7 @@ class ViewerApp:
         for h in self._loc_nodes:
             h.remove()
         self._loc_nodes = []
-        v = self.model.queries.get(loc.name)  # None for an uploaded photo
+        v = None if loc.uploaded else self.model.queries[loc.name]
         base = f"/queries/{_node(loc.name)}" if v is not None else "/upload"
         if loc.pose is not None:
             self._loc_nodes.append(self._add_frustum(f"{base}/estimate", v, draw.QUERY_EST, 0.8, pose=loc.pose,
@@ -647,7 +747,7 @@ class ViewerApp:
         st.localization = loc
         st.retrieved = frozenset(n for n, _ in loc.retrieved)
         n_in = int(mask.sum())
-        lines = [f"query **{loc.name}**: "]
+        lines = [f"{'photo' if loc.uploaded else 'query'} **{loc.name}**: "]
         if loc.pose is None:
             lines[0] += f"**not localized** — {loc.reason}"
         elif loc.error is not None:
@@ -706,6 +806,7 @@ class ViewerApp:
         try:
             self.model.localizer(progress=lambda msg: setattr(self.gui.localize_info, "content", f"map: {msg}…"))
             self.gui.localize_info.content = f"map ready: `{self.model.map_dir}`"
+            self.sort_references()
         except Exception as e:
             log.exception("map preparation failed")
             self.gui.localize_info.content = f"**⚠** map failed: {e}"
@@ -717,7 +818,7 @@ class ViewerApp:
             if not self.model.map_ready:
                 self.model.localizer(progress=lambda msg: setattr(
                     self.gui.localize_info, "content", f"localizing the photo: {msg}…"))
-            loc = self.model.localize_image(name, image, camera)
+            loc = self.model.localize_image(name, image, camera, uploaded=True)
             with self._lock, self.server.atomic():
                 self._draw_localization(loc)
                 self._sync_frustum_colors()
@@ -747,7 +848,8 @@ class ViewerApp:
 
 
 def serve(dataset_path=None, map_dir=None, host: str = "127.0.0.1", port: int = 8080, block: bool = True,
-          max_points: int = 300_000, cache_dir=None, build_map: bool | None = None, **kwargs) -> ViewerApp:
+          max_points: int = DEFAULT_CLOUD_POINTS, cache_dir=None, build_map: bool | None = None,
+          **kwargs) -> ViewerApp:
     """Start the viewer on a dataset (default: the embedded demo scene).
 
     With block=True, serve until interrupted (Ctrl-C), then stop; otherwise return the running app.

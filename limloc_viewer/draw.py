@@ -66,79 +66,136 @@ def height_colors(xyz: np.ndarray, up_axis: int = 2) -> np.ndarray:
     return cv2.applyColorMap(t[:, None], cv2.COLORMAP_VIRIDIS)[:, 0, ::-1].copy()
 
 
-def depth_colormap(depth: np.ndarray) -> np.ndarray:
-    """(H, W) depth (0 empty) -> (H, W, 3) uint8 RGB turbo colours, near red, far blue."""
+def depth_range(*depths: np.ndarray) -> tuple[float, float]:
+    """(lo, hi) metres: the 2nd and 98th percentiles of the non-empty depths of all given maps."""
+    vals = np.concatenate([d[d > 0].ravel() for d in depths if d is not None] + [np.zeros(0, np.float32)])
+    if not len(vals):
+        return 0.0, 1.0
+    lo, hi = np.percentile(vals, [2, 98])
+    return float(lo), float(max(hi, lo + 1e-6))
+
+
+def depth_colormap(depth: np.ndarray, lo: float | None = None, hi: float | None = None) -> np.ndarray:
+    """(H, W) depth (0 empty) -> (H, W, 3) uint8 RGB turbo colours, near red, far blue (range
+    [lo, hi] metres, default :func:`depth_range`); empty pixels black."""
     import cv2
 
     occ = depth > 0
     out = np.zeros(depth.shape + (3,), np.uint8)
     if not occ.any():
         return out
-    lo, hi = np.percentile(depth[occ], [2, 98])
+    if lo is None or hi is None:
+        lo, hi = depth_range(depth)
     t = 255 - np.clip((depth - lo) / max(hi - lo, 1e-6) * 255, 0, 255).astype(np.uint8)
     out[:] = cv2.applyColorMap(t, cv2.COLORMAP_TURBO)[..., ::-1]
     out[~occ] = 0
     return out
 
 
+ERROR_FULL_M = 0.10  # the error heat map saturates here
+NO_DATA = (60, 60, 60)
+LAYERS = ("photo", "virtual depth", "depth ground truth", "depth error")
+
+
+def error_colormap(depth: np.ndarray, gt: np.ndarray) -> np.ndarray:
+    """(H, W, 3) uint8: |virtual depth - ground truth| from black (0) to yellow (ERROR_FULL_M and
+    more, inferno); grey where either has no depth."""
+    import cv2
+
+    both = (depth > 0) & (gt > 0)
+    err = np.abs(depth.astype(np.float64) - gt)
+    t = np.clip(err / ERROR_FULL_M * 255, 0, 255).astype(np.uint8)
+    out = cv2.applyColorMap(t, cv2.COLORMAP_INFERNO)[..., ::-1].copy()
+    out[~both] = NO_DATA
+    return out
+
+
 @dataclass(frozen=True)
 class PanelLayers:
-    """What the panel composes for one reference view, built once; blend and selection are cheap.
+    """What the inspector composes for one reference view, built once; layer, blend and selection are cheap.
 
-    image: (h, w, 3) reference image (scaled to the panel). depth_rgb: its virtual image's depth
-    colours, occupied: (h, w) bool. marks, marked: keypoints drawn by fate and where they are.
-    kp: (N, 2) int32 keypoint positions in cv2's shifted panel coordinates.
+    layers: {LAYERS name: (h, w, 3) RGB} scaled to the panel (the photo, the virtual image's depth,
+    the depth ground truth in the same colour range, the depth error); occupied: (h, w) bool, the
+    virtual image's drawn pixels. marks, marked: keypoints drawn by fate and where they are.
+    kp: (N, 2) int32 keypoint positions in cv2's shifted panel coordinates. scale: panel / image.
+    depth_lo, depth_hi: the depth colour range in metres.
     """
 
-    image: np.ndarray
-    depth_rgb: np.ndarray
+    layers: dict
     occupied: np.ndarray
     marks: np.ndarray
     marked: np.ndarray
     kp: np.ndarray
+    scale: float
+    depth_lo: float
+    depth_hi: float
+
+    @property
+    def image(self) -> np.ndarray:
+        return self.layers["photo"]
 
 
-def panel_layers(image: np.ndarray, depth: np.ndarray, keypoints: np.ndarray, fates: np.ndarray) -> PanelLayers:
-    """Layers of the reference panel.
+def panel_layers(image: np.ndarray, depth: np.ndarray, keypoints: np.ndarray, fates: np.ndarray,
+                 gt_depth: np.ndarray | None = None) -> PanelLayers:
+    """Layers of the inspector.
 
     Args:
         image: (H, W, 3) uint8 RGB. depth: (H, W) virtual-image depth, 0 empty.
         keypoints: (N, 2) pixel coordinates (centres at integers). fates: (N,) limloc.fates ids.
+        gt_depth: (H, W) depth ground truth in metres (0 unknown), or None.
     """
     import cv2
 
     scale = min(1.0, PANEL_MAX_WIDTH / image.shape[1])
-    depth_rgb = depth_colormap(depth)
+    lo, hi = depth_range(depth, gt_depth)
+    layers = {"photo": image, "virtual depth": depth_colormap(depth, lo, hi)}
+    if gt_depth is not None:
+        layers["depth ground truth"] = depth_colormap(gt_depth, lo, hi)
+        layers["depth error"] = error_colormap(depth, gt_depth)
     occupied = depth > 0
     if scale < 1.0:
-        image = cv2.resize(image, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)
-        size = (image.shape[1], image.shape[0])
-        depth_rgb = cv2.resize(depth_rgb, size, interpolation=cv2.INTER_NEAREST)
+        size = (int(round(image.shape[1] * scale)), int(round(image.shape[0] * scale)))
+        layers = {k: cv2.resize(v, size, interpolation=cv2.INTER_AREA if k == "photo" else cv2.INTER_NEAREST)
+                  for k, v in layers.items()}
         occupied = cv2.resize(occupied.astype(np.uint8), size, interpolation=cv2.INTER_NEAREST) > 0
     # Keypoints go in with 2 fractional bits (cv2's shift) for sub-pixel placement.
     kp = np.round(((np.asarray(keypoints, np.float64) + 0.5) * scale - 0.5) * 4).astype(np.int32)
-    marks = np.zeros_like(image)
+    marks = np.zeros_like(layers["photo"])
     for f in FATES:
         for (u, v) in kp[fates == f.id]:
             cv2.circle(marks, (int(u), int(v)), 12, f.color, 1, cv2.LINE_AA, shift=2)
-    return PanelLayers(image, depth_rgb, occupied, marks, marks.any(axis=2), kp)
+    return PanelLayers(layers, occupied, marks, marks.any(axis=2), kp, scale, lo, hi)
 
 
-def compose_panel(layers: PanelLayers, blend: float, selected: int | None = None) -> np.ndarray:
-    """The reference image, the virtual image's depth blended over it (0..1), keypoints by fate."""
+def compose_panel(layers: PanelLayers, blend: float, selected: int | None = None, layer: str = "photo",
+                  keypoints: bool = True) -> np.ndarray:
+    """One inspector layer (the photo with the virtual image's depth blended over it, 0..1; or a
+    depth / error layer), keypoints by fate on top, the selected one ringed."""
     import cv2
 
+    if layer not in layers.layers:
+        layer = "photo"
+    out = layers.layers[layer].copy()
     a = float(np.clip(blend, 0.0, 1.0))
-    out = layers.image.copy()
-    if a > 0:
-        mixed = cv2.addWeighted(layers.image, 1.0 - a, layers.depth_rgb, a, 0.0)
+    if layer == "photo" and a > 0:
+        mixed = cv2.addWeighted(layers.image, 1.0 - a, layers.layers["virtual depth"], a, 0.0)
         out[layers.occupied] = mixed[layers.occupied]
-    out[layers.marked] = layers.marks[layers.marked]
+    if keypoints:
+        out[layers.marked] = layers.marks[layers.marked]
     if selected is not None and 0 <= selected < len(layers.kp):
         u, v = (int(x) for x in layers.kp[selected])
         cv2.circle(out, (u, v), 36, (255, 255, 255), 2, cv2.LINE_AA, shift=2)
         cv2.circle(out, (u, v), 44, (0, 0, 0), 1, cv2.LINE_AA, shift=2)
     return out
+
+
+def colour_bar_md(layers: PanelLayers, layer: str) -> str:
+    """What the colours of an inspector layer mean."""
+    if layer in ("virtual depth", "depth ground truth") or layer == "photo":
+        return (f"depth: <span style='color:rgb(200,30,20)'>&#9632;</span> {layers.depth_lo:.2f} m (near) … "
+                f"<span style='color:rgb(40,60,200)'>&#9632;</span> {layers.depth_hi:.2f} m (far); black: no point")
+    return (f"|virtual depth - ground truth|: black 0 … yellow {100 * ERROR_FULL_M:.0f} cm and more; "
+            "grey: no depth in one of them")
 
 
 def panel_image(image: np.ndarray, depth: np.ndarray, blend: float, keypoints: np.ndarray,
@@ -158,6 +215,41 @@ def image_plane_points(camera: Camera, pose: Pose, uv: np.ndarray, depth: float)
     """(K, 2) pixels -> (K, 3) world points on the plane z = depth in front of the camera."""
     rays = camera.unproject(uv)
     return (rays * depth - pose.t) @ pose.R
+
+
+def image_plane(camera: Camera, pose: Pose, depth: float) -> tuple[np.ndarray, np.ndarray, float, float]:
+    """Where a camera's image lies at ``depth`` metres in front of it, as a viser image node.
+
+    Returns:
+        (wxyz, position, width m, height m): the node's world orientation (its +X the image's
+        right, +Y the image's up, facing the camera) and the image centre; exact for pinhole
+        cameras, the undistorted approximation otherwise.
+    """
+    import viser.transforms as tf
+
+    w, h = camera.size
+    fx, fy = camera.focal_lengths
+    centre = camera.unproject(np.array([[(w - 1) / 2.0, (h - 1) / 2.0]]))[0] * depth
+    # Local axes in the camera frame: x right, y up (-y), z towards the camera (-z).
+    world_from_local = pose.R.T @ np.diag([1.0, -1.0, -1.0])
+    position = (centre - pose.t) @ pose.R
+    return tf.SO3.from_matrix(world_from_local).wxyz, position, depth * w / fx, depth * h / fy
+
+
+def ray_pixel(camera: Camera, pose: Pose, depth: float, origin, direction) -> tuple[float, float] | None:
+    """The pixel (centres at integers) where a world ray meets the image plane at ``depth`` (a click
+    on :func:`image_plane`'s node), or None when it misses the image."""
+    o = pose.transform(np.asarray(origin, np.float64)[None])[0]
+    d = np.asarray(direction, np.float64) @ pose.R.T
+    if abs(d[2]) < 1e-12:
+        return None
+    t = (depth - o[2]) / d[2]
+    if t <= 0:
+        return None
+    uv, ok = camera.project((o + t * d)[None])
+    if not ok[0] or not camera.in_image(uv)[0]:
+        return None
+    return float(uv[0, 0]), float(uv[0, 1])
 
 
 def bbox_segments(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:

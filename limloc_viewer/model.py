@@ -40,6 +40,11 @@ from limloc.visibility import MODES
 
 log = logging.getLogger("limloc_viewer")
 
+# Display budgets: headless Chromium's software WebGL (SwiftShader, 2 cores) renders a 1400x900 view
+# of 30k cloud + 30k frustum points at 60 frames/s and 50k + 50k at under one frame/s
+# (benchmarks/viewer_page.py); a GPU browser can take --max-points in the millions.
+DEFAULT_CLOUD_POINTS = 30_000
+DEFAULT_FRUSTUM_POINTS = 30_000
 PREVIEW_POINTS = 25_000  # frustums larger than this get a preview first: HPR time grows with the points
 CACHE_ENTRIES = 8  # stage results kept: enough to flick a slider back and forth
 # Counters shown per reference, in order: (label, stats.json path).
@@ -139,6 +144,7 @@ class Localization:
     camera: Camera
     error: tuple[float, float] | None
     seconds: float
+    uploaded: bool = False
 
     @property
     def pose(self) -> Pose | None:
@@ -211,6 +217,50 @@ def counter_diffs(counters: dict, baseline: dict) -> dict[str, tuple]:
     return out
 
 
+# Reference table columns: (label, stats.json path, worst first: True = highest first).
+SORT_KEYS = {
+    "lift ratio": (("lift_ratio",), False),
+    "visible points": (("visible_points",), False),
+    "visibility precision": (("visibility", "precision"), False),
+    "visibility recall": (("visibility", "recall"), False),
+    "lift error median": (("lift_error_m", "median"), True),
+    "name": (None, False),
+}
+
+
+def rank_references(images: dict, key: str) -> list[str]:
+    """Reference names of a stats.json ``images`` dict, worst first by ``key`` (SORT_KEYS); images
+    without the value go last, ties by name."""
+    if key not in SORT_KEYS:
+        raise LimlocError(f"unknown sort key {key!r} (known: {', '.join(SORT_KEYS)})")
+    path, high_first = SORT_KEYS[key]
+    names = sorted(images)
+    if path is None:
+        return names
+    have = [n for n in names if counter_value(images[n], path) is not None]
+    missing = [n for n in names if counter_value(images[n], path) is None]
+    have.sort(key=lambda n: -counter_value(images[n], path) if high_first else counter_value(images[n], path))
+    return have + missing
+
+
+def reference_table_md(images: dict, order: list[str], rows: int = 12) -> str:
+    """The first ``rows`` references of ``order`` with their stats.json numbers, as a markdown table."""
+    def pct(x):
+        return "–" if x is None else f"{100 * x:.1f}"
+
+    lines = ["| reference | lift % | visible | prec. % | recall % | lift err cm |", "|---|---|---|---|---|---|"]
+    for n in order[:rows]:
+        e = images[n]
+        err = counter_value(e, ("lift_error_m", "median"))
+        lines.append(f"| {n} | {pct(e.get('lift_ratio'))} | {e.get('visible_points', 0):,} | "
+                     f"{pct(counter_value(e, ('visibility', 'precision')))} | "
+                     f"{pct(counter_value(e, ('visibility', 'recall')))} | "
+                     f"{'–' if err is None else f'{100 * err:.2f}'} |")
+    if len(order) > rows:
+        lines.append(f"\n{len(order) - rows} more: the Reference dropdown lists all in this order")
+    return "\n".join(lines)
+
+
 def default_cache_dir() -> Path:
     base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
     return Path(base) / "limloc" / "viewer"
@@ -229,10 +279,13 @@ class ViewerModel:
     """Dataset, cloud, the map and the caches behind the viewer."""
 
     def __init__(self, dataset_path: str | os.PathLike, map_dir: str | os.PathLike | None = None,
-                 max_points: int = 300_000, cache_dir: str | os.PathLike | None = None,
-                 preview_points: int = PREVIEW_POINTS):
+                 max_points: int = DEFAULT_CLOUD_POINTS, cache_dir: str | os.PathLike | None = None,
+                 preview_points: int = PREVIEW_POINTS, max_frustum_points: int = DEFAULT_FRUSTUM_POINTS):
         if max_points < 1:
             raise LimlocError(f"--max-points must be positive, got {max_points}")
+        if max_frustum_points < 1:
+            raise LimlocError(f"--max-frustum-points must be positive, got {max_frustum_points}")
+        self.max_frustum_points = int(max_frustum_points)
         self.dataset = load_dataset(dataset_path, load_points=True)
         self.cache_dir = Path(cache_dir) if cache_dir is not None else default_cache_dir()
         self.max_points = int(max_points)
@@ -333,7 +386,11 @@ class ViewerModel:
             idx = built.visibility.frustum_idx
             candidates = idx[display_indices(len(idx), self.preview_points, seed=2)]
         spacing = config.virtual_image.spacing if config.virtual_image.splat else None
-        st = run_reference(v, self.xyz, config, with_ground_truth=True, spacing=spacing,
+        run_config = config
+        if preview:
+            # A preview is approximate anyway: the refinement's neighbourhood fits wait for the exact result.
+            run_config = replace(config, lift=replace(config.lift, refine="none"))
+        st = run_reference(v, self.xyz, run_config, with_ground_truth=True, spacing=spacing,
                            features=self.features(v, config), reuse=base, candidates=candidates,
                            depth=self.depth(v) if v.depth_path is not None else None)
         if not preview:
@@ -355,12 +412,13 @@ class ViewerModel:
 
     def baseline(self, name: str) -> dict:
         """The map's numbers for this reference: its stats.json entry, or the as-built stages' without a map."""
-        if self.map_stats is not None:
-            entry = self.map_stats["images"].get(name)
-            if entry is None:
-                raise LimlocError(f"{self.map_dir}/stats.json: no entry for image {name!r}")
-            return entry
+        if self.map_stats is not None and name in self.map_stats["images"]:
+            return self.map_stats["images"][name]
+        # Not in the map (left out of the build, e.g. by RIR): the map's configuration's numbers.
         return image_counters(self.stages(name, self.map_config).result())
+
+    def in_map_stats(self, name: str) -> bool:
+        return self.map_stats is None or name in self.map_stats["images"]
 
     def reference_view(self, name: str, config: BuildConfig, preview: bool = False) -> ReferenceView:
         """Recompute what depends on config, reusing the caches. Raises LimlocError on bad params."""
@@ -452,6 +510,14 @@ class ViewerModel:
     def map_ready(self) -> bool:
         return self._localizer is not None
 
+    def map_images(self) -> dict | None:
+        """The map's per-image stats.json entries (--map, or the map the viewer built), None before there is one."""
+        if self.map_stats is not None:
+            return self.map_stats["images"]
+        if self.map_dir is not None and (self.map_dir / "stats.json").is_file():
+            return read_map_stats(self.map_dir)[0]["images"]
+        return None
+
     def localizer_map(self):
         """The loaded map's LocalizationMap (None while no map is loaded or built)."""
         return self._lmap
@@ -495,8 +561,10 @@ class ViewerModel:
         v = self.queries[name]
         return self.localize_image(name, v.load_image(grayscale=True), v.camera, v.pose)
 
-    def localize_image(self, name: str, image: np.ndarray, camera: Camera, gt: Pose | None = None) -> Localization:
-        """Any image (an upload): the Localizer's result, and its error when ``gt`` is given."""
+    def localize_image(self, name: str, image: np.ndarray, camera: Camera, gt: Pose | None = None,
+                       uploaded: bool = False) -> Localization:
+        """Any image (uploaded: a photo that is not a dataset query): the Localizer's result, and its
+        error when ``gt`` is given."""
         loc = self.localizer()
         t0 = time.perf_counter()
         res, _ = loc.localize_image(name, image, camera, gt)
@@ -504,7 +572,7 @@ class ViewerModel:
         if res.pose is not None and gt is not None:
             t, r = pose_error(res.pose, gt)
             err = (100.0 * t, r)
-        return Localization(name, res, camera, err, time.perf_counter() - t0)
+        return Localization(name, res, camera, err, time.perf_counter() - t0, uploaded)
 
 
 DEFAULT_UPLOAD_FOV_DEG = 60.0  # horizontal; a typical phone or webcam photo
@@ -557,5 +625,5 @@ def edit_config(config: BuildConfig, mode: str, hpr_exponent: float, s_min: floa
 
 __all__ = [
     "COUNTERS", "MODES", "KeypointInfo", "Localization", "ReferenceView", "RIRParams", "ViewerModel",
-    "camera_scale", "counter_diffs", "decode_upload", "edit_config", "fov_aspect", "upload_camera",
+    "SORT_KEYS", "camera_scale", "counter_diffs", "decode_upload", "rank_references", "reference_table_md", "edit_config", "fov_aspect", "upload_camera",
 ]

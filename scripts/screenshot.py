@@ -1,10 +1,12 @@
 """Regenerate docs/screenshot.png: the viewer on the embedded demo scene, in headless chromium.
 
     .venv/bin/python scripts/screenshot.py [--out docs/screenshot.png] [--query NAME]
+    .venv/bin/python scripts/screenshot.py --dataset out/cache/7scenes-redkitchen --map out/real-map \
+        --no-query --out docs/keypoint-ray.png
 
-Starts the viewer on a free loopback port, selects a reference and a keypoint, localizes one
-query (the map is built into out/cache/viewer on the first run), and saves the browser window.
-Only loopback requests leave the browser.
+Starts the viewer on a free loopback port (on the demo scene by default), selects a reference and a
+keypoint, localizes one query (the demo map is built into out/cache/viewer on the first run), and
+saves the browser window. Only loopback requests leave the browser.
 """
 
 from __future__ import annotations
@@ -31,6 +33,11 @@ def free_port() -> int:
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--out", type=Path, default=REPO / "docs" / "screenshot.png")
+    p.add_argument("--dataset", default=None, help="dataset (default: the embedded demo scene)")
+    p.add_argument("--map", default=None, help="map to open as built")
+    p.add_argument("--no-query", action="store_true", help="do not localize a query")
+    p.add_argument("--keypoint", type=int, default=None, help="keypoint to pick (default: a lifted one)")
+    p.add_argument("--max-points", type=int, default=None, help="the viewer's point budget")
     p.add_argument("--reference", default=None, help="reference image to select (default: the fourth)")
     p.add_argument("--query", default=None, help="query to localize (default: the first)")
     p.add_argument("--chromium", default="/usr/bin/chromium")
@@ -40,18 +47,22 @@ def main(argv=None) -> int:
 
     from limloc_viewer.app import ViewerApp
 
-    app = ViewerApp(None, port=free_port(), cache_dir=REPO / "out" / "cache" / "viewer")
+    extra = {} if args.max_points is None else {"max_points": args.max_points}
+    app = ViewerApp(args.dataset, map_dir=args.map, port=free_port(), cache_dir=REPO / "out" / "cache" / "viewer",
+                    prepare=not args.no_query, **extra)
     try:
         refs, queries = list(app.model.refs), list(app.model.queries)
         app.gui.reference.value = args.reference or refs[min(3, len(refs) - 1)]
-        if queries:
+        if queries and not args.no_query:
             app.gui.query.value = args.query or queries[0]
             app.localize_selected()
         app.wait_idle(900)
         app.sync()
         rv = app.state.view
         lifted = [int(i) for i in rv.stages.lift.lifted.nonzero()[0]]
-        if lifted:
+        if args.keypoint is not None:
+            app.gui.keypoint.value = args.keypoint
+        elif lifted:
             app.gui.keypoint.value = lifted[len(lifted) // 2]
         with sync_playwright() as pw:
             browser = pw.chromium.launch(executable_path=args.chromium, headless=True, args=CHROMIUM_ARGS)

@@ -14,7 +14,11 @@ def register(sub) -> None:
                         "first Localize (cached)")
     p.add_argument("--host", default="127.0.0.1", help="address to listen on (default: loopback only)")
     p.add_argument("--port", type=int, default=8080)
-    p.add_argument("--max-points", type=int, default=300_000, help="display budget of cloud points")
+    p.add_argument("--max-points", type=int, default=30_000,
+                   help="display budget of cloud points (default 30,000: keeps a software-WebGL browser at "
+                        "interactive frame rates; a GPU browser takes millions)")
+    p.add_argument("--max-frustum-points", type=int, default=30_000,
+                   help="display budget of the selected reference's frustum points (visible / removed)")
     p.add_argument("--cache-dir", default=None, help="where built maps are cached (default ~/.cache/limloc/viewer)")
     p.set_defaults(func=run)
 
@@ -30,7 +34,8 @@ def serve_viewer(dataset, map_dir=None, host: str = "127.0.0.1", port: int = 808
 def run(args) -> int:
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     app = serve_viewer(args.dataset, map_dir=args.map_dir, host=args.host, port=args.port, block=False,
-                       max_points=args.max_points, cache_dir=args.cache_dir)
+                       max_points=args.max_points, max_frustum_points=args.max_frustum_points,
+                       cache_dir=args.cache_dir)
     print(f"viewer: open {app.url} (Ctrl-C to stop)", flush=True)
     try:
         import threading

@@ -162,3 +162,23 @@ def test_map_of_another_dataset_is_refused(built, demo_dataset, tmp_path):
     ds = small_dataset(demo_dataset, tmp_path / "small", names, with_depth=False)
     with pytest.raises(LimlocError, match="not a reference of"):
         model_mod.ViewerModel(ds, map_dir=built[0])
+
+
+def test_reference_table_is_worst_first(app, built):
+    _, stats, _ = built
+    images = stats["images"]
+    app.gui.sort_by.value = "lift ratio"
+    order = list(app.gui.reference.options)
+    assert sorted(order) == sorted(app.model.refs)
+    ratios = [images[n]["lift_ratio"] for n in order]
+    assert ratios == sorted(ratios)
+    worst = order[0]
+    assert f"| {worst} | {100 * images[worst]['lift_ratio']:.1f} |" in app.gui.table.content
+    app.gui.sort_by.value = "lift error median"
+    errs = [images[n]["lift_error_m"]["median"] for n in app.gui.reference.options]
+    assert errs == sorted(errs, reverse=True)
+    app.gui.reference.value = app.gui.reference.options[0]  # selecting from the ranked list
+    app.sync()
+    assert app.state.view.name == app.gui.reference.options[0]
+    app.gui.sort_by.value = "name"
+    assert list(app.gui.reference.options) == sorted(app.model.refs)

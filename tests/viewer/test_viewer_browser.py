@@ -104,8 +104,9 @@ def choose(page, label: str, option: str) -> None:
     box = page.locator(
         f"xpath=//label[normalize-space()='{label}']/ancestor::div[contains(@class,'mantine-Flex-root')][1]"
         "//input")
-    box.first.click()
-    page.get_by_role("option", name=option, exact=True).click()
+    box.first.scroll_into_view_if_needed()
+    box.first.click(timeout=120_000)  # a busy software-WebGL page is slow to settle
+    page.get_by_role("option", name=option, exact=True).click(timeout=120_000)
 
 
 def test_page_connects(page):
@@ -211,11 +212,11 @@ def test_upload_a_photo_localizes_it(page, app):
     q = next(iter(app.model.queries.values()))
     type_value(page, "Photo focal (px)", round(q.camera.focal_lengths[0], 3))
     page.locator("input[type=file]").first.set_input_files(str(q.image_path))
-    readout = page.locator("p", has_text=re.compile(rf"query {re.escape(q.image_path.name)}: "))
+    readout = page.locator("p", has_text=re.compile(rf"photo {re.escape(q.image_path.name)}: "))
     readout.first.wait_for(timeout=120_000)
     assert "localized" in readout.first.inner_text()
     loc = app.state.localization
-    assert loc.name == q.image_path.name and loc.pose is not None
+    assert loc.uploaded and loc.name == q.image_path.name and loc.pose is not None
     t, r = pose_error(loc.pose, q.pose)
     assert t < 0.05 and r < 2.0, (t, r)
 

@@ -135,3 +135,44 @@ def test_view_command_is_registered():
 
     args = build_parser().parse_args(["view", "--port", "0"])
     assert args.dataset is None and args.host == "127.0.0.1" and args.func.__module__ == "limloc.commands.view"
+
+
+def test_image_plane_and_click_pixel_round_trip(fresh):
+    """A ray through a pixel meets the inspector's image plane at that pixel; the plane is where the
+    camera's image is at that depth (its centre on the principal ray, its size the image's)."""
+    draw = viewer.draw
+    v = next(iter(fresh.model.refs.values()))
+    cam, pose, d = v.camera, v.pose, 0.7
+    for uv in ([10.0, 20.0], [cam.width - 3.2, cam.height - 1.7], [cam.width / 2, cam.height / 3]):
+        ray = cam.unproject(np.array([uv]))[0] @ pose.R  # world direction
+        got = draw.ray_pixel(cam, pose, d, pose.center, ray)
+        np.testing.assert_allclose(got, uv, atol=1e-6)
+    assert draw.ray_pixel(cam, pose, d, pose.center, -pose.viewing_direction) is None  # behind
+    _, pos, w, h = draw.image_plane(cam, pose, d)
+    np.testing.assert_allclose(w / h, cam.width / cam.height * cam.focal_lengths[1] / cam.focal_lengths[0])
+    centre = pose.transform(pos[None])[0]
+    assert abs(centre[2] - d) < 1e-9
+
+
+def test_click_on_the_inspector_picks_the_keypoint(fresh):
+    rv = fresh.state.view
+    v = fresh.model.refs[rv.name]
+    k = len(rv.features) // 3
+    ray = v.camera.unproject(rv.features.keypoints[k:k + 1].astype(np.float64))[0] @ v.pose.R
+    fresh.pick_pixel(rv.name, v.pose.center, ray)
+    assert int(fresh.gui.keypoint.value) == k
+    assert f"keypoint **{k}**" in fresh.gui.keypoint_info.content
+
+
+def test_inspector_layers(fresh):
+    for layer in viewer.draw.LAYERS:
+        fresh.gui.layer.value = layer
+        fresh.sync()
+        assert fresh.state.panel_key[3] == layer and fresh.gui.status.content == ""
+        assert ("ground truth" in fresh.gui.colour_bar.content) == (layer == "depth error")
+    fresh.gui.layer.value = "photo"
+    fresh.gui.show_keypoints.value = False
+    with_kp = viewer.draw.compose_panel(fresh.state.layers[1], 0.0, None, "photo", True)
+    without = viewer.draw.compose_panel(fresh.state.layers[1], 0.0, None, "photo", False)
+    assert (with_kp != without).any() and (without == fresh.state.layers[1].image).all()
+    fresh.gui.show_keypoints.value = True
