@@ -16,7 +16,6 @@ assets/demo_scene).
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import statistics
 import sys
@@ -26,6 +25,7 @@ from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
+sys.path.insert(0, str(REPO / "benchmarks"))
 REAL = REPO / "out" / "cache" / "7scenes-redkitchen"
 DEMO = REPO / "assets" / "demo_scene"
 
@@ -73,7 +73,8 @@ def main(argv=None) -> int:
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--reference", default=None, help="reference image to view (default: the first)")
     p.add_argument("--no-rir", action="store_true", help="skip RIR (its metrics need every image's features)")
-    p.add_argument("--out", type=Path, default=REPO / "out" / "bench" / "viewer_latency.json")
+    p.add_argument("--out", type=Path, default=REPO / "benchmarks" / "results" / "viewer_latency",
+                   help="writes OUT.json and OUT.md")
     args = p.parse_args(argv)
 
     from limloc_viewer.app import ViewerApp
@@ -120,6 +121,10 @@ def main(argv=None) -> int:
                  "first_redraw_s_median": round(statistics.median(opens), 4), "first_redraw_s_max": round(max(opens), 4),
                  "exact_result_s_median": round(statistics.median(opens), 4), "previews": 0}]
         for label, handle, values in sweeps:
+            # Each control's sweep starts from the map as built, as a user's first edit does.
+            app.reset_to_map()
+            app.wait_idle(600)
+            app.sync()
             firsts, fulls, previews = [], [], 0
             for v in values:
                 a, b, pv = time_change(app, handle, v)
@@ -132,12 +137,8 @@ def main(argv=None) -> int:
                 "exact_result_s_median": round(statistics.median(fulls), 4), "previews": previews,
             })
         app.stop()
-    print()
-    print(f"{'control':<20} {'n':>2} {'first redraw med':>17} {'max':>7} {'exact result med':>17} {'previews':>8}")
-    for r in rows:
-        print(f"{r['control']:<20} {r['changes']:>2} {r['first_redraw_s_median']:>16.3f}s {r['first_redraw_s_max']:>6.3f}s "
-              f"{r['exact_result_s_median']:>16.3f}s {r['previews']:>8}")
-    args.out.parent.mkdir(parents=True, exist_ok=True)
+    from report import write_report
+
     result = {
         "map": str(args.map) if args.map else None,
         "dataset": str(args.dataset or ("7scenes import" if (REAL / "reference").is_dir() else f"demo geometry, {args.points} points")),
@@ -145,8 +146,17 @@ def main(argv=None) -> int:
         "preview_points": m.preview_points, "display_points": len(m.display_idx), "startup_s": round(startup, 2),
         "cpus": os.cpu_count(), "load_average": os.getloadavg(), "rows": rows,
     }
-    args.out.write_text(json.dumps(result, indent=1))
-    print(f"\nwrote {args.out}")
+    md = [f"# Viewer server latency: {result['dataset']}, {len(m.xyz):,} points", "",
+          f"Reference {rv.name} ({rv.counters['frustum_points']:,} frustum points, previews on "
+          f"{m.preview_points:,}); {os.cpu_count()} CPUs, load {os.getloadavg()[0]:.2f}, {time.strftime('%Y-%m-%d')}; "
+          f"`.venv/bin/python benchmarks/viewer_latency.py{' --map ' + str(args.map) if args.map else ''}"
+          f"{' --no-rir' if args.no_rir else ''}`. Each control's sweep starts from the map as built.", "",
+          "| control | changes | first redraw median (s) | max (s) | exact result median (s) | previews |",
+          "|---|---|---|---|---|---|"]
+    for r in rows:
+        md.append(f"| {r['control']} | {r['changes']} | {r['first_redraw_s_median']:.3f} | {r['first_redraw_s_max']:.3f} "
+                  f"| {r['exact_result_s_median']:.3f} | {r['previews']} |")
+    write_report(str(args.out) + ".json", str(args.out) + ".md", result, "\n".join(md) + "\n")
     return 0
 
 

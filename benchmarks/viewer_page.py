@@ -6,12 +6,15 @@ For each display budget (``--budgets``: the viewer's --max-points for the cloud 
 --max-frustum-points for the selected reference's frustum points), starts the viewer, opens the page in Debian's chromium
 (SwiftShader WebGL, only loopback reachable) and measures, in the page:
 
-* frame time: intervals between ``requestAnimationFrame`` callbacks over ``--seconds`` while the
-  3D view is orbited by a dragged mouse; the mean interval and the 90th percentile are reported
-  (the median is not: frames without a redraw are short);
+* orbit frames: intervals between ``requestAnimationFrame`` callbacks over ``--seconds`` while the
+  3D view is orbited by a dragged mouse (viser lowers the resolution while the camera moves); the
+  mean interval and the 90th percentile are reported (the median is not: frames without a redraw
+  are short);
+* redraws at rest: the same while a 1 mm sphere is moved every 50 ms, so that the page redraws the
+  whole scene at full resolution, as it does after an edit;
 * slider change: from typing a new HPR exponent into the page to the page's "visible points"
-  counter showing the server's exact result for it (the preview's number counts too, then the
-  exact one is waited for).
+  counter showing the server's exact result for it (the page's clock, from a MutationObserver),
+  and when the server had that result; medians over three values.
 
 Writes a JSON report and a markdown table (benchmarks/results/viewer_page.{json,md} by default).
 Without --dataset it uses the real import at out/cache/7scenes-redkitchen (and --map out/real-map
@@ -22,22 +25,20 @@ from __future__ import annotations
 
 import argparse
 import os
-import re
 import socket
 import statistics
 import sys
+import threading
 import time
 from pathlib import Path
-from urllib.parse import urlparse
+
+import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(REPO / "benchmarks"))
 REAL = REPO / "out" / "cache" / "7scenes-redkitchen"
 REAL_MAP = REPO / "out" / "real-map"
-CHROMIUM_ARGS = ["--no-sandbox", "--disable-gpu", "--disable-background-networking", "--disable-component-update",
-                 "--disable-sync", "--no-first-run"]
-
 RAF_JS = """async (ms) => {
   const t = [];
   const end = performance.now() + ms;
@@ -49,50 +50,45 @@ RAF_JS = """async (ms) => {
 }"""
 
 
+SLIDER_VALUES = (2.5, 3.5, 3.0)
+# Records (Date.now(), text) each time the "visible points" counter's text changes.
+WATCH_JS = """() => {
+  window.__vp = [];
+  let last = null;
+  new MutationObserver(() => {
+    const li = [...document.querySelectorAll("li")].find(e => e.textContent.startsWith("visible points"));
+    const text = li ? li.textContent : null;
+    if (text !== last) { last = text; window.__vp.push([Date.now(), text]); }
+  }).observe(document.body, {subtree: true, childList: true, characterData: true});
+}"""
+
+
 def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
 
 
-def li_number(page, prefix: str):
-    for t in page.locator("li", has_text=prefix).all_inner_texts():
-        m = re.match(rf"\W*{re.escape(prefix)}:\s*([\d,]+)", t)
-        if m:
-            return int(m.group(1).replace(",", ""))
-    return None
-
-
-def wait_for(pred, timeout: float):
-    t0 = time.monotonic()
-    while time.monotonic() - t0 < timeout:
-        v = pred()
-        if v:
-            return v
-        time.sleep(0.05)
-    return None
-
-
 def measure(ds: Path, map_dir: Path | None, max_points: int, max_frustum: int, seconds: float, chromium: str) -> dict:
     from playwright.sync_api import sync_playwright
 
     from limloc_viewer.app import ViewerApp
+    from limloc_viewer.page import CHROMIUM_ARGS, block_non_loopback, li_number, type_value, wait_until
 
+    # As `limloc view` starts: thumbnails on the frustums (prepare), the map opened as built.
     app = ViewerApp(ds, map_dir=map_dir, port=free_port(), max_points=max_points, max_frustum_points=max_frustum,
-                    prepare=False,
                     cache_dir=REPO / "out" / "cache" / "viewer")
     try:
         app.wait_idle(600)
         app.sync()
         with sync_playwright() as pw:
-            browser = pw.chromium.launch(executable_path=chromium, headless=True, args=CHROMIUM_ARGS)
+            browser = pw.chromium.launch(executable_path=chromium, headless=True, args=list(CHROMIUM_ARGS))
             page = browser.new_page(viewport={"width": 1400, "height": 900})
-            page.route("**/*", lambda r: r.continue_() if urlparse(r.request.url).hostname in ("127.0.0.1", "localhost")
-                       else r.abort())
+            page.route("**/*", block_non_loopback)
             t0 = time.perf_counter()
             page.goto(app.url)
             want = app.state.view.counters["visible_points"]
-            wait_for(lambda: li_number(page, "visible points") == want, 300)
+            wait_until(lambda: li_number(page, "visible points") == want, 300, poll=0.05)
             first_counters = time.perf_counter() - t0
             canvas = page.locator("canvas").first.bounding_box(timeout=120_000)
             cx, cy = canvas["x"] + canvas["width"] / 2, canvas["y"] + canvas["height"] / 2
@@ -107,20 +103,51 @@ def measure(ds: Path, map_dir: Path | None, max_points: int, max_frustum: int, s
             page.mouse.up()
             stamps = handle.json_value()
             frames = [b - a for a, b in zip(stamps, stamps[1:])]
-            # Slider: type a value, wait for the exact count in the page.
-            box = page.locator(
-                "xpath=//label[normalize-space()='HPR exponent']/ancestor::div[contains(@class,'mantine-Flex-root')][1]"
-                "//input[contains(@class,'mantine-NumberInput-input')]")
-            t1 = time.perf_counter()
-            box.fill("2.5")
-            box.press("Enter")
+            # Redraws at rest, at full resolution (viser lowers it while the camera moves): a 1 mm
+            # sphere moved every 50 ms makes the page redraw the whole scene as an edit does.
+            lo = np.asarray(app.model.extent[0], np.float64)
+            dot = app.server.scene.add_icosphere("/benchmark/redraw", radius=1e-3, color=(0, 0, 0),
+                                                 position=tuple(lo))
+            stop = threading.Event()
 
-            def exact():
-                rv = app.state.view
-                return (rv.config.visibility.hpr_exponent == 2.5 and not rv.preview
-                        and li_number(page, "visible points") == rv.counters["visible_points"])
-            ok = wait_for(exact, 300)
-            slider = time.perf_counter() - t1 if ok else None
+            def poke():
+                i = 0
+                while not stop.is_set():
+                    i += 1
+                    dot.position = tuple(lo + 1e-4 * (i % 2))
+                    stop.wait(0.05)
+            threading.Thread(target=poke, daemon=True).start()
+            stamps = page.evaluate(f"({RAF_JS})({int(seconds * 1000)})")
+            stop.set()
+            dot.remove()
+            redraws = [b - a for a, b in zip(stamps, stamps[1:])]
+            time.sleep(2)
+            # Slider: type a value; the page's own clock says when its counter showed the exact result
+            # (a MutationObserver, so polling from here does not add its own delay).
+            page.evaluate(WATCH_JS)
+            sliders, servers = [], []
+            for value in SLIDER_VALUES:
+                page.evaluate("() => { window.__vp = []; }")
+                server = []
+
+                def exact_on_server():
+                    rv = app.state.view
+                    return rv.config.visibility.hpr_exponent == value and not rv.preview
+
+                def watch():  # the server's time, even while typing into a busy page blocks here
+                    if wait_until(exact_on_server, 300, poll=0.01):
+                        server.append(time.time() - t1)
+                t1 = time.time()
+                threading.Thread(target=watch, daemon=True).start()
+                type_value(page, "HPR exponent", value)
+                if not wait_until(lambda: exact_on_server() and server and li_number(page, "visible points")
+                                  == app.state.view.counters["visible_points"], 300, poll=0.05):
+                    break
+                want = f"visible points: {app.state.view.counters['visible_points']:,}"
+                shown = [t for t, text in page.evaluate("() => window.__vp") if text and text.startswith(want)]
+                sliders.append(shown[0] / 1000.0 - t1)
+                servers.append(server[0])
+                time.sleep(2)
             browser.close()
         rv = app.state.view
         return {
@@ -130,7 +157,11 @@ def measure(ds: Path, map_dir: Path | None, max_points: int, max_frustum: int, s
             "page_first_counters_s": round(first_counters, 2),
             "frames": len(frames), "frame_ms_mean": round(statistics.mean(frames), 1) if frames else None,
             "frame_ms_p90": round(sorted(frames)[int(0.9 * (len(frames) - 1))], 1) if frames else None,
-            "slider_to_page_s": None if slider is None else round(slider, 2),
+            "redraw_ms_mean": round(statistics.mean(redraws), 1) if redraws else None,
+            "redraw_ms_p90": round(sorted(redraws)[int(0.9 * (len(redraws) - 1))], 1) if redraws else None,
+            "slider_changes": len(sliders),
+            "slider_to_page_s": round(statistics.median(sliders), 2) if sliders else None,
+            "slider_server_exact_s": round(statistics.median(servers), 2) if servers else None,
         }
     finally:
         app.stop()
@@ -140,7 +171,7 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--dataset", type=Path, default=None)
     p.add_argument("--map", type=Path, default=None)
-    p.add_argument("--budgets", nargs="+", default=["30000:30000", "60000:20000", "100000:100000", "300000:300000"])
+    p.add_argument("--budgets", nargs="+", default=["20000:10000", "30000:30000", "100000:100000"])
     p.add_argument("--seconds", type=float, default=8.0)
     p.add_argument("--chromium", default="/usr/bin/chromium")
     p.add_argument("--out", type=Path, default=REPO / "benchmarks" / "results" / "viewer_page")
@@ -158,16 +189,23 @@ def main(argv=None) -> int:
         except Exception as e:  # the page froze: that is the measurement
             r = {"max_points": n, "max_frustum_points": nf, "cloud_points_drawn": None, "frustum_points": None,
                  "page_first_counters_s": None, "frames": 0, "frame_ms_mean": None, "frame_ms_p90": None,
-                 "slider_to_page_s": None, "error": f"{e.__class__.__name__}: {str(e).splitlines()[0]}"}
+                 "redraw_ms_mean": None, "redraw_ms_p90": None,
+                 "slider_to_page_s": None, "slider_server_exact_s": None, "error": f"{e.__class__.__name__}: {str(e).splitlines()[0]}"}
         print(r, flush=True)
         rows.append(r)
-    md = ["| cloud budget | frustum budget | frustum points | first counters (s) | frame mean (ms) | frame p90 (ms) "
-          "| slider -> page (s) |", "|---|---|---|---|---|---|---|"]
+    md = [f"# Viewer page in headless Chromium (SwiftShader WebGL, 1400x900): {ds.name}", "",
+          f"{os.cpu_count()} CPUs, load {os.getloadavg()[0]:.2f}, {time.strftime('%Y-%m-%d')}; "
+          "`.venv/bin/python benchmarks/viewer_page.py`", "",
+          "| cloud budget | frustum budget | frustum points | first counters (s) | orbit frame mean (ms) | p90 (ms) "
+          "| redraw at rest mean (ms) | p90 (ms) | slider -> server exact (s) | slider -> page (s) |",
+          "|---|---|---|---|---|---|---|---|---|---|"]
     fmt = lambda x: "–" if x is None else f"{x:,}" if isinstance(x, int) else str(x)  # noqa: E731
     for r in rows:
         md.append(f"| {r['max_points']:,} | {r['max_frustum_points']:,} | {fmt(r['frustum_points'])} | "
                   f"{fmt(r['page_first_counters_s'])} | {fmt(r['frame_ms_mean'])} | {fmt(r['frame_ms_p90'])} | "
-                  f"{fmt(r['slider_to_page_s'])} |" + (f" {r['error']}" if r.get("error") else ""))
+                  f"{fmt(r['redraw_ms_mean'])} | {fmt(r['redraw_ms_p90'])} | "
+                  f"{fmt(r['slider_server_exact_s'])} | {fmt(r['slider_to_page_s'])} |"
+                  + (f" {r['error']}" if r.get("error") else ""))
     report = {"dataset": str(ds), "map": None if map_dir is None else str(map_dir), "cpus": os.cpu_count(),
               "load_average": os.getloadavg(), "rows": rows}
     write_report(str(args.out) + ".json", str(args.out) + ".md", report, "\n".join(md) + "\n")

@@ -32,7 +32,9 @@ from .model import (COUNTERS, DEFAULT_CLOUD_POINTS, DEFAULT_FRUSTUM_POINTS, DEFA
 log = logging.getLogger("limloc_viewer")
 
 DEMO_SCENE = Path(__file__).resolve().parents[1] / "assets" / "demo_scene"
-THUMBNAIL_LIMIT = 400  # more references than this: frustums without thumbnails (start-up time, memory)
+# More references than this: frustums without thumbnails. Each textured frustum costs about 3 ms
+# per frame in software WebGL (113 of them double the 7-Scenes map's frame time); a GPU takes hundreds.
+DEFAULT_MAX_THUMBNAILS = 40
 
 
 @dataclass
@@ -42,6 +44,7 @@ class Gui:
     status: viser.GuiMarkdownHandle
     scene_info: viser.GuiMarkdownHandle
     show_cloud: viser.GuiCheckboxHandle
+    show_frustums: viser.GuiCheckboxHandle
     show_hidden: viser.GuiCheckboxHandle
     show_shell: viser.GuiCheckboxHandle
     reference: viser.GuiDropdownHandle
@@ -92,8 +95,11 @@ def build_gui(server: viser.ViserServer, model: ViewerModel) -> Gui:
         scene_info = g.add_markdown("")
         g.add_markdown(draw.scene_legend_md())
         show_cloud = g.add_checkbox("Show cloud", True)
+        show_frustums = g.add_checkbox("Show frustums", True, hint="every reference and query; the selected "
+                                       "reference's stays")
         show_hidden = g.add_checkbox("Show removed", True, hint="frustum points removed by visibility")
-        show_shell = g.add_checkbox("Show shell", True, hint="the shell-compressed cloud, drawn around the camera")
+        # Off by default: tens of thousands of points near the 3D camera are costly in software WebGL.
+        show_shell = g.add_checkbox("Show shell", False, hint="the shell-compressed cloud, drawn around the camera")
     with g.add_folder("References", expand_by_default=False):
         sort_by = g.add_dropdown("Sort by", list(SORT_KEYS), initial_value="lift ratio",
                                  hint="worst first; the Reference dropdown follows this order")
@@ -144,7 +150,7 @@ def build_gui(server: viser.ViserServer, model: ViewerModel) -> Gui:
         upload = g.add_upload_button("Localize a photo", mime_type="image/*",
                                      hint="a JPEG or PNG that is not in the dataset")
         localize_info = g.add_markdown("" if model.queries else "the dataset has no queries")
-    return Gui(status, scene_info, show_cloud, show_hidden, show_shell, reference, sort_by, table, built_state, reset, view_from,
+    return Gui(status, scene_info, show_cloud, show_frustums, show_hidden, show_shell, reference, sort_by, table, built_state, reset, view_from,
                counters, panel, legend, layer, show_keypoints, colour_bar, blend, mode, hpr_exponent, s_min, s_max, max_px, keypoint, pixel, nearest,
                keypoint_info, cell_size, cos_threshold, min_inliers, min_overlap, rir_compute, rir_info, query,
                localize, upload_focal, upload_fov, upload, localize_info)
@@ -220,7 +226,7 @@ class ViewerApp:
     def __init__(self, dataset_path=None, map_dir=None, host: str = "127.0.0.1", port: int = 8080,
                  max_points: int = DEFAULT_CLOUD_POINTS, cache_dir=None, build_map: bool | None = None,
                  prepare: bool = True, preview_points: int | None = None,
-                 max_frustum_points: int = DEFAULT_FRUSTUM_POINTS):
+                 max_frustum_points: int = DEFAULT_FRUSTUM_POINTS, max_thumbnails: int = DEFAULT_MAX_THUMBNAILS):
         """prepare: at start, draw thumbnails and prepare the map for localization (build_map: None =
         for the demo scene only), on a worker thread. RIR metrics are computed when asked for."""
         dataset_path = Path(dataset_path) if dataset_path is not None else DEMO_SCENE
@@ -228,7 +234,11 @@ class ViewerApp:
         self.model = ViewerModel(dataset_path, map_dir, max_points, cache_dir, max_frustum_points=max_frustum_points,
                                  **extra)
         self.state = Drawn()
+        if max_thumbnails < 0:
+            raise LimlocError(f"--max-thumbnails must be 0 or more, got {max_thumbnails}")
+        self.max_thumbnails = int(max_thumbnails)
         self._full: ReferenceView | None = None  # the latest full-resolution result from the worker
+        self._exact: ReferenceView | None = None  # the latest exact result drawn
         self._lock = threading.Lock()
         self._pending = threading.Event()
         # Start-up work and RIR metrics share one worker: the map (when built) goes first, so RIR
@@ -276,7 +286,7 @@ class ViewerApp:
     def _wire_callbacks(self) -> None:
         g = self.gui
         g.reference.on_update(lambda _: self._reset_keypoint())
-        for h in (g.show_cloud, g.show_hidden, g.show_shell, g.reference, g.blend, g.layer, g.show_keypoints,
+        for h in (g.show_cloud, g.show_frustums, g.show_hidden, g.show_shell, g.reference, g.blend, g.layer, g.show_keypoints,
                   g.mode, g.hpr_exponent,
                   g.s_min, g.s_max, g.max_px, g.keypoint, g.cell_size, g.cos_threshold, g.min_inliers,
                   g.min_overlap):
@@ -377,10 +387,23 @@ class ViewerApp:
     def _sync_locked(self) -> None:
         t0 = time.perf_counter()
         messages: list[str] = []
+        scene: list = []
         try:
+            # GUI first, the 3D scene after, as two message windows: the client applies a window of
+            # GUI messages at once, while one that touches the scene waits for a WebGL frame (about
+            # half a second each in software WebGL), so the counters do not wait for the redraw.
             with self.server.atomic():
-                self._sync_reference(messages)
+                self._sync_reference(messages, scene)
                 self._sync_rir(messages)
+            if scene:
+                self.server.flush()
+                t1 = time.perf_counter()
+                with self.server.atomic():
+                    for draw_node in scene:
+                        draw_node()
+                if self.state.view is not None:
+                    self.state.view.timings["draw"] = time.perf_counter() - t1
+            with self.server.atomic():
                 self._sync_frustum_colors()
         except Exception as e:  # a bug must not take the server down: show it, log it
             log.exception("viewer update failed")
@@ -409,7 +432,8 @@ class ViewerApp:
     def view_key(self) -> tuple[str, BuildConfig]:
         return self.gui.reference.value, self.view_config()
 
-    def _sync_reference(self, messages: list[str]) -> None:
+    def _sync_reference(self, messages: list[str], scene: list) -> None:
+        """The selected reference's GUI, now; its 3D nodes as calls appended to ``scene``."""
         g, st = self.gui, self.state
         try:
             name, config = self.view_key()
@@ -423,29 +447,28 @@ class ViewerApp:
                 if full is not None and (full.name, full.config) == (name, config):
                     rv = full  # computed by the worker, with its own timings
                 else:
-                    rv = self.model.reference_view(name, config, self._needs_preview(name, config))
+                    preview = self._needs_preview(name, config)
+                    if preview:
+                        # The exact result starts now, on the worker, beside the preview.
+                        self._full_jobs.submit(self._full_resolution_job, name, config)
+                    rv = self.model.reference_view(name, config, preview)
             except LimlocError as e:
                 messages.append(f"{e} (showing the last valid result)")
                 rv = None
             if rv is not None:
-                t0 = time.perf_counter()
-                self._draw_visibility(rv)
+                if not rv.preview:
+                    scene.append(lambda rv=rv: self._draw_visibility(rv))
+                    self._exact = rv
                 st.view = rv
-                rv.timings["draw"] = time.perf_counter() - t0
-                st.panel_key = st.keypoint_key = st.toggles = None
-                if rv.preview:
-                    self._full_jobs.submit(self._full_resolution_job, name, config)
+                st.panel_key = st.keypoint_key = None
         rv = st.view
         if rv is None:
             return
         if (rv.name, rv.config) == (name, config) and rv.counters["visible_points"] == 0:
             messages.append(f"{rv.name}: empty visible set ({rv.counters['frustum_points']} frustum points)")
-        toggles = (g.show_cloud.value, g.show_hidden.value, g.show_shell.value)
+        toggles = (g.show_cloud.value, g.show_hidden.value, g.show_shell.value, g.show_frustums.value, rv.name)
         if toggles != st.toggles:
-            self._cloud.visible = toggles[0]
-            for node, on in ((self._hidden, toggles[1]), (self._shell, toggles[2])):
-                if node is not None:
-                    node.visible = on
+            scene.append(lambda rv=rv: self._sync_toggles(rv, toggles))
             st.toggles = toggles
         kp = int(g.keypoint.value)
         if kp >= len(rv.features):
@@ -456,18 +479,22 @@ class ViewerApp:
             if st.layers is None or st.layers[0] is not rv:
                 v = self.model.refs[rv.name]
                 gt = self.model.depth(v) if v.depth_path is not None else None
+                # A preview's fates come from a sparse image: keep the exact ones drawn until its own follow.
+                fates = (self._exact.fates if rv.preview and self._exact is not None and self._exact.name == rv.name
+                         else rv.fates)
                 st.layers = (rv, draw.panel_layers(self.model.image(rv.name), rv.stages.vimg.depth,
-                                                   rv.features.keypoints, rv.fates, gt))
+                                                   rv.features.keypoints, fates, gt))
             if g.layer.value not in st.layers[1].layers:
                 messages.append(f"{rv.name}: no depth ground truth, so no '{g.layer.value}' layer")
             img = draw.compose_panel(st.layers[1], float(g.blend.value), kp if kp >= 0 else None, g.layer.value,
                                      bool(g.show_keypoints.value))
             g.panel.image = img
-            self._draw_inspector(rv, img)
+            if not rv.preview:
+                scene.append(lambda rv=rv, img=img: self._draw_inspector(rv, img))
             g.colour_bar.content = draw.colour_bar_md(st.layers[1], g.layer.value)
             st.panel_key = panel_key
-        if (id(rv), kp) != st.keypoint_key:
-            self._draw_keypoint(rv, kp)
+        if (id(rv), kp) != st.keypoint_key and not rv.preview:
+            scene.append(lambda rv=rv, kp=kp: self._draw_keypoint(rv, kp))
             st.keypoint_key = (id(rv), kp)
         g.counters.content = self._counters_md(rv)
         g.built_state.content = self._built_state_md(rv)
@@ -478,11 +505,11 @@ class ViewerApp:
         t = rv.timings
         steps = ", ".join(f"{k} {1000 * t[k]:.0f} ms" for k in ("features", "visibility", "render", "lift", "draw")
                           if k in t)
+        if rv.preview:
+            return self._preview_md(rv)
         shown = rv.baseline if rv.as_built else rv.counters
         diffs = {} if rv.as_built else counter_diffs(rv.counters, rv.baseline)
         lines = []
-        if rv.preview:
-            lines.append(f"- **preview** on {self.model.preview_points:,} frustum points; the exact result follows")
         for label, path in COUNTERS:
             v = counter_value(shown, path)
             if v is None:
@@ -494,6 +521,22 @@ class ViewerApp:
                 lines.append(f"- <span style='color:rgb{f.color}'>&#9679;</span> fate {f.key}: **{fates[f.key]:,}**"
                              + _delta(f.key, diffs))
         lines.append(f"- last recompute: **{1000 * (t['recompute'] + t.get('draw', 0)):.0f} ms** ({steps})")
+        return "\n".join(lines)
+
+    def _preview_md(self, rv: ReferenceView) -> str:
+        """A preview's one trustworthy number: the visible share of its sample, scaled to the frustum.
+        Its lift counters come from a sparse virtual image, so they wait for the exact result."""
+        c, base = rv.counters, rv.baseline
+        frustum = counter_value(base, ("frustum_points",))
+        share = c["visible_points"] / max(c["frustum_points"], 1)
+        lines = [f"- **preview** on {c['frustum_points']:,} sampled frustum points; the exact numbers follow, "
+                 "and the 3D view with them"]
+        if frustum is not None:
+            est = int(round(share * frustum))
+            mapped = counter_value(base, ("visible_points",))
+            lines.append(f"- visible points ≈ **{est:,}**" + _delta("visible points", {"visible points": (est, mapped)}))
+        lines.append(f"- visible share of the sample: **{_fmt_pct(share)}**")
+        lines.append(f"- preview: **{1000 * rv.timings['recompute']:.0f} ms**")
         return "\n".join(lines)
 
     def _built_state_md(self, rv: ReferenceView) -> str:
@@ -566,20 +609,22 @@ class ViewerApp:
             f"- cloud: **{len(m.xyz):,}** points (showing {len(idx):,})\n"
             f"- extent: {' × '.join(f'{x:.2f}' for x in hi - lo)} m\n"
             f"- references: {len(m.refs)}, queries: {len(m.queries)}\n"
+            f"- frustum thumbnails: {'on' if len(m.refs) <= self.max_thumbnails else 'off'} "
+            f"(`--max-thumbnails` {self.max_thumbnails})\n"
             f"- map: {m.map_dir if m.map_dir else 'built on first Localize' if not self._is_demo() else 'building in the background'}")
         self._frustums: dict[str, viser.CameraFrustumHandle] = {}
         for v in refs:
             self._frustums[v.name] = self._add_frustum(f"/refs/{_node(v.name)}/frustum", v, draw.KEPT)
             self._frustums[v.name].on_click(lambda _e, n=v.name: setattr(self.gui.reference, "value", n))
-        for q in m.queries.values():
-            if q.pose is not None:
-                self._add_frustum(f"/queries/{_node(q.name)}/gt", q, draw.QUERY_GT, 0.8)
+        self._query_frustums = [self._add_frustum(f"/queries/{_node(q.name)}/gt", q, draw.QUERY_GT, 0.8)
+                                for q in m.queries.values() if q.pose is not None]
         self._visible = self._hidden = self._shell = None
         self._kp_nodes: list = []
         self._loc_nodes: list = []
         self._inspector = None
         self._inspector_of: str | None = None
         self._drawn_visibility = None
+        self._drawn_shell = None
 
     def _add_frustum(self, path: str, view, color, size: float = 1.0, pose=None, camera=None):
         fov, aspect = fov_aspect(camera if camera is not None else view.camera)
@@ -601,25 +646,52 @@ class ViewerApp:
         centre = v.pose.center
         # Positions relative to the camera keep float16 precise.
         pts = (self.model.xyz[visibility.frustum_idx[rows]] - centre).astype(np.float16)
-        size = self.point_size * 1.6
+        size = self.point_size * 1.2  # a little larger than the cloud, drawn over it
         self._visible = scene.add_point_cloud("/visibility/visible", pts[vis], draw.VISIBLE, point_size=size,
                                               position=centre, precision="float16")
         self._hidden = scene.add_point_cloud("/visibility/hidden", pts[~vis], draw.HIDDEN, point_size=size,
                                              position=centre, precision="float16",
                                              visible=bool(self.gui.show_hidden.value))
-        if visibility.shelled is None:
-            if self._shell is not None:
-                self._shell.remove()
-                self._shell = None
+        self._sync_shell(rv)
+
+    def _sync_toggles(self, rv: ReferenceView, toggles: tuple) -> None:
+        # Only what changed: every scene message costs the page a WebGL frame.
+        if self._cloud.visible != toggles[0]:
+            self._cloud.visible = toggles[0]
+        if self._hidden is not None and self._hidden.visible != toggles[1]:
+            self._hidden.visible = toggles[1]
+        for name, h in self._frustums.items():
+            on = toggles[3] or name == rv.name
+            if h.visible != on:
+                h.visible = on
+        for h in self._query_frustums:
+            if h.visible != toggles[3]:
+                h.visible = toggles[3]
+        if not rv.preview:
+            self._sync_shell(rv)
+
+    def _sync_shell(self, rv: ReferenceView) -> None:
+        """The shell-compressed frustum points around the reference's camera, sent only while shown."""
+        visibility = rv.stages.visibility
+        want = visibility if self.gui.show_shell.value and visibility.shelled is not None else None
+        if want is self._drawn_shell:
             return
-        shelled = visibility.shelled[rows]
+        if self._shell is not None:
+            self._shell.remove()
+            self._shell = None
+        self._drawn_shell = want
+        if want is None:
+            return
+        v = self.model.refs[rv.name]
+        rows = display_indices(len(visibility.frustum_idx), self.model.max_frustum_points, seed=1)
+        vis = visibility.visible[rows]
         # Only the ratio s_min/s_max matters: draw the outer radius at a size readable in the scene.
         k = 3.0 * self.scale / float(rv.config.visibility.s_max)
         colors = np.where(vis[:, None], np.array(draw.VISIBLE, np.uint8), np.array(draw.HIDDEN, np.uint8))
         wxyz, pos = draw.wxyz_position(v.pose)
-        self._shell = scene.add_point_cloud("/visibility/shell", (shelled * k).astype(np.float16), colors,
-                                            point_size=size * 0.6, wxyz=wxyz, position=pos, precision="float16",
-                                            visible=bool(self.gui.show_shell.value))
+        self._shell = self.server.scene.add_point_cloud(
+            "/visibility/shell", (visibility.shelled[rows] * k).astype(np.float16), colors,
+            point_size=self.point_size * 0.5, wxyz=wxyz, position=pos, precision="float16")
 
     def _inspector_depth(self) -> float:
         return 1.2 * self.scale
@@ -793,8 +865,12 @@ class ViewerApp:
         self.state.rir = None  # re-select with the new metrics
         self.request_sync()
 
+    @property
+    def thumbnails(self) -> bool:
+        return len(self._frustums) <= self.max_thumbnails
+
     def _draw_thumbnails(self) -> None:
-        if len(self._frustums) > THUMBNAIL_LIMIT:
+        if not self.thumbnails:
             return
         try:
             for name, h in self._frustums.items():

@@ -110,6 +110,23 @@ def error_colormap(depth: np.ndarray, gt: np.ndarray) -> np.ndarray:
     return out
 
 
+class _Layers(dict):
+    """Inspector layers, the ground-truth ones made on first use (two colour maps per redraw otherwise)."""
+
+    def __init__(self, eager: dict, lazy: dict):
+        super().__init__(eager)
+        self._lazy = lazy
+
+    def __contains__(self, name) -> bool:
+        return dict.__contains__(self, name) or name in self._lazy
+
+    def __missing__(self, name):
+        if name not in self._lazy:
+            raise KeyError(name)
+        layer = self[name] = self._lazy.pop(name)()
+        return layer
+
+
 @dataclass(frozen=True)
 class PanelLayers:
     """What the inspector composes for one reference view, built once; layer, blend and selection are cheap.
@@ -147,16 +164,22 @@ def panel_layers(image: np.ndarray, depth: np.ndarray, keypoints: np.ndarray, fa
     import cv2
 
     scale = min(1.0, PANEL_MAX_WIDTH / image.shape[1])
+    size = (int(round(image.shape[1] * scale)), int(round(image.shape[0] * scale)))
+
+    def fit(name: str, layer: np.ndarray) -> np.ndarray:
+        if scale == 1.0:
+            return layer
+        return cv2.resize(layer, size, interpolation=cv2.INTER_AREA if name == "photo" else cv2.INTER_NEAREST)
+
     lo, hi = depth_range(depth, gt_depth)
-    layers = {"photo": image, "virtual depth": depth_colormap(depth, lo, hi)}
+    lazy = {}
     if gt_depth is not None:
-        layers["depth ground truth"] = depth_colormap(gt_depth, lo, hi)
-        layers["depth error"] = error_colormap(depth, gt_depth)
+        lazy["depth ground truth"] = lambda: fit("gt", depth_colormap(gt_depth, lo, hi))
+        lazy["depth error"] = lambda: fit("error", error_colormap(depth, gt_depth))
+    layers = _Layers({"photo": fit("photo", image), "virtual depth": fit("depth", depth_colormap(depth, lo, hi))},
+                     lazy)
     occupied = depth > 0
     if scale < 1.0:
-        size = (int(round(image.shape[1] * scale)), int(round(image.shape[0] * scale)))
-        layers = {k: cv2.resize(v, size, interpolation=cv2.INTER_AREA if k == "photo" else cv2.INTER_NEAREST)
-                  for k, v in layers.items()}
         occupied = cv2.resize(occupied.astype(np.uint8), size, interpolation=cv2.INTER_NEAREST) > 0
     # Keypoints go in with 2 fractional bits (cv2's shift) for sub-pixel placement.
     kp = np.round(((np.asarray(keypoints, np.float64) + 0.5) * scale - 0.5) * 4).astype(np.int32)

@@ -40,12 +40,13 @@ from limloc.visibility import MODES
 
 log = logging.getLogger("limloc_viewer")
 
-# Display budgets: headless Chromium's software WebGL (SwiftShader, 2 cores) renders a 1400x900 view
-# of 30k cloud + 30k frustum points at 60 frames/s and 50k + 50k at under one frame/s
-# (benchmarks/viewer_page.py); a GPU browser can take --max-points in the millions.
-DEFAULT_CLOUD_POINTS = 30_000
-DEFAULT_FRUSTUM_POINTS = 30_000
-PREVIEW_POINTS = 25_000  # frustums larger than this get a preview first: HPR time grows with the points
+# Display budgets: in headless Chromium's software WebGL (SwiftShader, 2 cores, 1400x900) a full
+# redraw of 20k cloud + 10k frustum points takes about 0.27 s, 30k + 30k about 0.36 s, and a typed
+# slider value reaches the page's counters in 1.7 s against 2.2 s (benchmarks/viewer_page.py);
+# a GPU browser can take --max-points in the millions.
+DEFAULT_CLOUD_POINTS = 20_000
+DEFAULT_FRUSTUM_POINTS = 10_000
+PREVIEW_POINTS = 10_000  # frustums larger than this get a preview first: HPR time grows with the points
 CACHE_ENTRIES = 8  # stage results kept: enough to flick a slider back and forth
 # Counters shown per reference, in order: (label, stats.json path).
 COUNTERS = (
@@ -317,19 +318,13 @@ class ViewerModel:
 
     def _open_map(self, map_dir: Path) -> None:
         from limloc.evaluate import load_localization_map
+        from limloc.qa import check_map_matches_dataset
 
         if not (map_dir / "sfm").is_dir():
             raise LimlocError(f"{map_dir}: not a map directory (no sfm/)")
         self.map_stats, self.map_config = read_map_stats(map_dir)
         lmap = load_localization_map(map_dir)
-        missing = [n for n in lmap.names if n not in self.refs]
-        if missing:
-            raise LimlocError(f"{map_dir}: image {missing[0]!r} of the map is not a reference of {self.dataset.root} "
-                              f"({len(missing)} of {len(lmap.names)}): a map of another dataset?")
-        for n in lmap.names:
-            if lmap.cameras[n].size != self.refs[n].camera.size:
-                raise LimlocError(f"{map_dir}: image {n!r} is {lmap.cameras[n].size} in the map but "
-                                  f"{self.refs[n].camera.size} in {self.dataset.root}")
+        check_map_matches_dataset(lmap, self.dataset, map_dir)
         self._lmap = lmap
 
     # ------------------------------------------------------------------ per image
@@ -388,8 +383,11 @@ class ViewerModel:
         spacing = config.virtual_image.spacing if config.virtual_image.splat else None
         run_config = config
         if preview:
-            # A preview is approximate anyway: the refinement's neighbourhood fits wait for the exact result.
-            run_config = replace(config, lift=replace(config.lift, refine="none"))
+            # A preview is approximate anyway: a sample is sparser than the cloud's spacing, so its
+            # splats would not close the holes, and the refinement's fits wait for the exact result.
+            spacing = None
+            run_config = replace(config, lift=replace(config.lift, refine="none"),
+                                 virtual_image=replace(config.virtual_image, splat=False))
         st = run_reference(v, self.xyz, run_config, with_ground_truth=True, spacing=spacing,
                            features=self.features(v, config), reuse=base, candidates=candidates,
                            depth=self.depth(v) if v.depth_path is not None else None)

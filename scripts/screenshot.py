@@ -1,8 +1,8 @@
-"""Regenerate docs/screenshot.png: the viewer on the embedded demo scene, in headless chromium.
+"""Regenerate docs/screenshot.png (the viewer on the embedded demo scene) or docs/keypoint-ray.png, in headless chromium.
 
     .venv/bin/python scripts/screenshot.py [--out docs/screenshot.png] [--query NAME]
     .venv/bin/python scripts/screenshot.py --dataset out/cache/7scenes-redkitchen --map out/real-map \
-        --no-query --out docs/keypoint-ray.png
+        --no-query --reference frame-000000.color.jpg --side-view --max-points 150000 --out docs/keypoint-ray.png
 
 Starts the viewer on a free loopback port (on the demo scene by default), selects a reference and a
 keypoint, localizes one query (the demo map is built into out/cache/viewer on the first run), and
@@ -16,18 +16,38 @@ import socket
 import sys
 import time
 from pathlib import Path
-from urllib.parse import urlparse
+
+import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
-CHROMIUM_ARGS = ["--no-sandbox", "--disable-gpu", "--disable-background-networking", "--disable-component-update",
-                 "--disable-sync", "--no-first-run"]
 
 
 def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
+
+
+def side_view(app, kp: int) -> None:
+    """Every client's camera beside a keypoint's ray, looking at it; other frustums hidden."""
+    rv = app.state.view
+    v = app.model.refs[rv.name]
+    info = app.model.keypoint_info(rv, kp)
+    if info.point is None:
+        return
+    app.gui.show_frustums.value = False
+    for cloud in (app._cloud, app._visible, app._hidden):  # finer points: the ray's end stays in sight
+        cloud.point_size *= 0.5
+    c = v.pose.center
+    ray = info.point - c
+    n = float(np.linalg.norm(ray))
+    right, up = v.pose.R[0], -v.pose.R[1]
+    for client in app.server.get_clients().values():
+        with client.atomic():
+            client.camera.up_direction = up
+            client.camera.position = c + 0.5 * ray + right * 1.5 * n + up * 0.6 * n
+            client.camera.look_at = c + 0.6 * ray
 
 
 def main(argv=None) -> int:
@@ -40,12 +60,15 @@ def main(argv=None) -> int:
     p.add_argument("--max-points", type=int, default=None, help="the viewer's point budget")
     p.add_argument("--reference", default=None, help="reference image to select (default: the fourth)")
     p.add_argument("--query", default=None, help="query to localize (default: the first)")
+    p.add_argument("--side-view", action="store_true",
+                   help="look at the picked keypoint's ray from beside it, other frustums hidden")
     p.add_argument("--chromium", default="/usr/bin/chromium")
     args = p.parse_args(argv)
 
     from playwright.sync_api import sync_playwright
 
     from limloc_viewer.app import ViewerApp
+    from limloc_viewer.page import CHROMIUM_ARGS, block_non_loopback
 
     extra = {} if args.max_points is None else {"max_points": args.max_points}
     app = ViewerApp(args.dataset, map_dir=args.map, port=free_port(), cache_dir=REPO / "out" / "cache" / "viewer",
@@ -65,15 +88,18 @@ def main(argv=None) -> int:
         elif lifted:
             app.gui.keypoint.value = lifted[len(lifted) // 2]
         with sync_playwright() as pw:
-            browser = pw.chromium.launch(executable_path=args.chromium, headless=True, args=CHROMIUM_ARGS)
+            browser = pw.chromium.launch(executable_path=args.chromium, headless=True, args=list(CHROMIUM_ARGS))
             page = browser.new_page(viewport={"width": 1600, "height": 1000})
-            page.route("**/*", lambda r: r.continue_() if urlparse(r.request.url).hostname in ("127.0.0.1", "localhost")
-                       else r.abort())
+            page.route("**/*", block_non_loopback)
             page.goto(app.url)
             page.get_by_text("HPR exponent", exact=True).wait_for(timeout=60_000)
             time.sleep(8)  # software WebGL: let the clouds and thumbnails arrive and render
+            if args.side_view and int(app.gui.keypoint.value) >= 0:
+                side_view(app, int(app.gui.keypoint.value))
+                time.sleep(8)
             for close in page.locator("button.mantine-Notification-closeButton").all():
                 close.click()
+            time.sleep(2)
             args.out.parent.mkdir(parents=True, exist_ok=True)
             page.screenshot(path=str(args.out))
             browser.close()

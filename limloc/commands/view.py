@@ -14,11 +14,15 @@ def register(sub) -> None:
                         "first Localize (cached)")
     p.add_argument("--host", default="127.0.0.1", help="address to listen on (default: loopback only)")
     p.add_argument("--port", type=int, default=8080)
-    p.add_argument("--max-points", type=int, default=30_000,
-                   help="display budget of cloud points (default 30,000: keeps a software-WebGL browser at "
+    p.add_argument("--max-points", type=int, default=20_000,
+                   help="display budget of cloud points (default 20,000: keeps a software-WebGL browser at "
                         "interactive frame rates; a GPU browser takes millions)")
-    p.add_argument("--max-frustum-points", type=int, default=30_000,
-                   help="display budget of the selected reference's frustum points (visible / removed)")
+    p.add_argument("--max-frustum-points", type=int, default=10_000,
+                   help="display budget of the selected reference's frustum points (visible / removed; "
+                        "default 10,000)")
+    p.add_argument("--max-thumbnails", type=int, default=40,
+                   help="draw photos on the reference frustums when there are at most this many references "
+                        "(default 40: each costs a software-WebGL browser about 3 ms per frame)")
     p.add_argument("--cache-dir", default=None, help="where built maps are cached (default ~/.cache/limloc/viewer)")
     p.set_defaults(func=run)
 
@@ -35,6 +39,7 @@ def run(args) -> int:
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     app = serve_viewer(args.dataset, map_dir=args.map_dir, host=args.host, port=args.port, block=False,
                        max_points=args.max_points, max_frustum_points=args.max_frustum_points,
+                       max_thumbnails=args.max_thumbnails,
                        cache_dir=args.cache_dir)
     print(f"viewer: open {app.url} (Ctrl-C to stop)", flush=True)
     try:

@@ -5,16 +5,12 @@ from __future__ import annotations
 import shutil
 import socket
 from pathlib import Path
-from urllib.parse import urlparse
 
 import pytest
 
-CHROMIUM = Path("/usr/bin/chromium")
-CHROMIUM_ARGS = [
-    "--no-sandbox", "--disable-gpu", "--disable-background-networking", "--disable-component-update",
-    "--disable-sync", "--no-first-run",
-]
-LOOPBACK = {"127.0.0.1", "localhost"}
+from limloc_viewer import page as viewer_page
+
+CHROMIUM = Path(viewer_page.CHROMIUM)
 
 
 def _free_port() -> int:
@@ -37,21 +33,13 @@ def viewer_cache(repo_root) -> Path:
     return d
 
 
-def block_non_loopback(route) -> None:
-    host = urlparse(route.request.url).hostname or ""
-    if host in LOOPBACK:
-        route.continue_()
-    else:
-        route.abort()
-
-
 @pytest.fixture(scope="module")
 def browser():
     if not CHROMIUM.is_file() or shutil.which(str(CHROMIUM)) is None:
         pytest.skip(f"{CHROMIUM} not found (`make setup` installs Debian's chromium)")
     sync_api = pytest.importorskip("playwright.sync_api", reason="playwright is not installed")
     with sync_api.sync_playwright() as p:
-        b = p.chromium.launch(executable_path=str(CHROMIUM), headless=True, args=CHROMIUM_ARGS)
+        b = p.chromium.launch(executable_path=str(CHROMIUM), headless=True, args=list(viewer_page.CHROMIUM_ARGS))
         try:
             yield b
         finally:

@@ -160,8 +160,10 @@ def test_map_of_another_dataset_is_refused(built, demo_dataset, tmp_path):
 
     names = [v.name for v in load_dataset(demo_dataset).references[:3]]
     ds = small_dataset(demo_dataset, tmp_path / "small", names, with_depth=False)
-    with pytest.raises(LimlocError, match="not a reference of"):
+    # The same check as `limloc qa` (limloc.qa.check_map_matches_dataset), one line naming the map.
+    with pytest.raises(LimlocError, match=r"is not a reference image of .*do not belong together") as e:
         model_mod.ViewerModel(ds, map_dir=built[0])
+    assert str(built[0]) in str(e.value) and "\n" not in str(e.value)
 
 
 def test_reference_table_is_worst_first(app, built):

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import io
 import re
-import time
 
 import numpy as np
 import pytest
@@ -12,7 +11,8 @@ import pytest
 pytestmark = pytest.mark.browser
 
 viewer = pytest.importorskip("limloc_viewer.app")
-LOAD_S = 60  # first contact: the client bundle and the scene over websocket, software WebGL
+from limloc_viewer.page import (choose, li_number, open_page, page_counters,  # noqa: E402
+                                stats_counters, type_value, wait_until)
 
 
 @pytest.fixture(scope="module")
@@ -35,78 +35,9 @@ def app(demo_dataset, built, viewer_cache, free_port):
 
 @pytest.fixture(scope="module")
 def page(browser, app):
-    ctx = browser.new_context(viewport={"width": 1400, "height": 1000})
-    pg = ctx.new_page()
-    pg.route("**/*", _block_non_loopback)
-    pg.goto(app.url)
-    pg.get_by_text("HPR exponent", exact=True).wait_for(timeout=LOAD_S * 1000)
+    pg = open_page(browser, app.url)
     yield pg
-    ctx.close()
-
-
-def _block_non_loopback(route):
-    from urllib.parse import urlparse
-
-    if (urlparse(route.request.url).hostname or "") in ("127.0.0.1", "localhost"):
-        route.continue_()
-    else:
-        route.abort()
-
-
-def number_input(page, label: str):
-    """The number box beside a slider/number control with this label."""
-    return page.locator(
-        f"xpath=//label[normalize-space()='{label}']/ancestor::div[contains(@class,'mantine-Flex-root')][1]"
-        "//input[contains(@class,'mantine-NumberInput-input')]")
-
-
-def type_value(page, label: str, value) -> None:
-    box = number_input(page, label)
-    box.fill(str(value))
-    box.press("Enter")
-
-
-def wait_until(pred, timeout: float, what: str):
-    t0 = time.monotonic()
-    while time.monotonic() - t0 < timeout:
-        v = pred()
-        if v:
-            return v
-        time.sleep(0.2)
-    raise AssertionError(f"timed out after {timeout:.0f} s waiting for {what}")
-
-
-def li_number(page, prefix: str) -> int | None:
-    loc = page.locator("li", has_text=prefix)
-    for t in loc.all_inner_texts():
-        m = re.match(rf"\W*{re.escape(prefix)}:\s*([\d,]+)", t)
-        if m:
-            return int(m.group(1).replace(",", ""))
-    return None
-
-
-def page_counters(page) -> dict[str, int | None]:
-    """The integer counters and fate counts the page shows for the selected reference."""
-    from limloc.fates import FATES
-
-    out = {k: li_number(page, k) for k in ("keypoints", "lifted", "frustum points", "visible points")}
-    out.update({f.key: li_number(page, f"fate {f.key}") for f in FATES})
-    return out
-
-
-def stats_counters(entry: dict) -> dict[str, int]:
-    return {"keypoints": entry["keypoints"], "lifted": entry["lifted"], "frustum points": entry["frustum_points"],
-            "visible points": entry["visible_points"], **entry["fates"]}
-
-
-def choose(page, label: str, option: str) -> None:
-    """Pick an option of a dropdown control the way a user does: open it, click the option."""
-    box = page.locator(
-        f"xpath=//label[normalize-space()='{label}']/ancestor::div[contains(@class,'mantine-Flex-root')][1]"
-        "//input")
-    box.first.scroll_into_view_if_needed()
-    box.first.click(timeout=120_000)  # a busy software-WebGL page is slow to settle
-    page.get_by_role("option", name=option, exact=True).click(timeout=120_000)
+    pg.context.close()
 
 
 def test_page_connects(page):

@@ -10,8 +10,7 @@ import pytest
 
 from tests.integration.conftest import realdata_dataset, realdata_raw  # noqa: F401  (fixtures)
 
-from test_viewer_browser import (LOAD_S, _block_non_loopback, choose, page_counters, stats_counters, type_value,
-                                  wait_until)
+from limloc_viewer.page import choose, open_page, page_counters, stats_counters, type_value, wait_until
 
 pytestmark = [pytest.mark.browser, pytest.mark.realdata]
 
@@ -41,13 +40,9 @@ def app(realdata_dataset, real_map, free_port, tmp_path_factory):  # noqa: F811
 
 @pytest.fixture(scope="module")
 def page(browser, app):
-    ctx = browser.new_context(viewport={"width": 1400, "height": 1000})
-    pg = ctx.new_page()
-    pg.route("**/*", _block_non_loopback)
-    pg.goto(app.url)
-    pg.get_by_text("HPR exponent", exact=True).wait_for(timeout=LOAD_S * 1000)
+    pg = open_page(browser, app.url)
     yield pg
-    ctx.close()
+    pg.context.close()
 
 
 def test_three_references_show_their_stats(page, app, real_map):

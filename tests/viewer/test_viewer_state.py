@@ -176,3 +176,65 @@ def test_inspector_layers(fresh):
     without = viewer.draw.compose_panel(fresh.state.layers[1], 0.0, None, "photo", False)
     assert (with_kp != without).any() and (without == fresh.state.layers[1].image).all()
     fresh.gui.show_keypoints.value = True
+
+
+def test_shell_is_sent_only_while_shown(fresh):
+    """The shell (many points near the 3D camera, costly in software WebGL) is off by default."""
+    g = fresh.gui
+    assert not g.show_shell.value and fresh._shell is None
+    g.show_shell.value = True
+    vis = fresh.state.view.stages.visibility
+    n = min(len(vis.frustum_idx), fresh.model.max_frustum_points)
+    assert fresh._shell is not None and len(fresh._shell.points) == n
+    g.show_shell.value = False
+    assert fresh._shell is None
+
+
+def test_preview_redraws_the_panel_and_the_exact_result_the_3d_view(demo_dataset, tmp_path, free_port):
+    import threading
+
+    a = viewer.ViewerApp(demo_dataset, port=free_port(), prepare=False, cache_dir=tmp_path, preview_points=300)
+    gate = threading.Event()
+    try:
+        a.wait_idle(120)
+        a.sync()
+        visible0, inspector_image0 = a._visible, a._inspector.image
+        base = a.state.view.baseline
+        a._full_jobs.submit(gate.wait, 60)  # hold the exact result back until the preview is checked
+        a.gui.hpr_exponent.value = 0.5
+        rv = a.state.view
+        assert rv.preview and rv.config.visibility.hpr_exponent == 0.5
+        assert rv.counters["frustum_points"] == 300
+        # The 3D scene still shows the last exact result; the panel shows the preview's estimate.
+        assert a._visible is visible0 and a._inspector.image is inspector_image0
+        est = round(rv.counters["visible_points"] / 300 * base["frustum_points"])
+        assert f"visible points ≈ **{est:,}**" in a.gui.counters.content
+        assert "lifted" not in a.gui.counters.content
+        gate.set()
+        a.wait_idle(120)
+        a.sync()
+        rv = a.state.view
+        assert not rv.preview and rv.config.visibility.hpr_exponent == 0.5
+        exact = a.model.stages(rv.name, rv.config)
+        assert rv.stages is exact and a._visible is not visible0
+        assert len(a._visible.points) + len(a._hidden.points) == min(len(exact.visibility.frustum_idx),
+                                                                      a.model.max_frustum_points)
+        assert f"visible points: **{rv.counters['visible_points']:,}**" in a.gui.counters.content
+    finally:
+        gate.set()
+        a.stop()
+
+
+def test_thumbnails_follow_their_budget(fresh, demo_dataset, tmp_path, free_port):
+    """Frustums carry their photos up to --max-thumbnails references, none past it (software WebGL)."""
+    fresh._draw_thumbnails()
+    assert len(fresh._frustums) <= viewer.DEFAULT_MAX_THUMBNAILS
+    assert all(h.image is not None for h in fresh._frustums.values())
+    a = viewer.ViewerApp(demo_dataset, port=free_port(), cache_dir=tmp_path, build_map=False,
+                         max_thumbnails=len(fresh._frustums) - 1)
+    try:
+        a.wait_idle(120)
+        assert not a.thumbnails and all(h.image is None for h in a._frustums.values())
+        assert "frustum thumbnails: off" in a.gui.scene_info.content
+    finally:
+        a.stop()
