@@ -415,7 +415,7 @@ def build_baseline_map(dataset, out: str | os.PathLike, config: BaselineConfig =
     import tempfile
     from pathlib import Path
 
-    from .mapio import write_reference_map
+    from .mapio import MAP_FORMAT_VERSION, write_reference_map
     from .matching import write_matches_h5
 
     t0 = time.perf_counter()
@@ -448,7 +448,7 @@ def build_baseline_map(dataset, out: str | os.PathLike, config: BaselineConfig =
                                                  len(feats[views[p.i].name]), len(feats[views[p.j].name]))
             for p in pairs})
         st.seconds = time.perf_counter() - t0
-        stats = asdict(st)
+        stats = {"format_version": MAP_FORMAT_VERSION, **asdict(st)}
         stats["config"] = json.loads(json.dumps(asdict(config)))
         moved = {PAIRS_FILE: tmp / PAIRS_FILE, MATCHES_FILE: tmp / MATCHES_FILE}
         if database is not None:

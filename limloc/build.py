@@ -100,6 +100,8 @@ def merge_points(results: Sequence[ImageResult], cloud_xyz: np.ndarray, tol: flo
 
 def summarize(results: Sequence[ImageResult], points3d: int, seconds: float, config: BuildConfig) -> dict:
     """The stats.json content (see the module docstring and build_map)."""
+    from .mapio import MAP_FORMAT_VERSION
+
     images = {r.name: {**image_counters(r), "seconds": r.seconds, "timings": dict(r.timings)} for r in results}
     n_kp = sum(len(r.point_idx) for r in results)
     n_lift = sum(r.lifted for r in results)
@@ -109,6 +111,7 @@ def summarize(results: Sequence[ImageResult], points3d: int, seconds: float, con
         for k, v in r.timings.items():
             timings[k] = timings.get(k, 0.0) + v
     stats = {
+        "format_version": MAP_FORMAT_VERSION,
         "images": images,
         "totals": {
             "images": len(results),

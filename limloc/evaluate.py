@@ -240,10 +240,28 @@ def build_method_map(method: str, dataset, out: Path, config: EvalConfig,
     return out, time.perf_counter() - t0
 
 
-def load_localization_map(map_dir: str | os.PathLike) -> LocalizationMap:
+def load_localization_map(map_dir: str | os.PathLike, dataset=None) -> LocalizationMap:
+    """The map (:func:`limloc.mapio.load_map`'s checks) as the localizer reads it; with ``dataset``,
+    also refused when it was not built from that dataset's references."""
     from .mapio import load_map
 
-    return LocalizationMap.from_reference_map(load_map(map_dir))
+    lmap = LocalizationMap.from_reference_map(load_map(map_dir))
+    if dataset is not None:
+        check_map_matches_dataset(lmap, dataset, map_dir)
+    return lmap
+
+
+def check_map_matches_dataset(lmap, dataset, map_dir) -> None:
+    """One-line error when the map was not built from this dataset (image names, cameras)."""
+    refs = {v.name: v for v in dataset.references}
+    missing = [n for n in lmap.names if n not in refs]
+    if missing:
+        raise LimlocError(f"{map_dir}: map image {missing[0]!r} is not a reference image of {dataset.root} "
+                          f"({len(missing)} of {len(lmap.names)}): the map and the dataset do not belong together")
+    for n in lmap.names:
+        if lmap.cameras[n] != refs[n].camera:
+            raise LimlocError(f"{map_dir}: image {n!r} has camera {lmap.cameras[n].to_json()} in the map but "
+                              f"{refs[n].camera.to_json()} in {dataset.root}: the map and the dataset do not belong together")
 
 
 # ---------------------------------------------------------------------------- running

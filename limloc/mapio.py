@@ -32,6 +32,10 @@ from .features import Features
 
 FEATURES_FILE = "features.h5"
 SFM_DIR = "sfm"
+STATS_FILE = "stats.json"
+# stats.json "format_version": what the map's files mean. Maps written before it was recorded have
+# the layout of version 1. Bump it when a map's files change meaning; readers refuse newer maps.
+MAP_FORMAT_VERSION = 1
 # points2D xy must equal keypoint + 0.5 up to this (float32 keypoints are exact in float64).
 XY_TOL = 1e-4
 
@@ -557,15 +561,32 @@ def read_reconstruction(sfm: Path) -> pycolmap.Reconstruction:
     return rec
 
 
+def check_map_version(map_dir: str | os.PathLike) -> None:
+    """Refuse a map whose stats.json records a format this limloc does not read (one line naming it)."""
+    path = Path(map_dir) / STATS_FILE
+    if not path.is_file():
+        return  # a map written by hloc or by hand: nothing recorded
+    from .dataset import read_json
+
+    version = read_json(path, "a map's stats object").get("format_version", 1)
+    if isinstance(version, bool) or not isinstance(version, int) or version < 1:
+        raise LimlocError(f"{path}: format_version must be a positive integer, got {version!r}")
+    if version > MAP_FORMAT_VERSION:
+        raise LimlocError(f"{path}: map format {version} is newer than this limloc reads ({MAP_FORMAT_VERSION}); "
+                          "upgrade limloc or rebuild the map")
+
+
 def load_map(map_dir: str | os.PathLike) -> ReferenceMap:
     """Load and validate a map directory written by :func:`write_reference_map` (or by hloc).
 
-    Raises LimlocError when sfm/ or features.h5 is missing or unreadable, when an image of the model
+    Raises LimlocError when stats.json records a newer format (:func:`check_map_version`), when
+    sfm/ or features.h5 is missing or unreadable, when an image of the model
     has no features, or when an image's points2D do not match its keypoints (count, or xy != kp + 0.5).
     """
     root = Path(map_dir)
     if not root.is_dir():
         raise LimlocError(f"{root}: map directory not found")
+    check_map_version(root)
     rec = read_reconstruction(root / SFM_DIR)
     h5 = root / FEATURES_FILE
     image_of = {im.name: int(iid) for iid, im in rec.images.items()}

@@ -182,19 +182,6 @@ def worst_order(images: dict[str, dict]) -> list[str]:
     return sorted(images, key=key)
 
 
-def check_map_matches_dataset(lmap, dataset, map_dir) -> None:
-    """One-line error when the map was not built from this dataset (image names, cameras)."""
-    refs = {v.name: v for v in dataset.references}
-    missing = [n for n in lmap.names if n not in refs]
-    if missing:
-        raise LimlocError(f"{map_dir}: map image {missing[0]!r} is not a reference image of {dataset.root} "
-                          f"({len(missing)} of {len(lmap.names)}): the map and the dataset do not belong together")
-    for n in lmap.names:
-        if lmap.cameras[n] != refs[n].camera:
-            raise LimlocError(f"{map_dir}: image {n!r} has camera {lmap.cameras[n].to_json()} in the map but "
-                              f"{refs[n].camera.to_json()} in {dataset.root}: the map and the dataset do not belong together")
-
-
 def ground_truth_metrics(lmap, views) -> dict[str, dict]:
     """Per image with a depth map: median / p90 distance of its lifted points to the depth back-projection."""
     from .stages import lift_errors
@@ -227,9 +214,8 @@ def run_qa(map_dir: str | os.PathLike, dataset_path: str | os.PathLike, out: str
     out = Path(out)
     if out.exists() and not overwrite:
         raise LimlocError(f"{out}: output exists (pass --overwrite to replace it)")
-    lmap = load_localization_map(map_dir)
     ds = load_dataset(dataset_path)
-    check_map_matches_dataset(lmap, ds, map_dir)
+    lmap = load_localization_map(map_dir, ds)
     names = list(lmap.names)
     if len(names) < 2:
         raise LimlocError(f"{map_dir}: QA needs at least two reference images, got {len(names)}")

@@ -318,13 +318,11 @@ class ViewerModel:
 
     def _open_map(self, map_dir: Path) -> None:
         from limloc.evaluate import load_localization_map
-        from limloc.qa import check_map_matches_dataset
 
         if not (map_dir / "sfm").is_dir():
             raise LimlocError(f"{map_dir}: not a map directory (no sfm/)")
         self.map_stats, self.map_config = read_map_stats(map_dir)
-        lmap = load_localization_map(map_dir)
-        check_map_matches_dataset(lmap, self.dataset, map_dir)
+        lmap = load_localization_map(map_dir, self.dataset)
         self._lmap = lmap
 
     # ------------------------------------------------------------------ per image

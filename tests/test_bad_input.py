@@ -21,6 +21,7 @@ import pytest
 
 from limloc.camera import Camera
 from limloc.cli import main
+from limloc.mapio import MAP_FORMAT_VERSION
 from limloc.synthetic import look_at, make_room_scene, write_scene_dataset
 
 CAM = Camera("PINHOLE", 160, 120, (125.0, 125.0, 80.0, 60.0))
@@ -391,6 +392,12 @@ MAP_CASES = {
         "unknown feature extractor 'nope'"),
     "stats.json features not an object": (
         lambda m: (m / "stats.json").write_text(json.dumps({"config": {"features": []}})), "must be an object", ()),
+    "stats.json from a newer limloc": (
+        lambda m: edit_json(m / "stats.json", lambda d: d.update(format_version=MAP_FORMAT_VERSION + 1)),
+        f"map format {MAP_FORMAT_VERSION + 1} is newer than this limloc reads"),
+    "stats.json format_version not an integer": (
+        lambda m: edit_json(m / "stats.json", lambda d: d.update(format_version="1")),
+        "format_version must be a positive integer"),
     "stats.json max_keypoints null": (
         lambda m: (m / "stats.json").write_text(json.dumps({"config": {"features": {"max_keypoints": None}}})),
         "max_keypoints", ()),
@@ -420,8 +427,20 @@ def test_localize_without_queries(ds, pristine_map, tmp_path, capfd):
                          "no query images")
 
 
+def test_localize_refuses_a_map_of_another_dataset(ds, pristine_map, tmp_path, capfd):
+    """The map's images must be the dataset's references, with the same cameras."""
+    # The same images, another camera for one of them: a map of another capture of the scene.
+    edit_json(ds / "reference" / "intrinsics.json",
+              lambda d: d[REF0].update(params=[d[REF0]["params"][0] * 1.01, *d[REF0]["params"][1:]]))
+    work = tmp_path / "work"
+    work.mkdir()
+    assert_fails_cleanly(["localize", str(pristine_map), str(ds), str(work / "loc")], capfd, work / "loc",
+                         "the map and the dataset do not belong together")
+
+
 def test_localize_on_the_pristine_map(pristine, pristine_map, tmp_path, capfd):
     """The baseline the corrupt-map cases depart from: it works."""
+    assert json.loads((pristine_map / "stats.json").read_text())["format_version"] == MAP_FORMAT_VERSION
     rc = main(["localize", str(pristine_map), str(pristine), str(tmp_path / "loc")])
     assert rc == 0, capfd.readouterr().err
     assert (tmp_path / "loc" / "results.txt").is_file()

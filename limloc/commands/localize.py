@@ -70,7 +70,7 @@ def _run(args, log) -> int:
     if args.max_queries is not None and args.max_queries < 1:
         raise LimlocError(f"--max-queries must be >= 1, got {args.max_queries}")
     queries = sorted(ds.queries, key=lambda q: q.name)[: args.max_queries]
-    lmap = load_localization_map(args.map)
+    lmap = load_localization_map(args.map, ds)
     loc = Localizer(lmap, config)
     config = loc.config  # resolved: the map's features and their matcher
     if log is not None:
