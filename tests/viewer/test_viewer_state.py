@@ -238,3 +238,59 @@ def test_thumbnails_follow_their_budget(fresh, demo_dataset, tmp_path, free_port
         assert "frustum thumbnails: off" in a.gui.scene_info.content
     finally:
         a.stop()
+
+
+def _demo_jpeg(demo_dataset) -> bytes:
+    return next((demo_dataset / "query" / "images").iterdir()).read_bytes()
+
+
+def test_upload_decoding_of_random_and_mangled_bytes(demo_dataset):
+    """Whatever an upload holds, decoding gives a grayscale image or a LimlocError naming the file."""
+    from hypothesis import given, settings
+    from hypothesis import strategies as st
+
+    from limloc.errors import LimlocError
+
+    jpeg = _demo_jpeg(demo_dataset)
+
+    @st.composite
+    def uploads(draw):
+        kind = draw(st.sampled_from(["random", "truncated", "flipped"]))
+        if kind == "random":
+            return draw(st.binary(max_size=4096))
+        if kind == "truncated":
+            return jpeg[: draw(st.integers(0, len(jpeg)))]
+        data = bytearray(jpeg)
+        for i in draw(st.lists(st.integers(0, len(data) - 1), min_size=1, max_size=20)):
+            data[i] ^= 0xFF
+        return bytes(data)
+
+    @settings(max_examples=80, deadline=None, derandomize=True, database=None)
+    @given(uploads())
+    def check(content):
+        try:
+            img = model_mod.decode_upload("photo.jpg", content)
+        except LimlocError as e:
+            assert str(e).startswith("photo.jpg: ") and "\n" not in str(e)
+            return
+        assert img.dtype == np.uint8 and img.ndim == 2 and img.size > 0
+
+    check()
+
+
+def test_a_mangled_upload_is_a_reason_and_the_session_lives(fresh, demo_dataset):
+    """A photo that decodes to garbage is localized or refused with a reason, and the app keeps serving."""
+    jpeg = bytearray(_demo_jpeg(demo_dataset))
+    rng = np.random.default_rng(0)
+    for i in rng.integers(len(jpeg) // 4, len(jpeg), 200):
+        jpeg[i] ^= 0x5A
+    for name, content in (("noise.jpg", bytes(jpeg)), ("empty.png", b""), ("text.png", b"not an image")):
+        fresh._upload_job(name, content, 0.0, 60.0)
+        info = fresh.gui.localize_info.content
+        # A pose with its inliers, or a one-line reason naming the file; never an unexpected exception.
+        assert (info.startswith(f"photo **{name}**: localized") and "inliers" in info
+                or info.startswith(f"**⚠** photo not localized: {name}: ")), info
+    fresh.gui.hpr_exponent.value = 2.0
+    fresh.wait_idle(120)
+    fresh.sync()
+    assert fresh.state.view.config.visibility.hpr_exponent == 2.0 and not fresh.state.messages
