@@ -73,7 +73,7 @@ def measure(ds: Path, map_dir: Path | None, max_points: int, max_frustum: int, s
     from playwright.sync_api import sync_playwright
 
     from limloc_viewer.app import ViewerApp
-    from limloc_viewer.page import CHROMIUM_ARGS, block_non_loopback, li_number, type_value, wait_until
+    from limloc_viewer.page import CHROMIUM_ARGS, li_number, open_page, type_value, wait_until
 
     # As `limloc view` starts: thumbnails on the frustums (prepare), the map opened as built.
     app = ViewerApp(ds, map_dir=map_dir, port=free_port(), max_points=max_points, max_frustum_points=max_frustum,
@@ -83,10 +83,8 @@ def measure(ds: Path, map_dir: Path | None, max_points: int, max_frustum: int, s
         app.sync()
         with sync_playwright() as pw:
             browser = pw.chromium.launch(executable_path=chromium, headless=True, args=list(CHROMIUM_ARGS))
-            page = browser.new_page(viewport={"width": 1400, "height": 900})
-            page.route("**/*", block_non_loopback)
             t0 = time.perf_counter()
-            page.goto(app.url)
+            page = open_page(browser, app.url, 1400, 900, timeout_s=300)
             want = app.state.view.counters["visible_points"]
             wait_until(lambda: li_number(page, "visible points") == want, 300, poll=0.05)
             first_counters = time.perf_counter() - t0

@@ -609,7 +609,7 @@ class ViewerApp:
             f"- cloud: **{len(m.xyz):,}** points (showing {len(idx):,})\n"
             f"- extent: {' × '.join(f'{x:.2f}' for x in hi - lo)} m\n"
             f"- references: {len(m.refs)}, queries: {len(m.queries)}\n"
-            f"- frustum thumbnails: {'on' if len(m.refs) <= self.max_thumbnails else 'off'} "
+            f"- frustum thumbnails: {'on' if self.thumbnails else 'off'} "
             f"(`--max-thumbnails` {self.max_thumbnails})\n"
             f"- map: {m.map_dir if m.map_dir else 'built on first Localize' if not self._is_demo() else 'building in the background'}")
         self._frustums: dict[str, viser.CameraFrustumHandle] = {}
@@ -641,8 +641,7 @@ class ViewerApp:
             return
         self._drawn_visibility = visibility
         v = self.model.refs[rv.name]
-        rows = display_indices(len(visibility.frustum_idx), self.model.max_frustum_points, seed=1)
-        vis = visibility.visible[rows]
+        rows, vis = self._frustum_sample(visibility)
         centre = v.pose.center
         # Positions relative to the camera keep float16 precise.
         pts = (self.model.xyz[visibility.frustum_idx[rows]] - centre).astype(np.float16)
@@ -653,6 +652,12 @@ class ViewerApp:
                                              position=centre, precision="float16",
                                              visible=bool(self.gui.show_hidden.value))
         self._sync_shell(rv)
+
+    def _frustum_sample(self, visibility) -> tuple[np.ndarray, np.ndarray]:
+        """(rows of the frustum points drawn, their visible flags): the display sample that the
+        points and the shell share."""
+        rows = display_indices(len(visibility.frustum_idx), self.model.max_frustum_points, seed=1)
+        return rows, visibility.visible[rows]
 
     def _sync_toggles(self, rv: ReferenceView, toggles: tuple) -> None:
         # Only what changed: every scene message costs the page a WebGL frame.
@@ -683,8 +688,7 @@ class ViewerApp:
         if want is None:
             return
         v = self.model.refs[rv.name]
-        rows = display_indices(len(visibility.frustum_idx), self.model.max_frustum_points, seed=1)
-        vis = visibility.visible[rows]
+        rows, vis = self._frustum_sample(visibility)
         # Only the ratio s_min/s_max matters: draw the outer radius at a size readable in the scene.
         k = 3.0 * self.scale / float(rv.config.visibility.s_max)
         colors = np.where(vis[:, None], np.array(draw.VISIBLE, np.uint8), np.array(draw.HIDDEN, np.uint8))
@@ -867,7 +871,8 @@ class ViewerApp:
 
     @property
     def thumbnails(self) -> bool:
-        return len(self._frustums) <= self.max_thumbnails
+        """Photos on the reference frustums (at most --max-thumbnails references)."""
+        return len(self.model.refs) <= self.max_thumbnails
 
     def _draw_thumbnails(self) -> None:
         if not self.thumbnails:

@@ -166,18 +166,18 @@ def panel_layers(image: np.ndarray, depth: np.ndarray, keypoints: np.ndarray, fa
     scale = min(1.0, PANEL_MAX_WIDTH / image.shape[1])
     size = (int(round(image.shape[1] * scale)), int(round(image.shape[0] * scale)))
 
-    def fit(name: str, layer: np.ndarray) -> np.ndarray:
+    def fit(layer: np.ndarray, photo: bool = False) -> np.ndarray:
+        """A layer at panel size: the photo averaged, colour maps by nearest pixel (no mixed colours)."""
         if scale == 1.0:
             return layer
-        return cv2.resize(layer, size, interpolation=cv2.INTER_AREA if name == "photo" else cv2.INTER_NEAREST)
+        return cv2.resize(layer, size, interpolation=cv2.INTER_AREA if photo else cv2.INTER_NEAREST)
 
     lo, hi = depth_range(depth, gt_depth)
     lazy = {}
     if gt_depth is not None:
-        lazy["depth ground truth"] = lambda: fit("gt", depth_colormap(gt_depth, lo, hi))
-        lazy["depth error"] = lambda: fit("error", error_colormap(depth, gt_depth))
-    layers = _Layers({"photo": fit("photo", image), "virtual depth": fit("depth", depth_colormap(depth, lo, hi))},
-                     lazy)
+        lazy["depth ground truth"] = lambda: fit(depth_colormap(gt_depth, lo, hi))
+        lazy["depth error"] = lambda: fit(error_colormap(depth, gt_depth))
+    layers = _Layers({"photo": fit(image, photo=True), "virtual depth": fit(depth_colormap(depth, lo, hi))}, lazy)
     occupied = depth > 0
     if scale < 1.0:
         occupied = cv2.resize(occupied.astype(np.uint8), size, interpolation=cv2.INTER_NEAREST) > 0
@@ -214,7 +214,7 @@ def compose_panel(layers: PanelLayers, blend: float, selected: int | None = None
 
 def colour_bar_md(layers: PanelLayers, layer: str) -> str:
     """What the colours of an inspector layer mean."""
-    if layer in ("virtual depth", "depth ground truth") or layer == "photo":
+    if layer in ("photo", "virtual depth", "depth ground truth"):
         return (f"depth: <span style='color:rgb(200,30,20)'>&#9632;</span> {layers.depth_lo:.2f} m (near) … "
                 f"<span style='color:rgb(40,60,200)'>&#9632;</span> {layers.depth_hi:.2f} m (far); black: no point")
     return (f"|virtual depth - ground truth|: black 0 … yellow {100 * ERROR_FULL_M:.0f} cm and more; "

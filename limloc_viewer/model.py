@@ -383,7 +383,6 @@ class ViewerModel:
         if preview:
             # A preview is approximate anyway: a sample is sparser than the cloud's spacing, so its
             # splats would not close the holes, and the refinement's fits wait for the exact result.
-            spacing = None
             run_config = replace(config, lift=replace(config.lift, refine="none"),
                                  virtual_image=replace(config.virtual_image, splat=False))
         st = run_reference(v, self.xyz, run_config, with_ground_truth=True, spacing=spacing,

@@ -68,7 +68,7 @@ def main(argv=None) -> int:
     from playwright.sync_api import sync_playwright
 
     from limloc_viewer.app import ViewerApp
-    from limloc_viewer.page import CHROMIUM_ARGS, block_non_loopback
+    from limloc_viewer.page import CHROMIUM_ARGS, open_page
 
     extra = {} if args.max_points is None else {"max_points": args.max_points}
     app = ViewerApp(args.dataset, map_dir=args.map, port=free_port(), cache_dir=REPO / "out" / "cache" / "viewer",
@@ -89,10 +89,7 @@ def main(argv=None) -> int:
             app.gui.keypoint.value = lifted[len(lifted) // 2]
         with sync_playwright() as pw:
             browser = pw.chromium.launch(executable_path=args.chromium, headless=True, args=list(CHROMIUM_ARGS))
-            page = browser.new_page(viewport={"width": 1600, "height": 1000})
-            page.route("**/*", block_non_loopback)
-            page.goto(app.url)
-            page.get_by_text("HPR exponent", exact=True).wait_for(timeout=60_000)
+            page = open_page(browser, app.url, 1600, 1000)
             time.sleep(8)  # software WebGL: let the clouds and thumbnails arrive and render
             if args.side_view and int(app.gui.keypoint.value) >= 0:
                 side_view(app, int(app.gui.keypoint.value))

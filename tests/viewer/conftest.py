@@ -44,3 +44,11 @@ def browser():
             yield b
         finally:
             b.close()
+
+
+@pytest.fixture(scope="module")
+def page(browser, app):
+    """The viewer page of the module's ``app`` fixture, once its controls are drawn."""
+    pg = viewer_page.open_page(browser, app.url)
+    yield pg
+    pg.context.close()

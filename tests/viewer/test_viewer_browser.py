@@ -11,8 +11,8 @@ import pytest
 pytestmark = pytest.mark.browser
 
 viewer = pytest.importorskip("limloc_viewer.app")
-from limloc_viewer.page import (choose, li_number, open_page, page_counters,  # noqa: E402
-                                stats_counters, type_value, wait_until)
+from limloc_viewer.page import (choose, li_number, page_counters, stats_counters, type_value,  # noqa: E402
+                                wait_until)
 
 
 @pytest.fixture(scope="module")
@@ -31,13 +31,6 @@ def app(demo_dataset, built, viewer_cache, free_port):
     a = viewer.ViewerApp(demo_dataset, map_dir=built[0], port=free_port(), cache_dir=viewer_cache)
     yield a
     a.stop()
-
-
-@pytest.fixture(scope="module")
-def page(browser, app):
-    pg = open_page(browser, app.url)
-    yield pg
-    pg.context.close()
 
 
 def test_page_connects(page):

@@ -10,7 +10,7 @@ import pytest
 
 from tests.integration.conftest import realdata_dataset, realdata_raw  # noqa: F401  (fixtures)
 
-from limloc_viewer.page import choose, open_page, page_counters, stats_counters, type_value, wait_until
+from limloc_viewer.page import choose, page_counters, stats_counters, type_value, wait_until
 
 pytestmark = [pytest.mark.browser, pytest.mark.realdata]
 
@@ -36,13 +36,6 @@ def app(realdata_dataset, real_map, free_port, tmp_path_factory):  # noqa: F811
                          cache_dir=tmp_path_factory.mktemp("viewer-cache"))
     yield a
     a.stop()
-
-
-@pytest.fixture(scope="module")
-def page(browser, app):
-    pg = open_page(browser, app.url)
-    yield pg
-    pg.context.close()
 
 
 def test_three_references_show_their_stats(page, app, real_map):
