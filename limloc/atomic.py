@@ -1,13 +1,24 @@
-"""Outputs that appear whole or not at all."""
+"""Outputs that appear whole or not at all, and one writer per output at a time."""
 
 from __future__ import annotations
 
+import errno
+import fcntl
+import hashlib
+import json
 import os
 import shutil
-from contextlib import contextmanager
+import sys
+import tempfile
+import time
+from contextlib import ExitStack, contextmanager
 from pathlib import Path
 
 from .errors import LimlocError
+
+# Errors of the file system, not of the program: a full disk, a read-only or forbidden output.
+WRITE_ERRNOS = frozenset({errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.EACCES, errno.EPERM, errno.EFBIG})
+LOCK_DIR_ENV = "LIMLOC_LOCK_DIR"
 
 
 @contextmanager
@@ -31,3 +42,187 @@ def atomic_directory(out: str | os.PathLike, overwrite: bool = False):
         os.replace(tmp, out)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
+
+
+def lock_dir() -> Path:
+    """Where output locks live: ``$LIMLOC_LOCK_DIR`` or ``<tmp>/limloc-locks`` (one per machine)."""
+    return Path(os.environ.get(LOCK_DIR_ENV) or Path(tempfile.gettempdir()) / "limloc-locks")
+
+
+def canonical_path(path: str | os.PathLike) -> Path:
+    """``path`` absolute, with its existing part's links resolved, so every spelling of one output
+    (relative, through a link, not created yet) names the same lock."""
+    p = Path(os.path.abspath(path))
+    head, tail = p, []
+    while not head.exists() and head != head.parent:
+        tail.append(head.name)
+        head = head.parent
+    return head.resolve().joinpath(*reversed(tail))
+
+
+def lock_path(out: str | os.PathLike) -> Path:
+    key = hashlib.sha256(os.fsencode(canonical_path(out))).hexdigest()[:24]
+    return lock_dir() / f"{key}.lock"
+
+
+def check_writable(out: str | os.PathLike) -> None:
+    """One-line error, before any work, when ``out`` cannot be created or replaced: the nearest
+    existing directory above it is read-only or forbidden."""
+    p = canonical_path(out)
+    head = p if p.is_dir() else p.parent
+    while not head.exists() and head != head.parent:
+        head = head.parent
+    if not os.access(head, os.W_OK | os.X_OK):
+        why = "is on a read-only file system" if _read_only(head) else "is not writable"
+        raise LimlocError(f"{out}: cannot write the output: {head} {why}")
+
+
+def _read_only(path: Path) -> bool:
+    try:
+        return bool(os.statvfs(path).f_flag & os.ST_RDONLY)
+    except OSError:
+        return False
+
+
+def _read_pid(fd: int) -> str:
+    # The holder writes its pid just after taking the lock: wait a moment for it.
+    for _ in range(20):
+        text = os.pread(fd, 64, 0).decode(errors="replace").strip()
+        if text:
+            return text
+        time.sleep(0.01)
+    return "?"
+
+
+@contextmanager
+def output_lock(out: str | os.PathLike):
+    """Hold the write lock of ``out`` for the block; a second writer of the same output fails at
+    once with "OUT is being written by pid N".
+
+    An ``flock`` on a file named after the output's canonical path (:func:`lock_path`): the kernel
+    releases it when its holder exits, however it exits, so a killed run never leaves a stale lock.
+    """
+    d = lock_dir()
+    d.mkdir(parents=True, exist_ok=True)
+    path = lock_path(out)
+    while True:
+        fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o666)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            pid = _read_pid(fd)
+            os.close(fd)
+            raise LimlocError(f"{out} is being written by pid {pid} (lock {path}); wait for it or stop it") from None
+        # A holder that just finished unlinks the file it locked: lock the file now at the path.
+        try:
+            same = os.stat(path).st_ino == os.fstat(fd).st_ino
+        except FileNotFoundError:
+            same = False
+        if same:
+            break
+        os.close(fd)
+    try:
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+        yield path
+    finally:
+        try:
+            os.unlink(path)
+        finally:
+            os.close(fd)
+
+
+@contextmanager
+def writing(outputs) -> None:
+    """The lock of every output in ``outputs`` (paths; None entries skipped), after checking each
+    can be written: what a command holds while it writes."""
+    outs = sorted({os.fspath(o) for o in outputs if o is not None}, key=lambda o: os.fspath(canonical_path(o)))
+    for o in outs:
+        check_writable(o)
+    with ExitStack() as stack:
+        for o in outs:
+            stack.enter_context(output_lock(o))
+        yield
+
+
+def write_error_message(e: OSError, outputs=()) -> str | None:
+    """One line for an OSError of the file system (full disk, read-only, forbidden) naming the file,
+    else the outputs being written; None for other errors."""
+    code = e.errno
+    text = str(e)
+    if code is None:  # h5py and friends put the C library's errno in their message
+        for c in WRITE_ERRNOS:
+            if f"errno = {c}," in text or os.strerror(c) in text:
+                code = c
+                break
+    if code not in WRITE_ERRNOS:
+        return None
+    where = e.filename or ", ".join(os.fspath(o) for o in outputs if o is not None)
+    return f"{where}: {os.strerror(code)}" if where else os.strerror(code)
+
+
+class Checkpoint:
+    """What an interrupted run finished, for ``--resume``: a directory (``OUT.partial/``) with the
+    run's files so far and ``checkpoint.json``, the run's key (its settings and data) and its
+    finished steps, each with what the run needs of it later (times, names). A step is marked only
+    once its files are complete, so a killed run resumes after its last finished step; a resume
+    with another key is refused, a run without ``resume`` starts over.
+    """
+
+    FILE = "checkpoint.json"
+
+    def __init__(self, root: str | os.PathLike, key: str, resume: bool, command: str):
+        self.root, self.key, self.resuming = Path(root), key, bool(resume)
+        self.done: dict[str, dict] = {}
+        state = self.root / self.FILE
+        if resume and state.is_file():
+            try:
+                saved = json.loads(state.read_text())
+                ok = isinstance(saved, dict) and isinstance(saved.get("done"), dict)
+            except (OSError, ValueError):
+                ok = False
+            if not ok:
+                raise LimlocError(f"{state}: not a {command} checkpoint; run without --resume to start over")
+            if saved.get("key") != key:
+                raise LimlocError(f"{self.root}: holds a {command} run of other settings or data; "
+                                  "run without --resume to start over")
+            self.done = saved["done"]
+            return
+        if state.is_file():
+            print(f"{command}: starting over; the interrupted run in {self.root} is discarded "
+                  "(--resume continues it)", file=sys.stderr)
+        if self.root.is_dir() and not self.root.is_symlink():
+            shutil.rmtree(self.root)
+        elif self.root.exists() or self.root.is_symlink():
+            self.root.unlink()
+        self.root.mkdir(parents=True)
+        try:
+            self.save()
+        except BaseException:
+            self.remove()
+            raise
+
+    def get(self, step: str) -> dict | None:
+        return self.done.get(step)
+
+    def mark(self, step: str, info: dict | None = None, save: bool = True) -> None:
+        """Record a finished step; ``save=False`` defers writing to the next :meth:`save`."""
+        self.done[step] = info or {}
+        if save:
+            self.save()
+
+    def finish(self) -> None:
+        """The run is complete: its directory no longer resumes anything."""
+        (self.root / self.FILE).unlink(missing_ok=True)
+
+    def remove(self) -> None:
+        shutil.rmtree(self.root, ignore_errors=True)
+
+    def save(self) -> None:
+        path = self.root / self.FILE
+        tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+        try:
+            tmp.write_text(json.dumps({"key": self.key, "done": self.done}))
+            os.replace(tmp, path)
+        finally:
+            tmp.unlink(missing_ok=True)

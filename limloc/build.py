@@ -28,7 +28,7 @@ import numpy as np
 
 from .errors import LimlocError
 from .executors import (EXECUTORS, ResultStore, build_key, check_run_options, checkpoint_dir, connect_dask,
-                        image_key, make_runner)
+                        image_key, make_runner, remove_empty_checkpoint)
 from .fates import FATES
 from .features import Features
 from .lift import REASONS
@@ -213,6 +213,9 @@ def build_map(
     try:
         return _build(dataset, views, out, config, progress, overwrite, workers, executor, client, checkpoint,
                       resume, on_result, t0, extra_stats or {})
+    except BaseException:
+        remove_empty_checkpoint(out)  # nothing to resume from: leave nothing behind
+        raise
     finally:
         if client is not None:
             client.close()

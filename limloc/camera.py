@@ -236,6 +236,14 @@ class Pose:
         q = np.asarray(self.to_rigid3d().rotation.quat)  # pycolmap: (x, y, z, w)
         return np.array([q[3], q[0], q[1], q[2]])
 
+    @staticmethod
+    def from_qvec_wxyz(q_wxyz, t) -> "Pose":
+        """From a (4,) quaternion (w, x, y, z), normalised here, and a (3,) translation."""
+        w, x, y, z = (float(v) for v in q_wxyz)
+        q = np.array([x, y, z, w])
+        R = pycolmap.Rotation3d(q / np.linalg.norm(q)).matrix()
+        return Pose(np.asarray(R), np.asarray(t, np.float64))
+
 
 def rotation_error_deg(R_est: np.ndarray, R_gt: np.ndarray) -> float:
     """Angle of R_est @ R_gt^T in degrees."""

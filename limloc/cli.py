@@ -2,7 +2,8 @@
 
 Each module in :mod:`limloc.commands` defines ``register(subparsers)`` which adds one
 sub-command and sets ``func`` to a callable taking the parsed arguments and returning an
-exit code.
+exit code, and ``writes``, the names of the arguments that are its outputs: the command runs
+holding their locks (:func:`limloc.atomic.writing`), so two runs never write one output at once.
 """
 
 from __future__ import annotations
@@ -13,6 +14,7 @@ import pkgutil
 import sys
 
 from . import __version__, commands
+from .atomic import write_error_message, writing
 from .errors import LimlocError
 
 EXIT_BAD_INPUT = 2
@@ -36,10 +38,18 @@ def main(argv: list[str] | None = None) -> int:
     if not getattr(args, "func", None):
         parser.print_help()
         return EXIT_BAD_INPUT
+    outputs = [getattr(args, a, None) for a in getattr(args, "writes", ())]
     try:
-        return int(args.func(args) or 0)
+        with writing(outputs):
+            return int(args.func(args) or 0)
     except LimlocError as e:
         print(f"error: {e}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except OSError as e:  # a full disk or a read-only output: one line; the writers left nothing half-written
+        msg = write_error_message(e, outputs)
+        if msg is None:
+            raise
+        print(f"error: {' '.join(msg.split())}", file=sys.stderr)
         return EXIT_BAD_INPUT
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)

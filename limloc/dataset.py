@@ -27,6 +27,7 @@ import numpy as np
 from .camera import Camera, Pose
 from .cloud import CLOUD_SUFFIXES, Cloud, load_cloud
 from .errors import LimlocError
+from .images import image_size, read_depth_png, read_image
 
 ORTHONORMAL_TOL = 1e-3
 SPLITS = ("reference", "query")
@@ -43,19 +44,15 @@ class View:
     depth_path: Path | None = None
 
     def load_image(self, grayscale: bool = False) -> np.ndarray:
-        """(H, W, 3) uint8 RGB, or (H, W) uint8 when grayscale."""
-        import cv2
-
-        img = cv2.imread(str(self.image_path), cv2.IMREAD_GRAYSCALE if grayscale else cv2.IMREAD_COLOR)
-        if img is None:
-            raise LimlocError(f"{self.image_path}: unreadable image")
-        return img if grayscale else cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+        """(H, W, 3) uint8 RGB, or (H, W) uint8 when grayscale, after every check of
+        :func:`limloc.images.read_image` (size against the camera included)."""
+        return read_image(self.image_path, grayscale, self.camera.size)
 
     def load_depth(self) -> np.ndarray | None:
         """(H, W) float32 depth in metres, 0 where unknown; None without a depth map."""
         if self.depth_path is None:
             return None
-        return read_depth(self.depth_path)
+        return read_depth(self.depth_path, self.camera.size)
 
 
 @dataclass(frozen=True)
@@ -88,15 +85,22 @@ class Dataset:
         return bool(self.references) and all(v.depth_path is not None for v in self.references)
 
 
-def read_depth(path: Path) -> np.ndarray:
-    import cv2
+def view_stamps(views) -> list:
+    """What identifies views for a resumed run: names, cameras, poses, and each image's and depth
+    map's path, size and modification time (a changed file is another run's input)."""
+    def stamp(path):
+        if path is None:
+            return None
+        st = os.stat(path)
+        return [os.fspath(path), st.st_size, st.st_mtime_ns]
 
-    d = cv2.imread(str(path), cv2.IMREAD_ANYDEPTH)
-    if d is None:
-        raise LimlocError(f"{path}: unreadable depth map")
-    if d.dtype != np.uint16:
-        raise LimlocError(f"{path}: depth map must be uint16 millimetres, got {d.dtype}")
-    return d.astype(np.float32) / 1000.0
+    return [[v.name, v.camera.to_json(), None if v.pose is None else v.pose.matrix().tolist(),
+             stamp(v.image_path), stamp(v.depth_path)] for v in views]
+
+
+def read_depth(path: Path, expect_size: tuple[int, int] | None = None) -> np.ndarray:
+    """(H, W) float32 metres of a dataset depth map (uint16 millimetres PNG), of the image's (W, H)."""
+    return read_depth_png(path, expect_size).astype(np.float32) / 1000.0
 
 
 def read_json(path: Path, what: str = "a JSON object keyed by image name") -> dict:
@@ -173,14 +177,11 @@ def check_image_name(name: str, where: Path) -> None:
         raise LimlocError(f"{where}: image name {name[:80]!r} must be a relative path inside images/")
 
 
-def _image_size(path: Path) -> tuple[int, int]:
-    from PIL import Image, UnidentifiedImageError
-
-    try:
-        with Image.open(path) as im:
-            return im.size
-    except (UnidentifiedImageError, OSError, Image.DecompressionBombError) as e:
-        raise LimlocError(f"{path}: unreadable image ({e.__class__.__name__})") from e
+def check_listed_image(img: Path, cam: Camera) -> None:
+    """What a dataset load checks of an image without decoding it (:func:`limloc.images.image_size`)."""
+    if not img.is_file():
+        raise LimlocError(f"{img}: image listed in intrinsics.json is missing")
+    image_size(img, cam.size)
 
 
 def _load_split(root: Path, split: str, need_poses: bool, check_images: bool) -> tuple[View, ...]:
@@ -199,13 +200,7 @@ def _load_split(root: Path, split: str, need_poses: bool, check_images: bool) ->
             raise LimlocError(f"{extr_path}: no pose for image {name!r}")
         img = base / "images" / name
         if check_images:
-            if not img.is_file():
-                raise LimlocError(f"{img}: image listed in intrinsics.json is missing")
-            size = _image_size(img)
-            if size != cam.size:
-                raise LimlocError(
-                    f"{img}: image is {size[0]}x{size[1]} but intrinsics.json says {cam.width}x{cam.height}"
-                )
+            check_listed_image(img, cam)
         depth = base / "depth" / (name + ".png")
         views.append(View(name, img, cam, pose, depth if depth.is_file() else None))
     for name in extr:

@@ -18,20 +18,24 @@ evenly per image and with 3D positions shifted (the paper's analysis).
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
+import shutil
 import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
 
+from .atomic import Checkpoint
 from .baseline import BaselineConfig, build_baseline_map
 from .camera import Pose, pose_error
 from .errors import LimlocError
 from .features import EXTRACTORS, FeatureConfig, Features, extract_features, require_extractor
 from .localize import LocalizationMap, LocalizeConfig, Localizer, QueryResult, write_run
-from .reduction import RIRConfig, reduce_views, thin_uniformly
+from .executors import CHECKPOINT_SUFFIX, checkpoint_dir
+from .reduction import RIRConfig, reduce_views, thin_uniformly, write_json_atomic
 
 METHODS = ("limloc", "image-only", "no-hpr", "limloc-rir", "thin", "image-only-colmap", "image-only-dlt")
 DEFAULT_METHODS = METHODS[:5]
@@ -215,11 +219,12 @@ def shift_points(lmap: LocalizationMap, shift_m: float, seed: int = 0) -> Locali
 
 def build_method_map(method: str, dataset, out: Path, config: EvalConfig,
                      progress: bool = False, names: list[str] | None = None,
-                     on_result=None) -> tuple[Path, float]:
+                     on_result=None, resume: bool = False) -> tuple[Path, float]:
     """Build one method's map into out/ (its stats.json beside it). Returns (map dir, seconds).
 
     names: the reference images to build from (the RIR methods); default all.
     on_result: limloc.build.build_map's per-image callback (LiDAR methods only).
+    resume: a LiDAR map reuses the per-image results of an interrupted build of it.
     """
     t0 = time.perf_counter()
     if method in ("limloc", "no-hpr", *RIR_METHODS):
@@ -229,7 +234,8 @@ def build_method_map(method: str, dataset, out: Path, config: EvalConfig,
         cfg = BuildConfig(features=config.features)
         if method == "no-hpr":
             cfg = replace(cfg, visibility=VisibilityConfig(mode="none"))
-        build_map(dataset, out, cfg, progress=progress, overwrite=True, names=names, on_result=on_result)
+        build_map(dataset, out, cfg, progress=progress, overwrite=True, names=names, on_result=on_result,
+                  checkpoint=True, resume=resume)
     elif method in IMAGE_ONLY_METHODS:
         bcfg = config.baseline or BaselineConfig(features=config.features)
         if IMAGE_ONLY_METHODS[method] is not None:
@@ -321,7 +327,7 @@ def method_key(method: str, feature: str, several: bool) -> str:
 
 def run_evaluation(dataset_path: str | os.PathLike, out: str | os.PathLike, methods=DEFAULT_METHODS,
                    config: EvalConfig = EvalConfig(), progress: bool = False, features=None,
-                   degrade: bool | None = None, rerun=None) -> dict:
+                   degrade: bool | None = None, rerun=None, overwrite: bool = False, resume: bool = False) -> dict:
     """Build, localize and score every method for every feature type; write results.json, results.md, plots.
 
     Args:
@@ -337,11 +343,18 @@ def run_evaluation(dataset_path: str | os.PathLike, out: str | os.PathLike, meth
         degrade: run the degradation study on the LiM-Loc map of the first feature type (overrides config.degrade).
         rerun: an open limloc.rerun_log.RerunLogger: records the first LiDAR method's build and
             its queries (the caller closes it).
+        overwrite: replace an existing ``out``.
+        resume: continue the interrupted evaluation of the same settings and data in
+            ``OUT.partial/`` (:class:`limloc.atomic.Checkpoint`): its finished RIR report, maps (a LiDAR map
+            also per image) and query runs are reused, so the results equal an uninterrupted run's.
     Returns:
         The results dict (the schema of results.json).
 
     Reference Image Reduction (limloc-rir, thin) runs once, with the first feature type, and every
     feature type builds those maps from the same kept images.
+
+    Everything is written into ``OUT.partial/`` and renamed to ``out`` when complete; a failure or a
+    kill leaves ``out`` as it was.
     """
     from .dataset import load_dataset
 
@@ -364,22 +377,47 @@ def run_evaluation(dataset_path: str | os.PathLike, out: str | os.PathLike, meth
         ds = replace(ds, references=refs)
     queries = sorted(ds.queries, key=lambda q: q.name)[: config.max_queries]
     out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
+    if out.exists() and not overwrite:
+        raise LimlocError(f"{out}: output exists (pass --overwrite to replace it)")
+    if resume and rerun is not None:
+        raise LimlocError("a resumed evaluation cannot record its finished steps for rerun: drop --rerun or --resume")
     log = (lambda msg: print(msg, flush=True)) if progress else (lambda msg: None)
+    state = Checkpoint(checkpoint_dir(out), evaluation_key(ds, queries, methods, names, config), resume, "evaluate")
+    if state.done:
+        log(f"resuming from {state.root}: {len(state.done)} steps finished")
+    try:
+        results = _evaluate(ds, queries, out, state, methods, names, config, progress, rerun, log)
+    except BaseException:
+        if not state.done and not any(state.root.glob(f"maps/*{CHECKPOINT_SUFFIX}/*.npz")):
+            state.remove()  # nothing to resume from
+        raise
+    publish(state, out)
+    return results
+
+
+def _evaluate(ds, queries, out: Path, state: Checkpoint, methods, names, config, progress, rerun, log) -> dict:
+    work = state.root
     several = len(names) > 1
 
     results: dict = {"dataset": str(ds.root), "queries": len(queries), "features": names, "methods": {}}
     subsets: dict[str, list[str]] = {}
     rir_s = 0.0
     if any(m in RIR_METHODS for m in methods):
-        t0 = time.perf_counter()
-        rir_features = replace(config.features, name=names[0])
-        selection, _, report = reduce_views(ds.references, config.rir, feature_config=rir_features,
-                                            progress=progress)
-        rir_s = time.perf_counter() - t0
-        subsets["limloc-rir"] = selection.kept_names
-        subsets["thin"] = thin_uniformly([v.name for v in ds.references], len(selection.kept_names))
-        (out / "rir.json").write_text(json.dumps(report, indent=1))
+        done = state.get("rir")
+        if done is None:
+            t0 = time.perf_counter()
+            rir_features = replace(config.features, name=names[0])
+            selection, _, report = reduce_views(ds.references, config.rir, feature_config=rir_features,
+                                                progress=progress)
+            rir_s = time.perf_counter() - t0
+            write_json_atomic(work / "rir.json", report)
+            state.mark("rir", {"seconds": rir_s, "kept": selection.kept_names})
+            done = state.get("rir")
+        else:
+            report = json.loads((work / "rir.json").read_text())
+        rir_s, kept = done["seconds"], done["kept"]
+        subsets["limloc-rir"] = kept
+        subsets["thin"] = thin_uniformly([v.name for v in ds.references], len(kept))
         results["rir"] = {k: report[k] for k in ("images", "kept_count", "kept_fraction", "cells", "pairs_matched")}
         results["rir"]["seconds"] = round(rir_s, 3)
         results["rir"]["features"] = names[0]
@@ -396,29 +434,44 @@ def run_evaluation(dataset_path: str | os.PathLike, out: str | os.PathLike, meth
     for fname in names:
         fcfg = feature_eval_config(config, fname)
         fcfgs[fname] = fcfg
-        # Query features once per feature type, shared by every method (timed per query).
+        # Query features once per feature type, shared by every method (timed per query); not
+        # extracted when every run needing them was finished before a resume.
         qfeats, extract_s = {}, {}
-        for q in queries:
-            t0 = time.perf_counter()
-            qfeats[q.name] = extract_features(q.load_image(grayscale=True), fcfg.features, what=str(q.image_path))
-            extract_s[q.name] = time.perf_counter() - t0
-        log(f"extracted {fname} features of {len(queries)} queries "
-            f"(median {np.median(list(extract_s.values())):.2f} s per image)")
+        wanted = config.degrade and fname == names[0]
+        if wanted or any(state.get(f"runs/{method_key(m, fname, several)}") is None for m in methods):
+            for q in queries:
+                t0 = time.perf_counter()
+                qfeats[q.name] = extract_features(q.load_image(grayscale=True), fcfg.features, what=str(q.image_path))
+                extract_s[q.name] = time.perf_counter() - t0
+            log(f"extracted {fname} features of {len(queries)} queries "
+                f"(median {np.median(list(extract_s.values())):.2f} s per image)")
         for m in methods:
             key = method_key(m, fname, several)
-            log(f"[{key}] building map")
-            hook = rerun.on_build_result if key == recorded else None
-            map_dir, build_s = build_method_map(m, ds, out / "maps" / key, fcfg, progress, subsets.get(m), hook)
+            map_dir = out / "maps" / key  # where it will be once the evaluation is complete
+            done = state.get(f"maps/{key}")
+            if done is None:
+                log(f"[{key}] building map")
+                hook = rerun.on_build_result if key == recorded else None
+                _, build_s = build_method_map(m, ds, work / "maps" / key, fcfg, progress, subsets.get(m), hook,
+                                              resume=state.resuming)
+                state.mark(f"maps/{key}", {"seconds": build_s})
+            else:
+                build_s = done["seconds"]
             map_s = build_s + rir_s if m == "limloc-rir" else build_s  # the reduction is part of building that map
-            lmap = load_localization_map(map_dir)
+            lmap = load_localization_map(work / "maps" / key)
             maps[key] = lmap
             log(f"[{key}] map: {len(lmap.names)} images, {len(lmap.xyz)} points ({map_s:.1f} s); localizing")
             loc = Localizer(lmap, fcfg.localize)
-            run = run_queries(lmap, queries, qfeats, extract_s, fcfg.localize, loc,
-                              rerun.log_query_result if key == recorded else None)
+            done = state.get(f"runs/{key}")
+            if done is None:
+                run = run_queries(lmap, queries, qfeats, extract_s, fcfg.localize, loc,
+                                  rerun.log_query_result if key == recorded else None)
+                write_run(work / "runs" / key, _as_localization_run(run),
+                          {"method": m, "features": fname, "matcher": loc.config.matcher.name, "map_dir": str(map_dir)})
+                state.mark(f"runs/{key}", {"seconds": run.seconds.tolist(), "t": run.t.tolist(), "r": run.r.tolist()})
+            else:
+                run = read_method_run(work / "runs" / key, done)
             runs[key] = run
-            write_run(out / "runs" / key, _as_localization_run(run),
-                      {"method": m, "features": fname, "matcher": loc.config.matcher.name, "map_dir": str(map_dir)})
             analysis = map_analysis(lmap)
             entry = {
                 "method": m,
@@ -439,7 +492,7 @@ def run_evaluation(dataset_path: str | os.PathLike, out: str | os.PathLike, meth
                 "map_dir": str(map_dir),
             }
             if m in IMAGE_ONLY_METHODS:
-                entry["triangulator"] = json.loads((map_dir / "stats.json").read_text())["triangulator"]
+                entry["triangulator"] = json.loads((work / "maps" / key / "stats.json").read_text())["triangulator"]
             if ds.has_depth:
                 e = keypoint_3d_errors(lmap, ds.references)
                 kp_errors[key] = e
@@ -460,13 +513,53 @@ def run_evaluation(dataset_path: str | os.PathLike, out: str | os.PathLike, meth
             results["degrade"] = {"method": base,
                                   **degradation_study(maps[base], queries, qfeats, extract_s, fcfg, log)}
 
-    (out / "results.json").write_text(json.dumps(results, indent=1))
-    (out / "results.md").write_text(format_markdown(results))
-    plot_recall(runs, out / "recall.png")
-    plot_error_cdf(runs, out / "error_cdf.png")
+    (work / "results.json").write_text(json.dumps(results, indent=1))
+    (work / "results.md").write_text(format_markdown(results))
+    plot_recall(runs, work / "recall.png")
+    plot_error_cdf(runs, work / "error_cdf.png")
     if kp_errors:
-        plot_keypoint_error_cdf(kp_errors, out / "keypoint_error_cdf.png")
+        plot_keypoint_error_cdf(kp_errors, work / "keypoint_error_cdf.png")
     return results
+
+
+# ---------------------------------------------------------------------------- resuming
+
+
+def evaluation_key(ds, queries, methods, features, config: EvalConfig) -> str:
+    """Identity of an evaluation: the code version, the settings, the dataset's images
+    (:func:`limloc.dataset.view_stamps`) and cloud file; a resume continues only the same one."""
+    from . import __version__
+    from .dataset import view_stamps
+
+    st = os.stat(ds.cloud_path)
+    spec = {"version": __version__, "dataset": os.fspath(Path(ds.root).resolve()),
+            "cloud": [os.fspath(ds.cloud_path), st.st_size, st.st_mtime_ns],
+            "methods": list(methods), "features": list(features), "config": repr(config),
+            "references": view_stamps(ds.references), "queries": view_stamps(queries)}
+    return hashlib.sha256(json.dumps(spec, sort_keys=True).encode()).hexdigest()
+
+
+def publish(state: Checkpoint, out: Path) -> None:
+    """The complete evaluation in ``state.root`` replaces ``out``."""
+    state.finish()
+    for p in (state.root / "maps").glob("*" + CHECKPOINT_SUFFIX):  # per-image results of finished maps
+        shutil.rmtree(p, ignore_errors=True)
+    if out.exists():
+        shutil.rmtree(out)
+    os.replace(state.root, out)
+
+
+def read_method_run(run_dir: Path, done: dict) -> MethodRun:
+    """A finished run as :func:`run_queries` returned it: the queries from its log.json (poses
+    from results.txt), the pose errors and per-query times as the checkpoint recorded them (a
+    pose read back from its quaternion is not bit-identical)."""
+    from .localize import read_results
+
+    poses = read_results(run_dir / "results.txt")
+    per_query = json.loads((run_dir / "log.json").read_text())["per_query"]
+    results = [QueryResult.from_json(d, poses.get(d["name"])) for d in per_query]
+    return MethodRun(results, np.asarray(done["t"], float), np.asarray(done["r"], float),
+                     np.asarray(done["seconds"], float))
 
 
 def feature_eval_config(config: EvalConfig, feature: str) -> EvalConfig:

@@ -58,6 +58,13 @@ def checkpoint_dir(out_dir: str | os.PathLike) -> Path:
     return out.with_name(out.name + CHECKPOINT_SUFFIX)
 
 
+def remove_empty_checkpoint(out_dir: str | os.PathLike) -> None:
+    """After a failed build: a checkpoint without a finished result is removed (nothing to resume)."""
+    root = checkpoint_dir(out_dir)
+    if root.is_dir() and not any(root.glob("*.npz")):
+        shutil.rmtree(root, ignore_errors=True)
+
+
 def _hash_array(h, a: np.ndarray) -> None:
     a = np.ascontiguousarray(a)
     h.update(f"{a.dtype.str}{a.shape}".encode())
@@ -164,6 +171,7 @@ class ResultStore:
 
     def remove(self) -> None:
         shutil.rmtree(self.root, ignore_errors=True)
+
 
 
 def _pack(stages, keep_stages: bool):

@@ -213,6 +213,17 @@ class QueryResult:
             d["tvec"] = self.pose.t.tolist()
         return d
 
+    @staticmethod
+    def from_json(d: dict, pose: Pose | None = None) -> "QueryResult":
+        """Back from :meth:`to_json` (the correspondences are not kept there); ``pose`` overrides
+        the one in ``d`` (e.g. the results file's)."""
+        if pose is None and d.get("qvec_wxyz") is not None:
+            pose = Pose.from_qvec_wxyz(d["qvec_wxyz"], d["tvec"])
+        return QueryResult(name=d["name"], pose=pose, reason=d["reason"],
+                           retrieved=[(n, float(s)) for n, s in d["retrieved"]], matches=dict(d["matches"]),
+                           correspondences=int(d["correspondences"]), inliers=int(d["inliers"]),
+                           seconds=float(d["seconds"]), timings=dict(d["timings"]))
+
 
 def estimate_pose(points2d: np.ndarray, points3d: np.ndarray, camera: Camera,
                   config: LocalizeConfig = LocalizeConfig()) -> PoseEstimate:
@@ -446,8 +457,7 @@ def read_results(path: str | os.PathLike) -> dict[str, Pose]:
         q = np.array([x, y, z, w])
         if not np.isfinite(q).all() or not np.isfinite(t).all() or np.linalg.norm(q) < 1e-9:
             raise LimlocError(f"{path}:{i}: invalid quaternion or translation")
-        R = pycolmap.Rotation3d(q / np.linalg.norm(q)).matrix()
-        out[parts[0]] = Pose(np.asarray(R), np.asarray(t))
+        out[parts[0]] = Pose.from_qvec_wxyz((w, x, y, z), t)
     return out
 
 
@@ -554,9 +564,15 @@ def localize_queries(lmap: LocalizationMap, queries, config: LocalizeConfig = Lo
 
 
 def write_run(out: str | os.PathLike, run: LocalizationRun, extra: dict | None = None) -> Path:
-    """OUT/results.txt (hloc format) and OUT/log.json (per query)."""
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
+    """OUT/results.txt (hloc format) and OUT/log.json (per query); OUT is replaced when complete."""
+    from .atomic import atomic_directory
+
+    with atomic_directory(out, overwrite=True) as tmp:
+        _write_run(tmp, run, extra)
+    return Path(out)
+
+
+def _write_run(out: Path, run: LocalizationRun, extra: dict | None) -> None:
     write_results(out / "results.txt", run.poses)
     secs = [r.seconds for r in run.results]
     log = {
@@ -568,4 +584,3 @@ def write_run(out: str | os.PathLike, run: LocalizationRun, extra: dict | None =
         "per_query": [r.to_json() for r in run.results],
     }
     (out / "log.json").write_text(json.dumps(log, indent=1))
-    return out

@@ -282,7 +282,11 @@ class MapWriter:
         self.tmp = self.out.with_name(f".{self.out.name}.partial")
         shutil.rmtree(self.tmp, ignore_errors=True)
         self.tmp.mkdir(parents=True)
-        self._h5 = h5py.File(self.tmp / FEATURES_FILE, "w")
+        try:
+            self._h5 = h5py.File(self.tmp / FEATURES_FILE, "w")
+        except BaseException:
+            shutil.rmtree(self.tmp, ignore_errors=True)
+            raise
         self.keypoints: dict[str, np.ndarray] = {}
 
     def add_features(self, name: str, feats: Features) -> None:

@@ -246,19 +246,78 @@ def _pair_geometry(views: Sequence[View], features: dict[str, Features], config:
     return names, cells, i, j, np.asarray(cos, np.float64), reduced, used
 
 
+class ReductionCheckpoint:
+    """The features and pair counts F_ij of an interrupted reduction, kept in a
+    :class:`limloc.atomic.Checkpoint` (``features/<name>`` and ``pairs/<name>|<name>`` steps; the
+    features as one ``.npz`` each), so ``reduce --resume`` redoes only what was not finished."""
+
+    SAVE_EVERY_S = 2.0  # pair counts are written at most this often (a kill loses at most that much)
+
+    def __init__(self, state):
+        self.state = state
+        (state.root / "features").mkdir(exist_ok=True)
+        self._saved = time.monotonic()
+        self.reused = {"features": 0, "pairs": 0}  # taken from the interrupted run
+
+    def features(self, index: int, view: View, config: FeatureConfig) -> Features:
+        step = f"features/{view.name}"
+        done = self.state.get(step)
+        if done is not None:
+            self.reused["features"] += 1
+            with np.load(self.state.root / "features" / done["file"], allow_pickle=False) as z:
+                return Features(z["keypoints"], z["descriptors"], z["scores"], tuple(int(v) for v in z["image_size"]))
+        f = extract_features(view.load_image(grayscale=True), config, what=str(view.image_path))
+        name = f"{index:06d}.npz"
+        path = self.state.root / "features" / name
+        tmp = path.with_name(f".{name}.tmp{os.getpid()}")
+        try:
+            with open(tmp, "wb") as fh:
+                np.savez(fh, keypoints=f.keypoints, descriptors=f.descriptors, scores=f.scores,
+                         image_size=np.asarray(f.image_size, np.int64))
+            os.replace(tmp, path)
+        finally:
+            tmp.unlink(missing_ok=True)
+        self.state.mark(step, {"file": name})
+        return f
+
+    def inliers(self, a: View, b: View, compute: Callable[[], int]) -> int:
+        step = f"pairs/{a.name}|{b.name}"
+        done = self.state.get(step)
+        if done is not None:
+            self.reused["pairs"] += 1
+            return int(done["inliers"])
+        n = int(compute())
+        now = time.monotonic()
+        self.state.mark(step, {"inliers": n}, save=now - self._saved >= self.SAVE_EVERY_S)
+        if now - self._saved >= self.SAVE_EVERY_S:
+            self._saved = now
+        return n
+
+    def save(self) -> None:
+        self.state.save()
+
+
+def _verify(a: View, b: View, reduced: dict[str, Features], config: RIRConfig,
+            checkpoint: ReductionCheckpoint | None) -> int:
+    def compute() -> int:
+        return verified_matches(reduced[a.name], reduced[b.name], a, b, config)
+
+    return compute() if checkpoint is None else checkpoint.inliers(a, b, compute)
+
+
 def compute_pair_metrics(
     views: Sequence[View],
     features: dict[str, Features],
     config: RIRConfig = RIRConfig(),
     progress: Callable[[int, int], None] | None = None,
+    checkpoint: ReductionCheckpoint | None = None,
 ) -> PairMetrics:
     """C_ij for every same-cell pair, F_ij and O_ij for those with C_ij >= match_min_cos."""
     names, cells, i, j, cos, reduced, used = _pair_geometry(views, features, config)
     inliers = np.full(len(i), -1, np.int64)
     todo = np.flatnonzero(cos >= config.match_min_cos)
     for step, p in enumerate(todo):
-        a, b = views[i[p]], views[j[p]]
-        inliers[p] = verified_matches(reduced[a.name], reduced[b.name], a, b, config)
+        inliers[p] = _verify(views[i[p]], views[j[p]], reduced, config, checkpoint)
         if progress is not None:
             progress(step + 1, len(todo))
     keypoints = np.array([len(features[n]) for n in names], np.int64)
@@ -429,20 +488,27 @@ def write_json_atomic(path: str | os.PathLike, data: dict) -> Path:
     if not path.parent.is_dir():
         raise LimlocError(f"{path.parent}: output directory does not exist")
     tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    tmp.write_text(json.dumps(data, indent=1))
-    os.replace(tmp, path)
+    try:
+        tmp.write_text(json.dumps(data, indent=1))
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
     return path
 
 
 def extract_reference_features(
-    views: Sequence[View], config: FeatureConfig = FeatureConfig(), progress: bool = True
+    views: Sequence[View], config: FeatureConfig = FeatureConfig(), progress: bool = True,
+    checkpoint: ReductionCheckpoint | None = None,
 ) -> dict[str, Features]:
     """Local features of every view, from the grayscale image as the map build reads it."""
     from tqdm import tqdm
 
     out = {}
-    for v in tqdm(views, desc="features", unit="img", disable=not progress, leave=False):
-        out[v.name] = extract_features(v.load_image(grayscale=True), config, what=str(v.image_path))
+    for k, v in enumerate(tqdm(views, desc="features", unit="img", disable=not progress, leave=False)):
+        if checkpoint is not None:
+            out[v.name] = checkpoint.features(k, v, config)
+        else:
+            out[v.name] = extract_features(v.load_image(grayscale=True), config, what=str(v.image_path))
     return out
 
 
@@ -451,6 +517,7 @@ def lazy_pair_metrics(
     features: dict[str, Features],
     config: RIRConfig = RIRConfig(),
     progress: Callable[[int, int], None] | None = None,
+    checkpoint: ReductionCheckpoint | None = None,
 ) -> tuple[Selection, PairMetrics]:
     """One selection at the config's thresholds, matching only the pairs it can use; same result
     as ``select(compute_pair_metrics(...), ...)``.
@@ -462,7 +529,8 @@ def lazy_pair_metrics(
         The selection and the metrics of the matched pairs (``pairwise``: ``only_for`` set).
     """
     if config.selection == "cover":
-        metrics = compute_pair_metrics(views, features, replace(config, match_min_cos=config.cos_threshold), progress)
+        metrics = compute_pair_metrics(views, features, replace(config, match_min_cos=config.cos_threshold), progress,
+                                       checkpoint)
         return select(metrics, config.cos_threshold, config.min_inliers, config.min_overlap, "cover"), metrics
     names, cells, i, j, cos, reduced, used = _pair_geometry(views, features, config)
     inliers = np.full(len(i), -1, np.int64)
@@ -472,8 +540,7 @@ def lazy_pair_metrics(
 
     def redundant(p: int) -> bool:
         if inliers[p] < 0:
-            a, b = views[i[p]], views[j[p]]
-            inliers[p] = verified_matches(reduced[a.name], reduced[b.name], a, b, config)
+            inliers[p] = _verify(views[i[p]], views[j[p]], reduced, config, checkpoint)
             overlap[p] = inliers[p] / max(min(used[i[p]], used[j[p]]), 1)
             done[0] += 1
             if progress is not None:
@@ -496,16 +563,18 @@ def reduce_views(
     features: dict[str, Features] | None = None,
     feature_config: FeatureConfig = FeatureConfig(),
     progress: bool = True,
+    checkpoint: ReductionCheckpoint | None = None,
 ) -> tuple[Selection, PairMetrics, dict]:
     """RIR over reference views: (selection, metrics of the matched pairs, JSON-ready report).
 
-    The report's ``timings`` split the cost into feature extraction and pair matching.
+    The report's ``timings`` split the cost into feature extraction and pair matching (of this
+    run: what ``checkpoint`` gave back from an interrupted one costs nothing).
     """
     from tqdm import tqdm
 
     t0 = time.perf_counter()
     if features is None:
-        features = extract_reference_features(views, feature_config, progress)
+        features = extract_reference_features(views, feature_config, progress, checkpoint)
     t1 = time.perf_counter()
     bar = tqdm(desc="RIR pairs", unit="pair", disable=not progress, leave=False)
 
@@ -513,8 +582,51 @@ def reduce_views(
         bar.total = total
         bar.update(done - bar.n)
 
-    selection, metrics = lazy_pair_metrics(views, features, config, tick)
+    selection, metrics = lazy_pair_metrics(views, features, config, tick, checkpoint)
     bar.close()
+    if checkpoint is not None:
+        checkpoint.save()
     t2 = time.perf_counter()
     timings = {"features": t1 - t0, "matching": t2 - t1}
     return selection, metrics, selection_report(selection, metrics, config, t2 - t0, timings)
+
+
+def reduction_key(views, config: RIRConfig, feature_config: FeatureConfig) -> str:
+    """Identity of a reduction (code version, settings, :func:`limloc.dataset.view_stamps`)."""
+    import hashlib
+
+    from . import __version__
+    from .dataset import view_stamps
+
+    spec = {"version": __version__, "rir": repr(config), "features": repr(feature_config),
+            "views": view_stamps(views)}
+    return hashlib.sha256(json.dumps(spec, sort_keys=True).encode()).hexdigest()
+
+
+def reduce_with_checkpoint(dataset, out: str | os.PathLike, config: RIRConfig = RIRConfig(),
+                           feature_config: FeatureConfig = FeatureConfig(), resume: bool = False,
+                           progress: bool = True) -> dict:
+    """``limloc reduce``: RIR of the dataset's references into the JSON report ``out``, its
+    features and pair counts kept in ``OUT.partial/`` until done (:class:`ReductionCheckpoint`);
+    ``resume`` continues an interrupted run of the same settings and data, to the same report."""
+    from .atomic import Checkpoint
+    from .executors import checkpoint_dir
+
+    out = Path(out)
+    if not out.parent.is_dir():
+        raise LimlocError(f"{out.parent}: output directory does not exist")
+    state = Checkpoint(checkpoint_dir(out), reduction_key(dataset.references, config, feature_config), resume,
+                       "reduce")
+    try:
+        checkpoint = ReductionCheckpoint(state)
+        _, _, report = reduce_views(dataset.references, config, feature_config=feature_config, progress=progress,
+                                    checkpoint=checkpoint)
+        report["dataset"] = str(dataset.root)
+        report["reused"] = checkpoint.reused
+        write_json_atomic(out, report)
+    except BaseException:
+        if not state.done:
+            state.remove()  # nothing to resume from
+        raise
+    state.remove()
+    return report

@@ -259,8 +259,9 @@ def stage_fates(view, features: Features, lift: Lift, refinement: Refinement, vi
 def stage_ground_truth(view, depth: np.ndarray, features: Features, lift: Lift, refinement: Refinement,
                        visibility: Visibility, frustum: FrustumPoints):
     """(vis_counts {"strict"|"loose": (tp, fp, fn)}, lift errors (K,) metres) against a depth map."""
-    if depth.shape != (view.camera.height, view.camera.width):
-        raise LimlocError(f"{view.depth_path}: depth map is {depth.shape[::-1]}, camera is {view.camera.size}")
+    if depth.shape != (view.camera.height, view.camera.width):  # View.load_depth checks it: a depth from elsewhere
+        raise LimlocError(f"{view.depth_path}: depth map is {depth.shape[1]}x{depth.shape[0]} but the image is "
+                          f"{view.camera.width}x{view.camera.height}")
     # The cull's camera-frame depths and pixels: no second transform of the frustum points.
     strict, loose = frustum_counts(frustum, visibility.visible, depth, (GT_TOL, GT_TOL_LOOSE))
     hit = lift.point_idx >= 0

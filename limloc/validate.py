@@ -30,7 +30,8 @@ import numpy as np
 
 from .camera import Camera, Pose
 from .cloud import load_cloud
-from .dataset import _image_size, read_json, find_cloud, parse_camera, parse_pose, read_depth
+from .dataset import find_cloud, parse_camera, parse_pose, read_depth, read_json
+from .images import read_image
 from .errors import LimlocError
 
 # Messages listed per kind of check; the rest are counted.
@@ -134,37 +135,24 @@ def _duplicate_keys(path: Path) -> list[str]:
 
 
 def _check_image(c: _Collector, img: Path, cam: Camera) -> None:
-    """Missing, unreadable, truncated, wrong size (errors) or uniform (warning)."""
-    from PIL import Image
-
+    """Every check of the one image reader (:func:`limloc.images.read_image`: missing, unreadable,
+    unsupported mode, EXIF orientation, wrong size, truncated or corrupt), then uniform (warning)."""
     if not img.is_file():
         c.error("image", f"{img}: image listed in intrinsics.json is missing")
         return
-    size = _image_size(img)
-    if size != cam.size:
-        c.error("image", f"{img}: image is {size[0]}x{size[1]} but intrinsics.json says {cam.width}x{cam.height}")
-        return
-    try:
-        with Image.open(img) as im:
-            # JPEG draft decoding at 1/8 scale: cheap, and still reads every block of the file.
-            im.draft("L", (max(1, size[0] // 8), max(1, size[1] // 8)))
-            lo, hi = im.convert("L").getextrema()
-    except Exception as e:
-        c.error("image", f"{img}: image data is corrupt or truncated ({e.__class__.__name__}: {e})")
-        return
+    grey = read_image(img, grayscale=True, expect_size=cam.size)
+    lo, hi = int(grey.min()), int(grey.max())
     if lo == hi:
         c.warn("uniform image", f"{img}: image is uniform (grey level {lo}); it will have no keypoints")
 
 
 def _check_depth(c: _Collector, path: Path, cam: Camera, split: str) -> None:
-    d = read_depth(path)
-    if d.shape != (cam.height, cam.width):
-        msg = f"{path}: depth map is {d.shape[1]}x{d.shape[0]} but the image is {cam.width}x{cam.height}"
-        if split == "reference":
-            # build-map measures visibility against reference depth and refuses a mismatch.
-            c.error("depth", msg + " (build-map refuses it)")
-        else:
-            c.warn("depth", msg)
+    try:
+        read_depth(path, cam.size)
+    except LimlocError as e:
+        if split == "reference" or "depth map is" not in str(e):
+            raise
+        c.warn("depth", str(e))  # a query's depth is not read by any command
 
 
 def _check_intrinsics(c: _Collector, where: str, cam: Camera) -> None:

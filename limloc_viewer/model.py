@@ -31,6 +31,7 @@ from limloc.camera import Camera, Pose, pose_error
 from limloc.dataset import Dataset, View, load_dataset
 from limloc.errors import LimlocError
 from limloc.fates import BY_ID
+from limloc.images import read_image
 from limloc.features import Features, extract_features
 from limloc.lift import REASONS
 from limloc.reduction import PairMetrics, RIRConfig, Selection, compute_pair_metrics, select
@@ -587,15 +588,9 @@ def upload_camera(width: int, height: int, focal_px: float = 0.0, fov_deg: float
 
 
 def decode_upload(name: str, content: bytes) -> np.ndarray:
-    """(H, W) uint8 grayscale of an uploaded JPEG/PNG; LimlocError naming the file when it is not one."""
-    import cv2
-
-    if not content:
-        raise LimlocError(f"{name or 'upload'}: empty file")
-    img = cv2.imdecode(np.frombuffer(content, np.uint8), cv2.IMREAD_GRAYSCALE)
-    if img is None or img.size == 0:
-        raise LimlocError(f"{name or 'upload'}: not a JPEG or PNG image")
-    return img
+    """(H, W) uint8 grayscale of an uploaded photo, through the one image reader and its checks
+    (:func:`limloc.images.read_image`); LimlocError naming the file when it is not one."""
+    return read_image(content, grayscale=True, what=name or "upload")
 
 
 def camera_scale(lo: np.ndarray, hi: np.ndarray) -> float:

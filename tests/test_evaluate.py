@@ -109,7 +109,7 @@ def test_config_and_input_errors(tmp_path):
 
 @pytest.fixture(scope="module")
 def demo_eval(demo_dataset, tmp_path_factory):
-    out = tmp_path_factory.mktemp("eval")
+    out = tmp_path_factory.mktemp("eval") / "out"
     # Fewer keypoints than the default keep this test to a minute or so on two cores.
     cfg = EvalConfig(features=FeatureConfig(max_keypoints=1500), max_queries=5)
     res = run_evaluation(demo_dataset, out, methods=["limloc", "image-only", "image-only-colmap", "image-only-dlt"],
@@ -215,14 +215,15 @@ def test_rir_methods_on_demo(demo_dataset, tmp_path):
     from limloc.features import FeatureConfig
 
     cfg = EvalConfig(max_queries=2, features=FeatureConfig(max_keypoints=1024))
-    res = run_evaluation(demo_dataset, tmp_path, methods=["limloc-rir", "thin"], config=cfg)
-    rir = json.loads((tmp_path / "rir.json").read_text())
+    out = tmp_path / "ev"
+    res = run_evaluation(demo_dataset, out, methods=["limloc-rir", "thin"], config=cfg)
+    rir = json.loads((out / "rir.json").read_text())
     kept = rir["kept_count"]
     assert 0 < kept < rir["images"] == 26
     assert res["methods"]["limloc-rir"]["reference_images"] == kept == res["methods"]["thin"]["reference_images"]
-    stats = json.loads((tmp_path / "maps" / "limloc-rir" / "stats.json").read_text())
+    stats = json.loads((out / "maps" / "limloc-rir" / "stats.json").read_text())
     assert sorted(stats["images"]) == sorted(rir["kept"])
-    md = (tmp_path / "results.md").read_text()
+    md = (out / "results.md").read_text()
     assert "Reference Image Reduction kept" in md
     # limloc-rir's map time includes the reduction; thin's is its build alone.
     r, t = res["methods"]["limloc-rir"], res["methods"]["thin"]

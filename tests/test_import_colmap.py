@@ -137,7 +137,7 @@ def _bad_cloud(root: Path):
 
 BAD = {
     "unsupported camera model": (_unsupported_model, None, "model FULL_OPENCV, which is not supported"),
-    "image size mismatch": (_wrong_size, None, "image is 40x31 but its COLMAP camera is 40x30"),
+    "image size mismatch": (_wrong_size, None, "image is 40x31 but its COLMAP camera says 40x30"),
     "missing image": (_missing_image, None, "not found"),
     "bad cloud": (_bad_cloud, None, "cloud"),
     "query not in model": (make_model, "nope.png\n", "'nope.png' is not in the COLMAP model"),

@@ -110,7 +110,7 @@ def test_reference_depth_size_is_an_error(ds):
     cv2.imwrite(str(ds / "reference/depth/ref_001.jpg.png"), np.full((12, 16), 2000, np.uint16))
     (ds / "reference/depth/ref_002.jpg.png").write_bytes(b"junk")
     r = validate_dataset(ds)
-    assert has(r.errors, "ref_001.jpg.png", "build-map refuses it")
+    assert has(r.errors, "ref_001.jpg.png", "depth map is 16x12 but the image is 160x120")
     assert has(r.errors, "ref_002.jpg.png", "unreadable depth map")
 
 

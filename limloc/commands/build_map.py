@@ -102,7 +102,7 @@ def register(sub) -> None:
     g.add_argument("--rerun", metavar="PATH.rrd", help="record every image's stages for the rerun viewer")
     g.add_argument("--rerun-serve", action="store_true",
                    help="stream the recording to rerun viewers on 127.0.0.1 (port 9876)")
-    p.set_defaults(func=run)
+    p.set_defaults(func=run, writes=("out", "rerun"))
 
 
 def config_from_args(args) -> BuildConfig:

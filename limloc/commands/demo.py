@@ -25,7 +25,7 @@ def register(sub) -> None:
     p.add_argument("--no-view", action="store_true", help="do not start the viewer (also NO_VIEW=1)")
     p.add_argument("--host", default="127.0.0.1")
     p.add_argument("--port", type=int, default=8080)
-    p.set_defaults(func=run)
+    p.set_defaults(func=run, writes=("out",))
 
 
 def no_view_requested(args) -> bool:
@@ -40,7 +40,8 @@ def run(args) -> int:
     print()
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    results = run_evaluation(ds.root, out / "evaluation", methods=list(DEMO_METHODS), progress=True)
+    results = run_evaluation(ds.root, out / "evaluation", methods=list(DEMO_METHODS), progress=True,
+                             overwrite=True)
     table = (out / "evaluation" / "results.md").read_text()
     print(table)
     if no_view_requested(args):

@@ -38,9 +38,13 @@ def register(sub) -> None:
     p.add_argument("--reference-every", type=int, default=1, help="use every N-th reference image (by name)")
     add_rir_arguments(p, prefix="rir-")
     add_weight_arguments(p)
+    p.add_argument("--overwrite", action="store_true", help="replace OUT if it exists")
+    p.add_argument("--resume", action="store_true",
+                   help="continue an interrupted run of the same settings and data from OUT.partial/ "
+                        "(finished maps, per-image map results and query runs are reused)")
     p.add_argument("--rerun", metavar="PATH.rrd", help="record the LiM-Loc map's build and its queries for rerun")
     p.add_argument("--rerun-serve", action="store_true", help="stream to a rerun viewer on 127.0.0.1")
-    p.set_defaults(func=run)
+    p.set_defaults(func=run, writes=("out", "rerun"))
 
 
 def run(args) -> int:
@@ -67,6 +71,6 @@ def run(args) -> int:
 
     with recording(args.rerun, args.rerun_serve) as log:
         results = run_evaluation(args.dataset, args.out, methods, config, progress=True, features=features,
-                                 degrade=args.degrade, rerun=log)
+                                 degrade=args.degrade, rerun=log, overwrite=args.overwrite, resume=args.resume)
     print(format_markdown(results))
     return 0

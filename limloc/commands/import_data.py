@@ -40,7 +40,7 @@ def register(sub) -> None:
     r.add_argument("--min-weight", type=float, default=_DEFAULTS.min_weight,
                    help="tsdf fusion: drop surface points seen by fewer frames (default %(default)s)")
     r.add_argument("--overwrite", action="store_true", help="replace OUT if it exists")
-    r.set_defaults(func=run_rgbd)
+    r.set_defaults(func=run_rgbd, writes=("out",))
 
     c = kinds.add_parser("colmap", help="a COLMAP model, its images and a registered cloud")
     c.add_argument("model_dir", help="COLMAP model folder (text or binary)")
@@ -50,7 +50,7 @@ def register(sub) -> None:
     c.add_argument("--query-list", metavar="FILE",
                    help="image names (one per line) that become queries with ground-truth poses")
     c.add_argument("--overwrite", action="store_true", help="replace OUT if it exists")
-    c.set_defaults(func=run_colmap)
+    c.set_defaults(func=run_colmap, writes=("out",))
 
 
 def run_rgbd(args) -> int:

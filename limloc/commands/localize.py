@@ -34,7 +34,8 @@ def register(sub) -> None:
     p.add_argument("--rerun-serve", action="store_true", help="stream to a rerun viewer on 127.0.0.1")
     p.add_argument("--export-hloc", metavar="DIR", default=None,
                    help="also write hloc's inputs: features.h5, matches.h5, pairs, queries with intrinsics, sfm/")
-    p.set_defaults(func=run)
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=run, writes=("out", "rerun", "export_hloc"))
 
 
 def run(args) -> int:
@@ -75,7 +76,7 @@ def _run(args, log) -> int:
     config = loc.config  # resolved: the map's features and their matcher
     if log is not None:
         log.log_cloud(lmap.xyz, None)
-    run_, qfeats = localize_queries(lmap, queries, config, localizer=loc, progress=True,
+    run_, qfeats = localize_queries(lmap, queries, config, localizer=loc, progress=not args.quiet,
                                     on_query=log.log_query_result if log is not None else None)
     write_run(args.out, run_, {"map": str(args.map), "dataset": str(ds.root), "retrieval": args.retrieval,
                                "top_k": args.top_k, "nearest_refs": args.nearest_refs, "ransac_px": args.ransac_px,

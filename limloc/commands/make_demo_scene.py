@@ -11,7 +11,7 @@ def register(sub) -> None:
     p.add_argument("out", help="output dataset directory")
     p.add_argument("--overwrite", action="store_true", help="replace OUT if it exists")
     p.add_argument("--quiet", action="store_true", help="do not report each rendered image")
-    p.set_defaults(func=run)
+    p.set_defaults(func=run, writes=("out",))
 
 
 def run(args) -> int:

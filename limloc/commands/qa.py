@@ -28,7 +28,7 @@ def register(sub) -> None:
     p.add_argument("--rerun", metavar="PATH.rrd", help="record every reference with its residuals and scores for rerun")
     p.add_argument("--overwrite", action="store_true", help="replace OUT (and the --rerun file) if it exists")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
-    p.set_defaults(func=run)
+    p.set_defaults(func=run, writes=("out", "rerun"))
 
 
 def run(args) -> int:

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from ..dataset import load_dataset
-from ..reduction import SELECTIONS, RIRConfig, reduce_views, write_json_atomic
+from ..reduction import SELECTIONS, RIRConfig
 
 DEFAULTS = RIRConfig()
 
@@ -33,15 +33,18 @@ def register(sub) -> None:
     p.add_argument("dataset", help="dataset directory in the native format")
     p.add_argument("out", help="output JSON (kept and removed image names, with the reason for each removal)")
     add_rir_arguments(p)
-    p.set_defaults(func=run)
+    p.add_argument("--resume", action="store_true",
+                   help="continue an interrupted run of the same settings and data from OUT.partial/ "
+                        "(its features and matched pairs are reused)")
+    p.set_defaults(func=run, writes=("out",))
 
 
 def run(args) -> int:
+    from ..reduction import reduce_with_checkpoint
+
     config = rir_config_from_args(args)
     ds = load_dataset(args.dataset)
-    selection, _, report = reduce_views(ds.references, config)
-    report["dataset"] = str(ds.root)
-    write_json_atomic(args.out, report)
+    report = reduce_with_checkpoint(ds, args.out, config, resume=args.resume)
     print(
         f"kept {report['kept_count']} of {report['images']} reference images "
         f"({100 * report['kept_fraction']:.1f} %), {report['cells']} cells, "

@@ -42,7 +42,7 @@ def register(sub) -> None:
     p.add_argument("--features", default=None, help="local features for matching (default: build-map's)")
     p.add_argument("--overwrite", action="store_true", help="replace OUT if it exists")
     p.add_argument("--quiet", action="store_true", help="no progress")
-    p.set_defaults(func=run)
+    p.set_defaults(func=run, writes=("out",))
 
 
 def run(args) -> int:

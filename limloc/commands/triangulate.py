@@ -41,7 +41,7 @@ def register(sub) -> None:
     add_weight_arguments(p)
     p.add_argument("--overwrite", action="store_true", help="replace MAP if it exists")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
-    p.set_defaults(func=run)
+    p.set_defaults(func=run, writes=("map",))
 
 
 def run(args) -> int:

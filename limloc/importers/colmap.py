@@ -21,6 +21,7 @@ from ..camera import CAMERA_MODELS, Camera, Pose
 from ..cloud import load_cloud, save_cloud
 from ..dataset import DatasetWriter
 from ..errors import LimlocError
+from ..images import read_image
 
 
 def read_query_list(path: str | os.PathLike) -> list[str]:
@@ -75,19 +76,9 @@ def _pose(image: pycolmap.Image, model_dir: Path) -> Pose:
 
 
 def _check_image(path: Path, camera: Camera) -> None:
-    from PIL import Image, UnidentifiedImageError
-
     if not path.is_file():
         raise LimlocError(f"{path}: image of the COLMAP model not found")
-    try:
-        with Image.open(path) as im:
-            size = im.size
-    except (UnidentifiedImageError, OSError) as e:
-        raise LimlocError(f"{path}: unreadable image ({e.__class__.__name__})") from e
-    if size != camera.size:
-        raise LimlocError(
-            f"{path}: image is {size[0]}x{size[1]} but its COLMAP camera is {camera.width}x{camera.height}"
-        )
+    read_image(path, expect_size=camera.size, against="its COLMAP camera")
 
 
 def _link_or_copy(src: Path, dst: Path) -> None:

@@ -38,6 +38,7 @@ from ..camera import COLMAP_PIXEL_OFFSET, Camera, Pose
 from ..cloud import save_cloud
 from ..dataset import ORTHONORMAL_TOL, DatasetWriter
 from ..errors import LimlocError
+from ..images import image_size, read_depth_png, read_image
 
 INTRINSICS_FILE = "camera-intrinsics.txt"
 FRAME_RE = re.compile(r"^frame-(\d+)\.color\.(jpg|jpeg|png)$", re.IGNORECASE)
@@ -206,41 +207,11 @@ def read_pose(path: Path) -> Pose | None:
 
 def read_depth_mm(path: Path, size: tuple[int, int]) -> np.ndarray:
     """(H, W) uint16 depth in millimetres, 0 where unknown. ``size`` is the expected (W, H)."""
-    import cv2
-
     if not path.is_file():
         raise LimlocError(f"{path}: depth map not found")
-    d = cv2.imread(str(path), cv2.IMREAD_ANYDEPTH)
-    if d is None:
-        raise LimlocError(f"{path}: unreadable depth map")
-    if d.dtype != np.uint16 or d.ndim != 2:
-        raise LimlocError(f"{path}: depth map must be single-channel uint16 millimetres, got {d.dtype}")
-    if (d.shape[1], d.shape[0]) != tuple(size):
-        raise LimlocError(f"{path}: depth map is {d.shape[1]}x{d.shape[0]}, colour image is {size[0]}x{size[1]}")
+    d = read_depth_png(path, size, against="the colour image")
     d[d == INVALID_DEPTH_MM] = 0
     return d
-
-
-def _image_size(path: Path) -> tuple[int, int]:
-    from PIL import Image, UnidentifiedImageError
-
-    try:
-        with Image.open(path) as im:
-            return im.size
-    except (UnidentifiedImageError, OSError) as e:
-        raise LimlocError(f"{path}: unreadable image ({e.__class__.__name__})") from e
-
-
-def _read_color(path: Path, size: tuple[int, int]) -> np.ndarray:
-    """(H, W, 3) uint8 RGB of the expected (W, H) size."""
-    import cv2
-
-    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
-    if img is None:
-        raise LimlocError(f"{path}: unreadable image")
-    if (img.shape[1], img.shape[0]) != tuple(size):
-        raise LimlocError(f"{path}: image is {img.shape[1]}x{img.shape[0]}, expected {size[0]}x{size[1]}")
-    return img[:, :, ::-1]
 
 
 # ---------------------------------------------------------------------------- splitting
@@ -486,7 +457,7 @@ def import_rgbd(
         if f.sequence not in cameras:
             own = root / f.sequence / INTRINSICS_FILE
             path = own if own.is_file() else root / INTRINSICS_FILE
-            cameras[f.sequence] = read_intrinsics(path, *_image_size(f.color_path))
+            cameras[f.sequence] = read_intrinsics(path, *image_size(f.color_path))
 
     roles = np.empty(len(kept), np.uint8)
     seqs = np.array([f.sequence for f, _ in kept])
@@ -504,14 +475,9 @@ def import_rgbd(
         for (f, pose), role in items:
             cam = cameras[f.sequence]
             depth = read_depth_mm(f.depth_path, cam.size)
-            if role == ROLE_QUERY:
-                size = _image_size(f.color_path)
-                if size != cam.size:
-                    raise LimlocError(
-                        f"{f.color_path}: image is {size[0]}x{size[1]}, expected {cam.width}x{cam.height}"
-                    )
-            else:
-                fusion.add(depth, _read_color(f.color_path, cam.size), cam, pose)
+            color = read_image(f.color_path, expect_size=cam.size, against="the sequence's first image")
+            if role != ROLE_QUERY:
+                fusion.add(depth, color, cam, pose)
             if role != ROLE_OTHER:
                 split = "query" if role == ROLE_QUERY else "reference"
                 shutil.copyfile(f.color_path, writer.image_path(split, f.name))

@@ -23,7 +23,7 @@ FINE = ("1cm_1deg", "3cm_1deg", "5cm_1deg", "5cm_5deg")
 
 @pytest.fixture(scope="module")
 def realdata_eval(realdata_dataset, tmp_path_factory):
-    out = tmp_path_factory.mktemp("realdata_eval")
+    out = tmp_path_factory.mktemp("realdata_eval") / "out"
     res = run_evaluation(realdata_dataset, out,
                          methods=["limloc", "no-hpr", "image-only", "image-only-dlt", "limloc-rir", "thin"],
                          config=EvalConfig())

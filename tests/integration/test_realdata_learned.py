@@ -29,7 +29,7 @@ def aliked_eval(realdata_dataset, tmp_path_factory):
     from limloc.evaluate import EvalConfig, run_evaluation
     from limloc.features import FeatureConfig
 
-    out = tmp_path_factory.mktemp("realdata_aliked")
+    out = tmp_path_factory.mktemp("realdata_aliked") / "out"
     config = EvalConfig(features=FeatureConfig(name="aliked", max_keypoints=2048))
     res = run_evaluation(realdata_dataset, out, methods=["limloc"], config=config, features="aliked")
     print(json.dumps({m: {k: e[k] for k in ("recall", "median_t_m", "median_r_deg", "localized", "lift_ratio",

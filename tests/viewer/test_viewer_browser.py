@@ -149,5 +149,5 @@ def test_upload_of_a_non_image_is_a_reason(page, app, tmp_path):
     bad = tmp_path / "notes.png"
     bad.write_bytes(b"not an image")
     page.locator("input[type=file]").first.set_input_files(str(bad))
-    page.get_by_text(re.compile("photo not localized: notes.png: not a JPEG or PNG image")).first.wait_for(
+    page.get_by_text(re.compile("photo not localized: notes.png: unreadable image")).first.wait_for(
         timeout=30_000)
