@@ -213,8 +213,13 @@ def build_map(
     try:
         return _build(dataset, views, out, config, progress, overwrite, workers, executor, client, checkpoint,
                       resume, on_result, t0, extra_stats or {})
+    except LimlocError as e:
+        kept = remove_empty_checkpoint(out)  # nothing to resume from: leave nothing behind
+        if kept:  # say what stays behind, and why
+            raise LimlocError(f"{e}; {kept} finished images kept in {checkpoint_dir(out)} for --resume") from e
+        raise
     except BaseException:
-        remove_empty_checkpoint(out)  # nothing to resume from: leave nothing behind
+        remove_empty_checkpoint(out)
         raise
     finally:
         if client is not None:

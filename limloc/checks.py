@@ -21,7 +21,7 @@ DATASET_COMMANDS = ("info", "validate", "build-map", "reduce", "triangulate", "l
 # Those that decode the reference images / the query images / the cloud's points / reference depth.
 DECODE_REFERENCES = ("validate", "build-map", "reduce", "triangulate", "evaluate", "refine-poses")
 DECODE_QUERIES = ("validate", "localize", "evaluate")
-READ_CLOUD = ("info", "validate", "build-map", "evaluate", "qa", "refine-poses", "view")
+READ_CLOUD = ("info", "validate", "build-map", "evaluate", "refine-poses", "view")
 READ_DEPTH = ("validate", "build-map", "evaluate")
 # The commands that open a map directory.
 MAP_COMMANDS = ("localize", "qa", "view")
@@ -92,21 +92,61 @@ CHECKS: tuple[Check, ...] = (
     _c("cloud-single-point", "pointcloud.ply", "one point", "need at least 4", READ_CLOUD),
 )
 
-BY_ID = {c.id: c for c in CHECKS}
-assert len(BY_ID) == len(CHECKS), "check ids must be unique"
+
+def _m(id, input, fault, message) -> Check:
+    return Check(id, input, fault, message, MAP_COMMANDS)
 
 
-def pairs() -> list[tuple[Check, str]]:
-    """Every (check, command) pair of the table."""
-    return [(c, cmd) for c in CHECKS for cmd in c.commands]
+# A map directory (limloc.mapio.load_map, and the dataset it must belong to).
+MAP_CHECKS: tuple[Check, ...] = (
+    _m("map-missing", "map directory", "missing", "map directory not found"),
+    _m("map-features-missing", "features.h5", "missing", "features.h5: features file not found"),
+    _m("map-features-garbage", "features.h5", "not HDF5 data", "features.h5"),
+    _m("map-features-truncated", "features.h5", "truncated", "features.h5"),
+    _m("map-features-image-missing", "features.h5", "an image of the model has no group", "no features for this image"),
+    _m("map-features-count", "features.h5", "keypoint count differs from the model", "points2D in sfm/ but"),
+    _m("map-features-nan", "features.h5", "a NaN keypoint", "features.h5"),
+    _m("map-sfm-missing", "sfm/", "missing", "COLMAP model directory not found"),
+    _m("map-sfm-empty", "sfm/", "empty", "no COLMAP model"),
+    _m("map-images-truncated", "sfm/images.bin", "truncated", "images.bin: truncated COLMAP binary file"),
+    _m("map-points-truncated", "sfm/points3D.bin", "truncated", "points3D.bin"),
+    _m("map-cameras-garbage", "sfm/cameras.bin", "garbage", "cameras.bin"),
+    _m("map-images-padded", "sfm/images.bin", "trailing bytes", "unexpected trailing bytes"),
+    _m("map-stats-malformed", "stats.json", "malformed", "stats.json: malformed JSON"),
+    _m("map-stats-extractor", "stats.json", "unknown feature extractor", "unknown feature extractor 'nope'"),
+    _m("map-stats-features-type", "stats.json", "features config not an object", "must be an object"),
+    _m("map-stats-newer", "stats.json", "written by a newer limloc (format_version)", "is newer than this limloc reads"),
+    _m("map-stats-version-type", "stats.json", "format_version not an integer", "format_version must be a positive integer"),
+    _m("map-stats-max-keypoints", "stats.json", "max_keypoints null", "max_keypoints"),
+    _m("map-other-dataset", "map + dataset", "the map's images are not the dataset's references",
+       "the map and the dataset do not belong together"),
+)
+
+BY_ID = {c.id: c for c in CHECKS + MAP_CHECKS}
+assert len(BY_ID) == len(CHECKS) + len(MAP_CHECKS), "check ids must be unique"
 
 
-def markdown_table() -> str:
-    """The table of docs/input-checks.md: one row per check, one column per command."""
-    head = "| input | fault | message contains | " + " | ".join(f"`{c}`" for c in DATASET_COMMANDS) + " |"
-    rule = "|---|---|---|" + "---|" * len(DATASET_COMMANDS)
+def pairs(table: tuple[Check, ...] = CHECKS) -> list[tuple[Check, str]]:
+    """Every (check, command) pair of a table."""
+    return [(c, cmd) for c in table for cmd in c.commands]
+
+
+def markdown_table(table: tuple[Check, ...] = CHECKS, commands: tuple[str, ...] = DATASET_COMMANDS) -> str:
+    """A table of docs/input-checks.md: one row per check, one column per command."""
+    head = "| input | fault | message contains | " + " | ".join(f"`{c}`" for c in commands) + " |"
+    rule = "|---|---|---|" + "---|" * len(commands)
     rows = [head, rule]
-    for c in CHECKS:
-        marks = " | ".join("✓" if cmd in c.commands else "" for cmd in DATASET_COMMANDS)
+    for c in table:
+        marks = " | ".join("✓" if cmd in c.commands else "" for cmd in commands)
         rows.append(f"| {c.input} | {c.fault} | `{c.message}` | {marks} |")
     return "\n".join(rows) + "\n"
+
+
+def markdown_tables() -> str:
+    """Both tables, as docs/input-checks.md shows them."""
+    return (f"### Datasets ({len(pairs(CHECKS))} pairs)\n\n{markdown_table(CHECKS)}\n"
+            f"### Maps ({len(pairs(MAP_CHECKS))} pairs)\n\n{markdown_table(MAP_CHECKS, MAP_COMMANDS)}")
+
+
+if __name__ == "__main__":
+    print(markdown_tables(), end="")

@@ -58,11 +58,14 @@ def checkpoint_dir(out_dir: str | os.PathLike) -> Path:
     return out.with_name(out.name + CHECKPOINT_SUFFIX)
 
 
-def remove_empty_checkpoint(out_dir: str | os.PathLike) -> None:
-    """After a failed build: a checkpoint without a finished result is removed (nothing to resume)."""
+def remove_empty_checkpoint(out_dir: str | os.PathLike) -> int:
+    """After a failed build: a checkpoint without a finished result is removed (nothing to resume).
+    Returns how many finished results it keeps."""
     root = checkpoint_dir(out_dir)
-    if root.is_dir() and not any(root.glob("*.npz")):
+    kept = len(list(root.glob("*.npz"))) if root.is_dir() else 0
+    if root.is_dir() and not kept:
         shutil.rmtree(root, ignore_errors=True)
+    return kept
 
 
 def _hash_array(h, a: np.ndarray) -> None:

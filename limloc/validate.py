@@ -30,7 +30,7 @@ import numpy as np
 
 from .camera import Camera, Pose
 from .cloud import load_cloud
-from .dataset import find_cloud, parse_camera, parse_pose, read_depth, read_json
+from .dataset import check_image_name, find_cloud, parse_camera, parse_pose, read_depth, read_json
 from .images import read_image
 from .errors import LimlocError
 
@@ -185,17 +185,15 @@ def _load_split(c: _Collector, root: Path, split: str, need_poses: bool, check_i
     entries = []
     for name in sorted(intr):
         where = f"{intr_path}[{name!r}]"
-        parts = Path(name).parts
-        if not name or Path(name).is_absolute() or ".." in parts:
-            # The image path is images/<name>; these would point outside the dataset.
-            c.error("intrinsics", f"{where}: image name must be a relative path inside {split}/images/")
+        # The image path is images/<name>: a name that is no relative path there is not opened.
+        named = c.run("intrinsics", where, lambda: check_image_name(name, intr_path) or True)
         cam = c.run("intrinsics", where, parse_camera, intr[name], where)
         pose = None
         if name in extr:
             pose = c.run("pose", f"{extr_path}[{name!r}]", parse_pose, extr[name], f"{extr_path}[{name!r}]")
         elif need_poses or extr:
             c.error("pose", f"{extr_path}: no pose for image {name!r}")
-        if cam is not None:
+        if cam is not None and named:
             c.run("intrinsics", where, _check_intrinsics, c, where, cam)
             img = base / "images" / name
             if check_images:

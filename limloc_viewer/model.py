@@ -320,10 +320,9 @@ class ViewerModel:
     def _open_map(self, map_dir: Path) -> None:
         from limloc.evaluate import load_localization_map
 
-        if not (map_dir / "sfm").is_dir():
-            raise LimlocError(f"{map_dir}: not a map directory (no sfm/)")
-        self.map_stats, self.map_config = read_map_stats(map_dir)
+        # The map reader localize and qa use, with its checks and messages; then the as-built config.
         lmap = load_localization_map(map_dir, self.dataset)
+        self.map_stats, self.map_config = read_map_stats(map_dir)
         self._lmap = lmap
 
     # ------------------------------------------------------------------ per image

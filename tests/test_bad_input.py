@@ -19,6 +19,7 @@ import cv2
 import numpy as np
 import pytest
 
+from limloc import checks
 from limloc.camera import Camera
 from limloc.cli import main
 from limloc.mapio import MAP_FORMAT_VERSION
@@ -118,85 +119,102 @@ def bug(reason: str, raises: type[BaseException]):
     return pytest.mark.xfail(strict=True, raises=raises, reason=reason)
 
 
-ALL = ("info", "build-map", "reduce", "localize", "triangulate")
-CLOUD = ("info", "build-map")  # reduce and localize never read the cloud
+def truncate_file(path: Path, keep: float = 0.5) -> None:
+    data = path.read_bytes()
+    path.write_bytes(data[: int(len(data) * keep)])
 
-# name: (corruption, commands, expected message fragment, marks)
-DATASET_CASES = {
-    "intrinsics missing": (lambda r: (r / "reference/intrinsics.json").unlink(), ALL, "intrinsics.json: file not found", ()),
-    "intrinsics is a directory": (
-        lambda r: ((r / "reference/intrinsics.json").unlink(), (r / "reference/intrinsics.json").mkdir()),
-        ALL, "intrinsics.json: file not found", (),
-    ),
-    "intrinsics unreadable": (_unreadable, ALL, "intrinsics.json", ()),
-    "intrinsics binary garbage": (
-        lambda r: (r / "reference/intrinsics.json").write_bytes(b"\xff\xfe\x00\x81garbage"), ALL, "malformed JSON", ()),
-    "extrinsics malformed": (lambda r: (r / "reference/extrinsics.json").write_text("{ nope"), ALL, "extrinsics.json: malformed JSON", ()),
-    "intrinsics truncated": (
-        lambda r: (r / "reference/intrinsics.json").write_text((r / "reference/intrinsics.json").read_text()[:50]),
-        ALL, "intrinsics.json: malformed JSON", (),
-    ),
-    "query intrinsics truncated": (
-        lambda r: (r / "query/intrinsics.json").write_text((r / "query/intrinsics.json").read_text()[:50]),
-        ALL, "query/intrinsics.json: malformed JSON", (),
-    ),
-    "image absent": (lambda r: (r / "reference/images" / REF0).unlink(), ALL, f"{REF0}: image listed in intrinsics.json is missing", ()),
-    "image wrong size": (lambda r: replace_image(r, np.full((60, 80, 3), 128, np.uint8)), ALL, "image is 80x60 but intrinsics.json says 160x120", ()),
-    "image corrupt": (lambda r: (r / "reference/images" / REF0).write_bytes(b"not an image"), ALL, f"{REF0}: unreadable image", ()),
-    "image header claims 200 Mpx": (
-        lambda r: (r / "reference/images" / REF0).write_bytes(png_header_only(20000, 10000)), ALL, REF0, (),
-    ),
-    "image name too long": (long_name, ALL, "must be a relative path inside images/", ()),
-    "unknown camera model": (
-        lambda r: edit_json(r / "reference/intrinsics.json", lambda d: d[REF0].update(model="FISHEYE_9000")),
-        ALL, "unknown camera model 'FISHEYE_9000'", (),
-    ),
-    "params not numbers": (
-        lambda r: edit_json(r / "reference/intrinsics.json", lambda d: d[REF0].update(params=["a", None, 1, 2])),
-        ALL, "params: expected a list of numbers", (),
-    ),
-    "params with a 400-digit integer": (
-        lambda r: (r / "reference/intrinsics.json").write_text(
-            (r / "reference/intrinsics.json").read_text().replace("125.0", "1" + "0" * 400, 1)),
-        ALL, "intrinsics.json", (),
-    ),
-    "non-orthonormal pose": (
-        lambda r: set_pose(r, [[1.2, 0, 0, 1], [0, 1, 0, 1], [0, 0, 1, 1], [0, 0, 0, 1]]), ALL, "rotation is not orthonormal", ()),
-    "NaN pose": (
-        lambda r: set_pose(r, [[1, 0, 0, float("nan")], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]]), ALL, "NaN or infinite", ()),
-    "infinite pose": (
-        lambda r: set_pose(r, [[1, 0, 0, float("inf")], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]]), ALL, "NaN or infinite", ()),
-    "pose of strings": (lambda r: set_pose(r, [["a"] * 4] * 4), ALL, "expected a 4x4 list of numbers", ()),
-    "pose with a 400-digit integer": (
-        lambda r: set_pose_text(r, "[[1, 0, 0, 1%s], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]]" % ("0" * 400)),
-        ALL, "world_from_cam", (),
-    ),
-    "query pose not orthonormal": (
-        lambda r: set_pose(r, [[2, 0, 0, 1], [0, 1, 0, 1], [0, 0, 1, 1], [0, 0, 0, 1]], "query", "query_000.jpg"),
-        ALL, "query/extrinsics.json['query_000.jpg'].world_from_cam: rotation is not orthonormal", (),
-    ),
-    "cloud missing": (lambda r: (r / "pointcloud.ply").unlink(), ALL, "no pointcloud.ply", ()),
-    "cloud garbage": (
-        lambda r: (r / "pointcloud.ply").write_bytes(b"ply\nformat nonsense\n\x00\x01"), CLOUD, "pointcloud.ply", ()),
-    "cloud truncated": (
-        lambda r: (r / "pointcloud.ply").write_bytes((r / "pointcloud.ply").read_bytes()[:2000]), CLOUD, "truncated PLY file", ()),
-    "cloud NaN points": (
-        lambda r: write_ply(r / "pointcloud.ply", np.r_[cloud_xyz(r), [[np.nan, 0, 0]]]), CLOUD, "NaN or infinite", ()),
-    "cloud infinite points": (
-        lambda r: write_ply(r / "pointcloud.ply", np.r_[cloud_xyz(r), [[0, np.inf, 0]]]), CLOUD, "NaN or infinite", ()),
-    "cloud empty": (lambda r: write_ply(r / "pointcloud.ply", np.zeros((0, 3))), CLOUD, "pointcloud.ply", ()),
-    "cloud single point": (lambda r: write_ply(r / "pointcloud.ply", np.array([[3.0, 2.0, 1.0]])), CLOUD, "need at least 4", ()),
+
+def write_pil(path: Path, image, **save) -> None:
+    image.save(path, format="JPEG", **save)
+
+
+def sixteen_bit_image(r: Path) -> None:
+    ok, buf = cv2.imencode(".png", np.full((CAM.height, CAM.width, 3), 40_000, np.uint16))
+    assert ok
+    (r / "reference" / "images" / REF0).write_bytes(buf.tobytes())
+
+
+def cmyk_image(r: Path) -> None:
+    from PIL import Image
+
+    write_pil(r / "reference" / "images" / REF0, Image.new("CMYK", CAM.size, (10, 20, 30, 0)))
+
+
+def exif_rotated_image(r: Path) -> None:
+    from PIL import Image
+
+    path = r / "reference" / "images" / REF0
+    with Image.open(path) as im:
+        rgb = im.convert("RGB")
+    exif = Image.Exif()
+    exif[0x0112] = 6  # "rotate 90 degrees clockwise to display"
+    write_pil(path, rgb, exif=exif)
+
+
+def write_depth(r: Path, depth: np.ndarray) -> None:
+    ok, buf = cv2.imencode(".png", depth)
+    assert ok
+    (r / "reference" / "depth" / (REF0 + ".png")).write_bytes(buf.tobytes())
+
+
+# check id (limloc.checks.CHECKS): the corruption of a copy of the tiny dataset that it catches.
+CORRUPT = {
+    "intrinsics-missing": lambda r: (r / "reference/intrinsics.json").unlink(),
+    "intrinsics-directory": lambda r: ((r / "reference/intrinsics.json").unlink(), (r / "reference/intrinsics.json").mkdir()),
+    "intrinsics-unreadable": _unreadable,
+    "intrinsics-binary": lambda r: (r / "reference/intrinsics.json").write_bytes(b"\xff\xfe\x00\x81garbage"),
+    "intrinsics-truncated": lambda r: truncate_file(r / "reference/intrinsics.json", 0.1),
+    "extrinsics-malformed": lambda r: (r / "reference/extrinsics.json").write_text("{ nope"),
+    "query-intrinsics-truncated": lambda r: truncate_file(r / "query/intrinsics.json", 0.1),
+    "image-name-too-long": long_name,
+    "camera-model-unknown": lambda r: edit_json(r / "reference/intrinsics.json", lambda d: d[REF0].update(model="FISHEYE_9000")),
+    "camera-params-not-numbers": lambda r: edit_json(r / "reference/intrinsics.json",
+                                                     lambda d: d[REF0].update(params=["a", None, 1, 2])),
+    "camera-params-huge": lambda r: (r / "reference/intrinsics.json").write_text(
+        (r / "reference/intrinsics.json").read_text().replace("125.0", "1" + "0" * 400, 1)),
+    "pose-not-orthonormal": lambda r: set_pose(r, [[1.2, 0, 0, 1], [0, 1, 0, 1], [0, 0, 1, 1], [0, 0, 0, 1]]),
+    "pose-nan": lambda r: set_pose(r, [[1, 0, 0, float("nan")], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]]),
+    "pose-infinite": lambda r: set_pose(r, [[1, 0, 0, float("inf")], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]]),
+    "pose-strings": lambda r: set_pose(r, [["a"] * 4] * 4),
+    "pose-huge": lambda r: set_pose_text(r, "[[1, 0, 0, 1%s], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]]" % ("0" * 400)),
+    "query-pose-not-orthonormal": lambda r: set_pose(r, [[2, 0, 0, 1], [0, 1, 0, 1], [0, 0, 1, 1], [0, 0, 0, 1]],
+                                                     "query", "query_000.jpg"),
+    "image-missing": lambda r: (r / "reference/images" / REF0).unlink(),
+    "image-wrong-size": lambda r: replace_image(r, np.full((60, 80, 3), 128, np.uint8)),
+    "image-not-an-image": lambda r: (r / "reference/images" / REF0).write_bytes(b"not an image"),
+    "image-200-mpx": lambda r: (r / "reference/images" / REF0).write_bytes(png_header_only(20000, 10000)),
+    "image-16-bit": sixteen_bit_image,
+    "image-cmyk": cmyk_image,
+    "image-exif-rotated": exif_rotated_image,
+    "image-truncated": lambda r: truncate_file(r / "reference/images" / REF0),
+    "query-image-truncated": lambda r: truncate_file(r / "query/images/query_000.jpg"),
+    "depth-truncated": lambda r: truncate_file(r / "reference/depth" / (REF0 + ".png")),
+    "depth-8-bit": lambda r: write_depth(r, np.full((CAM.height, CAM.width), 20, np.uint8)),
+    "depth-wrong-size": lambda r: write_depth(r, np.full((12, 16), 2000, np.uint16)),
+    "cloud-missing": lambda r: (r / "pointcloud.ply").unlink(),
+    "cloud-garbage": lambda r: (r / "pointcloud.ply").write_bytes(b"ply\nformat nonsense\n\x00\x01"),
+    "cloud-truncated": lambda r: (r / "pointcloud.ply").write_bytes((r / "pointcloud.ply").read_bytes()[:2000]),
+    "cloud-nan": lambda r: write_ply(r / "pointcloud.ply", np.r_[cloud_xyz(r), [[np.nan, 0, 0]]]),
+    "cloud-infinite": lambda r: write_ply(r / "pointcloud.ply", np.r_[cloud_xyz(r), [[0, np.inf, 0]]]),
+    "cloud-empty": lambda r: write_ply(r / "pointcloud.ply", np.zeros((0, 3))),
+    "cloud-single-point": lambda r: write_ply(r / "pointcloud.ply", np.array([[3.0, 2.0, 1.0]])),
 }
+
+
+def test_every_check_has_its_bad_input_and_the_docs_list_them():
+    assert set(CORRUPT) == {c.id for c in checks.CHECKS}
+    doc = (Path(__file__).resolve().parents[1] / "docs" / "input-checks.md").read_text()
+    assert checks.markdown_tables() in doc, "docs/input-checks.md: regenerate its tables (python -m limloc.checks)"
 
 
 def listing(d: Path) -> set[str]:
     return {p.name for p in d.iterdir()}
 
 
-def assert_fails_cleanly(argv: list[str], capfd, out: Path, expect: str) -> str:
+def assert_fails_cleanly(argv: list[str], capfd, out: Path, expect: str, run=main) -> str:
     """Exit 2, exactly one stderr line 'error: ...' containing expect, and out left absent."""
     before = listing(out.parent)
-    rc = main(argv)
+    rc = run(argv)
     captured = capfd.readouterr()
     err_lines = [ln for ln in captured.err.splitlines() if ln.strip()]
     assert rc == 2, captured
@@ -210,31 +228,53 @@ def assert_fails_cleanly(argv: list[str], capfd, out: Path, expect: str) -> str:
 
 
 def argv_for(command: str, ds: Path, work: Path, map_dir: Path | None) -> tuple[list[str], Path]:
-    if command == "info":
-        return ["info", str(ds)], work / "none"
-    if command == "build-map":
-        return ["build-map", str(ds), str(work / "map"), "--quiet"], work / "map"
-    if command == "reduce":
-        return ["reduce", str(ds), str(work / "reduce.json")], work / "reduce.json"
-    if command == "triangulate":
-        return ["triangulate", str(ds), str(work / "tri"), "--quiet"], work / "tri"
-    return ["localize", str(map_dir), str(ds), str(work / "loc")], work / "loc"
+    """The command line of ``command`` reading dataset ``ds`` (and the map), and its output."""
+    out = {"info": None, "validate": None, "view": None, "build-map": "map", "reduce": "reduce.json",
+           "triangulate": "tri", "localize": "loc", "evaluate": "ev", "qa": "qa", "refine-poses": "rp"}[command]
+    out = work / (out or "none")
+    argv = {
+        "info": ["info", str(ds)],
+        "validate": ["validate", str(ds), "--no-visibility"],
+        "build-map": ["build-map", str(ds), str(out), "--quiet"],
+        "reduce": ["reduce", str(ds), str(out), "--quiet"],
+        "triangulate": ["triangulate", str(ds), str(out), "--quiet"],
+        "localize": ["localize", str(map_dir), str(ds), str(out), "--quiet"],
+        "evaluate": ["evaluate", str(ds), str(out), "--methods", "limloc", "--max-keypoints", "300", "--quiet"],
+        "qa": ["qa", str(map_dir), str(ds), str(out), "--quiet"],
+        "refine-poses": ["refine-poses", str(ds), str(out), "--quiet"],
+        "view": ["view", str(ds), "--map", str(map_dir), "--port", str(free_port()), "--cache-dir", str(work / "cache")],
+    }[command]
+    return argv, out
 
 
-def _dataset_params():
-    for case, (_, commands, _, marks) in sorted(DATASET_CASES.items()):
-        for command in commands:
-            yield pytest.param(case, command, id=f"{command}-{case}", marks=marks)
+def free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
 
 
-@pytest.mark.parametrize("case, command", list(_dataset_params()))
-def test_bad_dataset(case, command, ds, pristine_map, tmp_path, capfd):
-    corrupt, _, expect, _ = DATASET_CASES[case]
-    corrupt(ds)
+def run_bounded(argv: list[str], timeout: float = 120.0) -> int:
+    """main(argv), failing the test instead of hanging when a command that should refuse its input
+    starts serving (the viewer) or runs on."""
+    import threading
+
+    rc: list[int] = []
+    t = threading.Thread(target=lambda: rc.append(main(argv)), daemon=True)
+    t.start()
+    t.join(timeout)
+    assert rc, f"{argv[0]} did not refuse its input within {timeout:.0f} s"
+    return rc[0]
+
+
+@pytest.mark.parametrize("check, command", [pytest.param(c, cmd, id=f"{cmd}-{c.id}") for c, cmd in checks.pairs()])
+def test_bad_dataset(check, command, ds, pristine_map, tmp_path, capfd):
+    CORRUPT[check.id](ds)
     work = tmp_path / "work"
     work.mkdir()
     argv, out = argv_for(command, ds, work, pristine_map)
-    assert_fails_cleanly(argv, capfd, out, expect)
+    assert_fails_cleanly(argv, capfd, out, check.message, run=run_bounded if command == "view" else main)
 
 
 def test_subprocess_has_no_traceback(ds, tmp_path):
@@ -371,52 +411,68 @@ def _nan_keypoints(m: Path) -> None:
         f[REF0]["keypoints"][0, 0] = np.nan
 
 
-MAP_CASES = {
-    "map directory missing": (lambda m: shutil.rmtree(m), "map directory not found"),
-    "features.h5 missing": (lambda m: (m / "features.h5").unlink(), "features.h5: features file not found"),
-    "features.h5 garbage": (lambda m: (m / "features.h5").write_bytes(b"\x89HDF\r\n\x1a\n" + b"\x00" * 64), "features.h5"),
-    "features.h5 truncated": (lambda m: _truncate(m / "features.h5"), "features.h5"),
-    "features.h5 without an image": (_drop_group, f"features.h5['{REF0}']: no features for this image"),
-    "features.h5 keypoint count differs": (_fewer_keypoints, "points2D in sfm/ but"),
-    "features.h5 NaN keypoint": (_nan_keypoints, "features.h5"),
-    "sfm missing": (lambda m: shutil.rmtree(m / "sfm"), "COLMAP model directory not found"),
-    "sfm empty": (lambda m: [p.unlink() for p in (m / "sfm").iterdir()], "no COLMAP model"),
-    "sfm images.bin truncated": (lambda m: _truncate(m / "sfm/images.bin"), "images.bin: truncated COLMAP binary file"),
-    "sfm points3D.bin truncated": (lambda m: _truncate(m / "sfm/points3D.bin", 0.7), "points3D.bin"),
-    "sfm cameras.bin garbage": (lambda m: (m / "sfm/cameras.bin").write_bytes(b"\xff" * 37), "cameras.bin"),
-    "sfm images.bin padded": (lambda m: (m / "sfm/images.bin").write_bytes((m / "sfm/images.bin").read_bytes() + b"\0" * 5),
-                              "unexpected trailing bytes"),
-    "stats.json malformed": (lambda m: (m / "stats.json").write_text("{"), "stats.json: malformed JSON"),
-    "stats.json unknown extractor": (
-        lambda m: (m / "stats.json").write_text(json.dumps({"config": {"features": {"name": "nope"}}})),
-        "unknown feature extractor 'nope'"),
-    "stats.json features not an object": (
-        lambda m: (m / "stats.json").write_text(json.dumps({"config": {"features": []}})), "must be an object", ()),
-    "stats.json from a newer limloc": (
-        lambda m: edit_json(m / "stats.json", lambda d: d.update(format_version=MAP_FORMAT_VERSION + 1)),
-        f"map format {MAP_FORMAT_VERSION + 1} is newer than this limloc reads"),
-    "stats.json format_version not an integer": (
-        lambda m: edit_json(m / "stats.json", lambda d: d.update(format_version="1")),
-        "format_version must be a positive integer"),
-    "stats.json max_keypoints null": (
-        lambda m: (m / "stats.json").write_text(json.dumps({"config": {"features": {"max_keypoints": None}}})),
-        "max_keypoints", ()),
+def _other_dataset_map(m: Path) -> None:
+    """The map of another dataset: its references renamed (model and features)."""
+    import h5py
+    import pycolmap
+
+    rec = pycolmap.Reconstruction(str(m / "sfm"))
+    for image in rec.images.values():
+        image.name = "other_" + image.name
+    rec.write_binary(str(m / "sfm"))
+    with h5py.File(m / "features.h5", "a") as f:
+        for name in list(f.keys()):
+            f.move(name, "other_" + name)
+
+
+# check id (limloc.checks.MAP_CHECKS): the corruption of a copy of the tiny dataset's map.
+CORRUPT_MAP = {
+    "map-missing": lambda m: shutil.rmtree(m),
+    "map-features-missing": lambda m: (m / "features.h5").unlink(),
+    "map-features-garbage": lambda m: (m / "features.h5").write_bytes(b"\x89HDF\r\n\x1a\n" + b"\x00" * 64),
+    "map-features-truncated": lambda m: _truncate(m / "features.h5"),
+    "map-features-image-missing": _drop_group,
+    "map-features-count": _fewer_keypoints,
+    "map-features-nan": _nan_keypoints,
+    "map-sfm-missing": lambda m: shutil.rmtree(m / "sfm"),
+    "map-sfm-empty": lambda m: [p.unlink() for p in (m / "sfm").iterdir()],
+    "map-images-truncated": lambda m: _truncate(m / "sfm/images.bin"),
+    "map-points-truncated": lambda m: _truncate(m / "sfm/points3D.bin", 0.7),
+    "map-cameras-garbage": lambda m: (m / "sfm/cameras.bin").write_bytes(b"\xff" * 37),
+    "map-images-padded": lambda m: (m / "sfm/images.bin").write_bytes((m / "sfm/images.bin").read_bytes() + b"\0" * 5),
+    "map-stats-malformed": lambda m: (m / "stats.json").write_text("{"),
+    "map-stats-extractor": lambda m: edit_json(m / "stats.json", lambda d: d["config"]["features"].update(name="nope")),
+    "map-stats-features-type": lambda m: edit_json(m / "stats.json", lambda d: d["config"].update(features=[])),
+    "map-stats-newer": lambda m: edit_json(m / "stats.json", lambda d: d.update(format_version=MAP_FORMAT_VERSION + 1)),
+    "map-stats-version-type": lambda m: edit_json(m / "stats.json", lambda d: d.update(format_version="1")),
+    "map-stats-max-keypoints": lambda m: edit_json(m / "stats.json",
+                                                   lambda d: d["config"]["features"].update(max_keypoints=None)),
+    "map-other-dataset": _other_dataset_map,
 }
 
 
-def _map_params():
-    for name, case in sorted(MAP_CASES.items()):
-        corrupt, expect, *marks = case
-        yield pytest.param(name, corrupt, expect, id=name, marks=marks[0] if marks else ())
+def test_every_map_check_has_its_bad_input():
+    assert set(CORRUPT_MAP) == {c.id for c in checks.MAP_CHECKS}
 
 
-@pytest.mark.parametrize("case, corrupt, expect", list(_map_params()))
-def test_localize_on_a_corrupt_map(case, corrupt, expect, pristine, pristine_map, tmp_path, capfd):
+def map_argv(command: str, m: Path, ds: Path, work: Path) -> tuple[list[str], Path]:
+    out = work / ("loc" if command == "localize" else "qa" if command == "qa" else "none")
+    return {
+        "localize": ["localize", str(m), str(ds), str(out), "--quiet"],
+        "qa": ["qa", str(m), str(ds), str(out), "--quiet"],
+        "view": ["view", str(ds), "--map", str(m), "--port", str(free_port()), "--cache-dir", str(work / "cache")],
+    }[command], out
+
+
+@pytest.mark.parametrize("check, command", [pytest.param(c, cmd, id=f"{cmd}-{c.id}")
+                                            for c, cmd in checks.pairs(checks.MAP_CHECKS)])
+def test_corrupt_map(check, command, pristine, pristine_map, tmp_path, capfd):
     m = Path(shutil.copytree(pristine_map, tmp_path / "map"))
-    corrupt(m)
+    CORRUPT_MAP[check.id](m)
     work = tmp_path / "work"
     work.mkdir()
-    assert_fails_cleanly(["localize", str(m), str(pristine), str(work / "loc")], capfd, work / "loc", expect)
+    argv, out = map_argv(command, m, pristine, work)
+    assert_fails_cleanly(argv, capfd, out, check.message, run=run_bounded if command == "view" else main)
 
 
 def test_localize_without_queries(ds, pristine_map, tmp_path, capfd):

@@ -241,3 +241,35 @@ def test_no_dask_import_unless_asked():
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stderr
     assert proc.stdout.strip() == "[]"
+
+
+@pytest.mark.parametrize("executor", ["local", "dask"])
+def test_workers_refuse_a_truncated_image_as_the_build_does(executor, tmp_path, capfd):
+    """The image checks run where the pixels are read: in a worker process the message is the
+    sequential build's, one line, nothing written."""
+    from tests.test_bad_input import REF0, make_tiny_dataset, truncate_file
+
+    ds = make_tiny_dataset(tmp_path / "ds")
+    truncate_file(ds / "reference" / "images" / REF0)
+    expect = f"error: {ds / 'reference' / 'images' / REF0}: image data is corrupt or truncated"
+    out = tmp_path / "map"
+    assert main(["build-map", str(ds), str(out), "--quiet"]) == 2
+    sequential = capfd.readouterr().err.strip()
+    assert sequential.startswith(expect) and "\n" not in sequential
+    if executor == "local":
+        assert main(["build-map", str(ds), str(out), "--quiet", "--workers", "2"]) == 2
+    else:
+        distributed = pytest.importorskip("distributed")
+        # The workers' own log of the failed task goes to their stderr, here the test's: not ours.
+        with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=":0",
+                                      silence_logs=logging.CRITICAL) as cluster:
+            assert main(["build-map", str(ds), str(out), "--quiet", "--executor", "dask",
+                         "--scheduler", cluster.scheduler_address]) == 2
+    err = [ln for ln in capfd.readouterr().err.splitlines() if ln.strip()]
+    assert len(err) == 1 and err[0].startswith(sequential), err
+    # Images other workers finished first stay for --resume, and the line says so.
+    left = sorted(p.name for p in tmp_path.iterdir())
+    if err[0] == sequential:
+        assert left == ["ds"]
+    else:
+        assert left == ["ds", "map.partial"] and err[0].endswith(f"kept in {tmp_path / 'map.partial'} for --resume")

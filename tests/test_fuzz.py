@@ -297,3 +297,66 @@ def test_lift_on_an_empty_virtual_image():
     empty = VirtualImage(np.zeros((0, 0), np.int64), np.zeros((0, 0), np.float32))
     lift = lift_keypoints(np.zeros((2, 2), np.float32), empty)
     assert (lift.point_idx == -1).all()
+
+
+# ---------------------------------------------------------------------------- map directories
+
+MAP_FILES = ("features.h5", "stats.json", "sfm/cameras.bin", "sfm/images.bin", "sfm/points3D.bin", "sfm/frames.bin",
+             "sfm/rigs.bin")
+
+
+@pytest.fixture(scope="module")
+def tiny_map(tmp_path_factory):
+    from limloc.cli import main
+    from tests.test_bad_input import make_tiny_dataset
+
+    root = tmp_path_factory.mktemp("fuzzmap")
+    ds = make_tiny_dataset(root / "ds")
+    assert main(["build-map", str(ds), str(root / "map"), "--quiet", "--max-keypoints", "300"]) == 0
+    return load_dataset(ds), root / "map"
+
+
+@st.composite
+def mutations(draw):
+    """(file, how, where in [0, 1), bytes): a truncation, bit flips, an overwritten span or appended bytes."""
+    return (draw(st.sampled_from(MAP_FILES)), draw(st.sampled_from(("truncate", "flip", "span", "append"))),
+            draw(st.floats(0, 1, exclude_max=True)), draw(st.binary(min_size=1, max_size=48)))
+
+
+def mutate(path: Path, how: str, where: float, data: bytes) -> None:
+    raw = bytearray(path.read_bytes())
+    i = int(where * len(raw))
+    if how == "truncate":
+        raw = raw[:i]
+    elif how == "flip":
+        for k, b in enumerate(data[:8]):
+            raw[(i + 97 * k) % len(raw)] ^= 1 << (b % 8)
+    elif how == "span":
+        raw[i:i + len(data)] = data
+    else:
+        raw += data
+    path.write_bytes(bytes(raw))
+
+
+@settings(FUZZ, max_examples=80)
+@given(mutations())
+def test_map_reader_on_mangled_files(tiny_map, mutation):
+    """Every reader of a map (localize's and qa's, the viewer's stats, the map's feature config) on
+    a map with one file mangled: a one-line LimlocError, or a map of the same images."""
+    import shutil
+
+    from limloc.build import read_map_stats
+    from limloc.evaluate import load_localization_map
+    from limloc.localize import map_feature_config
+
+    dataset, pristine = tiny_map
+    with tempfile.TemporaryDirectory() as tmp:
+        m = Path(shutil.copytree(pristine, Path(tmp) / "map"))
+        mutate(m / mutation[0], *mutation[1:])
+        lmap = call(load_localization_map, m, dataset)
+        if lmap is not None:
+            assert sorted(lmap.names) == sorted(v.name for v in dataset.references)
+            assert all(len(lmap.features[n]) == len(lmap.point_rows[n]) for n in lmap.names)
+            assert all(((r >= -1) & (r < len(lmap.xyz))).all() for r in lmap.point_rows.values())
+        call(read_map_stats, m)
+        call(map_feature_config, m)

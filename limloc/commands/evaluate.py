@@ -39,6 +39,7 @@ def register(sub) -> None:
     add_rir_arguments(p, prefix="rir-")
     add_weight_arguments(p)
     p.add_argument("--overwrite", action="store_true", help="replace OUT if it exists")
+    p.add_argument("--quiet", action="store_true", help="no progress (the results table is still printed)")
     p.add_argument("--resume", action="store_true",
                    help="continue an interrupted run of the same settings and data from OUT.partial/ "
                         "(finished maps, per-image map results and query runs are reused)")
@@ -70,7 +71,7 @@ def run(args) -> int:
     from ..rerun_log import recording
 
     with recording(args.rerun, args.rerun_serve) as log:
-        results = run_evaluation(args.dataset, args.out, methods, config, progress=True, features=features,
+        results = run_evaluation(args.dataset, args.out, methods, config, progress=not args.quiet, features=features,
                                  degrade=args.degrade, rerun=log, overwrite=args.overwrite, resume=args.resume)
     print(format_markdown(results))
     return 0

@@ -33,6 +33,7 @@ def register(sub) -> None:
     p.add_argument("dataset", help="dataset directory in the native format")
     p.add_argument("out", help="output JSON (kept and removed image names, with the reason for each removal)")
     add_rir_arguments(p)
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.add_argument("--resume", action="store_true",
                    help="continue an interrupted run of the same settings and data from OUT.partial/ "
                         "(its features and matched pairs are reused)")
@@ -44,7 +45,7 @@ def run(args) -> int:
 
     config = rir_config_from_args(args)
     ds = load_dataset(args.dataset)
-    report = reduce_with_checkpoint(ds, args.out, config, resume=args.resume)
+    report = reduce_with_checkpoint(ds, args.out, config, resume=args.resume, progress=not args.quiet)
     print(
         f"kept {report['kept_count']} of {report['images']} reference images "
         f"({100 * report['kept_fraction']:.1f} %), {report['cells']} cells, "
