@@ -1,7 +1,8 @@
 """Web viewer for limloc maps (viser). Imports limloc; limloc never imports it.
 
-``serve(dataset_path, map_dir=None, host, port, block=True) -> ViewerApp`` starts it;
-``limloc view`` and ``limloc demo`` call it.
+``serve(dataset_path, map_dir=None, host, port, block=True) -> Viewer`` starts it, a session per
+browser; ``limloc view`` and ``limloc demo`` call it. ``ViewerApp`` is a viewer with one session
+that every browser shares, driven directly by scripts and tests.
 """
 
 from __future__ import annotations
@@ -15,8 +16,8 @@ def serve(dataset_path=None, map_dir=None, host: str = "127.0.0.1", port: int = 
 
 
 def __getattr__(name):
-    if name == "ViewerApp":
-        from .app import ViewerApp
+    if name in ("Viewer", "ViewerApp", "Session"):
+        from . import app
 
-        return ViewerApp
+        return getattr(app, name)
     raise AttributeError(name)

@@ -1,8 +1,11 @@
 """The viser app: GUI handles built in one place, small callbacks, one reconcile step.
 
-Every control's callback only asks for a reconcile (:meth:`ViewerApp.request_sync`). The reconcile
-reads all controls, lets :class:`~limloc_viewer.model.ViewerModel` recompute what changed (it
-caches the rest) and redraws only the nodes whose inputs changed, inside ``server.atomic()``.
+A :class:`Viewer` holds the server and the :class:`~limloc_viewer.model.ViewerModel` (data and
+caches, shared); each browser gets a :class:`Session` (its GUI, scene nodes and state) drawn on its
+own viser client, or all browsers share one session on the server (:class:`ViewerApp`).
+Every control's callback only asks for a reconcile (:meth:`Session.request_sync`). The reconcile
+reads all controls, lets the model recompute what changed (it caches the rest) and redraws only the
+nodes whose inputs changed, inside ``atomic()``.
 Requests arriving while one runs are coalesced: a slider dragged quickly costs one recompute
 per finished recompute, not one per event. Slow jobs (RIR pair metrics, building or loading the
 map, localizing) run on worker threads and ask for a reconcile when they finish.
@@ -35,6 +38,7 @@ DEMO_SCENE = Path(__file__).resolve().parents[1] / "assets" / "demo_scene"
 # More references than this: frustums without thumbnails. Each textured frustum costs about 3 ms
 # per frame in software WebGL (113 of them double the 7-Scenes map's frame time); a GPU takes hundreds.
 DEFAULT_MAX_THUMBNAILS = 40
+SHARED_SESSION = -1  # the key of the one session on the server (viser numbers its clients from 0)
 
 
 @dataclass
@@ -83,8 +87,9 @@ class Gui:
     localize_info: viser.GuiMarkdownHandle
 
 
-def build_gui(server: viser.ViserServer, model: ViewerModel) -> Gui:
-    g = server.gui
+def build_gui(api, model: ViewerModel) -> Gui:
+    """Every control, on ``api``'s GUI (a viser client's, or the server's shared one)."""
+    g = api.gui
     refs = list(model.refs)
     queries = list(model.queries) or ["(no queries)"]
     blank = np.zeros((48, 64, 3), np.uint8)
@@ -220,66 +225,165 @@ def _node(name: str) -> str:
     return name.replace("/", "_")
 
 
-class ViewerApp:
-    """The viewer: a viser server over a :class:`ViewerModel`."""
+class Viewer:
+    """The viser server, the :class:`ViewerModel` (data and caches) and its sessions.
+
+    ``per_client=True`` (``limloc view``): every browser that connects gets its own
+    :class:`Session`, with its own reference, controls, query and panel; the model's caches are
+    shared, so a result one browser computed is a cache hit for the next. ``per_client=False``:
+    one session on the server itself, which every browser shares (:class:`ViewerApp`).
+    """
 
     def __init__(self, dataset_path=None, map_dir=None, host: str = "127.0.0.1", port: int = 8080,
                  max_points: int = DEFAULT_CLOUD_POINTS, cache_dir=None, build_map: bool | None = None,
                  prepare: bool = True, preview_points: int | None = None,
-                 max_frustum_points: int = DEFAULT_FRUSTUM_POINTS, max_thumbnails: int = DEFAULT_MAX_THUMBNAILS):
+                 max_frustum_points: int = DEFAULT_FRUSTUM_POINTS, max_thumbnails: int = DEFAULT_MAX_THUMBNAILS,
+                 per_client: bool = True):
         """prepare: at start, draw thumbnails and prepare the map for localization (build_map: None =
         for the demo scene only), on a worker thread. RIR metrics are computed when asked for."""
         dataset_path = Path(dataset_path) if dataset_path is not None else DEMO_SCENE
         extra = {} if preview_points is None else {"preview_points": preview_points}
-        self.model = ViewerModel(dataset_path, map_dir, max_points, cache_dir, max_frustum_points=max_frustum_points,
-                                 **extra)
-        self.state = Drawn()
         if max_thumbnails < 0:
             raise LimlocError(f"--max-thumbnails must be 0 or more, got {max_thumbnails}")
+        self.model = ViewerModel(dataset_path, map_dir, max_points, cache_dir, max_frustum_points=max_frustum_points,
+                                 **extra)
         self.max_thumbnails = int(max_thumbnails)
-        self._full: ReferenceView | None = None  # the latest full-resolution result from the worker
-        self._exact: ReferenceView | None = None  # the latest exact result drawn
-        self._lock = threading.Lock()
-        self._pending = threading.Event()
-        # Start-up work and RIR metrics share one worker: the map (when built) goes first, so RIR
-        # reuses its features instead of extracting them a second time beside it.
-        self._prepare_jobs = ThreadPoolExecutor(1, thread_name_prefix="viewer-prepare")
-        self._localize_jobs = ThreadPoolExecutor(1, thread_name_prefix="viewer-localize")
-        self._full_jobs = ThreadPoolExecutor(1, thread_name_prefix="viewer-full")
+        self.prepare = prepare
         lo, hi = self.model.extent
         self.scale = camera_scale(lo, hi)
         self.point_size = float(np.clip(0.0025 * np.linalg.norm(hi - lo), 0.002, 0.05))
+        self.sessions: dict[int, Session] = {}
+        self._sessions_lock = threading.Lock()
+        # The map is prepared once for every session, on its own worker.
+        self._map_jobs = ThreadPoolExecutor(1, thread_name_prefix="viewer-map")
         self.server = viser.ViserServer(host=host, port=port, label="limloc viewer", verbose=False)
-        self.gui = build_gui(self.server, self.model)
-        self._wire_callbacks()
-        self._draw_world()
-        self.prepare = prepare
-        if prepare:
-            self._prepare_jobs.submit(self._draw_thumbnails)
-            if build_map if build_map is not None else self._is_demo():
-                self._prepare_jobs.submit(self._prepare_map)
-        self.sort_references()
-        self.sync()
-
-    # ------------------------------------------------------------------ life cycle
+        self._set_initial_camera()
+        if prepare and (build_map if build_map is not None else self.is_demo()):
+            self._map_jobs.submit(self._prepare_map)
+        if per_client:
+            self.server.on_client_connect(self._connect)
+            self.server.on_client_disconnect(self._disconnect)
 
     @property
     def url(self) -> str:
         return f"http://{self.server.get_host()}:{self.server.get_port()}"
 
+    def is_demo(self) -> bool:
+        return self.model.map_dir is None and self.model.dataset.root.resolve() == DEMO_SCENE.resolve()
+
     def stop(self) -> None:
-        self._prepare_jobs.shutdown(wait=False, cancel_futures=True)
-        self._localize_jobs.shutdown(wait=False, cancel_futures=True)
-        self._full_jobs.shutdown(wait=False, cancel_futures=True)
+        self._map_jobs.shutdown(wait=False, cancel_futures=True)
+        with self._sessions_lock:
+            sessions = list(self.sessions.values())
+        for s in sessions:
+            s.close()
         self.server.stop()
 
     def wait_idle(self, timeout: float | None = None) -> None:
-        """Wait for the worker threads' queued jobs (benchmarks, tests)."""
+        """Wait for the queued jobs of the map and of every session (benchmarks, tests)."""
+        self._map_jobs.submit(lambda: None).result(timeout)
+        with self._sessions_lock:
+            sessions = list(self.sessions.values())
+        for s in sessions:
+            s.wait_jobs(timeout)
+
+    def register(self, session: Session) -> None:
+        with self._sessions_lock:
+            self.sessions[session.key] = session
+
+    def _connect(self, client) -> None:
+        # viser runs this on its thread pool once the browser reported its camera.
+        try:
+            Session(self, client, client.client_id)
+        except Exception:
+            log.exception("opening a session failed")
+            raise
+
+    def _disconnect(self, client) -> None:
+        with self._sessions_lock:
+            session = self.sessions.pop(client.client_id, None)
+        if session is not None:
+            session.close()
+
+    def _set_initial_camera(self) -> None:
+        # Behind and above the first reference, looking where it looks: its frustum, its inspector
+        # image and the part of the cloud it sees frame the first view of every browser.
+        refs = list(self.model.refs.values())
+        up = -np.mean([v.pose.R[1] for v in refs], axis=0)  # image "up" of the references
+        up = up / np.linalg.norm(up)
+        first = refs[0].pose
+        ahead = first.viewing_direction
+        self.server.initial_camera.position = first.center - ahead * 4.0 * self.scale + up * 1.5 * self.scale
+        self.server.initial_camera.look_at = first.center + ahead * 3.0 * self.scale
+
+    def _each_session(self, fn) -> None:
+        with self._sessions_lock:
+            sessions = list(self.sessions.values())
+        for s in sessions:
+            try:
+                fn(s)
+            except Exception:
+                log.exception("session update failed")
+
+    def _prepare_map(self) -> None:
+        try:
+            self.model.localizer(progress=lambda msg: self._each_session(lambda s: s.map_progress(f"map: {msg}…")))
+            self._each_session(lambda s: s.map_prepared(None))
+        except Exception as e:
+            log.exception("map preparation failed")
+            self._each_session(lambda s, error=e: s.map_prepared(error))
+
+
+class Session:
+    """One user's view over the shared model: GUI handles, scene nodes, the state drawn, the
+    reconcile and the slow jobs. ``api`` is what it draws on: one viser client (its own GUI and
+    scene), or the viser server (one session every browser shares)."""
+
+    def __init__(self, viewer: Viewer, api, key: int):
+        self.viewer, self.api, self.model, self.key = viewer, api, viewer.model, key
+        self.scale, self.point_size, self.max_thumbnails = viewer.scale, viewer.point_size, viewer.max_thumbnails
+        self.state = Drawn()
+        self._full: ReferenceView | None = None  # the latest full-resolution result from the worker
+        self._exact: ReferenceView | None = None  # the latest exact result drawn
+        self._lock = threading.Lock()
+        self._pending = threading.Event()
+        self._closed = False
+        self._prepare_jobs = ThreadPoolExecutor(1, thread_name_prefix="viewer-prepare")
+        self._localize_jobs = ThreadPoolExecutor(1, thread_name_prefix="viewer-localize")
+        self._full_jobs = ThreadPoolExecutor(1, thread_name_prefix="viewer-full")
+        self.gui = build_gui(api, self.model)
+        self._wire_callbacks()
+        self._draw_world()
+        if viewer.prepare:
+            self._prepare_jobs.submit(self._draw_thumbnails)
+        self.sort_references()
+        self.sync()
+        viewer.register(self)
+        if self.model.map_ready:  # prepared before this session was registered to hear of it
+            self.map_prepared(None)
+
+    # ------------------------------------------------------------------ life cycle
+
+    def close(self) -> None:
+        self._closed = True
+        for ex in (self._prepare_jobs, self._localize_jobs, self._full_jobs):
+            ex.shutdown(wait=False, cancel_futures=True)
+
+    def wait_jobs(self, timeout: float | None = None) -> None:
+        """Wait for this session's queued jobs."""
         for ex in (self._prepare_jobs, self._full_jobs, self._localize_jobs):
             ex.submit(lambda: None).result(timeout)
 
-    def _is_demo(self) -> bool:
-        return self.model.map_dir is None and self.model.dataset.root.resolve() == DEMO_SCENE.resolve()
+    def map_progress(self, text: str) -> None:
+        self.gui.localize_info.content = text
+
+    def map_prepared(self, error: Exception | None) -> None:
+        """The shared map is ready (or failed): say so, and rank the references by it."""
+        if error is not None:
+            self.gui.localize_info.content = f"**⚠** map failed: {error}"
+            return
+        self.gui.localize_info.content = f"map ready: `{self.model.map_dir}`"
+        self.sort_references()
 
     # ------------------------------------------------------------------ callbacks
 
@@ -305,7 +409,7 @@ class ViewerApp:
     def reset_to_map(self) -> None:
         """Every control back to the map's recorded configuration."""
         g, cfg = self.gui, self.model.map_config
-        with self.server.atomic():
+        with self.api.atomic():
             g.mode.value = cfg.visibility.mode
             for handle, section, name, _ in CONTROLS:
                 getattr(g, handle).value = float(getattr(getattr(cfg, section), name))
@@ -392,18 +496,18 @@ class ViewerApp:
             # GUI first, the 3D scene after, as two message windows: the client applies a window of
             # GUI messages at once, while one that touches the scene waits for a WebGL frame (about
             # half a second each in software WebGL), so the counters do not wait for the redraw.
-            with self.server.atomic():
+            with self.api.atomic():
                 self._sync_reference(messages, scene)
                 self._sync_rir(messages)
             if scene:
-                self.server.flush()
+                self.api.flush()
                 t1 = time.perf_counter()
-                with self.server.atomic():
+                with self.api.atomic():
                     for draw_node in scene:
                         draw_node()
                 if self.state.view is not None:
                     self.state.view.timings["draw"] = time.perf_counter() - t1
-            with self.server.atomic():
+            with self.api.atomic():
                 self._sync_frustum_colors()
         except Exception as e:  # a bug must not take the server down: show it, log it
             log.exception("viewer update failed")
@@ -587,18 +691,11 @@ class ViewerApp:
     # ------------------------------------------------------------------ drawing
 
     def _draw_world(self) -> None:
-        m, scene = self.model, self.server.scene
+        m, scene = self.model, self.api.scene
         lo, hi = m.extent
         refs = list(m.refs.values())
         up = -np.mean([v.pose.R[1] for v in refs], axis=0)  # image "up" of the references
         scene.set_up_direction(up / np.linalg.norm(up))
-        up = up / np.linalg.norm(up)
-        # Start behind and above the first reference, looking where it looks: its frustum, its
-        # inspector image and the part of the cloud it sees frame the first view.
-        first = refs[0].pose
-        ahead = first.viewing_direction
-        self.server.initial_camera.position = first.center - ahead * 4.0 * self.scale + up * 1.5 * self.scale
-        self.server.initial_camera.look_at = first.center + ahead * 3.0 * self.scale
         idx = m.display_idx
         colors = m.rgb[idx] if m.rgb is not None else draw.height_colors(m.xyz[idx])
         self._cloud = scene.add_point_cloud("/world/cloud", m.xyz[idx].astype(np.float32), colors,
@@ -611,7 +708,7 @@ class ViewerApp:
             f"- references: {len(m.refs)}, queries: {len(m.queries)}\n"
             f"- frustum thumbnails: {'on' if self.thumbnails else 'off'} "
             f"(`--max-thumbnails` {self.max_thumbnails})\n"
-            f"- map: {m.map_dir if m.map_dir else 'built on first Localize' if not self._is_demo() else 'building in the background'}")
+            f"- map: {m.map_dir if m.map_dir else 'built on first Localize' if not self.viewer.is_demo() else 'building in the background'}")
         self._frustums: dict[str, viser.CameraFrustumHandle] = {}
         for v in refs:
             self._frustums[v.name] = self._add_frustum(f"/refs/{_node(v.name)}/frustum", v, draw.KEPT)
@@ -629,14 +726,14 @@ class ViewerApp:
     def _add_frustum(self, path: str, view, color, size: float = 1.0, pose=None, camera=None):
         fov, aspect = fov_aspect(camera if camera is not None else view.camera)
         wxyz, pos = draw.wxyz_position(pose if pose is not None else view.pose)
-        return self.server.scene.add_camera_frustum(path, fov, aspect, scale=self.scale * size, color=color,
+        return self.api.scene.add_camera_frustum(path, fov, aspect, scale=self.scale * size, color=color,
                                                     wxyz=wxyz, position=pos, thickness=2.0,
                                                     thickness_units="screen")
 
     def _draw_visibility(self, rv: ReferenceView) -> None:
         """Visible and removed frustum points in the world (a display sample), and the shell around the camera.
         Nothing is sent when the visibility is the one drawn (an edit of the lift only)."""
-        scene, visibility = self.server.scene, rv.stages.visibility
+        scene, visibility = self.api.scene, rv.stages.visibility
         if visibility is self._drawn_visibility:
             return
         self._drawn_visibility = visibility
@@ -693,7 +790,7 @@ class ViewerApp:
         k = 3.0 * self.scale / float(rv.config.visibility.s_max)
         colors = np.where(vis[:, None], np.array(draw.VISIBLE, np.uint8), np.array(draw.HIDDEN, np.uint8))
         wxyz, pos = draw.wxyz_position(v.pose)
-        self._shell = self.server.scene.add_point_cloud(
+        self._shell = self.api.scene.add_point_cloud(
             "/visibility/shell", (visibility.shelled[rows] * k).astype(np.float16), colors,
             point_size=self.point_size * 0.5, wxyz=wxyz, position=pos, precision="float16")
 
@@ -710,7 +807,7 @@ class ViewerApp:
         if self._inspector is not None:
             self._inspector.remove()
         wxyz, pos, w, h = draw.image_plane(v.camera, v.pose, self._inspector_depth())
-        self._inspector = self.server.scene.add_image("/inspector", image, w, h, format="jpeg", jpeg_quality=85,
+        self._inspector = self.api.scene.add_image("/inspector", image, w, h, format="jpeg", jpeg_quality=85,
                                                       wxyz=wxyz, position=pos, cast_shadow=False,
                                                       receive_shadow=False)
         self._inspector_of = rv.name
@@ -747,7 +844,7 @@ class ViewerApp:
     def _draw_keypoint(self, rv: ReferenceView, kp: int) -> None:
         """One keypoint's occlusion story: its ray, the frustum points near the ray (visible /
         removed by visibility), the cloud point it took, its map point, the depth ground truth."""
-        g, scene = self.gui, self.server.scene
+        g, scene = self.gui, self.api.scene
         for h in self._kp_nodes:
             h.remove()
         self._kp_nodes = []
@@ -802,7 +899,7 @@ class ViewerApp:
         g.keypoint_info.content = "\n".join(lines)
 
     def _draw_localization(self, loc: Localization) -> None:
-        scene, st = self.server.scene, self.state
+        scene, st = self.api.scene, self.state
         for h in self._loc_nodes:
             h.remove()
         self._loc_nodes = []
@@ -883,15 +980,6 @@ class ViewerApp:
         except Exception:
             log.exception("thumbnails failed")
 
-    def _prepare_map(self) -> None:
-        try:
-            self.model.localizer(progress=lambda msg: setattr(self.gui.localize_info, "content", f"map: {msg}…"))
-            self.gui.localize_info.content = f"map ready: `{self.model.map_dir}`"
-            self.sort_references()
-        except Exception as e:
-            log.exception("map preparation failed")
-            self.gui.localize_info.content = f"**⚠** map failed: {e}"
-
     def _upload_job(self, name: str, content: bytes, focal_px: float, fov_deg: float) -> None:
         try:
             image = decode_upload(name, content)
@@ -900,7 +988,7 @@ class ViewerApp:
                 self.model.localizer(progress=lambda msg: setattr(
                     self.gui.localize_info, "content", f"localizing the photo: {msg}…"))
             loc = self.model.localize_image(name, image, camera, uploaded=True)
-            with self._lock, self.server.atomic():
+            with self._lock, self.api.atomic():
                 self._draw_localization(loc)
                 self._sync_frustum_colors()
         except LimlocError as e:
@@ -917,7 +1005,7 @@ class ViewerApp:
                 self.model.localizer(progress=lambda msg: setattr(
                     self.gui.localize_info, "content", f"localizing **{name}**: {msg}…"))
             loc = self.model.localize(name)
-            with self._lock, self.server.atomic():
+            with self._lock, self.api.atomic():
                 self._draw_localization(loc)
                 self._sync_frustum_colors()
         except Exception as e:
@@ -928,14 +1016,40 @@ class ViewerApp:
             self.request_sync()
 
 
+class ViewerApp(Session):
+    """A viewer with one session that every browser shares: what scripts, tests and benchmarks
+    drive directly (``app.gui``, ``app.sync()``); ``limloc view`` gives each browser its own."""
+
+    def __init__(self, dataset_path=None, map_dir=None, host: str = "127.0.0.1", port: int = 8080,
+                 max_points: int = DEFAULT_CLOUD_POINTS, cache_dir=None, build_map: bool | None = None, **kwargs):
+        viewer = Viewer(dataset_path, map_dir, host, port, max_points, cache_dir, build_map, per_client=False,
+                        **kwargs)
+        self.server = viewer.server
+        super().__init__(viewer, viewer.server, SHARED_SESSION)
+
+    @property
+    def url(self) -> str:
+        return self.viewer.url
+
+    @property
+    def prepare(self) -> bool:
+        return self.viewer.prepare
+
+    def stop(self) -> None:
+        self.viewer.stop()
+
+    def wait_idle(self, timeout: float | None = None) -> None:
+        self.viewer.wait_idle(timeout)
+
+
 def serve(dataset_path=None, map_dir=None, host: str = "127.0.0.1", port: int = 8080, block: bool = True,
           max_points: int = DEFAULT_CLOUD_POINTS, cache_dir=None, build_map: bool | None = None,
-          **kwargs) -> ViewerApp:
-    """Start the viewer on a dataset (default: the embedded demo scene).
+          **kwargs) -> Viewer:
+    """Start the viewer on a dataset (default: the embedded demo scene), a session per browser.
 
-    With block=True, serve until interrupted (Ctrl-C), then stop; otherwise return the running app.
+    With block=True, serve until interrupted (Ctrl-C), then stop; otherwise return the running viewer.
     """
-    app = ViewerApp(dataset_path, map_dir, host, port, max_points, cache_dir, build_map, **kwargs)
+    app = Viewer(dataset_path, map_dir, host, port, max_points, cache_dir, build_map, **kwargs)
     log.info("viewer at %s", app.url)
     if not block:
         return app

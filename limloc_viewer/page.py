@@ -96,3 +96,56 @@ def choose(page, label: str, option: str) -> None:
     box.scroll_into_view_if_needed()
     box.click(timeout=120_000)  # a busy software-WebGL page is slow to settle
     page.get_by_role("option", name=option, exact=True).click(timeout=120_000)
+
+
+class LoopbackClient:
+    """A viser client without a browser: the websocket a page opens, read on a thread, counting
+    what the server sends it (a session per connection, as a browser gets). ``received`` and
+    ``last_at`` tell whether redraws keep arriving; close() disconnects."""
+
+    def __init__(self, url: str, timeout_s: float = LOAD_S):
+        import threading
+
+        import viser
+        from websockets.sync.client import connect
+
+        ws_url = url.replace("http://", "ws://", 1)
+        self._ws = connect(ws_url, subprotocols=[f"viser-v{viser.__version__}"], open_timeout=timeout_s,
+                           max_size=None)
+        # viser counts a client as connected once it reports its camera, as a page does first.
+        self.send_camera()
+        self.received = 0
+        self.bytes = 0
+        self.last_at = 0.0
+        self._lock = threading.Lock()
+        self._thread = threading.Thread(target=self._read, daemon=True)
+        self._thread.start()
+
+    def _read(self) -> None:
+        from websockets.exceptions import ConnectionClosed
+
+        try:
+            for message in self._ws:
+                with self._lock:
+                    self.received += 1
+                    self.bytes += len(message)
+                    self.last_at = time.monotonic()
+        except ConnectionClosed:
+            pass
+
+    def send_camera(self, position=(0.0, 0.0, -3.0), look_at=(0.0, 0.0, 0.0)) -> None:
+        import msgspec
+        from viser._messages import ViewerCameraMessage
+
+        msg = ViewerCameraMessage(wxyz=(1.0, 0.0, 0.0, 0.0), position=tuple(position), fov=1.0, near=0.01, far=100.0,
+                                  image_height=720, image_width=1280, look_at=tuple(look_at),
+                                  up_direction=(0.0, -1.0, 0.0))
+        self._ws.send(msgspec.msgpack.encode(msg.as_serializable_dict()))
+
+    def count(self) -> int:
+        with self._lock:
+            return self.received
+
+    def close(self) -> None:
+        self._ws.close()
+        self._thread.join(10)

@@ -1,4 +1,5 @@
-"""Shared fixtures: the repository root and the embedded demo scene."""
+"""Shared fixtures: the repository root, the embedded demo scene, and the tiny rendered dataset of
+the bad-input tests with its map."""
 
 from __future__ import annotations
 
@@ -21,3 +22,20 @@ def demo_dataset() -> Path:
     if not (DEMO_SCENE / "reference" / "intrinsics.json").is_file():
         pytest.fail(f"embedded demo scene missing at {DEMO_SCENE}")
     return DEMO_SCENE
+
+
+@pytest.fixture(scope="module")
+def pristine(tmp_path_factory) -> Path:
+    """The tiny rendered dataset (tests/test_bad_input.make_tiny_dataset), once per module."""
+    from tests.test_bad_input import make_tiny_dataset
+
+    return make_tiny_dataset(tmp_path_factory.mktemp("tiny") / "ds")
+
+
+@pytest.fixture(scope="module")
+def pristine_map(pristine, tmp_path_factory) -> Path:
+    from limloc.cli import main
+
+    out = tmp_path_factory.mktemp("tinymap") / "map"
+    assert main(["build-map", str(pristine), str(out), "--quiet", "--max-keypoints", "300"]) == 0
+    return out

@@ -37,18 +37,6 @@ def make_tiny_dataset(out: Path) -> Path:
     return write_scene_dataset(out, scene, refs, queries, CAM, cloud_spacing=0.06, supersample=1)
 
 
-@pytest.fixture(scope="module")
-def pristine(tmp_path_factory) -> Path:
-    return make_tiny_dataset(tmp_path_factory.mktemp("tiny") / "ds")
-
-
-@pytest.fixture(scope="module")
-def pristine_map(pristine, tmp_path_factory) -> Path:
-    out = tmp_path_factory.mktemp("tinymap") / "map"
-    assert main(["build-map", str(pristine), str(out), "--quiet", "--max-keypoints", "300"]) == 0
-    return out
-
-
 @pytest.fixture
 def ds(pristine, tmp_path) -> Path:
     return Path(shutil.copytree(pristine, tmp_path / "ds"))

@@ -305,17 +305,6 @@ MAP_FILES = ("features.h5", "stats.json", "sfm/cameras.bin", "sfm/images.bin", "
              "sfm/rigs.bin")
 
 
-@pytest.fixture(scope="module")
-def tiny_map(tmp_path_factory):
-    from limloc.cli import main
-    from tests.test_bad_input import make_tiny_dataset
-
-    root = tmp_path_factory.mktemp("fuzzmap")
-    ds = make_tiny_dataset(root / "ds")
-    assert main(["build-map", str(ds), str(root / "map"), "--quiet", "--max-keypoints", "300"]) == 0
-    return load_dataset(ds), root / "map"
-
-
 @st.composite
 def mutations(draw):
     """(file, how, where in [0, 1), bytes): a truncation, bit flips, an overwritten span or appended bytes."""
@@ -340,7 +329,7 @@ def mutate(path: Path, how: str, where: float, data: bytes) -> None:
 
 @settings(FUZZ, max_examples=80)
 @given(mutations())
-def test_map_reader_on_mangled_files(tiny_map, mutation):
+def test_map_reader_on_mangled_files(pristine, pristine_map, mutation):
     """Every reader of a map (localize's and qa's, the viewer's stats, the map's feature config) on
     a map with one file mangled: a one-line LimlocError, or a map of the same images."""
     import shutil
@@ -349,9 +338,9 @@ def test_map_reader_on_mangled_files(tiny_map, mutation):
     from limloc.evaluate import load_localization_map
     from limloc.localize import map_feature_config
 
-    dataset, pristine = tiny_map
+    dataset = load_dataset(pristine)
     with tempfile.TemporaryDirectory() as tmp:
-        m = Path(shutil.copytree(pristine, Path(tmp) / "map"))
+        m = Path(shutil.copytree(pristine_map, Path(tmp) / "map"))
         mutate(m / mutation[0], *mutation[1:])
         lmap = call(load_localization_map, m, dataset)
         if lmap is not None:

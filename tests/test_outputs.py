@@ -20,21 +20,9 @@ import pytest
 from limloc.atomic import canonical_path, lock_path, output_lock
 from limloc.cli import main
 from limloc.executors import checkpoint_dir
-from tests.test_bad_input import assert_fails_cleanly, make_tiny_dataset
+from tests.test_bad_input import assert_fails_cleanly
 
 CLI = [sys.executable, "-m", "limloc.cli"]
-
-
-@pytest.fixture(scope="module")
-def tiny(tmp_path_factory) -> Path:
-    return make_tiny_dataset(tmp_path_factory.mktemp("tiny") / "ds")
-
-
-@pytest.fixture(scope="module")
-def tiny_map(tiny, tmp_path_factory) -> Path:
-    out = tmp_path_factory.mktemp("tinymap") / "map"
-    assert main(["build-map", str(tiny), str(out), "--quiet", "--max-keypoints", "300"]) == 0
-    return out
 
 
 def wait_for(predicate, proc: subprocess.Popen, timeout: float = 120.0, what: str = "") -> None:
@@ -67,7 +55,7 @@ def test_every_spelling_of_an_output_names_one_lock(tmp_path, monkeypatch):
     assert lock_path("real/out") != lock_path("real/out2")
 
 
-def test_a_second_writer_fails_at_start_and_a_killed_one_leaves_no_lock(demo_dataset, tiny, tmp_path, capfd):
+def test_a_second_writer_fails_at_start_and_a_killed_one_leaves_no_lock(demo_dataset, pristine, tmp_path, capfd):
     out = tmp_path / "map"
     first = subprocess.Popen([*CLI, "build-map", str(demo_dataset), str(out), "--quiet"], stdout=subprocess.PIPE,
                              stderr=subprocess.PIPE, text=True)
@@ -75,13 +63,13 @@ def test_a_second_writer_fails_at_start_and_a_killed_one_leaves_no_lock(demo_dat
     try:
         # Holding the lock once its pid is in the lock file.
         wait_for(lambda: lock.exists() and lock.read_text().strip() == str(first.pid), first, what="the lock")
-        for argv in (["build-map", str(tiny), str(out), "--quiet"], ["triangulate", str(tiny), str(out), "--quiet"]):
+        for argv in (["build-map", str(pristine), str(out), "--quiet"], ["triangulate", str(pristine), str(out), "--quiet"]):
             rc = main(argv)
             err = [ln for ln in capfd.readouterr().err.splitlines() if ln.strip()]
             assert rc == 2 and err == [f"error: {out} is being written by pid {first.pid} (lock {lock}); "
                                        "wait for it or stop it"], err
         # Another output is not blocked.
-        assert main(["reduce", str(tiny), str(tmp_path / "r.json")]) == 0
+        assert main(["reduce", str(pristine), str(tmp_path / "r.json")]) == 0
     finally:
         kill(first)
     assert not out.exists()
@@ -91,9 +79,9 @@ def test_a_second_writer_fails_at_start_and_a_killed_one_leaves_no_lock(demo_dat
     assert not lock.exists()
 
 
-def test_the_lock_is_released_after_an_error(tiny, tmp_path, capfd):
+def test_the_lock_is_released_after_an_error(pristine, tmp_path, capfd):
     out = tmp_path / "loc"
-    assert main(["localize", str(tmp_path / "no-map"), str(tiny), str(out)]) == 2
+    assert main(["localize", str(tmp_path / "no-map"), str(pristine), str(out)]) == 2
     capfd.readouterr()
     with output_lock(out):
         pass
@@ -158,14 +146,14 @@ COMMANDS = ["build-map", "triangulate", "reduce", "localize", "evaluate", "qa", 
 
 
 @pytest.mark.parametrize("command", COMMANDS)
-def test_read_only_output(command, tiny, tiny_map, read_only_dir, capfd):
-    argv, out = writing_commands(tiny, tiny_map, read_only_dir)[command]
+def test_read_only_output(command, pristine, pristine_map, read_only_dir, capfd):
+    argv, out = writing_commands(pristine, pristine_map, read_only_dir)[command]
     assert_fails_cleanly(argv, capfd, out, "is on a read-only file system")
 
 
 @pytest.mark.parametrize("command", [c for c in COMMANDS if c != "make-demo-scene"])
-def test_full_disk(command, tiny, tiny_map, full_dir, capfd):
-    argv, out = writing_commands(tiny, tiny_map, full_dir)[command]
+def test_full_disk(command, pristine, pristine_map, full_dir, capfd):
+    argv, out = writing_commands(pristine, pristine_map, full_dir)[command]
     line = assert_fails_cleanly(argv, capfd, out, "No space left on device")
     assert str(full_dir) in line
     assert not checkpoint_dir(out).exists()
