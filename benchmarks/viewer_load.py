@@ -2,7 +2,7 @@
 
 Each client is a viser websocket client on loopback (limloc_viewer.page.LoopbackClient) with its own
 session (``limloc view`` gives every browser one); each session, on its own thread, changes its
-controls as a user does (the depth blend, a keypoint, the inspector layer, and every fourth event
+controls as a user does (the depth blend, a keypoint, the inspector layer, and every sixth event
 the shell radius, which recomputes visibility). Latency is from the control change to the client
 receiving its redraw (the first 5 kB after the change: the panel image or the points; the echo of
 the value alone is ~100 bytes). Also the process's RSS growth over the whole run.
@@ -26,6 +26,9 @@ sys.path.insert(0, str(REPO / "benchmarks"))
 DEMO = REPO / "assets" / "demo_scene"
 REDRAW_BYTES = 5_000
 KINDS = ("blend", "keypoint", "layer", "s_max")
+# One user's cycle: the blend only in the photo layer (the depth layers do not blend, so there is
+# nothing to redraw), the shell radius once per cycle.
+CYCLE = ("blend", "keypoint", "layer", "keypoint", "layer", "s_max")
 
 
 def free_port() -> int:
@@ -48,7 +51,7 @@ def user(session, client, events: int, offset: int, out: list) -> None:
     g, cfg = session.gui, session.model.map_config
     n = len(session.state.view.features)
     for k in range(events):
-        kind = KINDS[k % len(KINDS)]
+        kind = CYCLE[k % len(CYCLE)]
         b0 = client.bytes
         t0 = time.monotonic()
         if kind == "blend":
@@ -58,7 +61,7 @@ def user(session, client, events: int, offset: int, out: list) -> None:
         elif kind == "layer":
             g.layer.value = "virtual depth" if g.layer.value == "photo" else "photo"
         else:
-            g.s_max.value = float(cfg.visibility.s_max) + (0.5 if (k // len(KINDS)) % 2 == 0 else 0.0)
+            g.s_max.value = float(cfg.visibility.s_max) + (0.5 if (k // len(CYCLE)) % 2 == 0 else 0.0)
         while client.bytes - b0 < REDRAW_BYTES:
             if time.monotonic() - t0 > 120:
                 raise RuntimeError(f"no redraw within 120 s after a {kind} change")
@@ -83,6 +86,7 @@ def run(viewer, n_clients: int, events: int) -> dict:
             s.gui.reference.value = refs[i % len(refs)]
             s.sync()
         viewer.wait_idle(600)
+        rss_before = rss_mb()
         results: list = []
         threads = [threading.Thread(target=user, args=(s, c, events, 3 * i, results))
                    for i, (s, c) in enumerate(zip(sessions, clients))]
@@ -92,6 +96,7 @@ def run(viewer, n_clients: int, events: int) -> dict:
         for t in threads:
             t.join()
         wall = time.monotonic() - t0
+        rss_after = rss_mb()
         if len(results) != n_clients * events:
             raise RuntimeError(f"{n_clients * events - len(results)} events got no redraw")
     finally:
@@ -100,6 +105,7 @@ def run(viewer, n_clients: int, events: int) -> dict:
         wait_until(lambda: len(viewer.sessions) == 0, 60, "the sessions to close")
     lat = [x for _, x in results]
     row = {"clients": n_clients, "events": len(results), "wall_s": round(wall, 2),
+           "rss_before_events_mb": round(rss_before, 1), "rss_after_events_mb": round(rss_after, 1),
            "p50_ms": round(1000 * statistics.median(lat), 1), "p95_ms": round(1000 * percentile(lat, 0.95), 1)}
     for kind in KINDS:
         xs = [x for k, x in results if k == kind]
@@ -139,13 +145,14 @@ def main(argv=None) -> int:
     md = [f"Viewer under load: {args.dataset.name}, {args.events} events per client, {os.cpu_count()} CPUs, "
           f"load {load:.1f}. Latency: control change to the client receiving its redraw.", "",
           "| clients | events | p50 (ms) | p95 (ms) | blend p50/p95 | keypoint p50/p95 | layer p50/p95 | "
-          "s_max (recompute) p50/p95 | wall (s) |",
-          "|---|---|---|---|---|---|---|---|---|"]
+          "s_max (recompute) p50/p95 | wall (s) | RSS over the events (MB) |",
+          "|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         md.append(f"| {r['clients']} | {r['events']} | {r['p50_ms']:.0f} | {r['p95_ms']:.0f} | "
                   + " | ".join(f"{r[k + '_p50_ms']:.0f} / {r[k + '_p95_ms']:.0f}" for k in KINDS)
-                  + f" | {r['wall_s']:.1f} |")
-    md += ["", f"RSS {rss0:.0f} MB at start, {rss1:.0f} MB after every run ({rss1 - rss0:+.0f} MB)."]
+                  + f" | {r['wall_s']:.1f} | {r['rss_before_events_mb']:.0f} → {r['rss_after_events_mb']:.0f} |")
+    md += ["", f"RSS {rss0:.0f} MB with the viewer started and no session, {rss1:.0f} MB after every run: "
+           "the shared caches (the last stage results, features) stay filled when sessions close."]
     write_report(str(args.out) + ".json", str(args.out) + ".md", report, "\n".join(md) + "\n")
     return 0
 

@@ -435,6 +435,8 @@ class Session:
 
     def request_sync(self) -> None:
         """Reconcile now, or leave it to the reconcile already running (coalesced)."""
+        if self._closed:  # the browser left: nothing to draw on
+            return
         self._pending.set()
         while self._pending.is_set():
             if not self._lock.acquire(blocking=False):
@@ -489,6 +491,8 @@ class Session:
     # ------------------------------------------------------------------ reconcile
 
     def _sync_locked(self) -> None:
+        if self._closed:
+            return
         t0 = time.perf_counter()
         messages: list[str] = []
         scene: list = []
