@@ -151,3 +151,29 @@ def test_upload_of_a_non_image_is_a_reason(page, app, tmp_path):
     page.locator("input[type=file]").first.set_input_files(str(bad))
     page.get_by_text(re.compile("photo not localized: notes.png: unreadable image")).first.wait_for(
         timeout=30_000)
+
+
+def test_two_browsers_have_their_own_sessions(browser, demo_dataset, built, viewer_cache, free_port):
+    """`limloc view` gives each browser its own session: a reference chosen in one page changes
+    that page only, and each page shows its own reference's stats.json numbers."""
+    from limloc_viewer.page import open_page
+
+    _, stats = built
+    v = viewer.Viewer(demo_dataset, map_dir=built[0], port=free_port(), prepare=False, cache_dir=viewer_cache)
+    pages = []
+    try:
+        pages = [open_page(browser, v.url) for _ in range(2)]
+        wait_until(lambda: len(v.sessions) == 2, 60, "a session per page")
+        refs = list(v.model.refs)
+        first = stats_counters(stats["images"][refs[0]])
+        for pg in pages:
+            wait_until(lambda pg=pg: page_counters(pg) == first, 60, f"{refs[0]}'s numbers in each page")
+        choose(pages[0], "Reference", refs[5])
+        want = stats_counters(stats["images"][refs[5]])
+        wait_until(lambda: page_counters(pages[0]) == want, 60, f"the first page to show {refs[5]}")
+        assert page_counters(pages[1]) == first
+        assert sorted(s.state.view.name for s in v.sessions.values()) == sorted([refs[0], refs[5]])
+    finally:
+        for pg in pages:
+            pg.context.close()
+        v.stop()
