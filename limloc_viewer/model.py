@@ -316,6 +316,10 @@ class ViewerModel:
         self._localizer = None
         self._image: tuple[str | None, np.ndarray | None] = (None, None)
         self._map_lock = threading.Lock()
+        # One computation per stage key at a time: sessions asking for the same new result (every
+        # browser opens on the first reference) wait for the first one's instead of repeating it.
+        self._key_locks: dict[tuple, threading.Lock] = {}
+        self._key_locks_lock = threading.Lock()
 
     def _open_map(self, map_dir: Path) -> None:
         from limloc.evaluate import load_localization_map
@@ -367,10 +371,20 @@ class ViewerModel:
             raise LimlocError(f"no reference image named {name!r}")
         key = (name, config, preview)
         hit = self._stages.hit(key)
-        if hit is not None:
-            if not preview:
-                self._latest[name] = hit
-            return hit
+        if hit is None:
+            with self._key_locks_lock:
+                lock = self._key_locks.setdefault(key, threading.Lock())
+            with lock:
+                hit = self._stages.hit(key)  # computed by another session while this one waited
+                if hit is None:
+                    hit = self._compute_stages(name, config, preview, key)
+            with self._key_locks_lock:
+                self._key_locks.pop(key, None)
+        if not preview:
+            self._latest[name] = hit
+        return hit
+
+    def _compute_stages(self, name: str, config: BuildConfig, preview: bool, key: tuple) -> ReferenceStages:
         v = self.refs[name]
         base = self._latest.get(name)  # the last exact stages of this image: what an edit leaves alone is reused
         candidates = None

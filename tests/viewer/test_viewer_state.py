@@ -294,3 +294,28 @@ def test_a_mangled_upload_is_a_reason_and_the_session_lives(fresh, demo_dataset)
     fresh.wait_idle(120)
     fresh.sync()
     assert fresh.state.view.config.visibility.hpr_exponent == 2.0 and not fresh.state.messages
+
+
+def test_sessions_asking_for_the_same_result_compute_it_once(fresh):
+    """Two threads (two browsers' sessions) asking for one new result get the one computed object."""
+    import threading
+    from dataclasses import replace
+
+    m = fresh.model
+    name = list(m.refs)[3]
+    cfg = m.map_config
+    config = replace(cfg, visibility=replace(cfg.visibility, s_max=float(cfg.visibility.s_max) + 0.7))
+    assert not m.has_stages(name, config)
+    got, go = [], threading.Barrier(2)
+
+    def ask():
+        go.wait()
+        got.append(m.stages(name, config))
+
+    threads = [threading.Thread(target=ask) for _ in range(2)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(120)
+    assert len(got) == 2 and got[0] is got[1]
+    assert m.has_stages(name, config) and not m._key_locks
