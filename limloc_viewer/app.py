@@ -289,6 +289,10 @@ class Viewer:
 
     def register(self, session: Session) -> None:
         with self._sessions_lock:
+            # A browser that left while its session was being made: nothing will close it later.
+            if session.key != SHARED_SESSION and session.key not in self.server.get_clients():
+                session.close()
+                return
             self.sessions[session.key] = session
 
     def _connect(self, client) -> None:
