@@ -44,6 +44,45 @@ def atomic_directory(out: str | os.PathLike, overwrite: bool = False):
         shutil.rmtree(tmp, ignore_errors=True)
 
 
+@contextmanager
+def _replaced(path: Path):
+    """A temporary sibling of ``path`` to write, renamed onto it when the block ends normally and
+    removed either way: a file at ``path`` is always complete."""
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    try:
+        yield tmp
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+def write_json_atomic(path: str | os.PathLike, data) -> Path:
+    """``data`` as JSON at ``path``, whole or not at all (the directory must exist)."""
+    path = Path(path)
+    if not path.parent.is_dir():
+        raise LimlocError(f"{path.parent}: output directory does not exist")
+    with _replaced(path) as tmp:
+        tmp.write_text(json.dumps(data, indent=1))
+    return path
+
+
+def write_npz_atomic(path: str | os.PathLike, **arrays) -> Path:
+    """``arrays`` as an uncompressed ``.npz`` at ``path``, whole or not at all."""
+    import numpy as np
+
+    path = Path(path)
+    with _replaced(path) as tmp, open(tmp, "wb") as fh:
+        np.savez(fh, **arrays)
+    return path
+
+
+def run_key(spec: dict) -> str:
+    """Identity of a run for ``--resume``: the code version and ``spec`` (settings, data stamps)."""
+    from . import __version__
+
+    return hashlib.sha256(json.dumps({"version": __version__, **spec}, sort_keys=True).encode()).hexdigest()
+
+
 def lock_dir() -> Path:
     """Where output locks live: ``$LIMLOC_LOCK_DIR`` or ``<tmp>/limloc-locks`` (one per machine)."""
     return Path(os.environ.get(LOCK_DIR_ENV) or Path(tempfile.gettempdir()) / "limloc-locks")
@@ -219,10 +258,4 @@ class Checkpoint:
         shutil.rmtree(self.root, ignore_errors=True)
 
     def save(self) -> None:
-        path = self.root / self.FILE
-        tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-        try:
-            tmp.write_text(json.dumps({"key": self.key, "done": self.done}))
-            os.replace(tmp, path)
-        finally:
-            tmp.unlink(missing_ok=True)
+        write_json_atomic(self.root / self.FILE, {"key": self.key, "done": self.done})

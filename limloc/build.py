@@ -26,6 +26,7 @@ from typing import Sequence
 
 import numpy as np
 
+from .atomic import write_json_atomic
 from .errors import LimlocError
 from .executors import (EXECUTORS, ResultStore, build_key, check_run_options, checkpoint_dir, connect_dask,
                         image_key, make_runner, remove_empty_checkpoint)
@@ -294,9 +295,7 @@ def _build(dataset, views, out, config, progress, overwrite, workers, executor, 
     # Now that the map is in place, record the full time including writing (atomic replace).
     stats["timings"]["write"] = time.perf_counter() - t_write
     stats["totals"]["seconds"] = time.perf_counter() - t0
-    tmp = out / ".stats.json.tmp"
-    tmp.write_text(json.dumps(stats, indent=1))
-    os.replace(tmp, out / "stats.json")
+    write_json_atomic(out / "stats.json", stats)
     if store is not None:
         store.remove()
     return stats

@@ -85,17 +85,19 @@ class Dataset:
         return bool(self.references) and all(v.depth_path is not None for v in self.references)
 
 
+def file_stamp(path) -> list | None:
+    """[path, size, modification time] of a file, for a resumed run's key (None: no file)."""
+    if path is None:
+        return None
+    st = os.stat(path)
+    return [os.fspath(path), st.st_size, st.st_mtime_ns]
+
+
 def view_stamps(views) -> list:
     """What identifies views for a resumed run: names, cameras, poses, and each image's and depth
-    map's path, size and modification time (a changed file is another run's input)."""
-    def stamp(path):
-        if path is None:
-            return None
-        st = os.stat(path)
-        return [os.fspath(path), st.st_size, st.st_mtime_ns]
-
+    map's :func:`file_stamp` (a changed file is another run's input)."""
     return [[v.name, v.camera.to_json(), None if v.pose is None else v.pose.matrix().tolist(),
-             stamp(v.image_path), stamp(v.depth_path)] for v in views]
+             file_stamp(v.image_path), file_stamp(v.depth_path)] for v in views]
 
 
 def read_depth(path: Path, expect_size: tuple[int, int] | None = None) -> np.ndarray:

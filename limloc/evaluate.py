@@ -18,7 +18,6 @@ evenly per image and with 3D positions shifted (the paper's analysis).
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 import shutil
@@ -28,14 +27,14 @@ from pathlib import Path
 
 import numpy as np
 
-from .atomic import Checkpoint
+from .atomic import Checkpoint, run_key, write_json_atomic
 from .baseline import BaselineConfig, build_baseline_map
 from .camera import Pose, pose_error
 from .errors import LimlocError
 from .features import EXTRACTORS, FeatureConfig, Features, extract_features, require_extractor
 from .localize import LocalizationMap, LocalizeConfig, Localizer, QueryResult, write_run
 from .executors import CHECKPOINT_SUFFIX, checkpoint_dir
-from .reduction import RIRConfig, reduce_views, thin_uniformly, write_json_atomic
+from .reduction import RIRConfig, reduce_views, thin_uniformly
 
 METHODS = ("limloc", "image-only", "no-hpr", "limloc-rir", "thin", "image-only-colmap", "image-only-dlt")
 DEFAULT_METHODS = METHODS[:5]
@@ -526,38 +525,29 @@ def _evaluate(ds, queries, out: Path, state: Checkpoint, methods, names, config,
 
 
 def evaluation_key(ds, queries, methods, features, config: EvalConfig) -> str:
-    """Identity of an evaluation: the code version, the settings, the dataset's images
+    """Identity of an evaluation (:func:`limloc.atomic.run_key`): the settings, the dataset's images
     (:func:`limloc.dataset.view_stamps`) and cloud file; a resume continues only the same one."""
-    from . import __version__
-    from .dataset import view_stamps
+    from .dataset import file_stamp, view_stamps
 
-    st = os.stat(ds.cloud_path)
-    spec = {"version": __version__, "dataset": os.fspath(Path(ds.root).resolve()),
-            "cloud": [os.fspath(ds.cloud_path), st.st_size, st.st_mtime_ns],
-            "methods": list(methods), "features": list(features), "config": repr(config),
-            "references": view_stamps(ds.references), "queries": view_stamps(queries)}
-    return hashlib.sha256(json.dumps(spec, sort_keys=True).encode()).hexdigest()
+    return run_key({"dataset": os.fspath(Path(ds.root).resolve()), "cloud": file_stamp(ds.cloud_path),
+                    "methods": list(methods), "features": list(features), "config": repr(config),
+                    "references": view_stamps(ds.references), "queries": view_stamps(queries)})
 
 
 def publish(state: Checkpoint, out: Path) -> None:
     """The complete evaluation in ``state.root`` replaces ``out``."""
     state.finish()
-    for p in (state.root / "maps").glob("*" + CHECKPOINT_SUFFIX):  # per-image results of finished maps
-        shutil.rmtree(p, ignore_errors=True)
     if out.exists():
         shutil.rmtree(out)
     os.replace(state.root, out)
 
 
 def read_method_run(run_dir: Path, done: dict) -> MethodRun:
-    """A finished run as :func:`run_queries` returned it: the queries from its log.json (poses
-    from results.txt), the pose errors and per-query times as the checkpoint recorded them (a
-    pose read back from its quaternion is not bit-identical)."""
-    from .localize import read_results
-
-    poses = read_results(run_dir / "results.txt")
+    """A finished run as :func:`run_queries` returned it: the queries from its log.json, the pose
+    errors and per-query times as the checkpoint recorded them (a pose read back from its
+    quaternion is not bit-identical)."""
     per_query = json.loads((run_dir / "log.json").read_text())["per_query"]
-    results = [QueryResult.from_json(d, poses.get(d["name"])) for d in per_query]
+    results = [QueryResult.from_json(d) for d in per_query]
     return MethodRun(results, np.asarray(done["t"], float), np.asarray(done["r"], float),
                      np.asarray(done["seconds"], float))
 

@@ -29,6 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .atomic import write_npz_atomic
 from .errors import LimlocError
 from .features import Features
 from .stages import BuildConfig, ImageResult, run_reference
@@ -142,14 +143,7 @@ class ResultStore:
             arrays["xyz"] = r.xyz
         if r.fates is not None:
             arrays["fates"] = r.fates
-        path = self.path(key)
-        tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-        try:
-            with open(tmp, "wb") as fh:
-                np.savez(fh, **arrays)
-            os.replace(tmp, path)
-        finally:
-            tmp.unlink(missing_ok=True)
+        write_npz_atomic(self.path(key), **arrays)
 
     def load(self, key: str, name: str) -> ImageResult | None:
         """The stored result, or None when it is missing or unreadable (it is then recomputed)."""
@@ -174,7 +168,6 @@ class ResultStore:
 
     def remove(self) -> None:
         shutil.rmtree(self.root, ignore_errors=True)
-
 
 
 def _pack(stages, keep_stages: bool):

@@ -214,11 +214,9 @@ class QueryResult:
         return d
 
     @staticmethod
-    def from_json(d: dict, pose: Pose | None = None) -> "QueryResult":
-        """Back from :meth:`to_json` (the correspondences are not kept there); ``pose`` overrides
-        the one in ``d`` (e.g. the results file's)."""
-        if pose is None and d.get("qvec_wxyz") is not None:
-            pose = Pose.from_qvec_wxyz(d["qvec_wxyz"], d["tvec"])
+    def from_json(d: dict) -> "QueryResult":
+        """Back from :meth:`to_json` (the correspondences are not kept there)."""
+        pose = Pose.from_qvec_wxyz(d["qvec_wxyz"], d["tvec"]) if d.get("qvec_wxyz") is not None else None
         return QueryResult(name=d["name"], pose=pose, reason=d["reason"],
                            retrieved=[(n, float(s)) for n, s in d["retrieved"]], matches=dict(d["matches"]),
                            correspondences=int(d["correspondences"]), inliers=int(d["inliers"]),

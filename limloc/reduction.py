@@ -40,7 +40,6 @@ removal), with ``cover`` the same-cell pairs with C_ij >= cos_threshold.
 from __future__ import annotations
 
 import heapq
-import json
 import os
 import time
 from dataclasses import asdict, dataclass, field, replace
@@ -49,6 +48,7 @@ from typing import Callable, Sequence
 
 import numpy as np
 
+from .atomic import run_key, write_json_atomic, write_npz_atomic
 from .dataset import View
 from .errors import LimlocError
 from .features import FeatureConfig, Features, extract_features, keep_strongest
@@ -268,15 +268,8 @@ class ReductionCheckpoint:
                 return Features(z["keypoints"], z["descriptors"], z["scores"], tuple(int(v) for v in z["image_size"]))
         f = extract_features(view.load_image(grayscale=True), config, what=str(view.image_path))
         name = f"{index:06d}.npz"
-        path = self.state.root / "features" / name
-        tmp = path.with_name(f".{name}.tmp{os.getpid()}")
-        try:
-            with open(tmp, "wb") as fh:
-                np.savez(fh, keypoints=f.keypoints, descriptors=f.descriptors, scores=f.scores,
-                         image_size=np.asarray(f.image_size, np.int64))
-            os.replace(tmp, path)
-        finally:
-            tmp.unlink(missing_ok=True)
+        write_npz_atomic(self.state.root / "features" / name, keypoints=f.keypoints, descriptors=f.descriptors,
+                         scores=f.scores, image_size=np.asarray(f.image_size, np.int64))
         self.state.mark(step, {"file": name})
         return f
 
@@ -288,8 +281,9 @@ class ReductionCheckpoint:
             return int(done["inliers"])
         n = int(compute())
         now = time.monotonic()
-        self.state.mark(step, {"inliers": n}, save=now - self._saved >= self.SAVE_EVERY_S)
-        if now - self._saved >= self.SAVE_EVERY_S:
+        due = now - self._saved >= self.SAVE_EVERY_S
+        self.state.mark(step, {"inliers": n}, save=due)
+        if due:
             self._saved = now
         return n
 
@@ -483,19 +477,6 @@ def selection_report(selection: Selection, metrics: PairMetrics, config: RIRConf
     return out
 
 
-def write_json_atomic(path: str | os.PathLike, data: dict) -> Path:
-    path = Path(path)
-    if not path.parent.is_dir():
-        raise LimlocError(f"{path.parent}: output directory does not exist")
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    try:
-        tmp.write_text(json.dumps(data, indent=1))
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
-    return path
-
-
 def extract_reference_features(
     views: Sequence[View], config: FeatureConfig = FeatureConfig(), progress: bool = True,
     checkpoint: ReductionCheckpoint | None = None,
@@ -592,15 +573,10 @@ def reduce_views(
 
 
 def reduction_key(views, config: RIRConfig, feature_config: FeatureConfig) -> str:
-    """Identity of a reduction (code version, settings, :func:`limloc.dataset.view_stamps`)."""
-    import hashlib
-
-    from . import __version__
+    """Identity of a reduction (:func:`limloc.atomic.run_key`: settings, :func:`limloc.dataset.view_stamps`)."""
     from .dataset import view_stamps
 
-    spec = {"version": __version__, "rir": repr(config), "features": repr(feature_config),
-            "views": view_stamps(views)}
-    return hashlib.sha256(json.dumps(spec, sort_keys=True).encode()).hexdigest()
+    return run_key({"rir": repr(config), "features": repr(feature_config), "views": view_stamps(views)})
 
 
 def reduce_with_checkpoint(dataset, out: str | os.PathLike, config: RIRConfig = RIRConfig(),

@@ -154,7 +154,7 @@ def run(args) -> int:
                           checkpoint=True, resume=args.resume, on_result=on_result, names=names,
                           extra_stats=extra)
         if rir_report is not None:
-            from ..reduction import write_json_atomic
+            from ..atomic import write_json_atomic
 
             write_json_atomic(Path(args.out) / "rir.json", rir_report)
     print(f"map written to {args.out}")
