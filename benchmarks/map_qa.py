@@ -1,10 +1,11 @@
 """Cost of map QA (`limloc qa`) and of pose refinement (`limloc refine-poses`) on one dataset.
 
-    python benchmarks/map_qa.py --map MAP --dataset DATASET \
+    python benchmarks/map_qa.py --map MAP --dataset DATASET [--modes poses,offset] \
         [--json benchmarks/results/map_qa.json] [--md benchmarks/results/map_qa.md]
 
-QA runs on the given map (built from DATASET); refinement on DATASET's references (its lifting is
-the build's per-image stage, timed inside). Wall-clock on this machine, with the load average.
+QA runs on the given map (built from DATASET); refinement on DATASET's references in each of
+``--modes`` (independent poses, one shared camera offset; its lifting is the build's per-image
+stage, timed inside). Wall-clock on this machine, with the load average.
 """
 
 from __future__ import annotations
@@ -23,7 +24,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from limloc.build import BuildConfig  # noqa: E402
 from limloc.dataset import load_dataset  # noqa: E402
 from report import write_report  # noqa: E402
-from limloc.pose_refine import refine_poses, refinement_report  # noqa: E402
+from limloc.pose_refine import MODES, RefineConfig, refine_poses, refinement_report  # noqa: E402
 from limloc.qa import run_qa  # noqa: E402
 
 
@@ -31,7 +32,7 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--map", required=True)
     p.add_argument("--dataset", required=True)
-    p.add_argument("--skip-refine", action="store_true")
+    p.add_argument("--modes", default="poses,offset", help="refinement modes to time (empty: none)")
     p.add_argument("--json", default="benchmarks/results/map_qa.json")
     p.add_argument("--md", default="benchmarks/results/map_qa.md")
     args = p.parse_args(argv)
@@ -43,12 +44,17 @@ def main(argv=None) -> int:
         qa_s = time.perf_counter() - t0
     row = {"images": n, "qa_s": round(qa_s, 2), "qa_s_per_image": round(qa_s / n, 3),
            "qa_median_consistency_px": qa["summary"].get("consistency_px_p50")}
-    if not args.skip_refine:
+    modes = [m for m in args.modes.split(",") if m]
+    if set(modes) - set(MODES):
+        p.error(f"--modes: one of {', '.join(MODES)}")
+    row["refine"] = {}
+    for mode in modes:
         t0 = time.perf_counter()
-        ref = refine_poses(ds.references, ds.cloud.xyz, BuildConfig())
-        row.update({"refine_s": round(time.perf_counter() - t0, 2), "refine_s_per_image": round(ref.seconds / n, 3),
-                    "refine_rounds": ref.rounds, "refine_converged": ref.converged,
-                    "refine_summary": refinement_report(ref)["summary"]})
+        ref = refine_poses(ds.references, ds.cloud.xyz, BuildConfig(), RefineConfig(mode=mode))
+        rep = refinement_report(ref)
+        row["refine"][mode] = {"s": round(time.perf_counter() - t0, 2), "s_per_image": round(ref.seconds / n, 3),
+                               "rounds": ref.rounds, "converged": ref.converged, "summary": rep["summary"],
+                               **({"offsets": rep["offsets"]} if "offsets" in rep else {})}
     report = {"dataset": str(ds.root), "map": args.map, **row,
               "machine": {"cpus": os.cpu_count(), "load_avg": os.getloadavg(), "python": platform.python_version()},
               "date": time.strftime("%Y-%m-%d")}
@@ -56,9 +62,9 @@ def main(argv=None) -> int:
              f"{report['machine']['cpus']} CPUs, load {report['machine']['load_avg'][0]:.2f}, {report['date']}.", "",
              "| step | seconds | per image |", "|---|---|---|",
              f"| limloc qa | {row['qa_s']:.1f} | {row['qa_s_per_image']:.3f} |"]
-    if "refine_s" in row:
-        lines.append(f"| refine-poses ({row['refine_rounds']} rounds, lifting included) | {row['refine_s']:.1f} | "
-                     f"{row['refine_s_per_image']:.3f} |")
+    for mode, r in row["refine"].items():
+        lines.append(f"| refine-poses mode {mode} ({r['rounds']} rounds, {'converged' if r['converged'] else 'not converged'}, "
+                     f"lifting included) | {r['s']:.1f} | {r['s_per_image']:.3f} |")
     write_report(args.json, args.md, report, "\n".join(lines) + "\n")
     return 0
 

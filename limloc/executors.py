@@ -143,6 +143,8 @@ class ResultStore:
             arrays["xyz"] = r.xyz
         if r.fates is not None:
             arrays["fates"] = r.fates
+        if r.edge_risk is not None:
+            arrays["edge_risk"] = r.edge_risk
         write_npz_atomic(self.path(key), **arrays)
 
     def load(self, key: str, name: str) -> ImageResult | None:
@@ -150,7 +152,8 @@ class ResultStore:
         try:
             with np.load(self.path(key), allow_pickle=False) as z:
                 meta = json.loads(z["meta"].tobytes().decode())
-                if meta["key"] != key or meta["name"] != name or "fates" not in z.files:
+                if meta["key"] != key or meta["name"] != name or "fates" not in z.files \
+                        or "edge_risk" not in z.files:
                     return None
                 feats = Features(z["keypoints"], z["descriptors"], z["scores"], tuple(meta["image_size"]))
                 vis = meta["vis_counts"]
@@ -161,7 +164,7 @@ class ResultStore:
                     vis_counts=None if vis is None else {k: tuple(v) for k, v in vis.items()},
                     lift_errors=z["lift_errors"] if "lift_errors" in z.files else None,
                     xyz=z["xyz"] if "xyz" in z.files else None,
-                    fates=z["fates"],
+                    fates=z["fates"], edge_risk=z["edge_risk"],
                 )
         except (OSError, ValueError, KeyError, LimlocError):
             return None

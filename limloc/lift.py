@@ -223,6 +223,45 @@ def lift_keypoints(keypoints: np.ndarray, vimg: VirtualImage, config: LiftConfig
     return Lift(point, reason)
 
 
+def depth_edge_risk(keypoints: np.ndarray, depth: np.ndarray, vimg: VirtualImage,
+                    config: LiftConfig = LiftConfig()) -> np.ndarray:
+    """Lifted keypoints beside a depth edge: a small pose error would move them onto another surface.
+
+    The depths of the occupied pixels within ``edge_radius_px`` of the keypoint, with its lifted
+    depth among them, are sorted; a jump between two consecutive ones larger than
+    max(edge_abs_tol, edge_rel_tol * depth) is a depth discontinuity (a slanted surface, whose
+    depths change steadily across the neighbourhood, has none).
+
+    Args:
+        keypoints: (N, 2) pixel coordinates (centres at integers).
+        depth: (N,) camera-frame depth of each keypoint's lifted point (NaN where not lifted).
+        vimg: the virtual image the keypoints were lifted from.
+    Returns:
+        (N,) bool, True for a lifted keypoint with a depth discontinuity around it.
+    """
+    kp = np.asarray(keypoints, np.float64).reshape(-1, 2)
+    z = np.asarray(depth, np.float64).reshape(-1)
+    if len(z) != len(kp):
+        raise LimlocError(f"depth_edge_risk: {len(kp)} keypoints but {len(z)} depths")
+    h, w = vimg.index.shape
+    risk = np.zeros(len(kp), bool)
+    lifted = np.isfinite(z) & np.isfinite(kp).all(axis=1)
+    if not lifted.any() or h == 0 or w == 0:
+        return risk
+    off = _offsets(config.edge_radius_px)
+    pix = pixel_of(kp[lifted])
+    cols = pix[:, None, 0] + off[None, :, 0]
+    rows = pix[:, None, 1] + off[None, :, 1]
+    inside = (cols >= 0) & (cols < w) & (rows >= 0) & (rows < h)
+    cc, rr = np.clip(cols, 0, w - 1), np.clip(rows, 0, h - 1)
+    nd = np.where(inside & (vimg.index[rr, cc] >= 0), vimg.depth[rr, cc].astype(np.float64), np.nan)
+    nd = np.sort(np.concatenate([z[lifted][:, None], nd], axis=1), axis=1)  # NaN last
+    with np.errstate(invalid="ignore"):
+        jump = np.diff(nd, axis=1) > np.maximum(config.edge_abs_tol, config.edge_rel_tol * nd[:, :-1])
+    risk[lifted] = jump.any(axis=1)
+    return risk
+
+
 @dataclass(frozen=True)
 class Refinement:
     """xyz: (N, 3) float64 world point per keypoint (NaN where not lifted).

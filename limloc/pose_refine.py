@@ -11,6 +11,16 @@ the tolerance. An image whose PnP fails keeps its pose, with the reason recorded
 whose refined pose fits its neighbours' final points worse than its start pose (``reverted``).
 Each image's fit is the lower median over its neighbours of their matches' median reprojection
 residual (:func:`neighbour_score`), reported before and after (``score_start_px``, ``score_px``).
+
+``mode="offset"`` (:func:`refine_offsets`) models a rig calibration error instead of independent
+pose errors: the poses are a sensor's (a depth camera's, a LiDAR's) and every image of one camera is
+off by the same camera-from-sensor transform O, ``cam_from_world = O @ start``. Each round pools the
+correspondences of up to ``offset_images`` of the camera's images, each moved into its image's start
+frame (``start.transform(X)``), into one PnP for O (one camera's images share its intrinsics, so the
+pooled problem is an ordinary absolute pose). The neighbours' lifted points move with O, so the
+plain iteration O <- PnP(O) closes only part of the gap per round (about 40 % on the demo scene);
+an Anderson step over the last two rounds' offsets extrapolates to the fixed point, and the
+iteration stops when the PnP moves the offset less than the tolerance.
 """
 
 from __future__ import annotations
@@ -26,6 +36,9 @@ from .features import Features
 from .matching import MatcherConfig, match_features, resolve_matcher
 
 
+MODES = ("poses", "offset")
+
+
 @dataclass(frozen=True)
 class RefineConfig:
     """Pose refinement parameters.
@@ -36,6 +49,11 @@ class RefineConfig:
     min_inliers: fewer PnP inliers keeps the pose unrefined.
     tol_m, tol_deg: a pose that moves less than both in a round has converged.
     max_rounds: rounds of re-localization and re-lifting.
+    mode: "poses" (each reference on its own) or "offset" (one camera-from-sensor transform per
+        camera, shared by its images; see the module notes).
+    max_pooled: most correspondences in one camera's pooled PnP ("offset"; evenly picked).
+    offset_images: most images of one camera lifted and localized per round ("offset"; evenly
+        picked in dataset order, neighbours among them): the offset is shared, so a sample fixes it.
     """
 
     neighbors: int = 6
@@ -46,8 +64,17 @@ class RefineConfig:
     tol_deg: float = 0.01
     max_rounds: int = 6
     matcher: MatcherConfig = field(default_factory=MatcherConfig)
+    mode: str = "poses"
+    max_pooled: int = 200000
+    offset_images: int = 24
 
     def __post_init__(self):
+        if self.mode not in MODES:
+            raise LimlocError(f"refine mode must be one of {', '.join(MODES)}, got {self.mode!r}")
+        if self.max_pooled < 100:
+            raise LimlocError(f"refine max_pooled must be >= 100, got {self.max_pooled}")
+        if self.offset_images < 2:
+            raise LimlocError(f"refine offset_images must be >= 2, got {self.offset_images}")
         if self.neighbors < 1 or self.max_rounds < 1:
             raise LimlocError("refine neighbors and max_rounds must be >= 1")
         if not (self.ransac_px > 0 and self.tol_m > 0 and self.tol_deg > 0):
@@ -58,17 +85,20 @@ class RefineConfig:
 
 @dataclass(frozen=True)
 class Lifted:
-    """One reference's keypoints and their lifted world points ((N, 3), NaN where not lifted)."""
+    """One reference's keypoints and their lifted world points ((N, 3), NaN where not lifted);
+    normals: (N, 3) unit normals of the surface around each lifted point (NaN where none), when asked."""
 
     features: Features
     xyz: np.ndarray
+    normals: np.ndarray | None = None
 
 
 @dataclass
 class Refinement:
     """poses: {name: refined cam_from_world}; moved: {name: {"dt_m", "dr_deg"}} from the start;
     failed: {name: reason} for images that kept their pose; rounds: rounds run; history: max
-    movement per round; seconds: wall time."""
+    movement per round; seconds: wall time. offsets ("offset" mode): per camera
+    {"camera", "images", "cam_from_sensor" (4x4), "dt_m", "dr_deg", "inliers"}."""
 
     poses: dict[str, Pose]
     moved: dict[str, dict]
@@ -78,18 +108,48 @@ class Refinement:
     converged: bool
     seconds: float
     inliers: dict[str, int] = field(default_factory=dict)
+    offsets: list[dict] = field(default_factory=list)
 
 
-def lift_image(view, xyz: np.ndarray, build_config, spacing, features: Features | None = None) -> Lifted:
+def lift_image(view, xyz: np.ndarray, build_config, spacing, features: Features | None = None,
+               normals: bool = False) -> Lifted:
     """The build's per-image stage at the view's pose -> Lifted (features kept for re-lifts)."""
     from .stages import run_reference
 
-    r = run_reference(view, xyz, build_config, with_ground_truth=False, spacing=spacing, keep_shelled=False,
-                      features=features).result()
+    st = run_reference(view, xyz, build_config, with_ground_truth=False, spacing=spacing, keep_shelled=False,
+                       features=features)
+    r = st.result()
     pts = np.full((len(r.point_idx), 3), np.nan)
     hit = r.point_idx >= 0
     pts[hit] = r.points(xyz)
-    return Lifted(r.features, pts)
+    return Lifted(r.features, pts, surface_normals(r.features.keypoints, st.vimg, xyz) if normals else None)
+
+
+def surface_normals(keypoints: np.ndarray, vimg, xyz: np.ndarray, radius_px: float = 3.0) -> np.ndarray:
+    """(N, 3) unit normal of the cloud points drawn within ``radius_px`` of each keypoint (the
+    smallest principal axis of at least 5 of them), NaN where fewer or where they are not planar."""
+    from .virtual_image import pixel_of
+
+    h, w = vimg.index.shape
+    r = int(np.ceil(radius_px))
+    g = np.arange(-r, r + 1)
+    off = np.stack(np.meshgrid(g, g), -1).reshape(-1, 2)
+    off = off[(off**2).sum(1) <= radius_px**2 + 1e-9]
+    pix = pixel_of(keypoints)
+    cols, rows = pix[:, None, 0] + off[None, :, 0], pix[:, None, 1] + off[None, :, 1]
+    inside = (cols >= 0) & (cols < w) & (rows >= 0) & (rows < h)
+    idx = np.where(inside, vimg.index[np.clip(rows, 0, h - 1), np.clip(cols, 0, w - 1)], -1)
+    ok = idx >= 0
+    cnt = ok.sum(1)
+    p = np.where(ok[..., None], np.asarray(xyz)[np.maximum(idx, 0)], 0.0)
+    mean = p.sum(1) / np.maximum(cnt, 1)[:, None]
+    d = np.where(ok[..., None], p - mean[:, None], 0.0)
+    cov = np.einsum("nki,nkj->nij", d, d)
+    val, vec = np.linalg.eigh(cov)
+    normal = vec[:, :, 0]
+    planar = (cnt >= 5) & (val[:, 0] <= 0.05 * val.sum(1))
+    normal[~planar] = np.nan
+    return normal
 
 
 def neighbours(name: str, poses: dict[str, Pose], k: int, max_angle_deg: float) -> list[str]:
@@ -99,6 +159,26 @@ def neighbours(name: str, poses: dict[str, Pose], k: int, max_angle_deg: float) 
     cand = [(float(np.linalg.norm(q.center - p.center)), n) for n, q in poses.items()
             if n != name and float(q.viewing_direction @ p.viewing_direction) >= cos]
     return [n for _, n in sorted(cand)[:k]]
+
+
+def sliding_correspondences(name: str, near: list[str], lifted: dict[str, Lifted], matches) -> dict:
+    """As :func:`correspondences`, with what moves a lifted point when the neighbour's pose does:
+    {"kp": (K, 2) keypoints of ``name``, "src": (K,) index into ``near``, "kp_near": (K, 2) the
+    neighbour's keypoints, "xyz": (K, 3) their lifted points, "normal": (K, 3) the surface there}
+    over the matches whose neighbour keypoint has a point and a planar surface."""
+    out = {"kp": [np.zeros((0, 2))], "src": [np.zeros(0, np.int64)], "kp_near": [np.zeros((0, 2))],
+           "xyz": [np.zeros((0, 3))], "normal": [np.zeros((0, 3))]}
+    own = lifted[name].features.keypoints
+    for i, n in enumerate(near):
+        m = matches(name, n)
+        x, nrm = lifted[n].xyz[m[:, 1]], lifted[n].normals[m[:, 1]]
+        ok = np.isfinite(x).all(axis=1) & np.isfinite(nrm).all(axis=1)
+        out["kp"].append(own[m[ok, 0]].astype(np.float64))
+        out["src"].append(np.full(int(ok.sum()), i, np.int64))
+        out["kp_near"].append(lifted[n].features.keypoints[m[ok, 1]].astype(np.float64))
+        out["xyz"].append(x[ok])
+        out["normal"].append(nrm[ok])
+    return {k: np.concatenate(v) for k, v in out.items()}
 
 
 def correspondences(name: str, near: list[str], lifted: dict[str, Lifted], matches
@@ -186,36 +266,21 @@ def refine_poses(views, xyz: np.ndarray, build_config, config: RefineConfig = Re
         log: optional callable(str) for one line per round.
     """
     from .stages import resolve_spacing
-    from .localize import LocalizeConfig
 
     t0 = time.perf_counter()
     views = list(views)
     if len(views) < 2:
         raise LimlocError(f"pose refinement needs at least two reference images, got {len(views)}")
-    by_name = {v.name: v for v in views}
     if spacing is None:
         spacing = resolve_spacing(xyz, build_config.virtual_image)
+    if config.mode == "offset":
+        return refine_offsets(views, xyz, build_config, config, spacing, progress, log, t0)
+    by_name = {v.name: v for v in views}
     start = {v.name: v.pose for v in views}
     poses = dict(start)
-    it = views
-    if progress:
-        from tqdm import tqdm
-
-        it = tqdm(views, desc="lift", unit="img")
-    lifted = {v.name: lift_image(v, xyz, build_config, spacing) for v in it}
-    matcher = resolve_matcher(config.matcher, build_config.features)
-    cache: dict[tuple[str, str], np.ndarray] = {}
-
-    def matches(a: str, b: str) -> np.ndarray:
-        # Features do not change with the pose: each pair is matched once.
-        if (a, b) not in cache:
-            if (b, a) in cache:
-                return cache[(b, a)][:, ::-1]
-            cache[(a, b)] = match_features(lifted[a].features, lifted[b].features, matcher).pairs
-        return cache[(a, b)]
-
-    pnp = LocalizeConfig(ransac_max_error_px=config.ransac_px, min_inliers=config.min_inliers,
-                         min_correspondences=config.min_inliers)
+    lifted = _lift_all(views, xyz, build_config, spacing, progress)
+    matches = _pair_matcher(lifted, config, build_config)
+    pnp = _pnp_config(config)
     failed: dict[str, str] = {}
     inliers: dict[str, int] = {}
     history = []
@@ -226,23 +291,7 @@ def refine_poses(views, xyz: np.ndarray, build_config, config: RefineConfig = Re
         for n in poses:
             near = neighbours(n, poses, config.neighbors, config.max_angle_deg)
             kp, pts, src = correspondences(n, near, lifted, matches)
-            est, _ = localize_on_neighbours(kp, pts, src, len(near), by_name[n].camera, pnp)
-            if est.pose is not None:
-                # A move must fit the neighbours better than the current pose does: with neighbours
-                # that are themselves moving, this keeps the rounds from chasing each other.
-                cam = by_name[n].camera
-                if neighbour_score(est.pose, kp, pts, src, len(near), cam) >= \
-                        neighbour_score(poses[n], kp, pts, src, len(near), cam):
-                    inliers[n] = est.num_inliers
-                    new[n] = poses[n]
-                    continue
-            if est.pose is None:
-                failed[n] = est.reason
-                new[n] = poses[n]
-            else:
-                failed.pop(n, None)
-                inliers[n] = est.num_inliers
-                new[n] = est.pose
+            new[n] = _refine_one(n, poses[n], kp, pts, src, len(near), by_name[n].camera, pnp, failed, inliers)
         steps = {n: pose_error(new[n], poses[n]) for n in poses}
         moving = [n for n, (dt, dr) in steps.items() if dt > config.tol_m or dr > config.tol_deg]
         far = max(steps, key=lambda k: steps[k][1])
@@ -285,6 +334,215 @@ def refine_poses(views, xyz: np.ndarray, build_config, config: RefineConfig = Re
     return Refinement(poses, moved, failed, rounds, history, converged, time.perf_counter() - t0, inliers)
 
 
+def _lift_all(views, xyz, build_config, spacing, progress, features=None, normals=False) -> dict[str, Lifted]:
+    it = views
+    if progress:
+        from tqdm import tqdm
+
+        it = tqdm(views, desc="lift", unit="img")
+    return {v.name: lift_image(v, xyz, build_config, spacing, None if features is None else features[v.name],
+                               normals) for v in it}
+
+
+def _pair_matcher(lifted: dict[str, Lifted], config: RefineConfig, build_config):
+    """matches(a, b) -> (M, 2) keypoint index pairs; features do not change with the pose, so
+    each pair is matched once."""
+    matcher = resolve_matcher(config.matcher, build_config.features)
+    cache: dict[tuple[str, str], np.ndarray] = {}
+
+    def matches(a: str, b: str) -> np.ndarray:
+        if (a, b) not in cache:
+            if (b, a) in cache:
+                return cache[(b, a)][:, ::-1]
+            cache[(a, b)] = match_features(lifted[a].features, lifted[b].features, matcher).pairs
+        return cache[(a, b)]
+
+    return matches
+
+
+def _pnp_config(config: RefineConfig):
+    from .localize import LocalizeConfig
+
+    return LocalizeConfig(ransac_max_error_px=config.ransac_px, min_inliers=config.min_inliers,
+                          min_correspondences=config.min_inliers)
+
+
+def _offset_params(p: Pose) -> np.ndarray:
+    """(6,) rotation vector (rad) and translation (m) of a small offset."""
+    import cv2
+
+    return np.concatenate([cv2.Rodrigues(np.asarray(p.R))[0].reshape(3), p.t])
+
+
+def _offset_pose(x: np.ndarray) -> Pose:
+    import cv2
+
+    return Pose(cv2.Rodrigues(np.asarray(x[:3], np.float64).reshape(3, 1))[0], x[3:])
+
+
+# A neighbour's point that slides farther than this along its plane is taken as off the plane.
+MAX_SLIDE_M = 0.1
+FAR_RESIDUAL_PX = 50.0
+
+
+def sliding_residuals(x: np.ndarray, c: dict, R_s: np.ndarray, t_s: np.ndarray, camera) -> np.ndarray:
+    """(2K,) reprojection residuals (px) of pooled correspondences under offset parameters x.
+
+    Each neighbour keypoint's point slides along the neighbour's ray, moved by the offset, to where
+    it meets the surface plane at its lifted point; it is projected into the image that matched it.
+    c: pooled :func:`sliding_correspondences` with "img" / "nbr" (K,) indices into R_s, t_s
+    ((M, 3, 3), (M, 3): the sampled images' start poses) and "ray" ((K, 3) the neighbour keypoints'
+    camera-frame rays).
+    """
+    O = _offset_pose(x)
+    R = np.einsum("ij,mjk->mik", O.R, R_s)
+    t = np.einsum("ij,mj->mi", O.R, t_s) + O.t
+    Rj, tj = R[c["nbr"]], t[c["nbr"]]
+    centre = -np.einsum("kji,kj->ki", Rj, tj)
+    d = np.einsum("kji,kj->ki", Rj, c["ray"])
+    s = np.einsum("ki,ki->k", c["normal"], c["xyz"] - centre) / np.einsum("ki,ki->k", c["normal"], d)
+    X = centre + s[:, None] * d
+    Xi = np.einsum("kij,kj->ki", R[c["img"]], X) + t[c["img"]]
+    uv, ok = camera.project(Xi)
+    r = uv - c["kp"]
+    # A point that slides far off its lifted point has left its plane: a constant (no pull) residual.
+    far = ~ok | ~np.isfinite(s) | (np.linalg.norm(X - c["xyz"], axis=1) > MAX_SLIDE_M)
+    r[far] = FAR_RESIDUAL_PX
+    return r.ravel()
+
+
+def offset_least_squares(c: dict, R_s: np.ndarray, t_s: np.ndarray, camera, offset: Pose,
+                         config: RefineConfig) -> tuple[Pose, int]:
+    """The offset that best explains the pooled matches with sliding points (scipy's robust least
+    squares, Cauchy loss at 1 px), from ``offset``, over the correspondences within 2 x ransac_px
+    there. Returns (offset, correspondences within ransac_px at it)."""
+    from scipy.optimize import least_squares
+
+    x0 = _offset_params(offset)
+    r0 = np.linalg.norm(sliding_residuals(x0, c, R_s, t_s, camera).reshape(-1, 2), axis=1)
+    keep = r0 <= 2 * config.ransac_px
+    if keep.sum() < config.min_inliers:
+        return offset, int(keep.sum())
+    ck = {k: v[keep] for k, v in c.items()}
+    sol = least_squares(sliding_residuals, x0, args=(ck, R_s, t_s, camera), loss="cauchy", f_scale=1.0,
+                        x_scale=1e-3, method="trf")
+    new = _offset_pose(sol.x)
+    r = np.linalg.norm(sliding_residuals(sol.x, c, R_s, t_s, camera).reshape(-1, 2), axis=1)
+    return new, int((r <= config.ransac_px).sum())
+
+
+def refine_offsets(views, xyz: np.ndarray, build_config, config: RefineConfig, spacing, progress: bool = False,
+                   log=None, t0: float | None = None) -> Refinement:
+    """``mode="offset"`` of :func:`refine_poses`: one camera-from-sensor offset per camera."""
+    t0 = time.perf_counter() if t0 is None else t0
+    by_name = {v.name: v for v in views}
+    start = {v.name: v.pose for v in views}
+    groups = camera_groups(views)
+    poses, failed, inliers, history, offsets = dict(start), {}, {}, [], []
+    converged_all, rounds_run, scores = True, 0, {}
+    for gi, group in enumerate(groups):
+        cam = by_name[group[0]].camera
+        pick = np.unique(np.linspace(0, len(group) - 1, min(len(group), config.offset_images)).round().astype(int))
+        sample = [group[i] for i in pick]
+        lifted = _lift_all([by_name[n] for n in sample], xyz, build_config, spacing, progress, normals=True)
+        matches = _pair_matcher(lifted, config, build_config)
+        near = {n: neighbours(n, {m: start[m] for m in sample}, config.neighbors, config.max_angle_deg)
+                for n in sample}
+        features = {n: lifted[n].features for n in sample}
+        R_s = np.stack([start[n].R for n in sample])
+        t_s = np.stack([start[n].t for n in sample])
+        slot = {n: i for i, n in enumerate(sample)}
+
+        def pooled():
+            parts = []
+            for n in sample:
+                c = sliding_correspondences(n, near[n], lifted, matches)
+                c["img"] = np.full(len(c["kp"]), slot[n], np.int64)
+                c["nbr"] = np.array([slot[near[n][j]] for j in c["src"]], np.int64)
+                c["ray"] = cam.unproject(c.pop("kp_near"))
+                parts.append(c)
+            c = {k: np.concatenate([q[k] for q in parts]) for k in parts[0]}
+            if len(c["kp"]) > config.max_pooled:  # evenly picked: the same correspondences for the same data
+                sel = np.linspace(0, len(c["kp"]) - 1, config.max_pooled).astype(np.int64)
+                c = {k: v[sel] for k, v in c.items()}
+            return c
+
+        offset, converged, count = Pose.identity(), False, 0
+        for rounds in range(1, config.max_rounds + 1):
+            rounds_run = max(rounds_run, rounds)
+            new, count = offset_least_squares(pooled(), R_s, t_s, cam, offset, config)
+            dt, dr = pose_error(new, offset)
+            history.append({"round": rounds, "camera": gi, "step_dt_m": dt, "step_dr_deg": dr, "inliers": count})
+            if log is not None:
+                log(f"round {rounds}: the camera offset moved {1000 * dt:.2f} mm, {dr:.4f} deg "
+                    f"({count} correspondences within {config.ransac_px:g} px over {len(sample)} images)")
+            offset = new
+            if dt <= config.tol_m and dr <= config.tol_deg:
+                converged = True
+                break
+            lifted.update(_lift_all([replace(by_name[n], pose=offset @ start[n]) for n in sample], xyz,
+                                    build_config, spacing, False, features, normals=True))
+        if count < config.min_inliers:
+            reason = f"camera offset: {count} correspondences fit (< {config.min_inliers})"
+            failed.update({n: reason for n in group})
+            converged_all = False
+            offsets.append({"camera": cam.to_json(), "images": len(group), "sampled": len(sample), "failed": reason})
+            continue
+        converged_all &= converged
+        # Final check against the final points: an offset that fits worse than none goes back.
+        data = {n: correspondences(n, near[n], lifted, matches) for n in sample}
+        final = {n: neighbour_score(offset @ start[n], *data[n], len(near[n]), cam) for n in sample}
+        first = {n: neighbour_score(start[n], *data[n], len(near[n]), cam) for n in sample}
+        revert = _median_score(list(first.values())) < _median_score(list(final.values()))
+        if revert:
+            offset = Pose.identity()
+        for n in group:
+            poses[n] = offset @ start[n]
+            inliers[n] = count
+        for n in sample:
+            best = first[n] if revert else final[n]
+            scores[n] = {"score_start_px": first[n] if np.isfinite(first[n]) else None,
+                         "score_px": best if np.isfinite(best) else None}
+        dt, dr = pose_error(offset, Pose.identity())
+        offsets.append({"camera": cam.to_json(), "images": len(group), "sampled": len(sample),
+                        "cam_from_sensor": offset.matrix().tolist(), "dt_m": dt, "dr_deg": dr,
+                        "inliers": count, "converged": converged, **({"reverted": True} if revert else {})})
+    moved = {}
+    for n in poses:
+        dt, dr = pose_error(poses[n], start[n])
+        moved[n] = {"dt_m": dt, "dr_deg": dr, **scores.get(n, {})}
+    return Refinement(poses, moved, failed, rounds_run, history, converged_all, time.perf_counter() - t0, inliers,
+                      offsets)
+
+
+def camera_groups(views) -> list[list[str]]:
+    """Names of the views grouped by camera (equal model, size and parameters), in first-seen order."""
+    groups: dict = {}
+    for v in views:
+        groups.setdefault(v.camera, []).append(v.name)
+    return list(groups.values())
+
+
+def _median_score(values: list[float]) -> float:
+    v = [x for x in values if np.isfinite(x)]
+    return float(np.median(v)) if v else np.inf
+
+
+def _refine_one(n, pose, kp, pts, src, n_near, camera, pnp, failed, inliers) -> Pose:
+    """One image's new pose in a "poses" round (its current one when nothing better is found)."""
+    est, _ = localize_on_neighbours(kp, pts, src, n_near, camera, pnp)
+    if est.pose is None:
+        failed[n] = est.reason
+        return pose
+    failed.pop(n, None)
+    inliers[n] = est.num_inliers
+    # A move must fit the neighbours better than the current pose does: with neighbours that are
+    # themselves moving, this keeps the rounds from chasing each other.
+    if neighbour_score(est.pose, kp, pts, src, n_near, camera) >= neighbour_score(pose, kp, pts, src, n_near, camera):
+        return pose
+    return est.pose
+
+
 def refinement_report(ref: Refinement) -> dict:
     """The JSON form (stats.json's ``pose_refinement`` and refine-poses' report)."""
     dt = np.array([m["dt_m"] for m in ref.moved.values()])
@@ -297,4 +555,6 @@ def refinement_report(ref: Refinement) -> dict:
         "reverted": sum(1 for m in ref.moved.values() if m.get("reverted")),
         "summary": {"median_dt_m": float(np.median(dt)), "max_dt_m": float(dt.max()),
                     "median_dr_deg": float(np.median(dr)), "max_dr_deg": float(dr.max())},
+        "mode": "offset" if ref.offsets else "poses",
+        **({"offsets": ref.offsets} if ref.offsets else {}),
     }

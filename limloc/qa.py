@@ -17,6 +17,11 @@ median of its pairs' median residuals (a good image with half its neighbours off
 its good pairs, while an image whose own pose is off disagrees with all of them) and
 ``consistency_m`` the same of the 3D medians; the p90 of all its residuals beside them. ``worst``
 orders the images by ``consistency_px``, then ``consistency_m`` (:data:`SCORE`).
+
+Beside the scores, each image carries the build's own counts from the map's stats.json: its
+keypoint fates and ``depth_edge_risk``, the share of its lifted keypoints whose point's depth
+disagrees with virtual-image pixels around them (:func:`limloc.lift.depth_edge_risk`), the
+keypoints a small pose error would move onto another surface.
 """
 
 from __future__ import annotations
@@ -31,6 +36,11 @@ import numpy as np
 
 from .errors import LimlocError
 from .matching import MatcherConfig, match_features, resolve_matcher
+
+# Residual arrows of every scored image, as drawn under worst/, in the rerun log and in the viewer.
+RESIDUALS = "residuals.npz"
+# Residual colours saturate here (pixels): plots, arrows and the viewer's frustum colours.
+RESIDUAL_FULL_PX = 10.0
 
 SCORE = ("consistency_px: the lower median over an image's verified neighbour pairs of the pair's median "
          "reprojection residual (pixels) of lifted points matched between the two images; ties by consistency_m")
@@ -207,6 +217,7 @@ def run_qa(map_dir: str | os.PathLike, dataset_path: str | os.PathLike, out: str
     Returns the qa.json dict. OUT is written into a temporary sibling and renamed when complete.
     """
     from .baseline import pairs_from_poses
+    from .build import read_map_stats
     from .dataset import load_dataset
     from .evaluate import load_localization_map
 
@@ -216,6 +227,7 @@ def run_qa(map_dir: str | os.PathLike, dataset_path: str | os.PathLike, out: str
         raise LimlocError(f"{out}: output exists (pass --overwrite to replace it)")
     ds = load_dataset(dataset_path)
     lmap = load_localization_map(map_dir, ds)
+    built = read_map_stats(map_dir)[0]["images"]
     names = list(lmap.names)
     if len(names) < 2:
         raise LimlocError(f"{map_dir}: QA needs at least two reference images, got {len(names)}")
@@ -235,16 +247,22 @@ def run_qa(map_dir: str | os.PathLike, dataset_path: str | os.PathLike, out: str
         kp = len(lmap.features[n])
         lifted = lmap.num_lifted(n)
         images[n].update({"keypoints": kp, "lifted": lifted, "lift_ratio": lifted / kp if kp else 0.0})
+        # The build's own counts (stats.json), not a second derivation of the stages.
+        b = built.get(n, {})
+        images[n]["fates"] = b.get("fates")
+        risk = b.get("depth_edge_risk")
+        images[n]["depth_edge_risk"] = None if risk is None else risk["ratio"]
         if n in gt:
             images[n]["ground_truth"] = gt[n]
     worst = worst_order(images)
     counted = [p for p in pairs if len(p.kp_a) >= config.min_matches]
+    arrows = {n: residual_arrows(n, lmap, [p for p in counted if n in (p.a, p.b)]) for n in names}
     if rerun is not None:
         from dataclasses import replace
 
         for i, n in enumerate(names):
             view = replace(refs[n], pose=lmap.poses[n])
-            rerun.log_qa_image(i, view, images[n], residual_arrows(n, lmap, [p for p in counted if n in (p.a, p.b)]))
+            rerun.log_qa_image(i, view, images[n], arrows[n])
     report = {
         "map": str(map_dir), "dataset": str(ds.root), "score": SCORE, "worst": worst,
         "images": images,
@@ -257,9 +275,10 @@ def run_qa(map_dir: str | os.PathLike, dataset_path: str | os.PathLike, out: str
 
     with atomic_directory(out, overwrite) as tmp:
         plot_consistency(images, worst, tmp / "consistency.png")
+        write_residuals(tmp / RESIDUALS, arrows)
         for n in worst[: config.worst]:
             if images[n]["pairs"]:
-                draw_residuals(refs[n], lmap, [p for p in counted if n in (p.a, p.b)], tmp / "worst" / f"{n}.png")
+                draw_residuals(refs[n], arrows[n], tmp / "worst" / f"{n}.png")
         report["seconds"]["total"] = round(time.perf_counter() - t0, 3)
         (tmp / "qa.json").write_text(json.dumps(report, indent=1))
         (tmp / "qa.md").write_text(format_markdown(report))
@@ -280,6 +299,10 @@ def _fmt(x, nd=2) -> str:
     return "-" if x is None else f"{x:.{nd}f}"
 
 
+def _pct(x) -> str:
+    return "-" if x is None else f"{100 * x:.1f} %"
+
+
 def format_markdown(report: dict) -> str:
     s = report["summary"]
     lines = [f"# Map QA: {report['map']}", "", f"Dataset {report['dataset']}. Score: {report['score']}.", ""]
@@ -288,14 +311,14 @@ def format_markdown(report: dict) -> str:
                   f"p10 / median / p90 / max: {s['consistency_px_p10']:.2f} / {s['consistency_px_p50']:.2f} / "
                   f"{s['consistency_px_p90']:.2f} / {s['consistency_px_max']:.2f} px.", ""]
     has_gt = any("ground_truth" in e for e in report["images"].values())
-    head = "| image | consistency (px) | p90 (px) | consistency (cm) | pairs | matches | lift ratio |"
+    head = "| image | consistency (px) | p90 (px) | consistency (cm) | pairs | matches | lift ratio | depth-edge risk |"
     lines += ["## Images, worst first", "", head + (" lift error vs depth (cm) |" if has_gt else ""),
-              "|---" * (7 + has_gt) + "|"]
+              "|---" * (8 + has_gt) + "|"]
     for n in report["worst"]:
         e = report["images"][n]
         cm = None if e["consistency_m"] is None else 100 * e["consistency_m"]
         row = (f"| {n} | {_fmt(e['consistency_px'])} | {_fmt(e['consistency_px_p90'])} | {_fmt(cm)} | {e['pairs']} | "
-               f"{e['matches']} | {100 * e['lift_ratio']:.1f} % |")
+               f"{e['matches']} | {100 * e['lift_ratio']:.1f} % | {_pct(e.get('depth_edge_risk'))} |")
         if has_gt:
             g = e.get("ground_truth", {}).get("lift_error_median_m")
             row += f" {_fmt(None if g is None else 100 * g)} |"
@@ -346,23 +369,108 @@ def residual_arrows(name: str, lmap, pairs: list[PairResidual]) -> tuple[np.ndar
     return start, vec, np.linalg.norm(vec, axis=1)
 
 
-def draw_residuals(view, lmap, pairs: list[PairResidual], path: Path, max_arrows: int = 400,
+def arrow_pick(n: int, max_arrows: int) -> np.ndarray:
+    """Indices of at most ``max_arrows`` of ``n`` arrows, evenly picked (the drawings show these)."""
+    return np.linspace(0, n - 1, min(n, max_arrows)).astype(int) if n else np.zeros(0, int)
+
+
+def arrow_scale(residual_px: np.ndarray, median_arrow_px: float = 25.0) -> float:
+    """How much to lengthen residual arrows so the median one is about ``median_arrow_px`` (1x to 50x)."""
+    fin = np.isfinite(residual_px)
+    return float(np.clip(median_arrow_px / max(np.median(residual_px[fin]), 1e-9), 1.0, 50.0)) if fin.any() else 1.0
+
+
+def write_residuals(path: Path, arrows: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]]) -> None:
+    """Every image's residual arrows (:func:`residual_arrows`) in one ``.npz``: ``names`` (M,),
+    ``offsets`` (M + 1,) into ``keypoints`` / ``vectors`` (K, 2) float32 pixels (centres at integers)."""
+    from .atomic import write_npz_atomic
+
+    names = list(arrows)
+    counts = [len(arrows[n][0]) for n in names]
+    write_npz_atomic(path, names=np.array(names, dtype=str), offsets=np.concatenate([[0], np.cumsum(counts)]).astype(np.int64),
+                     keypoints=np.concatenate([arrows[n][0] for n in names] or [np.zeros((0, 2))]).astype(np.float32),
+                     vectors=np.concatenate([arrows[n][1] for n in names] or [np.zeros((0, 2))]).astype(np.float32))
+
+
+def read_residuals(path: str | os.PathLike) -> dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """{name: ((K, 2) keypoints, (K, 2) vectors, (K,) lengths)} from :func:`write_residuals`'s file;
+    LimlocError naming the file when it is missing, unreadable or inconsistent."""
+    import zipfile
+
+    path = Path(path)
+    if not path.is_file():
+        raise LimlocError(f"{path}: residual arrows not found (written by limloc qa)")
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            missing = [k for k in ("names", "offsets", "keypoints", "vectors") if k not in z.files]
+            if missing:
+                raise LimlocError(f"{path}: not limloc qa residual arrows (no {missing[0]!r} array)")
+            names, off, kp, vec = z["names"], z["offsets"], z["keypoints"], z["vectors"]
+    except (OSError, ValueError, zipfile.BadZipFile, EOFError) as e:
+        raise LimlocError(f"{path}: unreadable residual arrows ({e})") from e
+    if (names.ndim != 1 or names.dtype.kind != "U" or off.shape != (len(names) + 1,) or off.dtype.kind != "i"
+            or kp.ndim != 2 or kp.shape[1:] != (2,) or vec.shape != kp.shape or off[0] != 0 or off[-1] != len(kp)
+            or (np.diff(off) < 0).any()):
+        raise LimlocError(f"{path}: inconsistent residual arrows (names, offsets and arrays do not agree)")
+    if not (np.isfinite(kp).all() and np.isfinite(vec).all()):
+        raise LimlocError(f"{path}: residual arrows hold NaN or infinite values")
+    out = {}
+    for i, n in enumerate(names.tolist()):
+        k, v = kp[off[i]:off[i + 1]].astype(np.float64), vec[off[i]:off[i + 1]].astype(np.float64)
+        out[n] = (k, v, np.linalg.norm(v, axis=1))
+    return out
+
+
+def read_qa(qa_dir: str | os.PathLike, names=None) -> tuple[dict, dict]:
+    """A ``limloc qa`` output: (its qa.json report, its residual arrows), checked.
+
+    names: the map's reference names, when the QA must belong to that map: every one scored, no other.
+    Raises LimlocError naming the file and what is wrong.
+    """
+    from .dataset import read_json
+
+    qa_dir = Path(qa_dir)
+    path = qa_dir / "qa.json"
+    if not qa_dir.is_dir():
+        raise LimlocError(f"{qa_dir}: QA directory not found (written by limloc qa)")
+    report = read_json(path, "a limloc qa report")
+    images, worst = report.get("images"), report.get("worst")
+    if not isinstance(images, dict) or not isinstance(worst, list) or sorted(worst) != sorted(images):
+        raise LimlocError(f"{path}: not a limloc qa report (no per-image scores, or 'worst' does not list them)")
+    for n, e in images.items():
+        v = e.get("consistency_px") if isinstance(e, dict) else "missing"
+        if v is not None and (isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v) or v < 0):
+            raise LimlocError(f"{path}: image {n!r} has no valid consistency_px ({v!r})")
+    if names is not None:
+        extra = sorted(set(images) - set(names))
+        missing = sorted(set(names) - set(images))
+        if extra or missing:
+            what = f"scores {extra[0]!r}, not in the map" if extra else f"does not score the map's {missing[0]!r}"
+            raise LimlocError(f"{path}: {what}: the QA and the map do not belong together")
+    arrows = read_residuals(qa_dir / RESIDUALS)
+    unknown = sorted(set(arrows) - set(images))
+    if unknown:
+        raise LimlocError(f"{qa_dir / RESIDUALS}: arrows for {unknown[0]!r}, which {path} does not score")
+    return report, arrows
+
+
+def draw_residuals(view, arrows: tuple[np.ndarray, np.ndarray, np.ndarray], path: Path, max_arrows: int = 400,
                    median_arrow_px: float = 25.0) -> None:
-    """The photo with arrows from keypoints to where the neighbours' matched lifted points project,
-    at most ``max_arrows`` (evenly picked), scaled so the median arrow is about ``median_arrow_px``
-    long (1x to 50x), coloured by residual (yellow 0, red 10 px and more)."""
+    """The photo with arrows from keypoints to where the neighbours' matched lifted points project
+    (:func:`residual_arrows`), at most ``max_arrows`` (:func:`arrow_pick`), lengthened by
+    :func:`arrow_scale`, coloured by residual (yellow 0, red RESIDUAL_FULL_PX and more)."""
     plt = _plt()
     img = view.load_image()
     fig, ax = plt.subplots(figsize=(8, 8 * img.shape[0] / img.shape[1]))
     ax.imshow(img)
-    k, d, r = residual_arrows(view.name, lmap, pairs)
-    pick = np.linspace(0, len(k) - 1, min(len(k), max_arrows)).astype(int) if len(k) else np.zeros(0, int)
+    k, d, r = arrows
+    pick = arrow_pick(len(k), max_arrows)
     k, d, r = k[pick], d[pick], r[pick]
     fin = np.isfinite(r)
-    scale = float(np.clip(median_arrow_px / max(np.median(r[fin]), 1e-9), 1.0, 50.0)) if fin.any() else 1.0
+    scale = arrow_scale(r, median_arrow_px)
     if len(k):
         ax.quiver(k[:, 0], k[:, 1], scale * d[:, 0], scale * d[:, 1], r, angles="xy", scale_units="xy", scale=1,
-                  cmap="autumn_r", width=0.002, clim=(0, 10))
+                  cmap="autumn_r", width=0.002, clim=(0, RESIDUAL_FULL_PX))
     ax.set_title(f"{view.name}: residuals against its neighbours' points (arrows x{scale:.0f}, "
                  f"median {np.median(r[fin]) if fin.any() else float('nan'):.2f} px)", fontsize=9)
     ax.axis("off")

@@ -32,7 +32,7 @@ import numpy as np
 from .errors import LimlocError
 from .fates import fate_counts, keypoint_fates
 from .features import FeatureConfig, Features, extract_features
-from .lift import Lift, LiftConfig, Refinement, lift_keypoints, refine_on_surface
+from .lift import Lift, LiftConfig, Refinement, depth_edge_risk, lift_keypoints, refine_on_surface
 from .virtual_image import VirtualImage, VirtualImageConfig, estimate_spacing, pixel_of, render_virtual_image
 from .visibility import FrustumPoints, Visibility, VisibilityConfig, visibility_and_frustum, visibility_ground_truth
 
@@ -121,6 +121,7 @@ class ImageResult:
         their rays (limloc.lift.refine_on_surface); None when every lifted keypoint takes its
         cloud point as it is.
     fates: (N,) uint8 limloc.fates id per keypoint.
+    edge_risk: (N,) bool, lifted beside a depth edge (:func:`limloc.lift.depth_edge_risk`).
     """
 
     name: str
@@ -135,6 +136,7 @@ class ImageResult:
     lift_errors: np.ndarray | None = None
     xyz: np.ndarray | None = None
     fates: np.ndarray | None = None
+    edge_risk: np.ndarray | None = None
 
     def points(self, cloud_xyz: np.ndarray) -> np.ndarray:
         """(K, 3) world points of the lifted keypoints, in keypoint order."""
@@ -153,6 +155,10 @@ class ImageResult:
     def fate_counts(self) -> dict[str, int]:
         return fate_counts(self.fates if self.fates is not None else np.zeros(0, np.uint8))
 
+    @property
+    def edge_risk_count(self) -> int | None:
+        return None if self.edge_risk is None else int(self.edge_risk.sum())
+
 
 @dataclass(frozen=True)
 class ReferenceStages:
@@ -165,6 +171,7 @@ class ReferenceStages:
     fates: (N,) uint8 limloc.fates id per keypoint. depth: the ground-truth depth map used, or None.
     vis_counts, lift_errors: ground truth (ImageResult), None without a depth map.
     preview: visibility ran on a sample of the cloud (``candidates``): not the map's result.
+    edge_risk: (N,) bool, lifted keypoints beside a depth edge (:func:`limloc.lift.depth_edge_risk`).
     """
 
     name: str
@@ -182,6 +189,7 @@ class ReferenceStages:
     timings: dict[str, float]
     seconds: float
     preview: bool = False
+    edge_risk: np.ndarray | None = None
 
     def result(self) -> ImageResult:
         return ImageResult(
@@ -190,6 +198,7 @@ class ReferenceStages:
             visible_points=int(self.visibility.visible.sum()), seconds=self.seconds, timings=dict(self.timings),
             vis_counts=self.vis_counts, lift_errors=self.lift_errors,
             xyz=self.refinement.xyz if self.config.lift.refine != "none" else None, fates=self.fates,
+            edge_risk=self.edge_risk,
         )
 
     def slim(self) -> "ReferenceStages":
@@ -254,6 +263,15 @@ def stage_fates(view, features: Features, lift: Lift, refinement: Refinement, vi
     uv = np.stack([frustum.u[removed], frustum.v[removed]], axis=1)
     return keypoint_fates(features.keypoints, lift.point_idx, lift.reason, refinement.refined, uv,
                           view.camera.size, config.max_px)
+
+
+def stage_edge_risk(view, features: Features, refinement: Refinement, vimg: VirtualImage,
+                    config: LiftConfig) -> np.ndarray:
+    """(N,) bool: lifted keypoints whose point's depth disagrees with pixels around them."""
+    z = np.full(len(refinement.xyz), np.nan)
+    hit = np.isfinite(refinement.xyz).all(axis=1)
+    z[hit] = view.pose.transform(refinement.xyz[hit])[:, 2]
+    return depth_edge_risk(features.keypoints, z, vimg, config)
 
 
 def stage_ground_truth(view, depth: np.ndarray, features: Features, lift: Lift, refinement: Refinement,
@@ -333,11 +351,12 @@ def run_reference(
     times["render"] = t3 - t2
 
     same_lift = same_vimg and same_feats and _same(prev.lift, config.lift)
-    if same_lift:
-        lift, refinement = reuse.lift, reuse.refinement
+    if same_lift and reuse.edge_risk is not None:
+        lift, refinement, edge_risk = reuse.lift, reuse.refinement, reuse.edge_risk
     else:
         lift = lift_keypoints(features.keypoints, vimg, config.lift)
         refinement = stage_refine(view, xyz, features, lift, vimg, config, spacing)
+        edge_risk = stage_edge_risk(view, features, refinement, vimg, config.lift)
     fates = stage_fates(view, features, lift, refinement, vis, frustum, config.lift)
     t4 = time.perf_counter()
     times["lift"] = t4 - t3
@@ -351,7 +370,7 @@ def run_reference(
             vis_counts, errors = stage_ground_truth(view, depth, features, lift, refinement, vis, frustum)
         times["ground_truth"] = time.perf_counter() - t4
     return ReferenceStages(view.name, config, spacing, features, vis, frustum, vimg, lift, refinement, fates,
-                           vis_counts, errors, times, time.perf_counter() - t0, preview)
+                           vis_counts, errors, times, time.perf_counter() - t0, preview, edge_risk)
 
 
 def process_reference_image(
@@ -443,6 +462,9 @@ def image_counters(r: ImageResult) -> dict:
         "frustum_points": r.frustum_points,
         "fates": r.fate_counts,
     }
+    if r.edge_risk is not None:
+        k = r.edge_risk_count
+        out["depth_edge_risk"] = {"count": k, "ratio": ratio(k, r.lifted)}
     if r.vis_counts is not None:
         tp, fp, fn = r.vis_counts["strict"]
         out["visibility"] = {"precision": ratio(tp, tp + fp), "recall": ratio(tp, tp + fn)}
@@ -455,6 +477,6 @@ def image_counters(r: ImageResult) -> dict:
 __all__ = [
     "GT_TOL", "GT_TOL_LOOSE", "BuildConfig", "ImageResult", "ReferenceStages", "frustum_counts", "image_counters",
     "lift_errors", "process_reference_image", "resolve_config", "resolve_spacing", "run_reference",
-    "stage_features", "stage_fates", "stage_ground_truth", "stage_refine", "stage_render", "stage_visibility",
+    "stage_edge_risk", "stage_features", "stage_fates", "stage_ground_truth", "stage_refine", "stage_render", "stage_visibility",
     "visibility_counts",
 ]

@@ -714,6 +714,26 @@ def write_perturbed_dataset(src: str | os.PathLike, out: str | os.PathLike,
     return write_with_reference_poses(src, out, moved, {"reference/extrinsics_true.json": true})
 
 
+def write_offset_dataset(src: str | os.PathLike, out: str | os.PathLike, dt_m: float, dr_deg: float,
+                         seed: int = 0) -> tuple[Path, Pose]:
+    """A copy of a native dataset whose reference poses are a sensor's: every true camera pose T
+    is recorded as ``E @ T`` with one error E (camera centre moved by exactly dt_m, turned by
+    exactly dr_deg), as when a camera's calibration to the posed sensor is off.
+
+    Returns (the dataset, E). The camera-from-sensor offset that repairs it is ``E.inverse()``;
+    the true extrinsics go to ``reference/extrinsics_true.json``.
+    """
+    from .dataset import load_dataset, write_with_reference_poses
+
+    src = Path(src)
+    error = perturb_pose(Pose.identity(), dt_m, dr_deg, seed=seed)
+    refs = {v.name: v.pose for v in load_dataset(src, check_images=False).references}
+    true = (src / "reference" / "extrinsics.json").read_text()
+    out = write_with_reference_poses(src, out, {n: error @ p for n, p in refs.items()},
+                                     {"reference/extrinsics_true.json": true})
+    return out, error
+
+
 # ---------------------------------------------------------------------------- demo scene
 
 

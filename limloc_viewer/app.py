@@ -54,6 +54,10 @@ class Gui:
     reference: viser.GuiDropdownHandle
     sort_by: viser.GuiDropdownHandle
     table: viser.GuiMarkdownHandle
+    qa_info: viser.GuiMarkdownHandle
+    qa_colour: viser.GuiCheckboxHandle
+    qa_arrows: viser.GuiCheckboxHandle
+    qa_worst: tuple  # (name, viser.GuiButtonHandle) of the worst references, worst first
     built_state: viser.GuiMarkdownHandle
     reset: viser.GuiButtonHandle
     view_from: viser.GuiButtonHandle
@@ -109,6 +113,21 @@ def build_gui(api, model: ViewerModel) -> Gui:
         sort_by = g.add_dropdown("Sort by", list(SORT_KEYS), initial_value="lift ratio",
                                  hint="worst first; the Reference dropdown follows this order")
         table = g.add_markdown("")
+    qa = model.qa
+    with g.add_folder("Map QA", expand_by_default=qa is not None):
+        qa_colour = g.add_checkbox("Colour frustums by QA", qa is not None, disabled=qa is None,
+                                   hint="consistency_px of limloc qa: green 0 px ... red at the saturation")
+        qa_arrows = g.add_checkbox("Residual arrows", qa is not None, disabled=qa is None,
+                                   hint="on the selected reference's inspector image: keypoint -> where its "
+                                        "neighbours' matched lifted points project")
+        g.add_markdown(draw.qa_legend_md(qa) if qa is not None else
+                       "no QA: run `limloc qa MAP DATASET OUT` and pass `--qa OUT`")
+        worst = []
+        for i, n in enumerate((qa or {}).get("worst", [])[:QA_WORST]):
+            px = qa["images"][n]["consistency_px"]
+            worst.append((n, g.add_button(f"{i + 1}. {n}: {'-' if px is None else f'{px:.1f} px'}",
+                                          hint="select this reference")))
+        qa_info = g.add_markdown("")
     with g.add_folder("Reference"):
         reference = g.add_dropdown("Reference", refs, initial_value=refs[0])
         built_state = g.add_markdown("")
@@ -155,10 +174,15 @@ def build_gui(api, model: ViewerModel) -> Gui:
         upload = g.add_upload_button("Localize a photo", mime_type="image/*",
                                      hint="a JPEG or PNG that is not in the dataset")
         localize_info = g.add_markdown("" if model.queries else "the dataset has no queries")
-    return Gui(status, scene_info, show_cloud, show_frustums, show_hidden, show_shell, reference, sort_by, table, built_state, reset, view_from,
+    return Gui(status, scene_info, show_cloud, show_frustums, show_hidden, show_shell, reference, sort_by, table,
+               qa_info, qa_colour, qa_arrows, tuple(worst), built_state, reset, view_from,
                counters, panel, legend, layer, show_keypoints, colour_bar, blend, mode, hpr_exponent, s_min, s_max, max_px, keypoint, pixel, nearest,
                keypoint_info, cell_size, cos_threshold, min_inliers, min_overlap, rir_compute, rir_info, query,
                localize, upload_focal, upload_fov, upload, localize_info)
+
+
+# Worst references listed as buttons in the Map QA folder.
+QA_WORST = 10
 
 
 def _clip(x: float, lo: float, hi: float) -> float:
@@ -238,7 +262,7 @@ class Viewer:
                  max_points: int = DEFAULT_CLOUD_POINTS, cache_dir=None, build_map: bool | None = None,
                  prepare: bool = True, preview_points: int | None = None,
                  max_frustum_points: int = DEFAULT_FRUSTUM_POINTS, max_thumbnails: int = DEFAULT_MAX_THUMBNAILS,
-                 per_client: bool = True):
+                 per_client: bool = True, qa_dir=None):
         """prepare: at start, draw thumbnails and prepare the map for localization (build_map: None =
         for the demo scene only), on a worker thread. RIR metrics are computed when asked for."""
         dataset_path = Path(dataset_path) if dataset_path is not None else DEMO_SCENE
@@ -246,7 +270,7 @@ class Viewer:
         if max_thumbnails < 0:
             raise LimlocError(f"--max-thumbnails must be 0 or more, got {max_thumbnails}")
         self.model = ViewerModel(dataset_path, map_dir, max_points, cache_dir, max_frustum_points=max_frustum_points,
-                                 **extra)
+                                 qa_dir=qa_dir, **extra)
         self.max_thumbnails = int(max_thumbnails)
         self.prepare = prepare
         lo, hi = self.model.extent
@@ -406,6 +430,14 @@ class Session:
         g.view_from.on_click(lambda e: self.view_from_reference(e.client))
         g.rir_compute.on_click(lambda _: self.request_rir())
         g.upload.on_upload(lambda _: self.localize_upload())
+        for h in (g.qa_colour, g.qa_arrows):
+            h.on_update(lambda _: self.request_sync())
+        for name, button in g.qa_worst:
+            button.on_click(lambda _e, n=name: self.select_reference(n))
+
+    def select_reference(self, name: str) -> None:
+        """Show this reference (a worst-image button, a frustum click)."""
+        self.gui.reference.value = name
 
     def _reset_keypoint(self) -> None:
         self.gui.keypoint.value = -1
@@ -586,7 +618,9 @@ class Session:
         if kp >= len(rv.features):
             messages.append(f"keypoint index {kp} out of range (0..{len(rv.features) - 1})")
             kp = -1
-        panel_key = (id(rv), round(float(g.blend.value), 3), kp, g.layer.value, bool(g.show_keypoints.value))
+        arrows = self.model.qa_arrows.get(rv.name) if g.qa_arrows.value else None
+        panel_key = (id(rv), round(float(g.blend.value), 3), kp, g.layer.value, bool(g.show_keypoints.value),
+                     arrows is not None)
         if panel_key != st.panel_key:
             if st.layers is None or st.layers[0] is not rv:
                 v = self.model.refs[rv.name]
@@ -600,6 +634,8 @@ class Session:
                 messages.append(f"{rv.name}: no depth ground truth, so no '{g.layer.value}' layer")
             img = draw.compose_panel(st.layers[1], float(g.blend.value), kp if kp >= 0 else None, g.layer.value,
                                      bool(g.show_keypoints.value))
+            if arrows is not None:
+                img = draw.residual_overlay(img, st.layers[1].scale, *arrows)
             g.panel.image = img
             if not rv.preview:
                 scene.append(lambda rv=rv, img=img: self._draw_inspector(rv, img))
@@ -609,6 +645,7 @@ class Session:
             scene.append(lambda rv=rv, kp=kp: self._draw_keypoint(rv, kp))
             st.keypoint_key = (id(rv), kp)
         g.counters.content = self._counters_md(rv)
+        g.qa_info.content = self._qa_md(rv.name)
         g.built_state.content = self._built_state_md(rv)
         g.reset.disabled = config is None or config == self.model.map_config
 
@@ -633,6 +670,29 @@ class Session:
                 lines.append(f"- <span style='color:rgb{f.color}'>&#9679;</span> fate {f.key}: **{fates[f.key]:,}**"
                              + _delta(f.key, diffs))
         lines.append(f"- last recompute: **{1000 * (t['recompute'] + t.get('draw', 0)):.0f} ms** ({steps})")
+        return "\n".join(lines)
+
+    def _qa_md(self, name: str) -> str:
+        """The selected reference's entry of qa.json (the numbers limloc qa wrote)."""
+        qa = self.model.qa
+        if qa is None:
+            return ""
+        e = qa["images"].get(name)
+        if e is None:
+            return f"`{name}`: not scored by this QA"
+        rank = qa["worst"].index(name) + 1
+        arrows = self.model.qa_arrows.get(name)
+        def num(key, fmt, k=1.0):
+            v = e.get(key)
+            return "n/a" if v is None else fmt.format(k * v)
+
+        lines = [f"**{name}**: rank {rank} of {len(qa['worst'])} (worst first)",
+                 f"- consistency: {num('consistency_px', '{:.2f} px')} (p90 {num('consistency_px_p90', '{:.2f} px')})",
+                 f"- 3D disagreement: {num('consistency_m', '{:.2f} cm', 100.0)}",
+                 f"- pairs / matches: {e.get('pairs', 0)} / {e.get('matches', 0)}",
+                 f"- depth-edge risk: {_fmt_pct(e.get('depth_edge_risk'))}"]
+        if arrows is not None:
+            lines.append(f"- residual arrows: {len(arrows[0])} (lengthened x{draw.residual_arrow_scale(arrows[2]):.0f})")
         return "\n".join(lines)
 
     def _preview_md(self, rv: ReferenceView) -> str:
@@ -688,9 +748,11 @@ class Session:
 
     def _sync_frustum_colors(self) -> None:
         removed = set(self.state.selection.removed_names) if self.state.selection is not None else set()
+        qa = self.model.qa["images"] if self.model.qa is not None and self.gui.qa_colour.value else None
         for name, handle in self._frustums.items():
             c = (draw.SELECTED if self.state.view is not None and name == self.state.view.name
                  else draw.RETRIEVED if name in self.state.retrieved
+                 else draw.qa_color(qa[name]["consistency_px"]) if qa is not None and name in qa
                  else draw.REMOVED if name in removed else draw.KEPT)
             if self.state.colors.get(name) != c:
                 handle.color = c
@@ -720,7 +782,7 @@ class Session:
         self._frustums: dict[str, viser.CameraFrustumHandle] = {}
         for v in refs:
             self._frustums[v.name] = self._add_frustum(f"/refs/{_node(v.name)}/frustum", v, draw.KEPT)
-            self._frustums[v.name].on_click(lambda _e, n=v.name: setattr(self.gui.reference, "value", n))
+            self._frustums[v.name].on_click(lambda _e, n=v.name: self.select_reference(n))
         self._query_frustums = [self._add_frustum(f"/queries/{_node(q.name)}/gt", q, draw.QUERY_GT, 0.8)
                                 for q in m.queries.values() if q.pose is not None]
         self._visible = self._hidden = self._shell = None

@@ -9,6 +9,7 @@ import numpy as np
 from limloc.camera import Camera, Pose
 
 from limloc.fates import FATE_REMOVED, FATES
+from limloc.qa import RESIDUAL_FULL_PX, arrow_pick, arrow_scale
 
 # RGB colours, one meaning each (LEGEND). Keypoints are coloured by their fate (limloc.fates); a
 # frustum point removed by visibility has the colour of the fate it causes.
@@ -280,3 +281,59 @@ def bbox_segments(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
     c = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
     edges = [(a, b) for a in range(8) for b in range(a + 1, 8) if bin(a ^ b).count("1") == 1]
     return np.stack([c[[a, b]] for a, b in edges])
+
+
+# ---------------------------------------------------------------------------- map QA
+
+QA_GOOD = (40, 200, 80)
+QA_MID = (255, 215, 0)
+QA_BAD = (230, 40, 40)
+QA_ARROWS = 400  # most arrows drawn on the inspector (evenly picked, as under limloc qa's worst/)
+
+
+def qa_color(consistency_px: float | None) -> tuple[int, int, int]:
+    """A reference's frustum colour by its QA score: green at 0 px, yellow at half of
+    RESIDUAL_FULL_PX, red at it and above; grey when not scored."""
+    if consistency_px is None:
+        return KEPT
+    a = float(np.clip(consistency_px / RESIDUAL_FULL_PX, 0.0, 1.0))
+    lo, hi, t = (QA_GOOD, QA_MID, 2 * a) if a < 0.5 else (QA_MID, QA_BAD, 2 * a - 1)
+    return tuple(int(round(x + t * (y - x))) for x, y in zip(lo, hi))
+
+
+def qa_legend_md(qa: dict) -> str:
+    """The frustum colours of the QA and the score's distribution."""
+    s = qa.get("summary", {})
+    dist = (f"; median {s['consistency_px_p50']:.2f} px, p90 {s['consistency_px_p90']:.2f} px over {s['scored']} images"
+            if s.get("scored") else "")
+    return (f"frustums by consistency_px: {_swatch(QA_GOOD)} 0 px … {_swatch(QA_MID)} {RESIDUAL_FULL_PX / 2:g} px … "
+            f"{_swatch(QA_BAD)} {RESIDUAL_FULL_PX:g} px and more; {_swatch(KEPT)} not scored{dist}. Worst first:")
+
+
+def residual_arrow_scale(residual_px: np.ndarray) -> float:
+    """The lengthening the inspector's arrows get (limloc.qa.arrow_scale over the drawn arrows)."""
+    return arrow_scale(residual_px[arrow_pick(len(residual_px), QA_ARROWS)])
+
+
+def residual_overlay(image: np.ndarray, scale: float, keypoints: np.ndarray, vectors: np.ndarray,
+                     residual_px: np.ndarray) -> np.ndarray:
+    """The inspector image with QA residual arrows: from each keypoint towards where its neighbours'
+    matched lifted points project, lengthened as under limloc qa's worst/ (limloc.qa.arrow_scale),
+    coloured by residual (green 0 ... red RESIDUAL_FULL_PX). ``scale``: panel pixels per image pixel.
+
+    Args:
+        image: (h, w, 3) uint8 inspector image (not modified).
+        keypoints, vectors: (K, 2) image pixels (centres at integers); residual_px: (K,).
+    """
+    import cv2
+
+    out = image.copy()
+    pick = arrow_pick(len(keypoints), QA_ARROWS)
+    k, d, r = keypoints[pick], vectors[pick], residual_px[pick]
+    grow = arrow_scale(r)
+    p0 = np.round(((k + 0.5) * scale - 0.5) * 4).astype(np.int32)
+    p1 = np.round(((k + grow * d + 0.5) * scale - 0.5) * 4).astype(np.int32)
+    for a, b, e in zip(p0, p1, r):
+        cv2.arrowedLine(out, (int(a[0]), int(a[1])), (int(b[0]), int(b[1])), qa_color(float(e)), 1, cv2.LINE_AA,
+                        shift=2, tipLength=0.25)
+    return out

@@ -282,7 +282,8 @@ class ViewerModel:
 
     def __init__(self, dataset_path: str | os.PathLike, map_dir: str | os.PathLike | None = None,
                  max_points: int = DEFAULT_CLOUD_POINTS, cache_dir: str | os.PathLike | None = None,
-                 preview_points: int = PREVIEW_POINTS, max_frustum_points: int = DEFAULT_FRUSTUM_POINTS):
+                 preview_points: int = PREVIEW_POINTS, max_frustum_points: int = DEFAULT_FRUSTUM_POINTS,
+                 qa_dir: str | os.PathLike | None = None):
         if max_points < 1:
             raise LimlocError(f"--max-points must be positive, got {max_points}")
         if max_frustum_points < 1:
@@ -306,6 +307,15 @@ class ViewerModel:
             self.config = self.map_config
         else:
             self.map_config = self.config = resolve_config(BuildConfig(), self.xyz)[0]
+        # The map's QA as limloc qa wrote it (qa.json and its residual arrows), read once.
+        self.qa: dict | None = None
+        self.qa_arrows: dict[str, tuple] = {}
+        if qa_dir is not None:
+            if self._lmap is None:
+                raise LimlocError(f"{qa_dir}: --qa needs --map (the map the QA was run on)")
+            from limloc.qa import read_qa
+
+            self.qa, self.qa_arrows = read_qa(qa_dir, self._lmap.names)
         self.spacing = self.config.virtual_image.spacing if self.config.virtual_image.splat else None
         self._features: dict[tuple, Features] = {}
         self._depth: dict[str, np.ndarray | None] = {}

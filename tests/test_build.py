@@ -60,8 +60,10 @@ def test_stats_schema(built):
     assert set(stats["images"]) == set(NAMES)
     for s in stats["images"].values():
         assert set(s) == {"keypoints", "lifted", "lift_ratio", "visible_points", "frustum_points", "fates",
-                          "visibility", "lift_error_m", "seconds", "timings"}
+                          "depth_edge_risk", "visibility", "lift_error_m", "seconds", "timings"}
         assert sum(s["fates"].values()) == s["keypoints"]
+        risk = s["depth_edge_risk"]
+        assert 0 <= risk["count"] <= s["lifted"] and risk["ratio"] == pytest.approx(risk["count"] / s["lifted"])
         assert 0 < s["visibility"]["precision"] <= 1 and 0 < s["visibility"]["recall"] <= 1
         assert s["lift_error_m"]["count"] <= s["lifted"] and s["lift_error_m"]["median"] < 0.05
         assert set(s["timings"]) == {"features", "visibility", "render", "lift", "ground_truth"}

@@ -41,10 +41,11 @@ def test_the_stage_runner_is_the_only_pipeline(repo_root):
     callers = {}
     for path in sorted((repo_root / "limloc_viewer").rglob("*.py")) + sorted((repo_root / "limloc").rglob("*.py")):
         text = path.read_text()
-        for fn in ("lift_keypoints(", "refine_on_surface(", "keypoint_fates("):
+        for fn in ("lift_keypoints(", "refine_on_surface(", "keypoint_fates(", "depth_edge_risk("):
             if fn in text:
                 callers.setdefault(fn, []).append(str(path.relative_to(repo_root)))
     # Defined in lift/fates, called by the stage runner only.
     assert callers["lift_keypoints("] == ["limloc/lift.py", "limloc/stages.py"]
     assert callers["refine_on_surface("] == ["limloc/lift.py", "limloc/stages.py"]
     assert callers["keypoint_fates("] == ["limloc/fates.py", "limloc/stages.py"]
+    assert callers["depth_edge_risk("] == ["limloc/lift.py", "limloc/stages.py"]

@@ -13,6 +13,7 @@ from limloc.lift import (
     LIFT_NEAREST,
     LIFT_NONE,
     LiftConfig,
+    depth_edge_risk,
     lift_keypoints,
 )
 from limloc.virtual_image import VirtualImage, render_virtual_image
@@ -95,6 +96,25 @@ def test_edge_modes():
     maj = lift_keypoints(kp, vimg, LiftConfig(edge_mode="majority", **EDGE))
     assert maj.point_idx.tolist() == off.point_idx.tolist()
     assert maj.reason.tolist() == [LIFT_DIRECT] * 3
+
+
+def test_depth_edge_risk():
+    """At risk: lifted, with a depth discontinuity (a jump above the tolerance) among the pixels around it."""
+    vimg = _edge_image()
+    cfg = LiftConfig(**EDGE)
+    # Within 2 px of the far side / two columns in / far from the edge / unlifted / on the far side by the edge.
+    kp = np.array([[14.0, 10.0], [12.0, 10.0], [5.0, 10.0], [14.0, 10.0], [16.0, 10.0]], np.float32)
+    z = np.array([1.0, 1.0, 1.0, np.nan, 3.0])
+    assert depth_edge_risk(kp, z, vimg, cfg).tolist() == [True, False, False, False, True]
+    # A lifted depth off the whole neighbourhood (a point from another surface) is at risk anywhere.
+    assert depth_edge_risk(kp[2:3], np.array([1.2]), vimg, cfg).tolist() == [True]
+    # Within the tolerance: not at risk.
+    assert depth_edge_risk(kp[2:3], np.array([1.04]), vimg, cfg).tolist() == [False]
+    # A slanted surface (3 cm deeper per column: 24 cm across the neighbourhood) is no edge.
+    slant = _vimg({(c, r): (r * 30 + c, 1.0 + 0.03 * c) for r in range(20) for c in range(30)})
+    assert depth_edge_risk(np.array([[10.0, 10.0]]), np.array([1.3]), slant, cfg).tolist() == [False]
+    with pytest.raises(LimlocError, match="2 keypoints but 1 depths"):
+        depth_edge_risk(kp[:2], z[:1], vimg, cfg)
 
 
 def test_majority_rejects_a_minority_surface():

@@ -105,3 +105,37 @@ def test_a_neighbour_with_a_wrong_pose_does_not_outvote_the_rest():
     assert dt < 1e-4 and dr < 1e-3
     med = neighbour_medians(np.arange(6.0), np.array([0, 0, 1, 1, 1, 1]), 3)
     assert med[0] == 0.5 and med[1] == 3.5 and np.isinf(med[2])
+
+
+def test_a_shared_camera_offset_comes_back_as_one_offset(demo_dataset, tmp_path):
+    """Every reference recorded with the same camera-from-sensor error: refine-poses --shared-offset
+    recovers the one offset, and every pose with it."""
+    from limloc.synthetic import write_offset_dataset
+
+    ds, error = write_offset_dataset(demo_dataset, tmp_path / "ds", 0.03, 1.0, seed=3)
+    r = cli("refine-poses", ds, tmp_path / "out", "--quiet", "--shared-offset")
+    assert r.returncode == 0, r.stderr
+    assert "camera-from-sensor offset" in r.stdout
+    report = json.loads((tmp_path / "out" / "pose_refinement.json").read_text())
+    assert report["mode"] == "offset" and report["converged"] and report["failed"] == 0
+    [offset] = report["offsets"]
+    assert offset["images"] == 26 and offset["inliers"] > 1000 and not offset.get("reverted")
+    dt, dr = pose_error(Pose.from_matrix(np.array(offset["cam_from_sensor"])), error.inverse())
+    assert dt < 0.001 and dr < 0.02, (dt, dr)
+    truth = true_poses(demo_dataset)
+    for v in load_dataset(tmp_path / "out").references:
+        dt, dr = pose_error(v.pose, truth[v.name])
+        assert dt < 0.002 and dr < 0.05, (v.name, dt, dr)
+    # One offset moves every image alike.
+    moved = {round(e["dr_deg"], 6) for e in report["images"].values()}
+    assert len(moved) == 1 and abs(moved.pop() - 1.0) < 0.05
+
+
+def test_refine_config_checks():
+    from limloc.errors import LimlocError
+    from limloc.pose_refine import RefineConfig
+
+    with pytest.raises(LimlocError, match="mode must be one of poses, offset"):
+        RefineConfig(mode="rig")
+    with pytest.raises(LimlocError, match="offset_images must be >= 2"):
+        RefineConfig(offset_images=1)

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from limloc.camera import Camera, pose_error
-from limloc.qa import lower_median, verify_without_poses, worst_order
+from limloc.qa import lower_median, read_residuals, verify_without_poses, worst_order
 from limloc.synthetic import look_at, perturb_pose, write_perturbed_dataset
 
 # Three of the 26 references, 2-5 cm and 0.5-2 degrees off (the sizes of real registration errors).
@@ -52,8 +52,14 @@ def test_perturbed_references_rank_worst(perturbed):
 def test_qa_files_and_schema(perturbed):
     root, qa, _ = perturbed
     out = root / "qa"
-    for f in ("qa.json", "qa.md", "consistency.png"):
+    stats = json.loads((root / "map" / "stats.json").read_text())
+    for f in ("qa.json", "qa.md", "consistency.png", "residuals.npz"):
         assert (out / f).stat().st_size > 0
+    # The residual arrows of every scored image, at least one per counted match of it.
+    arrows = read_residuals(out / "residuals.npz")
+    assert set(arrows) == set(qa["images"])
+    for n, (k, d, r) in arrows.items():
+        assert len(k) >= qa["images"][n]["matches"] and np.allclose(r, np.linalg.norm(d, axis=1))
     for n in qa["worst"][: qa["config"]["worst"]]:
         assert (out / "worst" / f"{n}.png").stat().st_size > 0
     assert len(qa["images"]) == 26 and sorted(qa["worst"]) == sorted(qa["images"])
@@ -64,6 +70,14 @@ def test_qa_files_and_schema(perturbed):
         assert e["pairs"] >= 1 and e["matches"] >= qa["config"]["min_matches"]
         # The demo has depth: the ground-truth lift error sits beside the GT-free score.
         assert e["ground_truth"]["count"] > 0
+        # The build's own fate counts and depth-edge risk, as its stats.json has them.
+        built = stats["images"][n]
+        assert e["fates"] == built["fates"] and sum(e["fates"].values()) == e["keypoints"]
+        assert e["depth_edge_risk"] == built["depth_edge_risk"]["ratio"]
+        assert built["depth_edge_risk"]["count"] <= e["lifted"]
+    # The demo's boxes and walls meet at depth edges: some lifted keypoints sit beside one, most do not.
+    risks = [e["depth_edge_risk"] for e in qa["images"].values()]
+    assert max(risks) > 0 and np.median(risks) < 0.5
     # Perturbed images lift onto the wrong surface points: their depth error says so too.
     gt = {n: e["ground_truth"]["lift_error_median_m"] for n, e in qa["images"].items()}
     assert min(gt[n] for n in PERTURBED) > max(v for n, v in gt.items() if n not in PERTURBED)
@@ -76,7 +90,7 @@ def test_qa_files_and_schema(perturbed):
         bad = any(n in PERTURBED for n in p["images"])
         assert (p["median_px"] > 2.0) == bad, p
     md = (out / "qa.md").read_text()
-    assert md.index("ref_012.jpg") < md.index("ref_000.jpg") and "lift error vs depth" in md
+    assert md.index("ref_012.jpg") < md.index("ref_000.jpg") and "lift error vs depth" in md and "depth-edge risk" in md
     assert qa["score"].startswith("consistency_px")
 
 
@@ -97,6 +111,9 @@ def test_rerun_recording_carries_the_scores(perturbed):
     worst = rr.escape_entity_path_part(qa["worst"][0])
     arrows = data[f"/world/refs/{worst}/image/residuals"]
     assert sum(len(v) for v in arrows["Arrows2D:vectors"]) >= qa["images"][qa["worst"][0]]["matches"]
+    # The same arrows as the QA's file (the viewer's source).
+    k, d, _ = read_residuals(root / "qa" / "residuals.npz")[qa["worst"][0]]
+    np.testing.assert_allclose(np.concatenate(arrows["Arrows2D:vectors"]), d, atol=1e-5)
 
 
 def test_map_and_dataset_that_do_not_belong_together(perturbed, tmp_path):

@@ -17,6 +17,9 @@ def add_refine_arguments(p, prefix: str = "") -> None:
                    help=f"PnP RANSAC threshold in pixels (default {c.ransac_px:g})")
     p.add_argument(f"--{prefix}max-rounds", type=int, default=c.max_rounds,
                    help=f"rounds of re-localization and re-lifting (default {c.max_rounds})")
+    p.add_argument(f"--{prefix}shared-offset", action="store_true",
+                   help="estimate one camera-from-sensor offset per camera, shared by all its images, instead of "
+                        "independent poses (the poses are a sensor's and the camera's calibration to it is off)")
 
 
 def refine_config_from_args(args, prefix: str = ""):
@@ -24,7 +27,8 @@ def refine_config_from_args(args, prefix: str = ""):
 
     p = prefix.replace("-", "_")
     return RefineConfig(neighbors=getattr(args, f"{p}neighbors"), ransac_px=getattr(args, f"{p}ransac_px"),
-                        max_rounds=getattr(args, f"{p}max_rounds"))
+                        max_rounds=getattr(args, f"{p}max_rounds"),
+                        mode="offset" if getattr(args, f"{p}shared_offset") else "poses")
 
 
 def register(sub) -> None:
@@ -75,4 +79,8 @@ def run(args) -> int:
           f"({'converged' if ref.converged else 'not converged'}, {report['failed']} kept unrefined); moved median "
           f"{1000 * s['median_dt_m']:.1f} mm / {s['median_dr_deg']:.3f} deg, max {1000 * s['max_dt_m']:.1f} mm / "
           f"{s['max_dr_deg']:.3f} deg; {ref.seconds:.1f} s")
+    for o in report.get("offsets", []):
+        c = o["camera"]
+        print(f"camera {c['model']} {c['width']}x{c['height']} ({o['images']} images): camera-from-sensor offset "
+              f"{1000 * o['dt_m']:.1f} mm / {o['dr_deg']:.3f} deg{' (reverted: fits worse)' if o.get('reverted') else ''}")
     return 0

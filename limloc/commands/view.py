@@ -23,6 +23,9 @@ def register(sub) -> None:
     p.add_argument("--max-thumbnails", type=int, default=40,
                    help="draw photos on the reference frustums when there are at most this many references "
                         "(default 40: each costs a software-WebGL browser about 3 ms per frame)")
+    p.add_argument("--qa", dest="qa_dir", default=None,
+                   help="limloc qa output of the map (with --map): frustums coloured by each reference's score, "
+                        "the worst references listed, the selected one's residual arrows on its photo")
     p.add_argument("--cache-dir", default=None, help="where built maps are cached (default ~/.cache/limloc/viewer)")
     p.set_defaults(func=run)
 
@@ -39,7 +42,7 @@ def run(args) -> int:
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     app = serve_viewer(args.dataset, map_dir=args.map_dir, host=args.host, port=args.port, block=False,
                        max_points=args.max_points, max_frustum_points=args.max_frustum_points,
-                       max_thumbnails=args.max_thumbnails,
+                       max_thumbnails=args.max_thumbnails, qa_dir=args.qa_dir,
                        cache_dir=args.cache_dir)
     print(f"viewer: open {app.url} (Ctrl-C to stop)", flush=True)
     try:
