@@ -1,6 +1,6 @@
 """Cost of map QA (`limloc qa`) and of pose refinement (`limloc refine-poses`) on one dataset.
 
-    python benchmarks/map_qa.py --map MAP --dataset DATASET [--modes poses,offset] \
+    python benchmarks/map_qa.py --map MAP --dataset DATASET [--modes poses,offset] [--workers N] \
         [--json benchmarks/results/map_qa.json] [--md benchmarks/results/map_qa.md]
 
 QA runs on the given map (built from DATASET); refinement on DATASET's references in each of
@@ -33,6 +33,7 @@ def main(argv=None) -> int:
     p.add_argument("--map", required=True)
     p.add_argument("--dataset", required=True)
     p.add_argument("--modes", default="poses,offset", help="refinement modes to time (empty: none)")
+    p.add_argument("--workers", type=int, default=1, help="local processes that lift the images")
     p.add_argument("--json", default="benchmarks/results/map_qa.json")
     p.add_argument("--md", default="benchmarks/results/map_qa.md")
     args = p.parse_args(argv)
@@ -50,9 +51,11 @@ def main(argv=None) -> int:
     row["refine"] = {}
     for mode in modes:
         t0 = time.perf_counter()
-        ref = refine_poses(ds.references, ds.cloud.xyz, BuildConfig(), RefineConfig(mode=mode))
+        ref = refine_poses(ds.references, ds.cloud.xyz, BuildConfig(), RefineConfig(mode=mode),
+                           workers=args.workers)
         rep = refinement_report(ref)
-        row["refine"][mode] = {"s": round(time.perf_counter() - t0, 2), "s_per_image": round(ref.seconds / n, 3),
+        row["refine"][mode] = {"workers": args.workers, "s": round(time.perf_counter() - t0, 2),
+                               "s_per_image": round(ref.seconds / n, 3),
                                "rounds": ref.rounds, "converged": ref.converged, "summary": rep["summary"],
                                **({"offsets": rep["offsets"]} if "offsets" in rep else {})}
     report = {"dataset": str(ds.root), "map": args.map, **row,
@@ -63,7 +66,8 @@ def main(argv=None) -> int:
              "| step | seconds | per image |", "|---|---|---|",
              f"| limloc qa | {row['qa_s']:.1f} | {row['qa_s_per_image']:.3f} |"]
     for mode, r in row["refine"].items():
-        lines.append(f"| refine-poses mode {mode} ({r['rounds']} rounds, {'converged' if r['converged'] else 'not converged'}, "
+        state = "converged" if r["converged"] else "not converged"
+        lines.append(f"| refine-poses mode {mode}, {r['workers']} worker(s) ({r['rounds']} rounds, {state}, "
                      f"lifting included) | {r['s']:.1f} | {r['s_per_image']:.3f} |")
     write_report(args.json, args.md, report, "\n".join(lines) + "\n")
     return 0

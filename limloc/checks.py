@@ -25,6 +25,8 @@ READ_CLOUD = ("info", "validate", "build-map", "evaluate", "refine-poses", "view
 READ_DEPTH = ("validate", "build-map", "evaluate")
 # The commands that open a map directory.
 MAP_COMMANDS = ("localize", "qa", "view")
+# The commands that read a limloc qa output (``view --qa``).
+QA_COMMANDS = ("view",)
 
 
 @dataclass(frozen=True)
@@ -122,8 +124,28 @@ MAP_CHECKS: tuple[Check, ...] = (
        "the map and the dataset do not belong together"),
 )
 
-BY_ID = {c.id: c for c in CHECKS + MAP_CHECKS}
-assert len(BY_ID) == len(CHECKS) + len(MAP_CHECKS), "check ids must be unique"
+
+def _q(id, input, fault, message) -> Check:
+    return Check(id, input, fault, message, QA_COMMANDS)
+
+
+# A limloc qa output (limloc.qa.read_qa: qa.json and residuals.npz, and the map it must belong to).
+QA_CHECKS: tuple[Check, ...] = (
+    _q("qa-missing", "QA directory", "missing", "QA directory not found"),
+    _q("qa-json-missing", "qa.json", "missing", "qa.json: file not found"),
+    _q("qa-json-malformed", "qa.json", "malformed", "qa.json: malformed JSON"),
+    _q("qa-json-not-a-report", "qa.json", "no per-image scores", "not a limloc qa report"),
+    _q("qa-json-score", "qa.json", "a consistency_px that is not a number", "has no valid consistency_px"),
+    _q("qa-other-map", "qa.json + map", "an image of the map not scored", "the QA and the map do not belong together"),
+    _q("qa-residuals-missing", "residuals.npz", "missing", "residual arrows not found"),
+    _q("qa-residuals-truncated", "residuals.npz", "truncated", "unreadable residual arrows"),
+    _q("qa-residuals-offsets", "residuals.npz", "offsets that do not fit the arrays", "inconsistent residual arrows"),
+    _q("qa-residuals-nan", "residuals.npz", "a NaN arrow", "NaN or infinite"),
+    _q("qa-residuals-unscored", "residuals.npz", "arrows of an image qa.json does not score", "does not score"),
+)
+
+BY_ID = {c.id: c for c in CHECKS + MAP_CHECKS + QA_CHECKS}
+assert len(BY_ID) == len(CHECKS) + len(MAP_CHECKS) + len(QA_CHECKS), "check ids must be unique"
 
 
 def pairs(table: tuple[Check, ...] = CHECKS) -> list[tuple[Check, str]]:
@@ -143,9 +165,10 @@ def markdown_table(table: tuple[Check, ...] = CHECKS, commands: tuple[str, ...] 
 
 
 def markdown_tables() -> str:
-    """Both tables, as docs/input-checks.md shows them."""
+    """The three tables, as docs/input-checks.md shows them."""
     return (f"### Datasets ({len(pairs(CHECKS))} pairs)\n\n{markdown_table(CHECKS)}\n"
-            f"### Maps ({len(pairs(MAP_CHECKS))} pairs)\n\n{markdown_table(MAP_CHECKS, MAP_COMMANDS)}")
+            f"### Maps ({len(pairs(MAP_CHECKS))} pairs)\n\n{markdown_table(MAP_CHECKS, MAP_COMMANDS)}\n"
+            f"### QA outputs ({len(pairs(QA_CHECKS))} pairs)\n\n{markdown_table(QA_CHECKS, QA_COMMANDS)}")
 
 
 if __name__ == "__main__":

@@ -15,7 +15,8 @@ None of it changes the map: :mod:`limloc.build` merges the results in reference 
   cloud, the image's camera, pose and file contents; a resumed build reuses the matching ones.
 
 A runner yields ``(i, (ImageResult, ReferenceStages or None))`` in index order; the stages come
-back (without their frustum columns and shelled points) only when a hook wants them.
+back (without their frustum columns and shelled points) only when a hook wants them. ``run`` takes
+the images' features when they are already extracted (pose refinement's re-lifts).
 """
 
 from __future__ import annotations
@@ -198,7 +199,7 @@ def _init_worker(cloud_npy: str, config: BuildConfig, with_gt: bool, spacing: fl
                    keep_stages=keep_stages, index_dir=index_dir)
 
 
-def _local_task(view):
+def _local_task(view, features: Features | None = None):
     w = _WORKER
     if w.get("index_dir"):
         # The parent's index, written while this worker started (before any task was sent).
@@ -207,14 +208,16 @@ def _local_task(view):
 
         remember_index(w["xyz"], load_index(w.pop("index_dir")))
     # keep_shelled=False: _pack drops the shelled points anyway.
-    return _pack(run_reference(view, w["xyz"], w["config"], w["with_gt"], w["spacing"], keep_shelled=False),
-                 w["keep_stages"])
+    return _pack(run_reference(view, w["xyz"], w["config"], w["with_gt"], w["spacing"], keep_shelled=False,
+                               features=features), w["keep_stages"])
 
 
-def _dask_task(view, xyz, config: BuildConfig, with_gt: bool, spacing: float | None, keep_stages: bool):
+def _dask_task(view, xyz, config: BuildConfig, with_gt: bool, spacing: float | None, keep_stages: bool,
+               features: Features | None = None):
     # xyz is the worker's copy of the broadcast cloud: the same object for every task on that
     # worker, so limloc.visibility's per-array index cache builds the index once per worker.
-    return _pack(run_reference(view, xyz, config, with_gt, spacing, keep_shelled=False), keep_stages)
+    return _pack(run_reference(view, xyz, config, with_gt, spacing, keep_shelled=False, features=features),
+                 keep_stages)
 
 
 def _in_order(n: int, submit, wait_first, window: int, on_done):
@@ -260,9 +263,10 @@ class _Sequential:
         self.args = (xyz, config, with_gt, spacing)
         self.keep_stages = keep_stages
 
-    def run(self, views, on_done):
+    def run(self, views, on_done, features=None):
         for i, view in enumerate(views):
-            st = run_reference(view, *self.args, keep_shelled=self.keep_stages)
+            st = run_reference(view, *self.args, keep_shelled=self.keep_stages,
+                               features=None if features is None else features[i])
             out = (st.result(), st if self.keep_stages else None)
             on_done(i, out)
             yield i, out
@@ -306,10 +310,11 @@ class _LocalPool:
             self.close()
             raise
 
-    def run(self, views, on_done):
+    def run(self, views, on_done, features=None):
         from concurrent.futures import FIRST_COMPLETED, wait
 
-        yield from _in_order(len(views), lambda i: self.pool.submit(_local_task, views[i]),
+        yield from _in_order(len(views), lambda i: self.pool.submit(_local_task, views[i],
+                                                                    None if features is None else features[i]),
                              lambda fs: wait(fs, return_when=FIRST_COMPLETED).done,
                              WINDOW_PER_WORKER * self.workers, on_done)
 
@@ -350,11 +355,12 @@ class _DaskPool:
         self.args = (config, with_gt, spacing, keep_stages)
         self.futures: list = []
 
-    def run(self, views, on_done):
+    def run(self, views, on_done, features=None):
         from distributed import wait
 
         def submit(i):
-            fut = self.client.submit(_dask_task, views[i], self.cloud, *self.args, pure=False,
+            fut = self.client.submit(_dask_task, views[i], self.cloud, *self.args,
+                                     None if features is None else features[i], pure=False,
                                      key=f"limloc-build-{i}-{uuid.uuid4().hex}")
             self.futures.append(fut)
             return fut

@@ -1,26 +1,28 @@
 """Reference pose repair against the cloud: each reference is re-localized on its neighbours' lifted points.
 
 Every reference image is lifted with the build's own per-image stage
-(:func:`limloc.stages.run_reference`). Then, in rounds: each image's keypoints are
-matched with its pose neighbours' (the map's matcher); the neighbours' lifted points give 2D-3D
-correspondences for it, and pycolmap's PnP RANSAC with its robust pose-only refinement
-(:func:`limloc.localize.estimate_pose`) gives its new pose. The image's own lifted points are not
-used, so the estimate does not depend on where its pose started. Images that moved more than the
-tolerance are lifted again with their new pose, and the rounds repeat until no pose moves more than
-the tolerance. An image whose PnP fails keeps its pose, with the reason recorded; so does one
-whose refined pose fits its neighbours' final points worse than its start pose (``reverted``).
-Each image's fit is the lower median over its neighbours of their matches' median reprojection
-residual (:func:`neighbour_score`), reported before and after (``score_start_px``, ``score_px``).
+(:func:`limloc.stages.run_reference`, through the build's runners: :class:`Lifter`). Then, in
+rounds: each image's keypoints are matched with its pose neighbours' (the map's matcher); the
+neighbours' lifted points give 2D-3D correspondences for it, and pycolmap's PnP RANSAC with its
+robust pose-only refinement (:func:`limloc.localize.estimate_pose`) gives its new pose. The image's
+own lifted points are not used, so the estimate does not depend on where its pose started. Images
+that moved more than the tolerance are lifted again with their new pose, and the rounds repeat
+until no pose moves more than the tolerance. An image whose PnP fails keeps its pose, with the
+reason recorded; so does one whose refined pose fits its neighbours' final points worse than its
+start pose (``reverted``). Each image's fit is the lower median over its neighbours of their
+matches' median reprojection residual (:func:`neighbour_score`), reported before and after
+(``score_start_px``, ``score_px``).
 
 ``mode="offset"`` (:func:`refine_offsets`) models a rig calibration error instead of independent
 pose errors: the poses are a sensor's (a depth camera's, a LiDAR's) and every image of one camera is
-off by the same camera-from-sensor transform O, ``cam_from_world = O @ start``. Each round pools the
-correspondences of up to ``offset_images`` of the camera's images, each moved into its image's start
-frame (``start.transform(X)``), into one PnP for O (one camera's images share its intrinsics, so the
-pooled problem is an ordinary absolute pose). The neighbours' lifted points move with O, so the
-plain iteration O <- PnP(O) closes only part of the gap per round (about 40 % on the demo scene);
-an Anderson step over the last two rounds' offsets extrapolates to the fixed point, and the
-iteration stops when the PnP moves the offset less than the tolerance.
+off by the same camera-from-sensor transform O, ``cam_from_world = O @ start``. Up to
+``offset_images`` of the camera's images are lifted; with every image off the same way, the
+neighbours' lifted points move with O, so PnP on them held fixed closes only about half of the gap
+per round and settles centimetres from the truth. Instead each neighbour's point slides along the
+neighbour's ray, moved by O, on the cloud's plane around it (:func:`sliding_residuals`), and O is
+scipy's robust least-squares fit of those points' reprojections onto the matching keypoints
+(:func:`offset_least_squares`); the images are lifted again with the new O, and the rounds stop
+when O moves less than the tolerance.
 """
 
 from __future__ import annotations
@@ -111,18 +113,64 @@ class Refinement:
     offsets: list[dict] = field(default_factory=list)
 
 
-def lift_image(view, xyz: np.ndarray, build_config, spacing, features: Features | None = None,
-               normals: bool = False) -> Lifted:
-    """The build's per-image stage at the view's pose -> Lifted (features kept for re-lifts)."""
-    from .stages import run_reference
+def lifted_from(result, stages, xyz: np.ndarray) -> Lifted:
+    """Lifted from the build's per-image result (and its stages, for the surface normals)."""
+    pts = np.full((len(result.point_idx), 3), np.nan)
+    hit = result.point_idx >= 0
+    pts[hit] = result.points(xyz)
+    normals = surface_normals(result.features.keypoints, stages.vimg, xyz) if stages is not None else None
+    return Lifted(result.features, pts, normals)
 
-    st = run_reference(view, xyz, build_config, with_ground_truth=False, spacing=spacing, keep_shelled=False,
-                       features=features)
-    r = st.result()
-    pts = np.full((len(r.point_idx), 3), np.nan)
-    hit = r.point_idx >= 0
-    pts[hit] = r.points(xyz)
-    return Lifted(r.features, pts, surface_normals(r.features.keypoints, st.vimg, xyz) if normals else None)
+
+class Lifter:
+    """Lifts reference images with the build's stage runner, through the build's own runners
+    (:func:`limloc.executors.make_runner`): in this process, or on ``workers`` local processes
+    started once for the whole refinement. ``normals``: with the surface normals ("offset" mode).
+    Use as a context manager."""
+
+    def __init__(self, xyz: np.ndarray, build_config, spacing, workers: int = 1, normals: bool = False):
+        import tempfile
+
+        self.xyz, self.config, self.spacing, self.normals = xyz, build_config, spacing, normals
+        self.workers = max(1, int(workers))
+        self._scratch = tempfile.TemporaryDirectory(prefix="limloc-refine-") if self.workers > 1 else None
+        self._runner = None
+
+    def __enter__(self) -> "Lifter":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def close(self) -> None:
+        if self._runner is not None:
+            self._runner.close()
+            self._runner = None
+        if self._scratch is not None:
+            self._scratch.cleanup()
+            self._scratch = None
+
+    def __call__(self, views, features: dict[str, Features] | None = None, progress: bool = False
+                 ) -> dict[str, Lifted]:
+        """{name: Lifted} of the views at their poses (features: already extracted, by name)."""
+        from pathlib import Path
+
+        from .executors import make_runner
+
+        views = list(views)
+        if not views:
+            return {}
+        if self._runner is None:
+            scratch = Path(self._scratch.name) if self._scratch is not None else None
+            self._runner = make_runner(self.workers, None, max(len(views), self.workers),
+                                       (self.xyz, self.config, False, self.spacing, self.normals), scratch)
+        feats = None if features is None else [features[v.name] for v in views]
+        it = self._runner.run(views, lambda i, r: None, feats)
+        if progress:
+            from tqdm import tqdm
+
+            it = tqdm(it, total=len(views), desc="lift", unit="img")
+        return {views[i].name: lifted_from(r, st, self.xyz) for i, (r, st) in it}
 
 
 def surface_normals(keypoints: np.ndarray, vimg, xyz: np.ndarray, radius_px: float = 3.0) -> np.ndarray:
@@ -255,7 +303,7 @@ def localize_on_neighbours(kp: np.ndarray, pts: np.ndarray, src: np.ndarray, n_n
 
 
 def refine_poses(views, xyz: np.ndarray, build_config, config: RefineConfig = RefineConfig(),
-                 spacing: float | None = None, progress: bool = False, log=None) -> Refinement:
+                 spacing: float | None = None, progress: bool = False, log=None, workers: int = 1) -> Refinement:
     """Re-localize every reference on its neighbours' lifted points, re-lift, repeat until converged.
 
     Args:
@@ -264,6 +312,7 @@ def refine_poses(views, xyz: np.ndarray, build_config, config: RefineConfig = Re
         build_config: limloc.build.BuildConfig for lifting (and its features and matcher).
         spacing: the cloud spacing for splatting (limloc.build.resolve_spacing), estimated when None.
         log: optional callable(str) for one line per round.
+        workers: local processes that lift the images (the build's runner; the same result).
     """
     from .stages import resolve_spacing
 
@@ -273,12 +322,19 @@ def refine_poses(views, xyz: np.ndarray, build_config, config: RefineConfig = Re
         raise LimlocError(f"pose refinement needs at least two reference images, got {len(views)}")
     if spacing is None:
         spacing = resolve_spacing(xyz, build_config.virtual_image)
-    if config.mode == "offset":
-        return refine_offsets(views, xyz, build_config, config, spacing, progress, log, t0)
+    with Lifter(xyz, build_config, spacing, workers, normals=config.mode == "offset") as lift:
+        if config.mode == "offset":
+            return refine_offsets(views, build_config, config, lift, progress, log, t0)
+        return _refine_each(views, build_config, config, lift, progress, log, t0)
+
+
+def _refine_each(views, build_config, config: RefineConfig, lift: Lifter, progress: bool, log, t0: float
+                 ) -> Refinement:
+    """``mode="poses"`` of :func:`refine_poses`."""
     by_name = {v.name: v for v in views}
     start = {v.name: v.pose for v in views}
     poses = dict(start)
-    lifted = _lift_all(views, xyz, build_config, spacing, progress)
+    lifted = lift(views, progress=progress)
     matches = _pair_matcher(lifted, config, build_config)
     pnp = _pnp_config(config)
     failed: dict[str, str] = {}
@@ -308,9 +364,8 @@ def refine_poses(views, xyz: np.ndarray, build_config, config: RefineConfig = Re
         if not moving:
             converged = True
             break
-        for n in moving:
-            lifted[n] = lift_image(replace(by_name[n], pose=poses[n]), xyz, build_config, spacing,
-                                   lifted[n].features)
+        lifted.update(lift([replace(by_name[n], pose=poses[n]) for n in moving],
+                           {n: lifted[n].features for n in moving}))
     # The final poses against the final points: a pose that fits its neighbours worse than the one
     # it started from (an image the rounds dragged along with wrong neighbours) goes back.
     scores, reverted = {}, []
@@ -332,16 +387,6 @@ def refine_poses(views, xyz: np.ndarray, build_config, config: RefineConfig = Re
     if log is not None and reverted:
         log(f"{len(reverted)} poses fit their neighbours worse than at the start and keep their start pose")
     return Refinement(poses, moved, failed, rounds, history, converged, time.perf_counter() - t0, inliers)
-
-
-def _lift_all(views, xyz, build_config, spacing, progress, features=None, normals=False) -> dict[str, Lifted]:
-    it = views
-    if progress:
-        from tqdm import tqdm
-
-        it = tqdm(views, desc="lift", unit="img")
-    return {v.name: lift_image(v, xyz, build_config, spacing, None if features is None else features[v.name],
-                               normals) for v in it}
 
 
 def _pair_matcher(lifted: dict[str, Lifted], config: RefineConfig, build_config):
@@ -431,7 +476,7 @@ def offset_least_squares(c: dict, R_s: np.ndarray, t_s: np.ndarray, camera, offs
     return new, int((r <= config.ransac_px).sum())
 
 
-def refine_offsets(views, xyz: np.ndarray, build_config, config: RefineConfig, spacing, progress: bool = False,
+def refine_offsets(views, build_config, config: RefineConfig, lift: Lifter, progress: bool = False,
                    log=None, t0: float | None = None) -> Refinement:
     """``mode="offset"`` of :func:`refine_poses`: one camera-from-sensor offset per camera."""
     t0 = time.perf_counter() if t0 is None else t0
@@ -444,7 +489,7 @@ def refine_offsets(views, xyz: np.ndarray, build_config, config: RefineConfig, s
         cam = by_name[group[0]].camera
         pick = np.unique(np.linspace(0, len(group) - 1, min(len(group), config.offset_images)).round().astype(int))
         sample = [group[i] for i in pick]
-        lifted = _lift_all([by_name[n] for n in sample], xyz, build_config, spacing, progress, normals=True)
+        lifted = lift([by_name[n] for n in sample], progress=progress)
         matches = _pair_matcher(lifted, config, build_config)
         near = {n: neighbours(n, {m: start[m] for m in sample}, config.neighbors, config.max_angle_deg)
                 for n in sample}
@@ -480,8 +525,7 @@ def refine_offsets(views, xyz: np.ndarray, build_config, config: RefineConfig, s
             if dt <= config.tol_m and dr <= config.tol_deg:
                 converged = True
                 break
-            lifted.update(_lift_all([replace(by_name[n], pose=offset @ start[n]) for n in sample], xyz,
-                                    build_config, spacing, False, features, normals=True))
+            lifted.update(lift([replace(by_name[n], pose=offset @ start[n]) for n in sample], features))
         if count < config.min_inliers:
             reason = f"camera offset: {count} correspondences fit (< {config.min_inliers})"
             failed.update({n: reason for n in group})

@@ -443,6 +443,73 @@ def test_every_map_check_has_its_bad_input():
     assert set(CORRUPT_MAP) == {c.id for c in checks.MAP_CHECKS}
 
 
+def _qa_json(q: Path, edit) -> None:
+    d = json.loads((q / "qa.json").read_text())
+    edit(d)
+    (q / "qa.json").write_text(json.dumps(d))
+
+
+def _drop_scored(d: dict) -> None:
+    n = d["worst"].pop()
+    del d["images"][n]
+
+
+def _residuals(q: Path, edit) -> None:
+    with np.load(q / "residuals.npz") as z:
+        arrays = {k: z[k].copy() for k in z.files}
+    edit(arrays)
+    np.savez(q / "residuals.npz", **arrays)
+
+
+def _nan_arrow(a: dict) -> None:
+    a["keypoints"] = np.vstack([a["keypoints"], [[np.nan, 1.0]]]).astype(np.float32)
+    a["vectors"] = np.vstack([a["vectors"], [[0.0, 0.0]]]).astype(np.float32)
+    a["offsets"][-1] += 1
+
+
+def _unscored_arrows(a: dict) -> None:
+    a["names"] = np.append(a["names"], "not-a-reference.jpg")
+    a["offsets"] = np.append(a["offsets"], a["offsets"][-1])
+
+
+CORRUPT_QA = {
+    "qa-missing": lambda q: shutil.rmtree(q),
+    "qa-json-missing": lambda q: (q / "qa.json").unlink(),
+    "qa-json-malformed": lambda q: _truncate(q / "qa.json"),
+    "qa-json-not-a-report": lambda q: _qa_json(q, lambda d: d.pop("images")),
+    "qa-json-score": lambda q: _qa_json(q, lambda d: [e.update(consistency_px="1 px") for e in d["images"].values()]),
+    "qa-other-map": lambda q: _qa_json(q, _drop_scored),
+    "qa-residuals-missing": lambda q: (q / "residuals.npz").unlink(),
+    "qa-residuals-truncated": lambda q: _truncate(q / "residuals.npz"),
+    "qa-residuals-offsets": lambda q: _residuals(q, lambda a: a.update(offsets=a["offsets"][::-1].copy())),
+    "qa-residuals-nan": lambda q: _residuals(q, _nan_arrow),
+    "qa-residuals-unscored": lambda q: _residuals(q, _unscored_arrows),
+}
+
+
+def test_every_qa_check_has_a_case():
+    assert set(CORRUPT_QA) == {c.id for c in checks.QA_CHECKS}
+
+
+@pytest.fixture(scope="module")
+def pristine_qa(pristine, pristine_map, tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("tinyqa") / "qa"
+    assert main(["qa", str(pristine_map), str(pristine), str(out), "--quiet"]) == 0
+    return out
+
+
+@pytest.mark.parametrize("check, command", [pytest.param(c, cmd, id=f"{cmd}-{c.id}")
+                                            for c, cmd in checks.pairs(checks.QA_CHECKS)])
+def test_corrupt_qa(check, command, pristine, pristine_map, pristine_qa, tmp_path, capfd):
+    q = Path(shutil.copytree(pristine_qa, tmp_path / "qa"))
+    CORRUPT_QA[check.id](q)
+    work = tmp_path / "work"
+    work.mkdir()
+    argv = ["view", str(pristine), "--map", str(pristine_map), "--qa", str(q), "--port", str(free_port()),
+            "--cache-dir", str(work / "cache")]
+    assert_fails_cleanly(argv, capfd, work / "none", check.message, run=run_bounded)
+
+
 def map_argv(command: str, m: Path, ds: Path, work: Path) -> tuple[list[str], Path]:
     out = work / ("loc" if command == "localize" else "qa" if command == "qa" else "none")
     return {

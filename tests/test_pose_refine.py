@@ -34,7 +34,7 @@ def runs(demo_dataset, tmp_path_factory):
     ds = write_perturbed_dataset(demo_dataset, root / "ds", PERTURBED)
     r = cli("build-map", ds, root / "map", "--quiet", "--refine-poses")
     assert r.returncode == 0, r.stderr
-    r2 = cli("refine-poses", demo_dataset, root / "exact", "--quiet")
+    r2 = cli("refine-poses", demo_dataset, root / "exact", "--quiet", "--workers", "2")
     assert r2.returncode == 0, r2.stderr
     return root, r2.stdout
 
@@ -113,7 +113,7 @@ def test_a_shared_camera_offset_comes_back_as_one_offset(demo_dataset, tmp_path)
     from limloc.synthetic import write_offset_dataset
 
     ds, error = write_offset_dataset(demo_dataset, tmp_path / "ds", 0.03, 1.0, seed=3)
-    r = cli("refine-poses", ds, tmp_path / "out", "--quiet", "--shared-offset")
+    r = cli("refine-poses", ds, tmp_path / "out", "--quiet", "--shared-offset", "--workers", "2")
     assert r.returncode == 0, r.stderr
     assert "camera-from-sensor offset" in r.stdout
     report = json.loads((tmp_path / "out" / "pose_refinement.json").read_text())
@@ -139,3 +139,32 @@ def test_refine_config_checks():
         RefineConfig(mode="rig")
     with pytest.raises(LimlocError, match="offset_images must be >= 2"):
         RefineConfig(offset_images=1)
+
+
+def test_lifts_on_worker_processes_equal_the_sequential_ones(demo_dataset):
+    """refine-poses --workers N lifts through the build's process pool: the same points and normals."""
+    from limloc.pose_refine import Lifter
+    from limloc.stages import BuildConfig, resolve_spacing
+
+    ds = load_dataset(demo_dataset)
+    views = list(ds.references)[:3]
+    spacing = resolve_spacing(ds.cloud.xyz, BuildConfig().virtual_image)
+    with Lifter(ds.cloud.xyz, BuildConfig(), spacing, 1, normals=True) as one, \
+            Lifter(ds.cloud.xyz, BuildConfig(), spacing, 2, normals=True) as two:
+        a, b = one(views), two(views)
+        # A re-lift with the features already extracted, at a moved pose.
+        from dataclasses import replace
+
+        from limloc.synthetic import perturb_pose
+
+        moved = [replace(views[0], pose=perturb_pose(views[0].pose, 0.01, 0.3))]
+        feats = {views[0].name: a[views[0].name].features}
+        a2, b2 = one(moved, feats), two(moved, feats)
+    for x, y in ((a, b), (a2, b2)):
+        assert list(x) == list(y)
+        for n in x:
+            np.testing.assert_array_equal(x[n].features.keypoints, y[n].features.keypoints)
+            np.testing.assert_array_equal(x[n].xyz, y[n].xyz)
+            np.testing.assert_array_equal(x[n].normals, y[n].normals)
+    assert np.isfinite(a[views[0].name].normals).all(axis=1).mean() > 0.5
+    assert not np.array_equal(a2[views[0].name].xyz, a[views[0].name].xyz, equal_nan=True)

@@ -145,7 +145,8 @@ def run(args) -> int:
             refs = [v for v in dataset.references if names is None or v.name in set(names)]
             log = None if args.quiet else (lambda m: print(m, file=sys.stderr, flush=True))
             ref = refine_poses(refs, dataset.cloud.xyz, config, refine_config_from_args(args, "refine-"),
-                               progress=not args.quiet, log=log)
+                               progress=not args.quiet, log=log,
+                               workers=args.workers if args.executor == "local" else 1)
             dataset = replace(dataset, references=tuple(replace(v, pose=ref.poses.get(v.name, v.pose))
                                                         for v in dataset.references))
             extra["pose_refinement"] = refinement_report(ref)

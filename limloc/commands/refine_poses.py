@@ -44,6 +44,8 @@ def register(sub) -> None:
     p.add_argument("out", help="dataset directory to write")
     add_refine_arguments(p)
     p.add_argument("--features", default=None, help="local features for matching (default: build-map's)")
+    p.add_argument("--workers", type=int, default=1,
+                   help="local processes that lift the images (default 1; the same result with any number)")
     p.add_argument("--overwrite", action="store_true", help="replace OUT if it exists")
     p.add_argument("--quiet", action="store_true", help="no progress")
     p.set_defaults(func=run, writes=("out",))
@@ -70,7 +72,12 @@ def run(args) -> int:
         raise LimlocError(f"{out}: output exists (pass --overwrite to replace it)")
     ds = load_dataset(args.dataset)
     log = None if args.quiet else (lambda m: print(m, file=sys.stderr, flush=True))
-    ref = refine_poses(ds.references, ds.cloud.xyz, build, config, progress=not args.quiet, log=log)
+    if args.workers < 1:
+        from ..errors import LimlocError
+
+        raise LimlocError(f"--workers must be >= 1, got {args.workers}")
+    ref = refine_poses(ds.references, ds.cloud.xyz, build, config, progress=not args.quiet, log=log,
+                       workers=args.workers)
     report = refinement_report(ref)
     write_with_reference_poses(ds.root, out, ref.poses, {"pose_refinement.json": json.dumps(report, indent=1)},
                                overwrite=args.overwrite)
