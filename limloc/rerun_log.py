@@ -17,7 +17,7 @@ Entity tree (rerun's structure-from-motion layout; children of a camera live in 
     world/queries/<name>/gt[/image]       Transform3D + Pinhole (+ image when no estimate)
     world/queries/<name>/inliers          Points3D, world frame
     world/refs/<name>/image/residuals     Arrows2D, limloc qa: keypoint -> neighbours' lifted points
-    metrics/image/{lift_ratio,visible_points,seconds}   Scalars on timeline ``image``
+    metrics/image/{lift_ratio,visible_points,seconds,depth_edge_risk}   Scalars on timeline ``image``
     metrics/image/{consistency_px,consistency_m}        Scalars on timeline ``image`` (limloc qa)
     metrics/query/{error_t,error_r,inliers}             Scalars on timeline ``query``
 
@@ -316,6 +316,8 @@ class RerunLogger:
         self.rec.log("metrics/image/lift_ratio", rr.Scalars(result.lift_ratio))
         self.rec.log("metrics/image/visible_points", rr.Scalars(result.visible_points))
         self.rec.log("metrics/image/seconds", rr.Scalars(result.seconds))
+        if result.edge_risk is not None and result.lifted:
+            self.rec.log("metrics/image/depth_edge_risk", rr.Scalars(result.edge_risk_count / result.lifted))
 
     def _log_camera(self, name: str, cam: Camera, pose: Pose) -> str:
         """A reference's pose and intrinsics, static (every frustum shows at any time cursor). Returns its entity."""

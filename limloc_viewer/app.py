@@ -214,6 +214,10 @@ class Drawn:
     last_sync_s: float = 0.0
 
 
+# Counters that are shares (shown in per cent).
+PERCENT_COUNTERS = ("lift ratio", "visibility precision", "visibility recall", "depth-edge risk")
+
+
 def _fmt_pct(x: float | None) -> str:
     return "n/a" if x is None else f"{100 * x:.1f} %"
 
@@ -222,7 +226,7 @@ def _fmt(label: str, v) -> str:
     """A counter as the panel writes it."""
     if v is None:
         return "n/a"
-    if label in ("lift ratio", "visibility precision", "visibility recall"):
+    if label in PERCENT_COUNTERS:
         return _fmt_pct(v)
     if label == "lift error median":
         return f"{100 * v:.2f} cm"
@@ -237,7 +241,7 @@ def _delta(label: str, diffs: dict) -> str:
     if a is None or b is None:
         return f" (map: {_fmt(label, b)})"
     d = a - b
-    if label in ("lift ratio", "visibility precision", "visibility recall"):
+    if label in PERCENT_COUNTERS:
         return f" ({d:+.2f})"
     if label == "lift error median":
         return f" ({100 * d:+.2f} cm)"

@@ -59,6 +59,7 @@ COUNTERS = (
     ("visibility precision", ("visibility", "precision")),
     ("visibility recall", ("visibility", "recall")),
     ("lift error median", ("lift_error_m", "median")),
+    ("depth-edge risk", ("depth_edge_risk", "ratio")),
 )
 
 
@@ -226,6 +227,7 @@ SORT_KEYS = {
     "visibility precision": (("visibility", "precision"), False),
     "visibility recall": (("visibility", "recall"), False),
     "lift error median": (("lift_error_m", "median"), True),
+    "depth-edge risk": (("depth_edge_risk", "ratio"), True),
     "name": (None, False),
 }
 
@@ -250,14 +252,16 @@ def reference_table_md(images: dict, order: list[str], rows: int = 12) -> str:
     def pct(x):
         return "–" if x is None else f"{100 * x:.1f}"
 
-    lines = ["| reference | lift % | visible | prec. % | recall % | lift err cm |", "|---|---|---|---|---|---|"]
+    lines = ["| reference | lift % | visible | prec. % | recall % | lift err cm | edge risk % |",
+             "|---|---|---|---|---|---|---|"]
     for n in order[:rows]:
         e = images[n]
         err = counter_value(e, ("lift_error_m", "median"))
         lines.append(f"| {n} | {pct(e.get('lift_ratio'))} | {e.get('visible_points', 0):,} | "
                      f"{pct(counter_value(e, ('visibility', 'precision')))} | "
                      f"{pct(counter_value(e, ('visibility', 'recall')))} | "
-                     f"{'–' if err is None else f'{100 * err:.2f}'} |")
+                     f"{'–' if err is None else f'{100 * err:.2f}'} | "
+                     f"{pct(counter_value(e, ('depth_edge_risk', 'ratio')))} |")
     if len(order) > rows:
         lines.append(f"\n{len(order) - rows} more: the Reference dropdown lists all in this order")
     return "\n".join(lines)

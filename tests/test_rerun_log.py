@@ -147,6 +147,9 @@ def test_image_timeline_scalars(logged):
     vp = data["/metrics/image/visible_points"]["Scalars:scalars"]
     assert [int(v[0]) for v in vp] == [r.visible_points for _, r, _ in refs]
     assert len(data["/metrics/image/seconds"]["Scalars:scalars"]) == N_REFS
+    # The build's depth-edge risk, as stats.json has it (count over lifted).
+    risk = [v[0] for v in data["/metrics/image/depth_edge_risk"]["Scalars:scalars"]]
+    np.testing.assert_allclose(risk, [r.edge_risk.sum() / r.lifted for _, r, _ in refs])
 
 
 def test_queries(logged):

@@ -95,6 +95,7 @@ def test_panel_counters_are_the_maps(app, built, pick):
     assert f"- frustum points: **{e['frustum_points']:,}**\n" in text
     for key, n in e["fates"].items():
         assert f"fate {key}: **{n:,}**" in text
+    assert f"- depth-edge risk: **{100 * e['depth_edge_risk']['ratio']:.1f} %**" in text
 
 
 def test_edit_shows_changes_then_reset(app, built):
@@ -179,6 +180,11 @@ def test_reference_table_is_worst_first(app, built):
     app.gui.sort_by.value = "lift error median"
     errs = [images[n]["lift_error_m"]["median"] for n in app.gui.reference.options]
     assert errs == sorted(errs, reverse=True)
+    app.gui.sort_by.value = "depth-edge risk"
+    risks = [images[n]["depth_edge_risk"]["ratio"] for n in app.gui.reference.options]
+    assert risks == sorted(risks, reverse=True) and risks[0] > risks[-1]
+    top = app.gui.reference.options[0]
+    assert f"| {100 * images[top]['depth_edge_risk']['ratio']:.1f} |" in app.gui.table.content
     app.gui.reference.value = app.gui.reference.options[0]  # selecting from the ranked list
     app.sync()
     assert app.state.view.name == app.gui.reference.options[0]
