@@ -53,7 +53,7 @@ class RefineConfig:
     max_rounds: rounds of re-localization and re-lifting.
     mode: "poses" (each reference on its own) or "offset" (one camera-from-sensor transform per
         camera, shared by its images; see the module notes).
-    max_pooled: most correspondences in one camera's pooled PnP ("offset"; evenly picked).
+    max_pooled: most correspondences in one camera's pooled least-squares fit ("offset"; evenly picked).
     offset_images: most images of one camera lifted and localized per round ("offset"; evenly
         picked in dataset order, neighbours among them): the offset is shared, so a sample fixes it.
     """
@@ -214,35 +214,38 @@ def sliding_correspondences(name: str, near: list[str], lifted: dict[str, Lifted
     {"kp": (K, 2) keypoints of ``name``, "src": (K,) index into ``near``, "kp_near": (K, 2) the
     neighbour's keypoints, "xyz": (K, 3) their lifted points, "normal": (K, 3) the surface there}
     over the matches whose neighbour keypoint has a point and a planar surface."""
-    out = {"kp": [np.zeros((0, 2))], "src": [np.zeros(0, np.int64)], "kp_near": [np.zeros((0, 2))],
-           "xyz": [np.zeros((0, 3))], "normal": [np.zeros((0, 3))]}
-    own = lifted[name].features.keypoints
-    for i, n in enumerate(near):
-        m = matches(name, n)
-        x, nrm = lifted[n].xyz[m[:, 1]], lifted[n].normals[m[:, 1]]
-        ok = np.isfinite(x).all(axis=1) & np.isfinite(nrm).all(axis=1)
-        out["kp"].append(own[m[ok, 0]].astype(np.float64))
-        out["src"].append(np.full(int(ok.sum()), i, np.int64))
-        out["kp_near"].append(lifted[n].features.keypoints[m[ok, 1]].astype(np.float64))
-        out["xyz"].append(x[ok])
-        out["normal"].append(nrm[ok])
-    return {k: np.concatenate(v) for k, v in out.items()}
+    return _matched(name, near, lifted, matches, sliding=True)
 
 
 def correspondences(name: str, near: list[str], lifted: dict[str, Lifted], matches
                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(K, 2) keypoints of ``name``, (K, 3) the lifted points of the neighbour keypoints they match,
     (K,) index into ``near`` of the neighbour each comes from."""
-    kp, pts, src = [np.zeros((0, 2))], [np.zeros((0, 3))], [np.zeros(0, np.int64)]
+    c = _matched(name, near, lifted, matches, sliding=False)
+    return c["kp"], c["xyz"], c["src"]
+
+
+def _matched(name: str, near: list[str], lifted: dict[str, Lifted], matches, sliding: bool) -> dict:
+    """The matches of ``name`` with each neighbour whose neighbour keypoint was lifted (and, when
+    ``sliding``, has a surface normal), as arrays over all neighbours."""
+    keys = ("kp", "src", "xyz") + (("kp_near", "normal") if sliding else ())
+    out = {k: [] for k in keys}
     own = lifted[name].features.keypoints
     for i, n in enumerate(near):
         m = matches(name, n)
         x = lifted[n].xyz[m[:, 1]]
         ok = np.isfinite(x).all(axis=1)
-        kp.append(own[m[ok, 0]].astype(np.float64))
-        pts.append(x[ok])
-        src.append(np.full(int(ok.sum()), i, np.int64))
-    return np.concatenate(kp), np.concatenate(pts), np.concatenate(src)
+        if sliding:
+            nrm = lifted[n].normals[m[:, 1]]
+            ok &= np.isfinite(nrm).all(axis=1)
+            out["kp_near"].append(lifted[n].features.keypoints[m[ok, 1]].astype(np.float64))
+            out["normal"].append(nrm[ok])
+        out["kp"].append(own[m[ok, 0]].astype(np.float64))
+        out["src"].append(np.full(int(ok.sum()), i, np.int64))
+        out["xyz"].append(x[ok])
+    empty = {"kp": (0, 2), "src": (0,), "xyz": (0, 3), "kp_near": (0, 2), "normal": (0, 3)}
+    return {k: np.concatenate(v) if v else np.zeros(empty[k], np.int64 if k == "src" else np.float64)
+            for k, v in out.items()}
 
 
 def neighbour_medians(residual: np.ndarray, src: np.ndarray, n_near: int) -> np.ndarray:

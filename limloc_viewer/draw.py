@@ -330,7 +330,7 @@ def residual_overlay(image: np.ndarray, scale: float, keypoints: np.ndarray, vec
     out = image.copy()
     pick = arrow_pick(len(keypoints), QA_ARROWS)
     k, d, r = keypoints[pick], vectors[pick], residual_px[pick]
-    grow = arrow_scale(r)
+    grow = residual_arrow_scale(residual_px)
     p0 = np.round(((k + 0.5) * scale - 0.5) * 4).astype(np.int32)
     p1 = np.round(((k + grow * d + 0.5) * scale - 0.5) * 4).astype(np.int32)
     for a, b, e in zip(p0, p1, r):
