@@ -5,14 +5,16 @@
 
 Each capture (limloc.synthetic_capture: the street scene, a rig of three cameras, a spinning
 LiDAR with per-point times and range noise) is written as kapture, imported (deskewed, voxel
-fusion) and built three times: ``fixed``, the lift's fixed refinement neighbourhood
-(``refine_grow=0``, ``refine_min_spread=0``: what it was); ``grown``, the defaults (neighbourhoods
-that grow past LiDAR rings); ``off-ray``, grown and ``max_off_ray=2`` (an unrefined point more than
-two spacings off its ray leaves the keypoint unlifted). The table reports the cloud (points, the build's spacing estimate, median
-distance of its points to the true surfaces) and, per build, the lift ratio, the share of lifted
-points refined onto a fitted surface, and the error of each lifted keypoint's map point against
-the exact point where its ray meets the scene (ray cast): median, p90, share within 1 mm / 1 cm
-/ 10 cm.
+fusion) and built four times: ``fixed``, one spacing for the cloud and the lift's fixed refinement
+neighbourhood (``spacing_mode="cloud"``, ``refine_grow=0``, ``refine_min_spread=0``: what it
+was); ``grown``, one spacing and neighbourhoods that grow past LiDAR rings; ``local``, the defaults
+(grown, and a spacing per point: discs and neighbourhoods follow the local density);
+``local+off-ray``, the defaults and ``max_off_ray=2`` (an unrefined point more than two of its
+spacings off its ray leaves the keypoint unlifted). The table reports the cloud (points, the
+build's spacing estimate, median distance of its points to the true surfaces) and, per build, the
+90th percentile of the points' spacings, the lift ratio, the share of lifted points refined onto
+a fitted surface, and the error of each lifted keypoint's map point against the exact point where
+its ray meets the scene (ray cast): median, p90, share within 1 mm / 1 cm / 10 cm.
 """
 
 from __future__ import annotations
@@ -53,10 +55,13 @@ CAPTURES = {
 }
 
 
-LIFTS = {
-    "fixed": replace(BuildConfig().lift, refine_grow=0, refine_min_spread=0.0),
-    "grown": BuildConfig().lift,
-    "off-ray": replace(BuildConfig().lift, max_off_ray=2.0),
+_CLOUD = replace(BuildConfig().virtual_image, spacing_mode="cloud")
+BUILDS = {
+    "fixed": replace(BuildConfig(), virtual_image=_CLOUD,
+                     lift=replace(BuildConfig().lift, refine_grow=0, refine_min_spread=0.0)),
+    "grown": replace(BuildConfig(), virtual_image=_CLOUD),
+    "local": BuildConfig(),
+    "local+off-ray": replace(BuildConfig(), lift=replace(BuildConfig().lift, max_off_ray=2.0)),
 }
 
 
@@ -89,9 +94,9 @@ def run_capture(name: str, lidar: SpinningLidar, speed: float, root: Path, worke
     row = {"capture": name, "rings": lidar.rings, "speed_m_s": speed, "range_noise_m": lidar.range_noise,
            "references": len(ds.references), "sweeps": imp["sweeps"], "cloud_points": len(ds.cloud),
            "cloud_to_surface_median_mm": round(float(np.median(cloud_d)) * 1e3, 2), "generate_s": round(gen_s, 1)}
-    for key, lift in LIFTS.items():
+    for key, config in BUILDS.items():
         out = root / name / f"map_{key}"
-        stats = build_map(ds, out, replace(BuildConfig(), lift=lift), progress=False, workers=workers)
+        stats = build_map(ds, out, config, progress=False, workers=workers)
         e = exact_errors(out, scene)
         fates = stats["fates"]
         row["spacing_m"] = round(stats["virtual_image"]["spacing"], 4)
@@ -102,6 +107,8 @@ def run_capture(name: str, lidar: SpinningLidar, speed: float, root: Path, worke
             "error_p90_cm": round(float(np.percentile(e, 90)) * 100, 2),
             "within_1mm_1cm_10cm": [round(float((e < t).mean()) * 100, 1) for t in (0.001, 0.01, 0.1)],
             "build_s": round(stats["totals"]["seconds"], 1),
+            "point_spacing_p90_cm": round(stats["virtual_image"].get("local_spacing", {}).get(
+                "p90_m", stats["virtual_image"]["spacing"]) * 100, 2),
         }
     return row
 
@@ -120,14 +127,15 @@ def main(argv=None) -> int:
             rows.append(run_capture(name, lidar, speed, Path(tmp), args.workers))
             print(rows[-1], file=sys.stderr)
     head = ("| capture | rings | speed m/s | noise | cloud points | spacing | cloud-surface median | build | "
-            "lift ratio | refined | error median / p90 | within 1 mm / 1 cm / 10 cm |")
-    lines = [head, "|" + "---|" * 12]
+            "point spacing p90 | lift ratio | refined | error median / p90 | within 1 mm / 1 cm / 10 cm |")
+    lines = [head, "|" + "---|" * 13]
     for r in rows:
-        for key in LIFTS:
+        for key in BUILDS:
             b = r[key]
             lines.append(f"| {r['capture']} | {r['rings']} | {r['speed_m_s']} | {r['range_noise_m'] * 100:g} cm | "
                          f"{r['cloud_points']:,} | {r['spacing_m'] * 100:.1f} cm | {r['cloud_to_surface_median_mm']} mm | "
-                         f"{key} | {b['lift_ratio'] * 100:.1f} % | {b['refined'] * 100:.1f} % | "
+                         f"{key} | {b['point_spacing_p90_cm']:.1f} cm | {b['lift_ratio'] * 100:.1f} % | "
+                         f"{b['refined'] * 100:.1f} % | "
                          f"{b['error_median_cm']} / {b['error_p90_cm']} cm | "
                          f"{' / '.join(f'{x:g}' for x in b['within_1mm_1cm_10cm'])} % |")
     table = "\n".join(lines) + "\n"

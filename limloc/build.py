@@ -35,7 +35,7 @@ from .features import Features
 from .geometry import local_origin, pose_in_local
 from .lift import REASONS
 from .stages import (GT_TOL, GT_TOL_LOOSE, BuildConfig, ImageResult, image_counters, process_reference_image,
-                     ratio, resolve_config, resolve_spacing, run_reference)
+                     ratio, resolve_config, resolve_spacing, run_reference, spacing_summary)
 
 LIFT_ERROR_THRESHOLDS = (0.01, 0.03, 0.10)
 # Refined points of one cloud point closer than this are one physical point (merge_points).
@@ -197,8 +197,9 @@ def build_map(
         ``fates`` {key: count} over all images,
         ``totals`` {images, keypoints, lifted, lift_ratio, points3D, seconds}, ``lift_reasons``,
         ``timings`` (seconds per step, summed), ``config`` (with ``virtual_image.spacing`` the
-        spacing used), ``virtual_image`` {spacing (metres, None without splatting),
-        spacing_estimated}, ``run`` {executor, workers, reused (images taken from the checkpoint),
+        spacing used), ``virtual_image`` (:func:`limloc.stages.spacing_summary`: spacing in
+        metres, None without splatting, spacing_estimated, spacing_mode, local_spacing), ``run``
+        {executor, workers, reused (images taken from the checkpoint),
         computed}; with reference depth also ``visibility`` {precision, recall, precision_loose,
         recall_loose} and ``lift_error_m`` {count, median,
         p90, frac_below_0.01/0.03/0.10}.
@@ -297,7 +298,7 @@ def _build(dataset, views, out, config, progress, overwrite, workers, executor, 
         colors = cloud.rgb[used] if cloud.rgb is not None else None
         t_write = time.perf_counter()
         stats = summarize(results, len(used), t_write - t0, config)
-        stats["virtual_image"] = {"spacing": spacing, "spacing_estimated": estimated}
+        stats["virtual_image"] = spacing_summary(config.virtual_image, spacing, estimated)
         stats["local_origin"] = origin.tolist()
         stats["run"] = {"executor": executor, "workers": runner.workers if runner is not None else 0,
                         "reused": reused, "computed": len(views) - reused}

@@ -190,11 +190,13 @@ _WORKER: dict = {}
 SINGLE_THREAD_ENV = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
 
 
-def _init_worker(cloud_npy: str, config: BuildConfig, with_gt: bool, spacing: float | None,
+def _init_worker(cloud_npy: str, config: BuildConfig, with_gt: bool, spacing: float | str | None,
                  keep_stages: bool, index_dir: str | None = None) -> None:
     import cv2
 
     cv2.setNumThreads(1)  # OpenCV's own thread pool, for the same reason as SINGLE_THREAD_ENV
+    if isinstance(spacing, str):  # per-point spacing, mapped like the cloud
+        spacing = np.load(spacing, mmap_mode="r")
     _WORKER.update(xyz=np.load(cloud_npy, mmap_mode="r"), config=config, with_gt=with_gt, spacing=spacing,
                    keep_stages=keep_stages, index_dir=index_dir)
 
@@ -290,6 +292,11 @@ class _LocalPool:
         self.npy = scratch / "cloud.npy"
         xyz = np.ascontiguousarray(xyz, np.float64)
         np.save(self.npy, xyz)
+        self.spacing_npy = None
+        if np.ndim(spacing):
+            self.spacing_npy = scratch / "spacing.npy"
+            np.save(self.spacing_npy, np.asarray(spacing))
+            spacing = str(self.spacing_npy)
         # One spatial index for all workers, memory-mapped like the cloud (as compute_visibility
         # would build it lazily in each).
         self.index_dir = scratch / "cloud-index" if len(xyz) >= LAZY_INDEX_MIN_POINTS else None
@@ -326,6 +333,8 @@ class _LocalPool:
             for k in self.env:
                 os.environ.pop(k, None)
             self.npy.unlink(missing_ok=True)
+            if getattr(self, "spacing_npy", None) is not None:
+                self.spacing_npy.unlink(missing_ok=True)
             if self.index_dir is not None:
                 shutil.rmtree(self.index_dir, ignore_errors=True)
 
@@ -352,6 +361,8 @@ class _DaskPool:
         n = len(client.scheduler_info(n_workers=-1).get("workers", {}))
         self.workers = max(n, 1)  # sizes the submission window only
         self.cloud = client.scatter(np.ascontiguousarray(xyz, np.float64), broadcast=True)
+        if np.ndim(spacing):  # per-point spacing: broadcast once like the cloud, not with every task
+            spacing = client.scatter(np.asarray(spacing), broadcast=True)
         self.args = (config, with_gt, spacing, keep_stages)
         self.futures: list = []
 

@@ -12,7 +12,7 @@ Decided in this order (the first that applies):
 3. ``lifted``: lifted; its point is the cloud point as it is.
 4. ``depth-edge``: left unlifted because the depths around it disagree (``LIFT_AMBIGUOUS``).
 5. ``off-ray``: left unlifted because no surface fits its point's neighbourhood and that point
-   lies off the keypoint's ray by more than ``max_off_ray`` spacings (``LIFT_OFF_RAY``).
+   lies off the keypoint's ray by more than ``max_off_ray`` of its spacings (``LIFT_OFF_RAY``).
 6. ``removed-by-visibility``: no visible point within ``max_px``, but a frustum point that the
    visibility step removed projects within ``max_px`` of it: without hidden point removal it
    would have taken that point.

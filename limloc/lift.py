@@ -12,9 +12,12 @@ A cloud point lies up to half a point gap beside the keypoint's ray (about 1 cm 
 to where its ray meets the plane fitted to the chosen point's visible neighbours, when they are
 planar: the lateral error goes, and on exact geometry the point lands on the true surface. Where
 the neighbourhood is not planar (creases, edges, clutter) or the ray grazes it, the cloud point is
-kept as it is; with ``max_off_ray`` set, unless it lies more than that many cloud spacings off the
-keypoint's ray: then the keypoint is left unlifted (``LIFT_OFF_RAY``, :func:`drop_off_ray`), as on a
-sparse cloud such a point is as likely on another surface (measured 4.5-13 cm median error).
+kept as it is; with ``max_off_ray`` set, unless it lies farther off the keypoint's ray than that
+many of its spacings and than the lift's own pixel reach: then the keypoint is left unlifted
+(``LIFT_OFF_RAY``, :func:`drop_off_ray`), as on a sparse cloud such a point is as likely on another
+surface (measured 4.5-13 cm median error). Spacings are per point where the build resolves them so
+(:func:`limloc.virtual_image.local_spacing`): a sparse part of the cloud gets larger neighbourhoods
+and tolerances.
 """
 
 from __future__ import annotations
@@ -27,7 +30,7 @@ import numpy as np
 from scipy import ndimage
 
 from .errors import LimlocError
-from .virtual_image import VirtualImage, pixel_of
+from .virtual_image import VirtualImage, pixel_of, spacing_at
 
 LIFT_DIRECT = 0
 LIFT_NEAREST = 1
@@ -71,10 +74,11 @@ class LiftConfig:
         refined, the same share within 1 mm of the true surface).
     refine_min_spread: smallest ratio of the neighbours' second to first covariance eigenvalue
         that counts as a surface patch rather than a line of points (0: off).
-    max_off_ray: with refinement, a lifted point that was not refined and lies farther than this
-        many cloud spacings from its keypoint's ray leaves the keypoint unlifted (0: off, the
-        default). 2 makes sparse LiDAR lifts more accurate (benchmarks/sparse_lidar.py) but on the
-        7-Scenes import cost a query at (3-10 cm, 1°) for a 2 % lower lift ratio.
+    max_off_ray: with refinement, a lifted point that was not refined and lies farther from its
+        keypoint's ray than this many of its spacings, and than max_px pixels at its depth, leaves
+        the keypoint unlifted (0: off, the default). 2 makes sparse LiDAR lifts more accurate at a
+        higher lift ratio (benchmarks/sparse_lidar.py) but on the 7-Scenes import cost a query at
+        (3-10 cm, 1°) for a 0.5 % lower lift ratio.
     """
 
     max_px: float = 2.5
@@ -327,7 +331,7 @@ def _fit_planes(nbr: np.ndarray, w: np.ndarray):
     return evecs[:, :, 0], centre, count, curvature, spread
 
 
-def robust_planes(nbr: np.ndarray, valid: np.ndarray, p0: np.ndarray, spacing: float, inlier_tol: float):
+def robust_planes(nbr: np.ndarray, valid: np.ndarray, p0: np.ndarray, spacing, inlier_tol: float):
     """The plane through each chosen point that most of its neighbours lie on.
 
     Near a crease a least-squares fit over all neighbours blends the two faces, so candidate
@@ -339,6 +343,7 @@ def robust_planes(nbr: np.ndarray, valid: np.ndarray, p0: np.ndarray, spacing: f
     Args:
         nbr: (K, k, 3) neighbours of each chosen point, nearest first (the point itself first).
         valid: (K, k) bool. p0: (K, 3) the chosen points.
+        spacing: metres, one or (K,) (each chosen point's).
     Returns:
         normal (K, 3), centre (K, 3), count (K,) inliers, curvature (K,) and spread (K,) of the
         inlier fit (:func:`_fit_planes`).
@@ -349,7 +354,8 @@ def robust_planes(nbr: np.ndarray, valid: np.ndarray, p0: np.ndarray, spacing: f
         return normal, centre, count, curvature, spread
     d = np.abs(np.einsum("nki,ni->nk", nbr - centre[:, None], normal))
     rms = np.sqrt((np.where(valid, d, 0.0) ** 2).sum(axis=1) / np.maximum(count, 1))
-    tol = max(inlier_tol * spacing, 2.5 * float(np.median(rms[ok])))
+    tol = np.broadcast_to(np.maximum(inlier_tol * np.asarray(spacing, np.float64), 2.5 * float(np.median(rms[ok]))),
+                          (len(nbr),))
     m = min(PROPOSERS, nbr.shape[1])
     i, j = np.triu_indices(m, 1)
     i, j = i[i > 0], j[i > 0]  # index 0 is the chosen point itself
@@ -360,7 +366,7 @@ def robust_planes(nbr: np.ndarray, valid: np.ndarray, p0: np.ndarray, spacing: f
     usable = valid[:, i] & valid[:, j] & (norm > 1e-12)
     cand = cand / np.where(norm > 0, norm, 1)[..., None]
     dist = np.abs(np.einsum("nci,nki->nck", cand, nbr - p0[:, None]))  # (K, C, k)
-    inl = (dist <= tol) & valid[:, None, :] & usable[..., None]
+    inl = (dist <= tol[:, None, None]) & valid[:, None, :] & usable[..., None]
     score = inl.sum(axis=2) - np.where(usable, 0, 1)  # unusable candidates lose ties
     best = np.argmax(score, axis=1)
     keep = inl[np.arange(len(nbr)), best]
@@ -370,12 +376,12 @@ def robust_planes(nbr: np.ndarray, valid: np.ndarray, p0: np.ndarray, spacing: f
     return normal, centre, count, curvature, spread
 
 
-def _drawn_near(vimg: VirtualImage, kp: np.ndarray, z: np.ndarray, f_radius: float, n_cloud: int) -> np.ndarray:
-    """Sorted cloud indices drawn in the virtual image near the keypoints: within the pixel reach
-    of a 3D radius (f_radius = focal * radius in metres) at the nearest keypoint depth z, so the
-    k-d tree is built over the points a neighbourhood can use rather than the whole image."""
+def _drawn_near(vimg: VirtualImage, kp: np.ndarray, z: np.ndarray, f_radius: np.ndarray, n_cloud: int) -> np.ndarray:
+    """Sorted cloud indices drawn in the virtual image near the keypoints: within the largest pixel
+    reach of their 3D radii (f_radius: (K,) focal * radius in metres) at their depths z (K,), so
+    the k-d tree is built over the points a neighbourhood can use rather than the whole image."""
     h, w = vimg.index.shape
-    reach = int(np.clip(np.ceil(f_radius / max(float(np.min(z)), 1e-6)) + 1, 1, 32))
+    reach = int(np.clip(np.ceil(np.max(f_radius / np.maximum(z, 1e-6))) + 1, 1, 32))
     seed = np.zeros((h, w), bool)
     pix = pixel_of(kp)
     inside = (pix[:, 0] >= 0) & (pix[:, 0] < w) & (pix[:, 1] >= 0) & (pix[:, 1] < h)
@@ -388,7 +394,7 @@ def _drawn_near(vimg: VirtualImage, kp: np.ndarray, z: np.ndarray, f_radius: flo
 
 
 def refine_on_surface(keypoints: np.ndarray, point_idx: np.ndarray, vimg: VirtualImage, xyz: np.ndarray,
-                      camera, pose, spacing: float, config: LiftConfig = LiftConfig()) -> Refinement:
+                      camera, pose, spacing, config: LiftConfig = LiftConfig()) -> Refinement:
     """3D points on the keypoints' rays, on the plane through each chosen point's neighbourhood.
 
     Args:
@@ -397,7 +403,9 @@ def refine_on_surface(keypoints: np.ndarray, point_idx: np.ndarray, vimg: Virtua
         vimg: the virtual image the points came from; its points are the candidate neighbours
             (visible from this camera, so a fit never mixes in hidden surfaces).
         xyz: (P, 3) world cloud. camera, pose: the reference camera and its cam_from_world.
-        spacing: cloud spacing in metres (limloc.virtual_image.estimate_spacing).
+        spacing: cloud spacing in metres (limloc.virtual_image.estimate_spacing), or (P,) per
+            point of xyz (limloc.virtual_image.local_spacing): a keypoint's neighbourhood is
+            sized by its chosen point's.
     Returns:
         Refinement. With config.refine == "none" every lifted keypoint keeps its cloud point.
         Otherwise, per lifted keypoint: up to refine_neighbors drawn points within
@@ -410,8 +418,10 @@ def refine_on_surface(keypoints: np.ndarray, point_idx: np.ndarray, vimg: Virtua
     idx = np.asarray(point_idx, dtype=np.int64).reshape(-1)
     if len(kp) != len(idx):
         raise LimlocError(f"refine: {len(kp)} keypoints but {len(idx)} point indices")
-    if not np.isfinite(spacing) or spacing <= 0:
+    if np.ndim(spacing) == 0 and (not np.isfinite(spacing) or spacing <= 0):
         raise LimlocError(f"refine: spacing must be finite and > 0, got {spacing}")
+    if np.ndim(spacing) > 0 and np.shape(spacing) != (len(xyz),):
+        raise LimlocError(f"refine: spacing per point must have shape ({len(xyz)},), got {np.shape(spacing)}")
     out = np.full((len(kp), 3), np.nan)
     refined = np.zeros(len(kp), bool)
     hit = idx >= 0
@@ -424,10 +434,11 @@ def refine_on_surface(keypoints: np.ndarray, point_idx: np.ndarray, vimg: Virtua
     p0 = pose.transform(xyz[idx[rows]])
     ray = camera.unproject(kp[rows])
     ray = ray / np.linalg.norm(ray, axis=1, keepdims=True)
-    radius = config.refine_radius * spacing
+    sp = np.broadcast_to(spacing_at(spacing, idx[rows]), (len(rows),))
+    radius = config.refine_radius * sp
     k = int(config.refine_neighbors)
     for _ in range(int(config.refine_grow) + 1):
-        good, meet, sparse = _refine_at(kp[rows], p0, ray, vimg, xyz, camera, pose, spacing, radius, k, config)
+        good, meet, sparse = _refine_at(kp[rows], p0, ray, vimg, xyz, camera, pose, sp, radius, k, config)
         # Rounded to 1 nm: processes may differ in the last bit (BLAS kernels), and the map's point
         # merging must not (points on a plane at x = 0 would fall on either side of a cell boundary).
         out[rows[good]] = np.round(pose.inverse().transform(meet[good]), 9) + 0.0
@@ -437,13 +448,15 @@ def refine_on_surface(keypoints: np.ndarray, point_idx: np.ndarray, vimg: Virtua
         if not again.any():
             break
         # Twice the radius and twice the neighbours (dense lines would fill k on their own).
-        rows, p0, ray, radius, k = rows[again], p0[again], ray[again], 2.0 * radius, min(2 * k, MAX_GROWN_NEIGHBORS)
+        rows, p0, ray, sp = rows[again], p0[again], ray[again], sp[again]
+        radius, k = 2.0 * radius[again], min(2 * k, MAX_GROWN_NEIGHBORS)
     return Refinement(out, refined)
 
 
 def _refine_at(kp, p0, ray, vimg, xyz, camera, pose, spacing, radius, k, config):
-    """One neighbourhood radius of :func:`refine_on_surface`: (good (K,) bool, meet (K, 3) camera
-    frame ray-plane points, sparse (K,) bool: too few neighbours or a line of them)."""
+    """One neighbourhood size of :func:`refine_on_surface` (spacing, radius: (K,) metres per
+    keypoint): (good (K,) bool, meet (K, 3) camera frame ray-plane points, sparse (K,) bool: too
+    few neighbours or a line of them)."""
     from scipy.spatial import cKDTree
 
     K = len(kp)
@@ -453,9 +466,9 @@ def _refine_at(kp, p0, ray, vimg, xyz, camera, pose, spacing, radius, k, config)
         return none, np.full((K, 3), np.nan), ~none
     cam_pts = pose.transform(xyz[drawn])
     k = min(int(k), len(drawn))
-    dist, nn = cKDTree(cam_pts).query(p0, k=k, distance_upper_bound=radius)
+    dist, nn = cKDTree(cam_pts).query(p0, k=k, distance_upper_bound=float(radius.max()))
     dist, nn = dist.reshape(K, k), nn.reshape(K, k)
-    valid = np.isfinite(dist)
+    valid = np.isfinite(dist) & (dist <= radius[:, None])
     nbr = cam_pts[np.where(valid, nn, 0)]  # (K, k, 3)
     normal, centre, count, curvature, spread = robust_planes(nbr, valid, p0, spacing, config.refine_inlier_tol)
     cos = np.einsum("ij,ij->i", normal, ray)
@@ -471,14 +484,16 @@ def _refine_at(kp, p0, ray, vimg, xyz, camera, pose, spacing, radius, k, config)
     return good, meet, ~enough | ~patch
 
 
-def drop_off_ray(keypoints: np.ndarray, lift: Lift, refinement: Refinement, camera, pose, spacing: float,
+def drop_off_ray(keypoints: np.ndarray, lift: Lift, refinement: Refinement, camera, pose, spacing,
                  config: LiftConfig = LiftConfig()) -> tuple[Lift, Refinement]:
     """Leave unlifted the keypoints whose point was not refined and lies off their ray.
 
     Args:
         keypoints: (N, 2) pixel coordinates (centres at integers). lift, refinement: their lift and
             refinement (:func:`refine_on_surface`). camera, pose: the reference camera, cam_from_world.
-        spacing: cloud spacing in metres.
+        spacing: cloud spacing in metres, or (P,) per cloud point (each point's own).
+    A point is off its ray when farther from it than max_off_ray of its spacings and than the
+    lift's pixel reach (max_px at the point's depth; a nearest-pixel lift is that far by design).
     Returns:
         (Lift, Refinement) with those keypoints at point -1, reason LIFT_OFF_RAY, xyz NaN; the
         inputs themselves when config.max_off_ray is 0 or the lift does not refine.
@@ -492,7 +507,10 @@ def drop_off_ray(keypoints: np.ndarray, lift: Lift, refinement: Refinement, came
     ray = camera.unproject(np.asarray(keypoints, np.float64).reshape(-1, 2)[cand])
     ray /= np.linalg.norm(ray, axis=1, keepdims=True)
     off = np.linalg.norm(p - np.einsum("ij,ij->i", p, ray)[:, None] * ray, axis=1)
-    drop = cand[off > config.max_off_ray * spacing]
+    # Off the ray by more than the cloud's sampling there and than the lift's own pixel reach
+    # (max_px at the point's depth: a dense cloud's nearest-pixel lift is that far by design).
+    reach = config.max_px * np.abs(p[:, 2]) / float(np.mean(camera.focal_lengths))
+    drop = cand[off > np.maximum(config.max_off_ray * spacing_at(spacing, lift.point_idx[cand]), reach)]
     if not len(drop):
         return lift, refinement
     idx, reason, xyz = lift.point_idx.copy(), lift.reason.copy(), refinement.xyz.copy()

@@ -33,12 +33,21 @@ from .errors import LimlocError
 from .fates import fate_counts, keypoint_fates
 from .features import FeatureConfig, Features, extract_features
 from .lift import Lift, LiftConfig, Refinement, depth_edge_risk, drop_off_ray, lift_keypoints, refine_on_surface
-from .virtual_image import VirtualImage, VirtualImageConfig, estimate_spacing, pixel_of, render_virtual_image
+from .virtual_image import (VirtualImage, VirtualImageConfig, estimate_spacing, local_spacing, pixel_of,
+                            render_virtual_image)
 from .visibility import FrustumPoints, Visibility, VisibilityConfig, visibility_and_frustum, visibility_ground_truth
 
 # Ground-truth tolerances max(abs m, rel * depth): strict and loose.
 GT_TOL = (0.03, 0.02)
 GT_TOL_LOOSE = (0.06, 0.04)
+
+
+# Settings added after maps were first written, with the value that describes a map without them.
+BEFORE_SETTINGS = {
+    ("virtual_image", "spacing_mode"): "cloud",
+    ("lift", "refine_grow"): 0,
+    ("lift", "refine_min_spread"): 0.0,
+}
 
 
 @dataclass(frozen=True)
@@ -56,7 +65,9 @@ class BuildConfig:
     @classmethod
     def from_dict(cls, d, what: str = "config") -> "BuildConfig":
         """The inverse of :meth:`to_dict` (a map's stats.json ``config``); LimlocError naming
-        ``what`` for unknown sections or settings and invalid values. Missing ones take the defaults."""
+        ``what`` for unknown sections or settings and invalid values. Missing ones take the
+        defaults, except the settings of :data:`BEFORE_SETTINGS` in a section that is there: a
+        map written before they existed was built the way those values say."""
         if not isinstance(d, dict):
             raise LimlocError(f"{what}: must be an object, got {type(d).__name__}")
         parts = {f.name: f.default_factory for f in fields(cls)}
@@ -68,6 +79,8 @@ class BuildConfig:
             sub = d.get(name, {})
             if not isinstance(sub, dict):
                 raise LimlocError(f"{what}.{name}: must be an object, got {type(sub).__name__}")
+            if name in d:
+                sub = {**{k: v for (sec, k), v in BEFORE_SETTINGS.items() if sec == name}, **sub}
             kind = type(factory())
             known = {f.name for f in fields(kind)}
             bad = set(sub) - known
@@ -80,30 +93,40 @@ class BuildConfig:
         return cls(**out)
 
 
-def resolve_spacing(xyz: np.ndarray, config: VirtualImageConfig) -> float | None:
-    """The cloud spacing the virtual images use: None without splatting, else the config's or
-    :func:`limloc.virtual_image.estimate_spacing` of the (P, 3) cloud."""
-    if not config.splat:
-        return None
-    return config.spacing if config.spacing is not None else estimate_spacing(xyz)
+def resolve_spacing(xyz: np.ndarray, config: VirtualImageConfig):
+    """The spacing the stages use (virtual-image discs, refinement neighbourhoods): the config's
+    spacing or :func:`limloc.virtual_image.estimate_spacing` of the (P, 3) cloud, as one float
+    (``spacing_mode="cloud"``) or (P,) float64 per point (``"local"``, :func:`local_spacing`)."""
+    spacing = config.spacing if config.spacing is not None else estimate_spacing(xyz)
+    return local_spacing(xyz, spacing) if config.spacing_mode == "local" else spacing
 
 
-def resolve_config(config: BuildConfig, xyz: np.ndarray) -> tuple[BuildConfig, float | None, bool]:
+def resolve_config(config: BuildConfig, xyz: np.ndarray):
     """The config a build of this (P, 3) cloud runs with: the spacing estimated once and recorded.
 
     Returns:
-        (config with virtual_image.spacing set where splatting or refinement needs it, the
-        splatting spacing (None without splatting), whether the spacing was estimated).
+        (config with virtual_image.spacing set, the spacing the stages use
+        (:func:`resolve_spacing`: one float or per point), whether the spacing was estimated).
     """
-    spacing = resolve_spacing(xyz, config.virtual_image)
-    estimated = spacing is not None and config.virtual_image.spacing is None
-    if spacing is not None:
-        config = replace(config, virtual_image=replace(config.virtual_image, spacing=spacing))
-    elif config.lift.refine != "none" and config.virtual_image.spacing is None:
-        # Exact-pixel rendering still needs the spacing for the refinement's neighbourhoods.
+    estimated = config.virtual_image.spacing is None
+    if estimated:
         config = replace(config, virtual_image=replace(config.virtual_image, spacing=estimate_spacing(xyz)))
-        estimated = True
-    return config, spacing, estimated
+    return config, resolve_spacing(xyz, config.virtual_image), estimated
+
+
+def spacing_summary(config: VirtualImageConfig, spacing, estimated: bool) -> dict:
+    """A map's stats.json ``virtual_image`` section: the cloud's spacing (None without splatting),
+    whether it was estimated, the spacing mode and, per point, how the spacings spread
+    (quantiles in metres; ``raised``: the share of points sparser than the cloud's spacing)."""
+    out = {"spacing": config.spacing if config.splat else None, "spacing_estimated": bool(estimated),
+           "spacing_mode": config.spacing_mode}
+    if np.ndim(spacing):
+        sp = np.asarray(spacing, np.float64)
+        q = np.percentile(sp, [50, 90, 99])
+        out["local_spacing"] = {"median_m": float(q[0]), "p90_m": float(q[1]), "p99_m": float(q[2]),
+                                "max_m": float(sp.max()),
+                                "raised": float(np.count_nonzero(sp > config.spacing * (1 + 1e-6)) / len(sp))}
+    return out
 
 
 @dataclass(frozen=True)
@@ -164,7 +187,8 @@ class ImageResult:
 class ReferenceStages:
     """Every stage output of one reference image under one BuildConfig.
 
-    config: the config it ran with; spacing: the splatting spacing (None: exact pixels).
+    config: the config it ran with; spacing: the spacing of splatting and refinement (one float,
+    or (P,) per cloud point; :func:`resolve_spacing`).
     visibility: over the frustum points (its ``shelled`` None unless kept). frustum: the cull's
         camera-frame points and pixels (None when dropped, e.g. sent back by a worker process).
     refinement: the lifted points (refined or the cloud points) and which were refined.
@@ -176,7 +200,7 @@ class ReferenceStages:
 
     name: str
     config: BuildConfig
-    spacing: float | None
+    spacing: float | np.ndarray | None
     features: Features
     visibility: Visibility
     frustum: FrustumPoints | None
@@ -235,9 +259,10 @@ def stage_visibility(view, xyz: np.ndarray, config: VisibilityConfig, keep_shell
 
 
 def stage_render(view, xyz: np.ndarray, visibility: Visibility, config: VirtualImageConfig,
-                 spacing: float | None) -> VirtualImage:
-    """The virtual image of the visible points (splatted with ``spacing``; None: exact pixels)."""
-    if spacing is None:
+                 spacing) -> VirtualImage:
+    """The virtual image of the visible points (splatted with ``spacing``, one or per point, when
+    config.splat; else exact pixels)."""
+    if spacing is None or not config.splat:
         return render_virtual_image(xyz, visibility.visible_idx, view.camera, view.pose)
     return render_virtual_image(xyz, visibility.visible_idx, view.camera, view.pose, spacing=spacing,
                                 splat_scale=config.splat_scale, max_splat_px=config.max_splat_px,
@@ -245,7 +270,7 @@ def stage_render(view, xyz: np.ndarray, visibility: Visibility, config: VirtualI
 
 
 def stage_refine(view, xyz: np.ndarray, features: Features, lift: Lift, vimg: VirtualImage, config: BuildConfig,
-                 spacing: float | None) -> tuple[Lift, Refinement]:
+                 spacing) -> tuple[Lift, Refinement]:
     """The lifted keypoints' points, moved onto the fitted surface where config.lift.refine says so;
     the lift without the keypoints whose unrefined point lies off their ray (:func:`drop_off_ray`)."""
     if config.lift.refine == "none":
@@ -253,7 +278,7 @@ def stage_refine(view, xyz: np.ndarray, features: Features, lift: Lift, vimg: Vi
         hit = lift.point_idx >= 0
         out[hit] = np.asarray(xyz)[lift.point_idx[hit]]
         return lift, Refinement(out, np.zeros(len(hit), bool))
-    sp = spacing if spacing is not None else resolve_spacing(xyz, replace(config.virtual_image, splat=True))
+    sp = spacing if spacing is not None else resolve_spacing(xyz, config.virtual_image)
     ref = refine_on_surface(features.keypoints, lift.point_idx, vimg, xyz, view.camera, view.pose, sp, config.lift)
     return drop_off_ray(features.keypoints, lift, ref, view.camera, view.pose, sp, config.lift)
 
@@ -293,6 +318,13 @@ def _same(a, b) -> bool:
     return a is not None and b is not None and a == b
 
 
+def _same_spacing(a, b) -> bool:
+    # Per-point spacings are the same array (one per cloud and config), not compared point by point.
+    if np.ndim(a) or np.ndim(b):
+        return a is b
+    return a == b
+
+
 def run_reference(
     view, xyz: np.ndarray, config: BuildConfig = BuildConfig(), with_ground_truth: bool = True,
     spacing: float | None = None, keep_shelled: bool = True, features: Features | None = None,
@@ -305,8 +337,8 @@ def run_reference(
         view: a limloc.dataset.View with a pose (its image and depth are read from disk).
         xyz: (P, 3) float64 world cloud.
         with_ground_truth: measure visibility and lift error when the view has a depth map.
-        spacing: the cloud spacing in metres for splatting (:func:`resolve_config`, once per cloud);
-            None takes config.virtual_image.spacing or, when that is None too, estimates it here.
+        spacing: the spacing in metres for splatting and refinement, one float or (P,) per point
+            (:func:`resolve_config`, once per cloud); None resolves it here (:func:`resolve_spacing`).
         keep_shelled: fill the Visibility's ``shelled`` points (False: skip compressing every
             frustum point when nothing will look at them; the result is the same).
         features: the image's features when already extracted with ``config.features`` (a map's
@@ -320,8 +352,6 @@ def run_reference(
         raise LimlocError(f"{view.image_path}: reference image has no pose")
     if spacing is None:
         spacing = resolve_spacing(xyz, config.virtual_image)
-    elif not config.virtual_image.splat:
-        spacing = None
     if reuse is not None and reuse.name != view.name:
         reuse = None
     preview = candidates is not None
@@ -347,7 +377,8 @@ def run_reference(
     t2 = time.perf_counter()
     times["visibility"] = t2 - t1
 
-    same_vimg = same_vis and _same(prev.virtual_image, config.virtual_image) and reuse.spacing == spacing
+    same_vimg = (same_vis and _same(prev.virtual_image, config.virtual_image)
+                 and _same_spacing(reuse.spacing, spacing))
     vimg = reuse.vimg if same_vimg else stage_render(view, xyz, vis, config.virtual_image, spacing)
     t3 = time.perf_counter()
     times["render"] = t3 - t2
@@ -479,6 +510,7 @@ def image_counters(r: ImageResult) -> dict:
 __all__ = [
     "GT_TOL", "GT_TOL_LOOSE", "BuildConfig", "ImageResult", "ReferenceStages", "frustum_counts", "image_counters",
     "lift_errors", "process_reference_image", "resolve_config", "resolve_spacing", "run_reference",
+    "spacing_summary",
     "stage_edge_risk", "stage_features", "stage_fates", "stage_ground_truth", "stage_refine", "stage_render", "stage_visibility",
     "visibility_counts",
 ]

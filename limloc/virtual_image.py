@@ -56,6 +56,19 @@ MAX_SPLAT_PX = 16.0
 DEPTH_BAND = 4.0
 OCCLUSION = "surround"
 OCCLUSIONS = ("surround", "nearest")
+# "local": a spacing per point (:func:`local_spacing`); "cloud": one for the whole cloud.
+SPACING_MODES = ("local", "cloud")
+# Neighbours whose distance measures how sparse the cloud is around a point (:func:`local_spacing`).
+LOCAL_K = 8
+# Most a point's spacing may exceed the cloud's: bounds the discs' and neighbourhoods' cost.
+MAX_LOCAL_FACTOR = 8.0
+# Least sparsity factor that raises a point's spacing. A surface's border and corner points see
+# neighbours on one side or in one quadrant only (up to 2x farther); raising them would grow
+# silhouettes.
+MIN_LOCAL_FACTOR = 2.0
+# surrounded(): offsets within this percentile of the disc radii shift whole images; the larger
+# discs beyond it are visited pixel by pixel.
+COMMON_REACH_PERCENTILE = 99.0
 
 
 @dataclass(frozen=True)
@@ -68,6 +81,9 @@ class VirtualImageConfig:
     max_splat_px: upper bound of the disc radius in pixels (very near points); the surround
         test's cost grows with its square.
     spacing: cloud spacing in metres; None estimates it once per cloud (:func:`estimate_spacing`).
+    spacing_mode: "local" (default): each point's spacing is the cloud's, raised where the cloud
+        around it is sparser than typical (:func:`local_spacing`: far walls of a LiDAR capture);
+        "cloud": the cloud's spacing for every point.
     occlusion: "surround" or "nearest" (module docstring).
     depth_band: in units of the spacing: how much nearer a disc must be to hide a point
         ("surround"), or the depth range counted as one surface ("nearest").
@@ -79,6 +95,7 @@ class VirtualImageConfig:
     spacing: float | None = None
     occlusion: str = OCCLUSION
     depth_band: float = DEPTH_BAND
+    spacing_mode: str = "local"
 
     def __post_init__(self):
         if not isinstance(self.splat, (bool, np.bool_)):
@@ -93,6 +110,9 @@ class VirtualImageConfig:
             raise LimlocError(f"virtual image occlusion must be one of {', '.join(OCCLUSIONS)}, got {self.occlusion!r}")
         if not np.isfinite(self.depth_band) or self.depth_band < 0:
             raise LimlocError(f"virtual image depth_band must be finite and >= 0, got {self.depth_band}")
+        if self.spacing_mode not in SPACING_MODES:
+            raise LimlocError(f"virtual image spacing_mode must be one of {', '.join(SPACING_MODES)}, "
+                              f"got {self.spacing_mode!r}")
 
 
 @dataclass(frozen=True)
@@ -151,10 +171,64 @@ def estimate_spacing(xyz: np.ndarray, sample: int = 20000, seed: int = 0) -> flo
     return float(np.median(d))
 
 
+def local_spacing(xyz: np.ndarray, spacing: float, k: int = LOCAL_K, max_factor: float = MAX_LOCAL_FACTOR,
+                  min_factor: float = MIN_LOCAL_FACTOR, block: int = 1 << 20) -> np.ndarray:
+    """Spacing per point: the cloud's, raised where the cloud around the point is sparser.
+
+    A mobile-mapping cloud is dense beside the trajectory and sparse on far walls (LiDAR rings
+    tens of centimetres apart at 20 m); one spacing for all makes the far discs too small to
+    close their gaps and the far neighbourhoods too small to fit a plane.
+
+    Args:
+        xyz: (P, 3) points, P >= 2. spacing: the cloud's spacing in metres (:func:`estimate_spacing`).
+        k: the neighbour whose distance d_k measures the local sparsity (a k-th neighbour rather
+            than the nearest, so that points along a dense scan line do not count as dense).
+        max_factor: the most a point's spacing may exceed the cloud's.
+        min_factor: sparsity below this keeps the cloud's spacing (the borders of surfaces).
+        block: points per k-d tree query (bounds the memory of the neighbour lists).
+    Returns:
+        (P,) float64 metres: spacing * f where f = m / median(d_k), m the median of d_k over the
+        point and its k nearest neighbours (so a surface's border takes its interior's value),
+        and f is clipped to max_factor and set to 1 below min_factor: on a cloud of even density
+        every point keeps the cloud's spacing.
+    """
+    from scipy.spatial import cKDTree
+
+    xyz = np.asarray(xyz, dtype=np.float64)
+    if xyz.ndim != 2 or xyz.shape[1] != 3 or len(xyz) < 2:
+        raise LimlocError(f"cloud: local spacing needs (P, 3) points, P >= 2, got {xyz.shape}")
+    if not np.isfinite(spacing) or spacing <= 0:
+        raise LimlocError(f"local spacing: spacing must be finite and > 0, got {spacing}")
+    k = min(int(k), len(xyz) - 1)
+    # Relative to the first point: far from the origin the tree's boxes keep their precision.
+    rel = xyz - xyz[0]
+    tree = cKDTree(rel)
+    d = np.empty(len(xyz), np.float32)
+    nn = np.empty((len(xyz), k + 1), np.int32 if len(xyz) < 2**31 else np.int64)
+    for s in range(0, len(xyz), int(block)):
+        dist, idx = tree.query(rel[s:s + int(block)], k=k + 1, workers=-1)
+        d[s:s + len(dist)], nn[s:s + len(dist)] = dist[:, -1], idx
+    typical = float(np.median(d))
+    if not typical > 0:
+        return np.full(len(xyz), float(spacing))
+    f = np.median(d[nn], axis=1) / typical
+    f = np.where(f < min_factor, 1.0, np.minimum(f, max(1.0, float(max_factor))))
+    # float64, and exactly the cloud's spacing where not raised: an even cloud builds as with one.
+    return np.where(f == 1.0, float(spacing), spacing * f.astype(np.float64))
+
+
+def spacing_at(spacing, idx: np.ndarray):
+    """The spacing of the cloud points ``idx``: ``spacing`` itself when it is one float for the
+    cloud, else (K,) float64 ``spacing[idx]`` of the (P,) per-point spacing."""
+    if np.ndim(spacing) == 0:
+        return float(spacing)
+    return np.asarray(spacing, dtype=np.float64)[np.asarray(idx, np.int64)]
+
+
 def splat_radii(z: np.ndarray, focal: float, spacing: float, splat_scale: float = SPLAT_SCALE,
                 max_splat_px: float = MAX_SPLAT_PX) -> np.ndarray:
     """(K,) float64 disc radii in pixels, clip(focal * spacing * splat_scale / z, 0.5, max_splat_px),
-    for (K,) camera depths z > 0."""
+    for (K,) camera depths z > 0 (spacing: metres, one or (K,))."""
     z = np.asarray(z, dtype=np.float64)
     return np.clip(focal * spacing * splat_scale / z, 0.5, max(0.5, max_splat_px))
 
@@ -173,17 +247,17 @@ def zbuffer_pixels(pix: np.ndarray, depth: np.ndarray, ids: np.ndarray, width: i
 
 
 def _zbuffer_linear(lin: np.ndarray, depth: np.ndarray, ids: np.ndarray, width: int, height: int,
-                    d2: np.ndarray | None = None, band: float = 0.0):
+                    d2: np.ndarray | None = None, band=0.0):
     """zbuffer_pixels on (K,) linear pixel indices row * width + column.
 
     With d2 ((K,) squared pixel distance from each candidate's projection to the pixel centre) and
-    band > 0 metres, the candidates within band of a pixel's nearest depth count as one surface
-    and the one projecting closest to the pixel wins (so a pixel takes the point under it, not the
-    nearest of its overlapping neighbours on a slanted surface).
+    band > 0 metres (one, or (K,) per candidate), the candidates within band of a pixel's nearest
+    depth count as one surface and the one projecting closest to the pixel wins (so a pixel takes
+    the point under it, not the nearest of its overlapping neighbours on a slanted surface).
     """
     zbest = np.full(width * height, np.inf)
     np.minimum.at(zbest, lin, depth)
-    if d2 is not None and band > 0:
+    if d2 is not None and np.any(np.asarray(band) > 0):
         win = depth <= zbest[lin] + band
         lin, depth, ids, d2 = lin[win], depth[win], ids[win], d2[win]
         dbest = np.full(width * height, np.inf)
@@ -237,13 +311,13 @@ def splat_candidates(uv: np.ndarray, radius: np.ndarray, width: int, height: int
     return np.concatenate(lins), np.concatenate(srcs), np.concatenate(offs)
 
 
-def surrounded(depth: np.ndarray, radius: np.ndarray, band: float) -> np.ndarray:
+def surrounded(depth: np.ndarray, radius: np.ndarray, band) -> np.ndarray:
     """Pixels whose point nearer discs cover from all sides.
 
     Args:
         depth: (H, W) float64 camera z of each pixel's nearest point, inf where empty.
         radius: (H, W) float64 disc radius in pixels of that point (0 where empty).
-        band: metres a disc must be nearer by to count.
+        band: metres a disc must be nearer by to count: one, or (H, W) per pixel.
     Returns:
         (H, W) bool: in each of the four quadrants around the pixel, a pixel whose point is nearer
         by more than band has a disc that reaches this pixel's centre. Nearer points of one plane
@@ -256,6 +330,13 @@ def surrounded(depth: np.ndarray, radius: np.ndarray, band: float) -> np.ndarray
     covered = np.zeros((4, h, w), bool)
     limit = depth - band
     r2 = radius**2
+    # Offsets up to the reach of nearly all discs: whole-image shifts. Beyond it only the few
+    # large discs (near points, sparse points) can cover: those pixels are visited one by one, so
+    # one near point does not make every pixel pay for its reach.
+    drawn = radius[radius > 0]
+    common = int(np.floor(np.percentile(drawn, COMMON_REACH_PERCENTILE))) if drawn.size else 0
+    big_y, big_x = np.nonzero(radius > common)
+    big_r2 = r2[big_y, big_x]
     # A loop over pixel offsets (a, b) to the covering pixel, not over points.
     for b in range(-reach, reach + 1):
         for a in range(-reach, reach + 1):
@@ -263,9 +344,17 @@ def surrounded(depth: np.ndarray, radius: np.ndarray, band: float) -> np.ndarray
             if d2 == 0 or d2 > reach * reach:
                 continue
             q = int(a >= 0) + 2 * int(b >= 0)
-            xs = (slice(max(0, -b), h - max(0, b)), slice(max(0, -a), w - max(0, a)))
-            ys = (slice(max(0, b), h + min(0, b)), slice(max(0, a), w + min(0, a)))
-            covered[q][xs] |= (r2[ys] >= d2) & (depth[ys] < limit[xs])
+            if d2 <= common * common:
+                xs = (slice(max(0, -b), h - max(0, b)), slice(max(0, -a), w - max(0, a)))
+                ys = (slice(max(0, b), h + min(0, b)), slice(max(0, a), w + min(0, a)))
+                covered[q][xs] |= (r2[ys] >= d2) & (depth[ys] < limit[xs])
+                continue
+            # The covering pixel is (y, x); the covered one (y - b, x - a).
+            sel = big_r2 >= d2
+            ty, tx = big_y[sel] - b, big_x[sel] - a
+            ok = (ty >= 0) & (ty < h) & (tx >= 0) & (tx < w)
+            sy, sx, ty, tx = big_y[sel][ok], big_x[sel][ok], ty[ok], tx[ok]
+            covered[q][ty, tx] |= depth[sy, sx] < limit[ty, tx]
     return covered.all(axis=0)
 
 
@@ -287,8 +376,9 @@ def render_virtual_image(
         xyz: (N, 3) world points (the whole cloud).
         point_idx: (K,) int indices into xyz of the points to draw (e.g. Visibility.visible_idx).
         camera, pose: the camera (any COLMAP model, via Camera.project) and cam_from_world pose.
-        spacing: cloud spacing in metres (:func:`estimate_spacing`): draw discs of radius
-            :func:`splat_radii` (module docstring); None draws each point in its own pixel only.
+        spacing: cloud spacing in metres (:func:`estimate_spacing`), or (N,) per point of xyz
+            (:func:`local_spacing`): draw discs of radius :func:`splat_radii` (module docstring);
+            None draws each point in its own pixel only.
         splat_scale, max_splat_px, occlusion, depth_band: splat parameters (VirtualImageConfig),
             used with spacing.
     Returns:
@@ -305,8 +395,11 @@ def render_virtual_image(
     if point_idx.size and (point_idx.min() < 0 or point_idx.max() >= len(xyz)):
         raise LimlocError(f"point_idx out of range for a cloud of {len(xyz)} points")
     if spacing is not None:
+        per_point = np.ndim(spacing) > 0
+        if per_point and np.shape(spacing) != (len(xyz),):
+            raise LimlocError(f"spacing per point must have shape ({len(xyz)},), got {np.shape(spacing)}")
         # Validates the splat parameters with the config's messages.
-        VirtualImageConfig(True, splat_scale, max_splat_px, spacing, occlusion, depth_band)
+        VirtualImageConfig(True, splat_scale, max_splat_px, None if per_point else spacing, occlusion, depth_band)
     w, h = camera.size
     pts = pose.transform(xyz[point_idx])
     if not np.isfinite(pts).all():
@@ -320,9 +413,11 @@ def render_virtual_image(
     if occlusion == "nearest":
         ok &= camera.in_image(np.nan_to_num(uv, nan=-1e9))
         uv, z, ids = uv[ok], pts[ok, 2], point_idx[ok]
-        radius = splat_radii(z, focal, spacing, splat_scale, max_splat_px)
+        sp = spacing_at(spacing, ids)
+        radius = splat_radii(z, focal, sp, splat_scale, max_splat_px)
         lin, src, off = splat_candidates(uv, radius, w, h)
-        index, depth = _zbuffer_linear(lin, z[src], ids[src], w, h, (off**2).sum(axis=1), depth_band * spacing)
+        band = depth_band * (sp if np.ndim(sp) == 0 else sp[src])
+        index, depth = _zbuffer_linear(lin, z[src], ids[src], w, h, (off**2).sum(axis=1), band)
         return VirtualImage(index, depth)
     # Points just outside the image (e.g. the visibility's frustum margin) go on a padded canvas:
     # they are neighbours of the border pixels in the surround test.
@@ -335,8 +430,10 @@ def render_virtual_image(
     index, zpix = zbuffer_pixels(pixel_of(uv), z, ids, W, H)
     occ = index >= 0
     zimg = np.where(occ, zpix.astype(np.float64), np.inf)
-    rimg = np.where(occ, splat_radii(np.where(occ, zimg, 1.0), focal, spacing, splat_scale, max_splat_px), 0.0)
-    keep = occ & ~surrounded(zimg, rimg, depth_band * spacing)
+    # Each pixel's point's own spacing sizes its disc and how much nearer a hiding disc must be.
+    sp = spacing_at(spacing, np.where(occ, index, 0))
+    rimg = np.where(occ, splat_radii(np.where(occ, zimg, 1.0), focal, sp, splat_scale, max_splat_px), 0.0)
+    keep = occ & ~surrounded(zimg, rimg, depth_band * sp)
     if not keep.any():
         return VirtualImage(np.full((h, w), -1, np.int64), np.zeros((h, w), np.float32))
     # Each pixel takes the kept point projecting closest (pixel centres), if its disc reaches.

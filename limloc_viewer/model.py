@@ -33,9 +33,11 @@ from limloc.errors import LimlocError
 from limloc.fates import BY_ID
 from limloc.images import read_image
 from limloc.features import Features, extract_features
+from limloc.geometry import local_origin, pose_in_local, pose_in_world
 from limloc.lift import REASONS
 from limloc.reduction import PairMetrics, RIRConfig, Selection, compute_pair_metrics, select
-from limloc.stages import BuildConfig, ReferenceStages, image_counters, resolve_config, run_reference
+from limloc.stages import (BuildConfig, ReferenceStages, image_counters, resolve_config, resolve_spacing,
+                           run_reference)
 from limloc.virtual_image import pixel_of
 from limloc.visibility import MODES
 
@@ -298,19 +300,27 @@ class ViewerModel:
         self.max_points = int(max_points)
         self.preview_points = int(preview_points)
         cloud = self.dataset.cloud
-        self.xyz = cloud.xyz
+        # The viewer works where the build ran its stages: relative to the cloud's local origin
+        # (zero near the frame's origin). Far from it (a projected or ECEF frame) the stages
+        # stay as built and the drawing's float32 keeps millimetres.
+        self.origin = local_origin(cloud.xyz)
+        far = bool(self.origin.any())
+        self.xyz = cloud.xyz - self.origin if far else cloud.xyz
         self.rgb = cloud.rgb
         self.display_idx = display_indices(len(self.xyz), self.max_points)
-        self.refs = {v.name: v for v in self.dataset.references}
-        self.queries = {v.name: v for v in self.dataset.queries}
+        self.refs = {v.name: self._local_view(v) for v in self.dataset.references}
+        self.queries = {v.name: self._local_view(v) for v in self.dataset.queries}
         self.map_dir = Path(map_dir) if map_dir is not None else None
         self.map_stats: dict | None = None
         self._lmap = None
+        self._spacings: dict[tuple, object] = {}
         if self.map_dir is not None:
             self._open_map(self.map_dir)
             self.config = self.map_config
         else:
-            self.map_config = self.config = resolve_config(BuildConfig(), self.xyz)[0]
+            config, spacing, _ = resolve_config(BuildConfig(), self.xyz)
+            self.map_config = self.config = config
+            self._spacings[(self.config.virtual_image.spacing, self.config.virtual_image.spacing_mode)] = spacing
         # The map's QA as limloc qa wrote it (qa.json and its residual arrows), read once.
         self.qa: dict | None = None
         self.qa_arrows: dict[str, tuple] = {}
@@ -320,7 +330,6 @@ class ViewerModel:
             from limloc.qa import read_qa
 
             self.qa, self.qa_arrows = read_qa(qa_dir, self._lmap.names)
-        self.spacing = self.config.virtual_image.spacing if self.config.virtual_image.splat else None
         self._features: dict[tuple, Features] = {}
         self._depth: dict[str, np.ndarray | None] = {}
         self._stages = _LRU(CACHE_ENTRIES)
@@ -335,6 +344,15 @@ class ViewerModel:
         self._key_locks: dict[tuple, threading.Lock] = {}
         self._key_locks_lock = threading.Lock()
 
+    def _local_view(self, view: View) -> View:
+        if view.pose is None or not self.origin.any():
+            return view
+        return replace(view, pose=pose_in_local(view.pose, self.origin))
+
+    def world(self, xyz: np.ndarray) -> np.ndarray:
+        """(..., 3) viewer-frame points -> the dataset's frame (what the viewer prints)."""
+        return np.asarray(xyz, np.float64) + self.origin
+
     def _open_map(self, map_dir: Path) -> None:
         from limloc.evaluate import load_localization_map
 
@@ -347,7 +365,8 @@ class ViewerModel:
 
     @property
     def extent(self) -> tuple[np.ndarray, np.ndarray]:
-        return self.dataset.cloud.extent
+        lo, hi = self.dataset.cloud.extent
+        return lo - self.origin, hi - self.origin
 
     @property
     def in_map(self) -> set[str]:
@@ -398,6 +417,15 @@ class ViewerModel:
             self._latest[name] = hit
         return hit
 
+    def spacing(self, config: BuildConfig):
+        """The stages' spacing for this config (one float or per point, as a build resolves it),
+        computed once per spacing and mode."""
+        vi = config.virtual_image
+        key = (vi.spacing, vi.spacing_mode)
+        if key not in self._spacings:
+            self._spacings[key] = resolve_spacing(self.xyz, vi)
+        return self._spacings[key]
+
     def _compute_stages(self, name: str, config: BuildConfig, preview: bool, key: tuple) -> ReferenceStages:
         v = self.refs[name]
         base = self._latest.get(name)  # the last exact stages of this image: what an edit leaves alone is reused
@@ -406,7 +434,7 @@ class ViewerModel:
             built = self._built.get(name) or self.stages(name, self.map_config)
             idx = built.visibility.frustum_idx
             candidates = idx[display_indices(len(idx), self.preview_points, seed=2)]
-        spacing = config.virtual_image.spacing if config.virtual_image.splat else None
+        spacing = self.spacing(config)
         run_config = config
         if preview:
             # A preview is approximate anyway: a sample is sparser than the cloud's spacing, so its
@@ -459,7 +487,7 @@ class ViewerModel:
         if lmap is None or name not in lmap.point_rows:
             return None
         row = int(lmap.point_rows[name][index])
-        return (row, lmap.xyz[row]) if row >= 0 else None
+        return (row, lmap.xyz[row] - self.origin) if row >= 0 else None
 
     def observers(self, row: int, exclude: str) -> tuple[str, ...]:
         """References with a keypoint on the map's Point3D ``row``."""
@@ -590,7 +618,13 @@ class ViewerModel:
         error when ``gt`` is given."""
         loc = self.localizer()
         t0 = time.perf_counter()
-        res, _ = loc.localize_image(name, image, camera, gt)
+        # The map and the Localizer are in the dataset's frame; the viewer's poses are local.
+        far = bool(self.origin.any())
+        res, _ = loc.localize_image(name, image, camera, pose_in_world(gt, self.origin) if far and gt is not None
+                                    else gt)
+        if far:
+            res = replace(res, pose=None if res.pose is None else pose_in_local(res.pose, self.origin),
+                          points3d=None if res.points3d is None else res.points3d - self.origin)
         err = None
         if res.pose is not None and gt is not None:
             t, r = pose_error(res.pose, gt)

@@ -47,3 +47,36 @@ def test_stages_without_shelled_points_give_the_same_result(demo):
     np.testing.assert_array_equal(a.point_idx, b.point_idx)
     np.testing.assert_array_equal(vimg_a.index, vimg_b.index)
     assert a.vis_counts == b.vis_counts
+
+
+def test_config_of_an_older_map_reads_as_it_was_built():
+    d = BuildConfig().to_dict()
+    assert BuildConfig.from_dict(d) == BuildConfig()
+    # A map written before a setting existed was built without it: one spacing, no growing.
+    for section, key in [("virtual_image", "spacing_mode"), ("lift", "refine_grow"), ("lift", "refine_min_spread")]:
+        del d[section][key]
+    old = BuildConfig.from_dict(d)
+    assert old.virtual_image.spacing_mode == "cloud"
+    assert old.lift.refine_grow == 0 and old.lift.refine_min_spread == 0.0
+    # Sections that are not there at all take today's defaults.
+    assert BuildConfig.from_dict({}) == BuildConfig()
+
+
+def test_per_point_spacing_is_resolved_once_and_recorded(demo):
+    from limloc.stages import resolve_config, spacing_summary
+
+    config, spacing, estimated = resolve_config(CONFIG, demo.cloud.xyz)
+    assert estimated and spacing.shape == (len(demo.cloud),) and spacing.dtype == np.float64
+    assert spacing.min() == pytest.approx(config.virtual_image.spacing)
+    summary = spacing_summary(config.virtual_image, spacing, estimated)
+    assert summary["spacing"] == config.virtual_image.spacing and summary["spacing_mode"] == "local"
+    q = summary["local_spacing"]
+    assert q["median_m"] <= q["p90_m"] <= q["p99_m"] <= q["max_m"]
+    # The demo's cloud is of even density (surface borders aside): no point is raised.
+    assert summary["local_spacing"]["raised"] == 0.0 and (spacing == config.virtual_image.spacing).all()
+    from limloc.virtual_image import VirtualImageConfig
+
+    one = BuildConfig(virtual_image=VirtualImageConfig(spacing_mode="cloud"))
+    _, single, _ = resolve_config(one, demo.cloud.xyz)
+    assert single == config.virtual_image.spacing
+    assert "local_spacing" not in spacing_summary(one.virtual_image, single, True)

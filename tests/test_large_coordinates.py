@@ -80,3 +80,34 @@ def test_the_same_qa_2000_km_away(both, tmp_path):
         for k in ("consistency_px", "consistency_m"):
             if entry[k] is not None:
                 assert abs(entry[k] - far["images"][name][k]) < 1e-5, (name, k)
+
+
+def test_the_viewer_shows_the_far_map_as_built(both, tmp_path):
+    """The viewer works on the build's local frame: every reference reproduces its stats entry,
+    what it draws is near zero (float32 keeps millimetres), and a localized query lands where
+    the dataset's ground truth is."""
+    model_mod = pytest.importorskip("limloc_viewer.model")
+    from limloc.stages import image_counters
+
+    m = model_mod.ViewerModel(both["datasets"]["far"], map_dir=both["far"]["map"], cache_dir=tmp_path / "cache")
+    assert m.origin.tolist() == SHIFT.tolist()
+    lo, hi = m.extent
+    assert np.abs(m.xyz).max() < 100 and np.abs(lo).max() < 100 and np.abs(hi).max() < 100
+    assert all(np.abs(v.pose.center).max() < 100 for v in m.refs.values())
+    stats = json.loads((both["far"]["map"] / "stats.json").read_text())
+    for name in sorted(m.refs)[:4]:
+        rv = m.reference_view(name, m.map_config)
+        entry = {k: v for k, v in stats["images"][name].items() if k not in ("seconds", "timings")}
+        got = image_counters(rv.stages.result())
+        # The build ran on two worker processes, whose BLAS may differ from this one's in the last bit.
+        err, err_built = got.pop("lift_error_m"), entry.pop("lift_error_m")
+        assert rv.as_built and got == entry, name
+        assert err["count"] == err_built["count"] and err["median"] == pytest.approx(err_built["median"], rel=1e-9)
+        hit = np.flatnonzero(rv.stages.lift.point_idx >= 0)[0]
+        row, xyz = m.map_point(name, int(hit))
+        assert np.abs(xyz).max() < 100 and np.abs(m.world(xyz) - m.localizer_map().xyz[row]).max() < 1e-9
+    q = sorted(m.queries)[0]
+    loc = m.localize(q)
+    assert loc.pose is not None and loc.error[0] < 1.0  # cm, against the dataset's ground truth
+    assert np.linalg.norm(loc.pose.center - m.queries[q].pose.center) < 0.01
+    assert np.abs(loc.result.points3d).max() < 100

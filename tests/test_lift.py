@@ -220,6 +220,18 @@ def test_refine_puts_points_on_the_plane_along_the_ray():
     # The cloud points themselves are off the ray by a fraction of the spacing.
     uv0, _ = cam.project(xyz[lift.point_idx])
     assert np.abs(uv0 - kp).max() > 0.05
+    # A spacing per point that is the same everywhere is the one spacing.
+    same = refine_on_surface(kp, lift.point_idx, vimg, xyz, cam, Pose.identity(), np.full(len(xyz), SPACING),
+                             LiftConfig())
+    np.testing.assert_array_equal(same.xyz, ref.xyz)
+    # Per point, each keypoint's neighbourhood is its own point's: one too small to hold a plane fails alone.
+    tiny = np.full(len(xyz), SPACING)
+    tiny[lift.point_idx[1]] = SPACING / 100
+    alone = refine_on_surface(kp, lift.point_idx, vimg, xyz, cam, Pose.identity(), tiny,
+                              LiftConfig(refine_grow=0))
+    assert alone.refined.tolist() == [True, False, True]
+    with pytest.raises(LimlocError, match="shape"):
+        refine_on_surface(kp, lift.point_idx, vimg, xyz, cam, Pose.identity(), tiny[:-1], LiftConfig())
 
 
 def test_refine_keeps_cloud_points_where_no_plane_fits():
@@ -341,12 +353,24 @@ def test_an_unrefined_point_off_the_ray_is_dropped():
     xyz[3] += [0.01, 0.0, 0.0]  # 1 cm beside, within 2 spacings of 1 cm: kept
     lift = Lift(np.array([0, 1, 2, 3]), np.zeros(4, np.uint8))
     ref = Refinement(xyz, np.array([False, False, True, False]))
-    out_lift, out_ref = drop_off_ray(kp, lift, ref, cam, Pose.identity(), 0.01, LiftConfig(max_off_ray=2.0))
+    # max_px 0.25: the lift's own pixel reach at 3 m is 0.5 cm, below two spacings.
+    cfg = LiftConfig(max_off_ray=2.0, max_px=0.25)
+    out_lift, out_ref = drop_off_ray(kp, lift, ref, cam, Pose.identity(), 0.01, cfg)
     assert out_lift.point_idx.tolist() == [0, -1, 2, 3]
     assert out_lift.reason[1] == LIFT_OFF_RAY and np.isnan(out_ref.xyz[1]).all()
     np.testing.assert_array_equal(out_ref.xyz[[0, 2, 3]], xyz[[0, 2, 3]])
     assert lift.point_idx[1] == 1  # the inputs are not modified
     same = drop_off_ray(kp, lift, ref, cam, Pose.identity(), 0.01, LiftConfig())  # off by default
     assert same[0] is lift and same[1] is ref
+    # Within the lift's pixel reach (2.5 px at 3 m and f = 150: 5 cm) a point is not off its ray.
+    wide = drop_off_ray(kp, lift, ref, cam, Pose.identity(), 0.01, LiftConfig(max_off_ray=2.0, max_px=2.5))
+    assert wide[0].point_idx.tolist() == [0, 1, 2, 3]
+    # With a spacing per point, each point's own: point 1 lies where the cloud is 4 cm sparse.
+    per_point = np.array([0.01, 0.04, 0.01, 0.01])
+    local = drop_off_ray(kp, lift, ref, cam, Pose.identity(), per_point, cfg)
+    assert local[0].point_idx.tolist() == [0, 1, 2, 3]
+    per_point[3] = 0.004
+    local = drop_off_ray(kp, lift, ref, cam, Pose.identity(), per_point, cfg)
+    assert local[0].point_idx.tolist() == [0, 1, 2, -1]
     with pytest.raises(LimlocError, match="max_off_ray"):
         LiftConfig(max_off_ray=-1.0)

@@ -7,7 +7,8 @@ import pytest
 
 from limloc.camera import Camera, Pose
 from limloc.errors import LimlocError
-from limloc.virtual_image import VirtualImageConfig, estimate_spacing, render_virtual_image, splat_radii
+from limloc.virtual_image import (MAX_LOCAL_FACTOR, VirtualImageConfig, estimate_spacing, local_spacing,
+                                  render_virtual_image, splat_radii)
 
 # fx = fy = 100, principal point (50.5, 40.5) in COLMAP's convention = (50, 40) in ours.
 CAM = Camera("PINHOLE", 100, 80, (100.0, 100.0, 50.5, 40.5))
@@ -176,6 +177,78 @@ def test_estimate_spacing():
         estimate_spacing(np.zeros((5, 3)))
 
 
+def test_local_spacing_follows_the_density():
+    # A plane: 1 cm points on x < 0.6 m, 4 cm points on 0.64 <= x < 1.2 m (far fewer of them).
+    g = np.arange(0, 0.6, 0.01)
+    x, y = np.meshgrid(g, g)
+    dense = np.column_stack([x.ravel(), y.ravel(), np.zeros(x.size)])
+    g2 = np.arange(0, 0.6, 0.04)
+    x, y = np.meshgrid(0.64 + g2, g2)
+    sparse = np.column_stack([x.ravel(), y.ravel(), np.zeros(x.size)])
+    xyz = np.vstack([dense, sparse])
+    s = estimate_spacing(xyz)
+    assert s == pytest.approx(0.01)
+    sp = local_spacing(xyz, s)
+    assert sp.shape == (len(xyz),) and sp.dtype == np.float64
+    # Never below the cloud's spacing: the dense part keeps it, the sparse part is 4x (away from its border).
+    assert sp.min() >= s and np.median(sp[: len(dense)]) == pytest.approx(s)
+    inner = (sparse[:, 0] > 0.72) & (sparse[:, 0] < 1.1) & (sparse[:, 1] > 0.08) & (sparse[:, 1] < 0.5)
+    np.testing.assert_allclose(sp[len(dense):][inner], 4 * s, rtol=1e-5)
+    # Moving the cloud far away changes nothing; the factor is bounded.
+    np.testing.assert_allclose(local_spacing(xyz + [3.0e6, -4.0e6, 500.0], s), sp, rtol=1e-6)
+    g3 = np.arange(5) * 0.1
+    x, y = np.meshgrid(g3, g3)
+    far = np.column_stack([x.ravel() + 50.0, y.ravel(), np.full(x.size, 50.0)])  # 10 cm: 10x sparser
+    np.testing.assert_allclose(local_spacing(np.vstack([xyz, far]), s)[-len(far):], MAX_LOCAL_FACTOR * s, rtol=1e-12)
+    # A surface's border (neighbours on one side) and a few stray points keep the cloud's spacing.
+    stray = np.vstack([dense, [[0.3, 0.3, 0.5], [2.0, 2.0, 2.0]]])
+    assert (local_spacing(stray, s) == s).all()
+    with pytest.raises(LimlocError, match="spacing"):
+        local_spacing(xyz, 0.0)
+
+
+@pytest.mark.parametrize("occlusion", ["surround", "nearest"])
+def test_a_sparse_surface_closes_with_its_own_spacing(occlusion):
+    # A sparse foreground grid (8 cm: 8 px at 1 m) beside a dense one (1 cm), and a far point
+    # behind a hole of the sparse grid. With the cloud's one (dense) spacing its discs leave the
+    # hole open; with a spacing per point they close it.
+    sparse = _grid(8.0, 1.0, u0=2.0, v0=10.0)
+    dense = np.stack([_at_pixel(u, v, 1.0) for v in range(10, 30) for u in range(70, 100)])
+    bg = _at_pixel(2.0 + 2.5 * 8 + 0.2, 10.0 + 2.5 * 8 - 0.3, 3.0)
+    xyz = np.vstack([sparse, dense, bg])
+    b = len(xyz) - 1
+    idx = np.arange(len(xyz))
+    s = estimate_spacing(xyz)
+    assert s == pytest.approx(0.01)
+    one = render_virtual_image(xyz, idx, CAM, Pose.identity(), spacing=s, splat_scale=1.0, occlusion=occlusion)
+    assert one.index[30, 22] == b
+    per_point = local_spacing(xyz, s)
+    assert per_point[: len(sparse)].min() == pytest.approx(0.08, rel=1e-3)
+    vimg = render_virtual_image(xyz, idx, CAM, Pose.identity(), spacing=per_point, splat_scale=1.0,
+                                occlusion=occlusion)
+    assert b not in vimg.index
+    assert (vimg.index[10:51, 2:43] >= 0).all() and vimg.depth[30, 22] == pytest.approx(1.0)
+    # The dense grid is drawn as with the one spacing (its points keep it).
+    np.testing.assert_array_equal(vimg.index[10:30, 71:99], one.index[10:30, 71:99])
+    with pytest.raises(LimlocError, match="shape"):
+        render_virtual_image(xyz, idx, CAM, Pose.identity(), spacing=per_point[:-1])
+
+
+def test_large_discs_pixel_by_pixel_equal_whole_image_shifts(monkeypatch):
+    import limloc.virtual_image as vi
+
+    rng = np.random.default_rng(4)
+    depth = np.where(rng.random((60, 80)) < 0.7, rng.uniform(1, 5, (60, 80)), np.inf)
+    # Mostly small discs, a few large ones (near or sparse points).
+    radius = np.where(np.isfinite(depth), np.where(rng.random((60, 80)) < 0.03, rng.uniform(4, 12, (60, 80)),
+                                                   rng.uniform(0.5, 3, (60, 80))), 0.0)
+    band = np.where(np.isfinite(depth), rng.uniform(0.0, 0.2, (60, 80)), 0.0)
+    split = vi.surrounded(depth, radius, band)
+    monkeypatch.setattr(vi, "COMMON_REACH_PERCENTILE", 100.0)  # every offset as a whole-image shift
+    np.testing.assert_array_equal(split, vi.surrounded(depth, radius, band))
+    assert split.any() and not split.all()
+
+
 def test_splat_config_validation():
     with pytest.raises(LimlocError, match="splat_scale"):
         VirtualImageConfig(splat_scale=0)
@@ -185,5 +258,7 @@ def test_splat_config_validation():
         VirtualImageConfig(spacing=-1.0)
     with pytest.raises(LimlocError, match="occlusion"):
         VirtualImageConfig(occlusion="paint")
+    with pytest.raises(LimlocError, match="spacing_mode"):
+        VirtualImageConfig(spacing_mode="global")
     with pytest.raises(LimlocError, match="spacing"):
         render_virtual_image(np.zeros((1, 3)) + [0, 0, 1.0], np.array([0]), CAM, Pose.identity(), spacing=0.0)

@@ -10,7 +10,7 @@ from ..build import EXECUTORS, BuildConfig, build_map, check_run_options, checkp
 from ..dataset import load_dataset
 from ..features import EXTRACTORS, FeatureConfig, require_extractor
 from ..lift import LiftConfig
-from ..virtual_image import VirtualImageConfig
+from ..virtual_image import SPACING_MODES, VirtualImageConfig
 from ..visibility import MODES, VisibilityConfig
 from .reduce import add_rir_arguments, rir_config_from_args
 
@@ -63,6 +63,10 @@ def register(sub) -> None:
                    help=f"largest splat disc radius in pixels (default {_VIMG.max_splat_px})")
     p.add_argument("--spacing", type=float, default=_VIMG.spacing,
                    help="cloud spacing in metres (default: median nearest-neighbour distance, estimated)")
+    p.add_argument("--spacing-mode", choices=SPACING_MODES, default=_VIMG.spacing_mode,
+                   help="local (default): each point's spacing raised where the cloud around it is sparser "
+                        "than the cloud's (splat discs, refinement neighbourhoods and --max-off-ray follow it); "
+                        "cloud: one spacing for every point")
     p.add_argument("--refine", choices=("plane", "none"), default=_LIFT.refine,
                    help="move each lifted point onto its keypoint's ray, on the plane of its visible neighbours "
                         "(plane, default), or keep the cloud point itself (none: the paper's form, one Point3D "
@@ -71,7 +75,7 @@ def register(sub) -> None:
                    help=f"largest keypoint-to-point distance in pixels when lifting (default {_LIFT.max_px})")
     p.add_argument("--max-off-ray", type=float, default=_LIFT.max_off_ray, metavar="SPACINGS",
                    help="leave a keypoint unlifted when no surface fits its point's neighbourhood and the point "
-                   "lies more than this many cloud spacings off its ray (sparse LiDAR clouds: 2; "
+                   "lies more than this many of its spacings (and than --max-px) off its ray (LiDAR captures: 2; "
                    f"default {_LIFT.max_off_ray:g}: off)")
     p.add_argument("--features", choices=sorted(EXTRACTORS), default=_FEAT.name,
                    help=f"local features (default {_FEAT.name}); aliked, disk, xfeat and superpoint need the learned "
@@ -114,7 +118,8 @@ def config_from_args(args) -> BuildConfig:
         visibility=replace(_VIS, mode=args.visibility, s_min=args.s_min, s_max=args.s_max,
                            hpr_exponent=args.hpr_exponent),
         virtual_image=replace(_VIMG, splat=not args.no_splat, splat_scale=args.splat_scale,
-                              max_splat_px=args.max_splat_px, spacing=args.spacing),
+                              max_splat_px=args.max_splat_px, spacing=args.spacing,
+                              spacing_mode=args.spacing_mode),
         lift=replace(_LIFT, max_px=args.max_px, refine=args.refine, max_off_ray=args.max_off_ray),
         features=replace(_FEAT, name=args.features, max_keypoints=args.max_keypoints, **weights_from_args(args)),
     )
