@@ -94,6 +94,13 @@ CHECKS: tuple[Check, ...] = (
     _c("cloud-infinite", "pointcloud.ply", "infinite points", "NaN or infinite", READ_CLOUD),
     _c("cloud-empty", "pointcloud.ply", "no points", "pointcloud.ply", READ_CLOUD),
     _c("cloud-single-point", "pointcloud.ply", "one point", "need at least 4", READ_CLOUD),
+    # a tile store in place of the cloud file (limloc.tiles)
+    _c("tiles-index-malformed", "pointcloud.tiles/index.json", "malformed", "index.json: malformed JSON", READ_CLOUD),
+    _c("tiles-index-points", "pointcloud.tiles/index.json", "a point total the tiles do not hold",
+       "but the tiles hold", READ_CLOUD),
+    _c("tiles-tile-missing", "pointcloud.tiles", "a listed tile file missing", "tile file missing", READ_CLOUD),
+    _c("tiles-tile-truncated", "pointcloud.tiles", "a tile file truncated", "truncated", READ_CLOUD),
+    _c("tiles-outside", "pointcloud.tiles", "points moved out of their tile", "not the bounds", READ_CLOUD),
 )
 
 

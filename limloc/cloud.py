@@ -37,6 +37,8 @@ def validate_xyz(xyz: np.ndarray, what: str = "cloud") -> np.ndarray:
     if xyz.ndim != 2 or xyz.shape[1] != 3:
         raise LimlocError(f"{what}: points must have shape (N, 3), got {xyz.shape}")
     xyz = xyz.astype(np.float64, copy=False)
+    if np.isfinite(xyz).all():  # the common case, without a per-row pass
+        return xyz
     bad = ~np.isfinite(xyz).all(axis=1)
     if bad.any():
         raise LimlocError(f"{what}: {int(bad.sum())} of {len(xyz)} points are NaN or infinite")
@@ -44,7 +46,16 @@ def validate_xyz(xyz: np.ndarray, what: str = "cloud") -> np.ndarray:
 
 
 def load_cloud(path: str | os.PathLike, min_points: int = 4) -> Cloud:
+    """The cloud of a file (ply/pcd/las/laz) or of a tile store directory (limloc.tiles), with
+    its checks: LimlocError naming the file."""
     path = Path(path)
+    if path.is_dir():
+        from .tiles import open_store
+
+        cloud = open_store(path).read_all()
+        if len(cloud) < min_points:
+            raise LimlocError(f"{path}: cloud has {len(cloud)} points, need at least {min_points}")
+        return cloud
     if not path.is_file():
         raise LimlocError(f"{path}: point cloud file not found")
     suffix = path.suffix.lower()

@@ -3,7 +3,8 @@
 Layout (modelled on a NavVis-style export)::
 
     DATASET/
-      pointcloud.ply                 registered cloud, world frame, metres (.pcd/.las accepted)
+      pointcloud.ply                 registered cloud, world frame, metres (.pcd/.las/.laz accepted,
+                                     or a tile store pointcloud.tiles/: limloc.tiles)
       reference/images/...           image name = path relative to images/
       reference/intrinsics.json      {"<name>": {"model", "width", "height", "params"}}
       reference/extrinsics.json      {"<name>": {"world_from_cam": 4x4 row-major}}
@@ -28,6 +29,7 @@ from .camera import Camera, Pose
 from .cloud import CLOUD_SUFFIXES, Cloud, load_cloud
 from .errors import LimlocError
 from .images import image_size, read_depth_png, read_image
+from .tiles import open_store, store_summary
 
 ORTHONORMAL_TOL = 1e-3
 SPLITS = ("reference", "query")
@@ -86,9 +88,12 @@ class Dataset:
 
 
 def file_stamp(path) -> list | None:
-    """[path, size, modification time] of a file, for a resumed run's key (None: no file)."""
+    """[path, size, modification time] of a file, for a resumed run's key (None: no file); of a
+    tile store, its index's (rewritten with every store)."""
     if path is None:
         return None
+    if os.path.isdir(path):
+        path = os.path.join(path, "index.json")
     st = os.stat(path)
     return [os.fspath(path), st.st_size, st.st_mtime_ns]
 
@@ -216,7 +221,10 @@ def find_cloud(root: Path) -> Path:
         p = root / f"pointcloud{suffix}"
         if p.is_file():
             return p
-    raise LimlocError(f"{root}: no pointcloud.ply (or .pcd/.las) found")
+    tiles = root / "pointcloud.tiles"
+    if tiles.is_dir():
+        return tiles
+    raise LimlocError(f"{root}: no pointcloud.ply (or .pcd/.las/.laz, or a pointcloud.tiles store) found")
 
 
 def load_dataset(root: str | os.PathLike, check_images: bool = True, load_points: bool = False) -> Dataset:
@@ -370,6 +378,7 @@ def summary(ds: Dataset) -> dict:
         "reference_depth": ds.has_depth,
         "query_depth": bool(ds.queries) and all(q.depth_path is not None for q in ds.queries),
         "capture": capture_summary(ds.root),
+        "cloud_tiles": store_summary(open_store(ds.cloud_path)) if ds.cloud_path.is_dir() else None,
     }
 
 

@@ -28,7 +28,7 @@ import numpy as np
 
 from limloc.build import read_map_stats
 from limloc.camera import Camera, Pose, pose_error
-from limloc.dataset import Dataset, View, load_dataset
+from limloc.dataset import Dataset, View, file_stamp, load_dataset
 from limloc.errors import LimlocError
 from limloc.fates import BY_ID
 from limloc.images import read_image
@@ -278,8 +278,8 @@ def map_cache_key(ds: Dataset, config) -> str:
     """Changes when the dataset's files or the build configuration change."""
     parts = [str(ds.root.resolve()), repr(config)]
     for p in [ds.cloud_path, ds.root / "reference" / "extrinsics.json", ds.root / "reference" / "intrinsics.json"]:
-        st = p.stat()
-        parts.append(f"{p.name}:{st.st_size}:{st.st_mtime_ns}")
+        _, size, mtime = file_stamp(p)  # a tile store: its index's
+        parts.append(f"{p.name}:{size}:{mtime}")
     return hashlib.sha1("\n".join(parts).encode()).hexdigest()[:16]
 
 

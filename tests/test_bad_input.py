@@ -76,6 +76,28 @@ def cloud_xyz(r: Path) -> np.ndarray:
     return load_cloud(r / "pointcloud.ply").xyz
 
 
+def tiled(r: Path, corrupt=None) -> None:
+    """The dataset's cloud as a tile store (pointcloud.tiles in place of pointcloud.ply), then
+    ``corrupt(store)``."""
+    from limloc.tiles import write_store
+
+    write_store([r / "pointcloud.ply"], r / "pointcloud.tiles", tile_size=1.0)
+    (r / "pointcloud.ply").unlink()
+    if corrupt is not None:
+        corrupt(r / "pointcloud.tiles")
+
+
+def first_tile(store: Path, suffix: str = ".xyz") -> Path:
+    return sorted(store.glob(f"*{suffix}"))[0]
+
+
+def move_a_point_out(store: Path) -> None:
+    f = first_tile(store)
+    xyz = np.fromfile(f, "<f8").reshape(-1, 3)
+    xyz[0] += 5.0  # five tiles away, outside the bounds index.json records
+    xyz.tofile(f)
+
+
 def replace_image(r: Path, img: np.ndarray, name: str = REF0) -> None:
     # PNG bytes under the .jpg name: both readers sniff the content, not the suffix.
     ok, buf = cv2.imencode(".png", img)
@@ -186,6 +208,11 @@ CORRUPT = {
     "cloud-infinite": lambda r: write_ply(r / "pointcloud.ply", np.r_[cloud_xyz(r), [[0, np.inf, 0]]]),
     "cloud-empty": lambda r: write_ply(r / "pointcloud.ply", np.zeros((0, 3))),
     "cloud-single-point": lambda r: write_ply(r / "pointcloud.ply", np.array([[3.0, 2.0, 1.0]])),
+    "tiles-index-malformed": lambda r: tiled(r, lambda s: truncate_file(s / "index.json", 0.3)),
+    "tiles-index-points": lambda r: tiled(r, lambda s: edit_json(s / "index.json", lambda d: d.update(points=7))),
+    "tiles-tile-missing": lambda r: tiled(r, lambda s: first_tile(s).unlink()),
+    "tiles-tile-truncated": lambda r: tiled(r, lambda s: truncate_file(first_tile(s), 0.7)),
+    "tiles-outside": lambda r: tiled(r, move_a_point_out),
 }
 
 

@@ -26,6 +26,11 @@ def format_summary(s: dict) -> str:
         f"reference depth  {'yes' if s['reference_depth'] else 'no'}",
         f"query depth      {'yes' if s['query_depth'] else 'no'}",
     ]
+    tiles = s.get("cloud_tiles")
+    if tiles:
+        sp = f", spacing {100 * tiles['spacing_m']:.1f} cm" if tiles["spacing_m"] is not None else ""
+        lines.append(f"cloud tiles      {tiles['tiles']} of {tiles['tile_size_m']:g} m, points per tile median "
+                     f"{tiles['points_per_tile_median']:,}, max {tiles['points_per_tile_max']:,}{sp}")
     cap = s.get("capture")
     if cap:
         lines.append(f"imported from    {cap['importer']}")

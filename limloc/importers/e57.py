@@ -111,13 +111,12 @@ def _pose_node(node, where: str) -> Pose | None:
     return Pose.from_qvec_wxyz(q, t)
 
 
-def _scans(e57, path: Path, grid: VoxelGrid) -> tuple[dict, np.ndarray]:
-    """Read every scan into the grid, relative to a local origin by the first scan; returns
-    (stats, that origin)."""
+def scan_points(e57, path: Path):
+    """Yield (pose or None, xyz (n, 3) float64 in the file's frame, rgb (n, 3) uint8 or None) for
+    each scan of an open E57 file, placed by its pose (needed when there are several)."""
     n = e57.scan_count
     if n == 0:
         raise LimlocError(f"{path}: the E57 file has no scans (data3D is empty)")
-    points, colored = 0, 0
     for i in range(n):
         where = f"{path}: scan {i}"
         header = e57.get_header(i)
@@ -140,18 +139,37 @@ def _scans(e57, path: Path, grid: VoxelGrid) -> tuple[dict, np.ndarray]:
         xyz = xyz[ok]
         if pose is not None:  # the scan's pose maps its local frame into the file's
             xyz = xyz @ pose.R.T + pose.t
-        if i == 0:  # the first scan's position fixes the fusion's local origin
-            origin = local_origin(pose.t[None] if pose is not None else np.zeros((1, 3)))
-        rgb = np.zeros((len(xyz), 3), np.uint8)
+        rgb = None
         if all(k in data for k in ("colorRed", "colorGreen", "colorBlue")):
             c = np.stack([data["colorRed"], data["colorGreen"], data["colorBlue"]], axis=1)[ok].astype(np.float64)
             if c.size and c.max() > 255:
                 c = c * 255.0 / c.max()
             rgb = np.clip(np.rint(c), 0, 255).astype(np.uint8)
-            colored += 1
-        grid.add(xyz - origin, rgb)
+        yield pose, xyz, rgb
+
+
+def read_scans(path: str | os.PathLike):
+    """(xyz, rgb or None) of each scan of the E57 file at ``path`` (:func:`scan_points`)."""
+    path = Path(path)
+    e57 = _open(path)
+    try:
+        for _, xyz, rgb in scan_points(e57, path):
+            yield xyz, rgb
+    finally:
+        e57.close()
+
+
+def _scans(e57, path: Path, grid: VoxelGrid) -> tuple[dict, np.ndarray]:
+    """Read every scan into the grid, relative to a local origin by the first scan; returns
+    (stats, that origin)."""
+    points, colored, origin = 0, 0, None
+    for pose, xyz, rgb in scan_points(e57, path):
+        if origin is None:  # the first scan's position fixes the fusion's local origin
+            origin = local_origin(pose.t[None] if pose is not None else np.zeros((1, 3)))
+        colored += rgb is not None
+        grid.add(xyz - origin, rgb if rgb is not None else np.zeros((len(xyz), 3), np.uint8))
         points += len(xyz)
-    return {"scans": n, "scan_points": points, "colored_scans": colored}, origin
+    return {"scans": e57.scan_count, "scan_points": points, "colored_scans": colored}, origin
 
 
 def _images(e57, path: Path, axes: np.ndarray) -> tuple[list, list[str]]:

@@ -1,0 +1,34 @@
+"""limloc tile CLOUD... OUT.tiles"""
+
+from __future__ import annotations
+
+import sys
+
+
+def register(sub) -> None:
+    from ..tiles import TILE_SIZE
+
+    p = sub.add_parser(
+        "tile",
+        help="cut clouds (ply/pcd/las/laz/e57, many at once) into a tile store",
+        description="Cut the clouds into spatial tiles on disk with a small index (limloc.tiles). Written as "
+        "DATASET/pointcloud.tiles, the store is the dataset's cloud for every command.")
+    p.add_argument("clouds", nargs="+", help="cloud files in one world frame (LAS/LAZ tiles as surveys ship them, "
+                                             "ply, pcd, e57 with its scans' poses)")
+    p.add_argument("out", help="the store directory (e.g. DATASET/pointcloud.tiles)")
+    p.add_argument("--tile-size", type=float, default=TILE_SIZE, help=f"tile edge in metres (default {TILE_SIZE:g})")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing store")
+    p.add_argument("--quiet", action="store_true", help="no progress lines")
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    from ..tiles import write_store
+
+    log = None if args.quiet else (lambda m: print(m, file=sys.stderr, flush=True))
+    index = write_store(args.clouds, args.out, args.tile_size, overwrite=args.overwrite, progress=log)
+    sp = f", spacing {100 * index['spacing']:.1f} cm" if index["spacing"] is not None else ""
+    print(f"{args.out}: {index['points']:,} points in {len(index['tiles'])} tiles of {index['tile_size']:g} m"
+          f"{' with colours' if index['colors'] else ''}{sp}; {index['seconds']:.1f} s "
+          f"({index['points_per_s'] / 1e6:.1f}M points/s)")
+    return 0
