@@ -10,7 +10,9 @@ import numpy as np
 
 from .errors import LimlocError
 
-CLOUD_SUFFIXES = (".ply", ".pcd", ".las", ".laz")
+CLOUD_SUFFIXES = (".ply", ".pcd", ".las", ".laz", ".e57")
+# LiDAR sweep files (load_scan): per-point time fields.
+SCAN_SUFFIXES = (".ply", ".pcd", ".las", ".laz")
 
 
 @dataclass(frozen=True)
@@ -46,8 +48,8 @@ def validate_xyz(xyz: np.ndarray, what: str = "cloud") -> np.ndarray:
 
 
 def load_cloud(path: str | os.PathLike, min_points: int = 4) -> Cloud:
-    """The cloud of a file (ply/pcd/las/laz) or of a tile store directory (limloc.tiles), with
-    its checks: LimlocError naming the file."""
+    """The cloud of a file (ply/pcd/las/laz, or e57: its scans placed by their poses) or of a tile
+    store directory (limloc.tiles), with its checks: LimlocError naming the file."""
     path = Path(path)
     if path.is_dir():
         from .tiles import open_store
@@ -67,6 +69,12 @@ def load_cloud(path: str | os.PathLike, min_points: int = 4) -> Cloud:
             rgb = (c / 256.0 if c.max() > 255 else c).clip(0, 255).astype(np.uint8)
     elif suffix == ".ply":
         xyz, rgb = read_ply(path)
+    elif suffix == ".e57":
+        from .importers.e57 import read_scans
+
+        scans = list(read_scans(path))  # each scan placed by its pose
+        xyz = np.vstack([p for p, _ in scans])
+        rgb = np.vstack([c for _, c in scans]) if all(c is not None for _, c in scans) else None
     elif suffix == ".pcd":
         import open3d as o3d
 
@@ -262,7 +270,7 @@ def load_scan(path: str | os.PathLike) -> Scan:
         col = {n: pcd.point[n].numpy().ravel() for n in POINT_TIME_FIELDS if n in pcd.point}
         time = _time_field(col, path)
     else:
-        raise LimlocError(f"{path}: unsupported point file format {suffix!r} (use {', '.join(CLOUD_SUFFIXES)})")
+        raise LimlocError(f"{path}: unsupported point file format {suffix!r} (use {', '.join(SCAN_SUFFIXES)})")
     return Scan(validate_xyz(xyz, str(path)), time)
 
 

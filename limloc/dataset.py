@@ -3,7 +3,7 @@
 Layout (modelled on a NavVis-style export)::
 
     DATASET/
-      pointcloud.ply                 registered cloud, world frame, metres (.pcd/.las/.laz accepted,
+      pointcloud.ply                 registered cloud, world frame, metres (.pcd/.las/.laz/.e57 accepted,
                                      or a tile store pointcloud.tiles/: limloc.tiles)
       reference/images/...           image name = path relative to images/
       reference/intrinsics.json      {"<name>": {"model", "width", "height", "params"}}

@@ -222,7 +222,7 @@ def iter_points(path: Path, chunk: int = CHUNK_POINTS):
         cloud = load_cloud(path, min_points=1)
         yield cloud.xyz, cloud.rgb
     else:
-        raise LimlocError(f"{path}: unsupported cloud format {suffix!r} (use {', '.join(CLOUD_SUFFIXES)}, .e57)")
+        raise LimlocError(f"{path}: unsupported cloud format {suffix!r} (use {', '.join(CLOUD_SUFFIXES)})")
 
 
 def _group_by_tile(keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -146,6 +146,18 @@ def test_a_kapture_without_lidar_takes_a_cloud_file(street, tmp_path):
     ds = load_dataset(out, load_points=True)
     assert len(ds.references) == 12 and len(ds.cloud) == len(load_dataset(street["ds"], load_points=True).cloud)
     assert main(["import", "kapture", str(street["query"]), str(tmp_path / "none")]) == 2
+    # A registered scan as E57 (one scan in its own frame, placed by its scan_from_world pose) gives
+    # the same cloud, to the file's storage precision.
+    from limloc.camera import Pose
+    from limloc.cloud import load_cloud
+    from limloc.synthetic_capture import write_e57
+
+    c = load_cloud(cloud)
+    shift = np.array([0.0, 0.0, 0.5])
+    e57 = write_e57(tmp_path / "scan.e57", [(c.xyz + shift, c.rgb, Pose(np.eye(3), shift))], [])
+    assert main(["import", "kapture", str(street["query"]), str(tmp_path / "ds57"), "--cloud", str(e57)]) == 0
+    got = load_dataset(tmp_path / "ds57", load_points=True).cloud
+    assert len(got) == len(ds.cloud) and np.abs(np.sort(got.xyz, axis=0) - np.sort(ds.cloud.xyz, axis=0)).max() < 1e-5
 
 
 def build_and_localize(dataset: Path, work: Path) -> dict:

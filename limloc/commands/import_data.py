@@ -69,7 +69,7 @@ def register(sub) -> None:
     k.add_argument("mapping", help="mapping kapture directory (with sensors/sensors.txt)")
     k.add_argument("out", help="output dataset directory")
     k.add_argument("--query", metavar="KAPTURE", help="query kapture directory")
-    k.add_argument("--cloud", metavar="FILE", help="registered cloud (.ply, .pcd, .las, .laz) instead of the "
+    k.add_argument("--cloud", metavar="FILE", help="registered cloud (.ply, .pcd, .las, .laz, .e57) instead of the "
                    "mapping kapture's LiDAR and depth records")
     k.add_argument("--voxel", type=float, default=_KAPTURE.voxel,
                    help="voxel of the fused cloud in metres (default %(default)s)")
