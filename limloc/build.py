@@ -8,6 +8,9 @@ refined points merged, :func:`merge_points`; every hitting keypoint of every ima
 track), writes the map with :mod:`limloc.mapio` and a ``stats.json`` whose per-image entries
 (:func:`limloc.stages.image_counters`) are the numbers the viewer shows.
 
+A dataset whose cloud is a tile store is read by frustum (:mod:`limloc.tiled`): each image reads
+only the tiles its camera sees, and the map is the one the store read whole gives.
+
 Results are merged in reference order, so the map does not depend on how the build was run.
 ``checkpoint`` / ``resume`` keep finished per-image results in ``OUT.partial/``; the map itself is
 written to a temporary sibling and renamed when complete.
@@ -34,8 +37,10 @@ from .fates import FATES
 from .features import Features
 from .geometry import local_origin, pose_in_local
 from .lift import REASONS
-from .stages import (GT_TOL, GT_TOL_LOOSE, BuildConfig, ImageResult, image_counters, process_reference_image,
-                     ratio, resolve_config, resolve_spacing, run_reference, spacing_summary)
+from .stages import (GT_TOL, GT_TOL_LOOSE, BuildConfig, ImageResult, cloud_points, image_counters,
+                     process_reference_image, ratio, resolve_config, resolve_spacing, run_reference, spacing_summary)
+from .tiled import TILED_MIN_POINTS, TiledCloud, resolve_tiled
+from .tiles import open_store
 
 LIFT_ERROR_THRESHOLDS = (0.01, 0.03, 0.10)
 # Refined points of one cloud point closer than this are one physical point (merge_points).
@@ -60,7 +65,7 @@ def compact_points(point_idx: dict[str, np.ndarray]) -> tuple[np.ndarray, dict[s
     return used.astype(np.int64), out
 
 
-def merge_points(results: Sequence[ImageResult], cloud_xyz: np.ndarray, tol: float = MERGE_TOL_M,
+def merge_points(results: Sequence[ImageResult], cloud_xyz, tol: float = MERGE_TOL_M,
                  origin: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, dict[str, np.ndarray]]:
     """The map's 3D points from per-image lifts.
 
@@ -76,7 +81,7 @@ def merge_points(results: Sequence[ImageResult], cloud_xyz: np.ndarray, tol: flo
     """
     if all(r.xyz is None for r in results):
         used, pok = compact_points({r.name: r.point_idx for r in results})
-        return np.asarray(cloud_xyz)[used].astype(np.float64), used, pok
+        return cloud_points(cloud_xyz, used), used, pok
     if not tol > 0:
         raise LimlocError(f"merge tolerance must be > 0, got {tol}")
     keys, pts = [], []
@@ -167,6 +172,7 @@ def build_map(
     resume: bool = False,
     on_result=None,
     extra_stats: dict | None = None,
+    tiled: bool | None = None,
 ) -> dict:
     """Build a LiM-Loc map of the dataset's reference images into ``out_dir``.
 
@@ -190,6 +196,9 @@ def build_map(
             (frustum columns and shelled points dropped in worker processes); None for results
             reused from a checkpoint.
         extra_stats: more top-level entries for stats.json (e.g. ``pose_refinement``).
+        tiled: read the cloud by frustum from the dataset's tile store (limloc.tiled; the same
+            map as reading it whole); False: read the whole cloud into memory; None: by frustum
+            when the dataset's cloud is a tile store of at least limloc.tiled.TILED_MIN_POINTS.
     Returns:
         The stats dict, also written to out_dir/stats.json: ``images`` {name: {keypoints, lifted,
         lift_ratio, visible_points, frustum_points, fates {key: count}, seconds, timings (seconds per
@@ -212,11 +221,17 @@ def build_map(
     out = Path(out_dir)
     if out.exists() and not overwrite:
         raise LimlocError(f"{out}: output exists (pass --overwrite to replace it)")
+    is_store = Path(dataset.cloud_path).is_dir()
+    if tiled and not is_store:
+        raise LimlocError(f"{dataset.cloud_path}: not a tile store (limloc tile makes one); a tiled build reads one")
+    if tiled is None:
+        tiled = is_store and len(open_store(dataset.cloud_path)) >= TILED_MIN_POINTS
+    tiled = bool(tiled)
     # Connect before loading anything: an unreachable scheduler fails at once.
     client = connect_dask(scheduler) if executor == "dask" else None
     try:
         return _build(dataset, views, out, config, progress, overwrite, workers, executor, client, checkpoint,
-                      resume, on_result, t0, extra_stats or {})
+                      resume, on_result, t0, extra_stats or {}, tiled)
     except LimlocError as e:
         kept = remove_empty_checkpoint(out)  # nothing to resume from: leave nothing behind
         if kept:  # say what stays behind, and why
@@ -231,42 +246,55 @@ def build_map(
 
 
 def _build(dataset, views, out, config, progress, overwrite, workers, executor, client, checkpoint, resume,
-           on_result, t0, extra_stats) -> dict:
+           on_result, t0, extra_stats, tiled) -> dict:
     from tqdm import tqdm
 
     from .mapio import MapWriter
 
-    cloud = dataset.cloud
-    xyz = cloud.xyz
-    # The stages run relative to a local origin (zero unless the cloud is far from the frame's
-    # origin); results come back to the dataset's frame where they enter the loop below.
-    origin = local_origin(xyz)
-    far = bool(origin.any())
-    xyz_run = xyz - origin if far else xyz
-    views_run = [replace(v, pose=pose_in_local(v.pose, origin)) for v in views] if far else views
     with_gt = all(v.depth_path is not None for v in views)
-    # Once per cloud; the stats record the spacing used.
-    config, spacing, estimated = resolve_config(config, xyz)
-    store = keys = None
-    cached = [False] * len(views)
-    if checkpoint or resume:
-        key = build_key(config, xyz, with_gt)
-        keys = [image_key(key, v, with_gt) for v in views]
-        store = ResultStore(checkpoint_dir(out), keep=resume)
-        cached = [resume and store.has(k) for k in keys]
-    todo = [i for i, c in enumerate(cached) if not c]
-    keep_stages = on_result is not None
-    reused = 0
-    if resume and progress:
-        print(f"build-map: reusing {sum(cached)} of {len(views)} images from {store.root}", file=sys.stderr)
-
-    def on_done(j: int, stages) -> None:
-        if store is not None:
-            store.save(keys[todo[j]], stages[0])
-
     results: list[ImageResult] = []
     with MapWriter(out, overwrite) as writer:
-        runner = make_runner(workers, client, len(todo), (xyz_run, config, with_gt, spacing, keep_stages), writer.tmp)
+        t_cloud = time.perf_counter()
+        if tiled:
+            # Read by frustum: only the tiles a reference camera sees are in memory at a time.
+            cloud = TiledCloud(dataset.cloud_path)
+            origin = cloud.local_origin()
+            config, spacing, estimated = resolve_tiled(cloud, config, writer.tmp)
+            xyz = cloud
+            xyz_run = cloud.with_run_frame(origin, spacing)
+            stage_spacing = None  # the tiled cloud carries it
+        else:
+            cloud = dataset.cloud
+            xyz = cloud.xyz
+            # The stages run relative to a local origin (zero unless the cloud is far from the
+            # frame's origin); results come back to the dataset's frame in the loop below.
+            origin = local_origin(xyz)
+            xyz_run = xyz - origin if origin.any() else xyz
+            # Once per cloud; the stats record the spacing used.
+            config, spacing, estimated = resolve_config(config, xyz)
+            stage_spacing = spacing
+        t_cloud = time.perf_counter() - t_cloud
+        far = bool(origin.any())
+        views_run = [replace(v, pose=pose_in_local(v.pose, origin)) for v in views] if far else views
+        store = keys = None
+        cached = [False] * len(views)
+        if checkpoint or resume:
+            key = build_key(config, xyz, with_gt)
+            keys = [image_key(key, v, with_gt) for v in views]
+            store = ResultStore(checkpoint_dir(out), keep=resume)
+            cached = [resume and store.has(k) for k in keys]
+        todo = [i for i, c in enumerate(cached) if not c]
+        keep_stages = on_result is not None
+        reused = 0
+        if resume and progress:
+            print(f"build-map: reusing {sum(cached)} of {len(views)} images from {store.root}", file=sys.stderr)
+
+        def on_done(j: int, stages) -> None:
+            if store is not None:
+                store.save(keys[todo[j]], stages[0])
+
+        runner = make_runner(workers, client, len(todo), (xyz_run, config, with_gt, stage_spacing, keep_stages),
+                             writer.tmp)
         with contextlib.ExitStack() as stack:
             if runner is not None:
                 stack.callback(runner.close)
@@ -278,7 +306,7 @@ def _build(dataset, views, out, config, progress, overwrite, workers, executor, 
                 if cached[i]:
                     r = store.load(keys[i], view.name)
                     if r is None:  # unreadable: compute it here
-                        stages = run_reference(views_run[i], xyz_run, config, with_gt, spacing)
+                        stages = run_reference(views_run[i], xyz_run, config, with_gt, stage_spacing)
                         r = stages.result()
                         store.save(keys[i], r)
                     else:
@@ -295,14 +323,24 @@ def _build(dataset, views, out, config, progress, overwrite, workers, executor, 
                 results.append(_slim(r))
                 bar.update()
         points, used, pok = merge_points(results, xyz, origin=origin)
-        colors = cloud.rgb[used] if cloud.rgb is not None else None
+        if tiled:
+            colors = cloud.colors(used)
+            spacing = np.load(spacing, mmap_mode="r") if isinstance(spacing, str) else spacing
+        else:
+            colors = cloud.rgb[used] if cloud.rgb is not None else None
         t_write = time.perf_counter()
         stats = summarize(results, len(used), t_write - t0, config)
         stats["virtual_image"] = spacing_summary(config.virtual_image, spacing, estimated)
+        stats["cloud_access"] = "tiles" if tiled else "memory"
+        stats["timings"]["cloud"] = t_cloud  # reading the cloud (or its tiles' index) and its spacing
         stats["local_origin"] = origin.tolist()
         stats["run"] = {"executor": executor, "workers": runner.workers if runner is not None else 0,
                         "reused": reused, "computed": len(views) - reused}
         stats.update(extra_stats)
+        if tiled and np.ndim(spacing):  # the per-point spacing file is the build's, not the map's
+            path = spacing.filename
+            del spacing
+            Path(path).unlink(missing_ok=True)
         writer.finish(views, points, pok, colors, {"stats.json": json.dumps(stats, indent=1)})
     # Now that the map is in place, record the full time including writing (atomic replace).
     stats["timings"]["write"] = time.perf_counter() - t_write

@@ -11,6 +11,8 @@ None of it changes the map: :mod:`limloc.build` merges the results in reference 
   to the workers once, and the workers read the images and depth maps at the dataset's paths
   (a shared filesystem, or the dataset copied to the same path on every machine) with the same
   limloc version installed.
+* a tile store (limloc.tiled.TiledCloud) goes to local and dask workers as itself, a path and a
+  frame: each worker reads the tiles its images see, nothing is broadcast.
 * checkpoints: each finished result is stored in ``OUT.partial/`` under a key of the config, the
   cloud, the image's camera, pose and file contents; a resumed build reuses the matching ones.
 
@@ -85,16 +87,26 @@ def _hash_file(h, path: Path | None) -> None:
             h.update(block)
 
 
-def build_key(config: BuildConfig, xyz: np.ndarray, with_ground_truth: bool) -> str:
+def build_key(config: BuildConfig, xyz, with_ground_truth: bool) -> str:
     """Identity of everything a per-image result depends on besides the image itself: the code
-    version, the config (with the spacing resolved), the ground-truth switch and the (P, 3) cloud."""
+    version, the config (with the spacing resolved), the ground-truth switch and the (P, 3) cloud
+    (or a limloc.tiled.TiledCloud: its store's index and tile files)."""
     from . import __version__
 
     h = hashlib.sha256()
     h.update(json.dumps({"version": __version__, "config": config.to_dict(), "gt": bool(with_ground_truth)},
                         sort_keys=True).encode())
-    _hash_array(h, np.asarray(xyz, np.float64))
+    if _is_tiled(xyz):
+        h.update(f"tiles:{xyz.fingerprint()}".encode())
+    else:
+        _hash_array(h, np.asarray(xyz, np.float64))
     return h.hexdigest()
+
+
+def _is_tiled(xyz) -> bool:
+    from .tiled import TiledCloud
+
+    return isinstance(xyz, TiledCloud)
 
 
 def image_key(key: str, view, with_ground_truth: bool) -> str:
@@ -197,7 +209,9 @@ def _init_worker(cloud_npy: str, config: BuildConfig, with_gt: bool, spacing: fl
     cv2.setNumThreads(1)  # OpenCV's own thread pool, for the same reason as SINGLE_THREAD_ENV
     if isinstance(spacing, str):  # per-point spacing, mapped like the cloud
         spacing = np.load(spacing, mmap_mode="r")
-    _WORKER.update(xyz=np.load(cloud_npy, mmap_mode="r"), config=config, with_gt=with_gt, spacing=spacing,
+    # A tiled cloud comes as itself (a path and a frame): the worker reads its own tiles.
+    xyz = np.load(cloud_npy, mmap_mode="r") if isinstance(cloud_npy, str) else cloud_npy
+    _WORKER.update(xyz=xyz, config=config, with_gt=with_gt, spacing=spacing,
                    keep_stages=keep_stages, index_dir=index_dir)
 
 
@@ -290,23 +304,27 @@ class _LocalPool:
 
         self.workers = workers
         self.npy = scratch / "cloud.npy"
-        xyz = np.ascontiguousarray(xyz, np.float64)
-        np.save(self.npy, xyz)
-        self.spacing_npy = None
-        if np.ndim(spacing):
-            self.spacing_npy = scratch / "spacing.npy"
-            np.save(self.spacing_npy, np.asarray(spacing))
-            spacing = str(self.spacing_npy)
-        # One spatial index for all workers, memory-mapped like the cloud (as compute_visibility
-        # would build it lazily in each).
-        self.index_dir = scratch / "cloud-index" if len(xyz) >= LAZY_INDEX_MIN_POINTS else None
+        self.spacing_npy = self.index_dir = None
+        if _is_tiled(xyz):
+            cloud = xyz  # each worker reads the tiles its images see
+        else:
+            xyz = np.ascontiguousarray(xyz, np.float64)
+            np.save(self.npy, xyz)
+            cloud = str(self.npy)
+            if np.ndim(spacing):
+                self.spacing_npy = scratch / "spacing.npy"
+                np.save(self.spacing_npy, np.asarray(spacing))
+                spacing = str(self.spacing_npy)
+            # One spatial index for all workers, memory-mapped like the cloud (as compute_visibility
+            # would build it lazily in each).
+            self.index_dir = scratch / "cloud-index" if len(xyz) >= LAZY_INDEX_MIN_POINTS else None
         # Workers are spawned on submit and inherit the environment then: keep it until close.
         self.env = {k: os.environ.get(k) for k in SINGLE_THREAD_ENV if k not in os.environ}
         os.environ.update({k: "1" for k in self.env})
         try:
             self.pool = ProcessPoolExecutor(
                 workers, mp_context=multiprocessing.get_context("spawn"), initializer=_init_worker,
-                initargs=(str(self.npy), config, with_gt, spacing, keep_stages,
+                initargs=(cloud, config, with_gt, spacing, keep_stages,
                           None if self.index_dir is None else str(self.index_dir)))
             # Start the workers now: their imports overlap the index build below.
             for _ in range(workers):
@@ -360,7 +378,9 @@ class _DaskPool:
         self.client = client
         n = len(client.scheduler_info(n_workers=-1).get("workers", {}))
         self.workers = max(n, 1)  # sizes the submission window only
-        self.cloud = client.scatter(np.ascontiguousarray(xyz, np.float64), broadcast=True)
+        # A tiled cloud is a path and a frame: each worker keeps one copy and reads its own tiles.
+        self.cloud = client.scatter(xyz if _is_tiled(xyz) else np.ascontiguousarray(xyz, np.float64),
+                                    broadcast=True)
         if np.ndim(spacing):  # per-point spacing: broadcast once like the cloud, not with every task
             spacing = client.scatter(np.asarray(spacing), broadcast=True)
         self.args = (config, with_gt, spacing, keep_stages)

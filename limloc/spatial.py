@@ -152,15 +152,36 @@ def frustum_cells(
     near: float = 1e-3,
     far: float | None = None,
 ) -> np.ndarray:
-    """Cells whose bounding box may hold a point of the camera's frustum.
-
-    Pinhole models test the four side planes and near/far; other models (whose image border is
-    curved) test near/far only.
+    """Cells whose bounding box may hold a point of the camera's frustum (:func:`boxes_in_frustum`).
 
     Returns:
         (K,) int64 cell ids, ascending.
     """
-    if index.n_cells == 0:
+    return boxes_in_frustum(index.lo, index.hi, camera, pose, margin_px, near, far)
+
+
+def boxes_in_frustum(
+    lo: np.ndarray,
+    hi: np.ndarray,
+    camera: Camera,
+    pose: Pose,
+    margin_px: float = 0.0,
+    near: float = 1e-3,
+    far: float | None = None,
+) -> np.ndarray:
+    """Boxes that may hold a point of the camera's frustum (the cull of :func:`limloc.visibility.frustum_cull`
+    with the same margin and clipping keeps no point outside them).
+
+    A box is dropped only when it lies entirely outside one bounding plane: pinhole models test
+    the four side planes and near/far; other models (whose image border is curved) near/far only.
+
+    Args:
+        lo, hi: (C, 3) float64 world-frame box corners (cells of an index, tiles of a store).
+    Returns:
+        (K,) int64 box ids, ascending.
+    """
+    lo, hi = np.asarray(lo, np.float64).reshape(-1, 3), np.asarray(hi, np.float64).reshape(-1, 3)
+    if len(lo) == 0:
         return np.zeros(0, np.int64)
     # World-frame planes n_w . X + d >= 0 (inside); n_w = R^T n_cam, through the centre for sides.
     normals = [np.array([0.0, 0.0, 1.0])]
@@ -178,12 +199,12 @@ def frustum_cells(
     n_w = n_cam @ pose.R
     d_w = n_cam @ pose.t + d_cam
     # Slack for round-off between this test and the per-point one (boxes are exact point bounds).
-    scale = np.abs(index.lo).max() + np.abs(index.hi).max() + np.abs(pose.t).max() + 1.0
+    scale = np.abs(lo).max() + np.abs(hi).max() + np.abs(pose.t).max() + 1.0
     slack = 1e-9 * scale
-    keep = np.ones(index.n_cells, dtype=bool)
+    keep = np.ones(len(lo), dtype=bool)
     for nw, dw in zip(n_w, d_w):
         # The box corner farthest along the normal.
-        corner = np.where(nw >= 0, index.hi, index.lo)
+        corner = np.where(nw >= 0, hi, lo)
         keep &= np.einsum("ij,j->i", corner, nw) + dw >= -slack
     return np.flatnonzero(keep).astype(np.int64)
 

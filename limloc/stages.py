@@ -35,7 +35,8 @@ from .features import FeatureConfig, Features, extract_features
 from .lift import Lift, LiftConfig, Refinement, depth_edge_risk, drop_off_ray, lift_keypoints, refine_on_surface
 from .virtual_image import (VirtualImage, VirtualImageConfig, estimate_spacing, local_spacing, pixel_of,
                             render_virtual_image)
-from .visibility import FrustumPoints, Visibility, VisibilityConfig, visibility_and_frustum, visibility_ground_truth
+from .visibility import (FrustumPoints, Visibility, VisibilityConfig, visibility_and_frustum, visibility_ground_truth,
+                         visibility_of_frustum)
 
 # Ground-truth tolerances max(abs m, rel * depth): strict and loose.
 GT_TOL = (0.03, 0.02)
@@ -129,6 +130,13 @@ def spacing_summary(config: VirtualImageConfig, spacing, estimated: bool) -> dic
     return out
 
 
+def cloud_points(cloud, idx: np.ndarray) -> np.ndarray:
+    """(K, 3) float64 points ``idx`` of a (P, 3) cloud or of a limloc.tiled.TiledCloud (its rows)."""
+    if hasattr(cloud, "points") and not isinstance(cloud, np.ndarray):
+        return cloud.points(idx)
+    return np.asarray(cloud)[np.asarray(idx, np.int64)].astype(np.float64)
+
+
 @dataclass(frozen=True)
 class ImageResult:
     """What one reference image contributes to the map (what the build keeps of its stages).
@@ -161,10 +169,11 @@ class ImageResult:
     fates: np.ndarray | None = None
     edge_risk: np.ndarray | None = None
 
-    def points(self, cloud_xyz: np.ndarray) -> np.ndarray:
-        """(K, 3) world points of the lifted keypoints, in keypoint order."""
+    def points(self, cloud_xyz) -> np.ndarray:
+        """(K, 3) world points of the lifted keypoints, in keypoint order (cloud_xyz: the (P, 3)
+        cloud or a limloc.tiled.TiledCloud)."""
         hit = self.point_idx >= 0
-        return self.xyz[hit] if self.xyz is not None else np.asarray(cloud_xyz)[self.point_idx[hit]]
+        return self.xyz[hit] if self.xyz is not None else cloud_points(cloud_xyz, self.point_idx[hit])
 
     @property
     def lifted(self) -> int:
@@ -225,6 +234,23 @@ class ReferenceStages:
             edge_risk=self.edge_risk,
         )
 
+    def in_cloud(self, idx: np.ndarray) -> "ReferenceStages":
+        """These stages, run on a part of a cloud (its points ``idx`` (K,) int64), with every
+        point index mapped to the whole cloud (``spacing`` stays the part's)."""
+        idx = np.asarray(idx, np.int64)
+
+        def m(a):
+            a = np.asarray(a)
+            out = np.full(a.shape, -1, np.int64)
+            hit = a >= 0
+            out[hit] = idx[a[hit]]
+            return out
+
+        vis = replace(self.visibility, frustum_idx=idx[self.visibility.frustum_idx])
+        fr = None if self.frustum is None else replace(self.frustum, idx=idx[self.frustum.idx])
+        return replace(self, visibility=vis, frustum=fr, vimg=replace(self.vimg, index=m(self.vimg.index)),
+                       lift=replace(self.lift, point_idx=m(self.lift.point_idx)))
+
     def slim(self) -> "ReferenceStages":
         """Without the frustum columns and shelled points (what a worker process sends back)."""
         return replace(self, frustum=None, visibility=replace(self.visibility, shelled=None))
@@ -245,12 +271,17 @@ def stage_features(view, config: FeatureConfig) -> Features:
 
 
 def stage_visibility(view, xyz: np.ndarray, config: VisibilityConfig, keep_shelled: bool = True,
-                     candidates: np.ndarray | None = None) -> tuple[Visibility, FrustumPoints]:
+                     candidates: np.ndarray | None = None, frustum: FrustumPoints | None = None,
+                     cull_seconds: float = 0.0) -> tuple[Visibility, FrustumPoints]:
     """Frustum cull, shell compression and hidden point removal.
 
     candidates: (C,) cloud indices to run on (a preview sample) instead of the whole (P, 3) cloud;
         the returned indices are into the whole cloud either way.
+    frustum: the cull of xyz already done (a tile store's frustum read, which took
+        ``cull_seconds``): only hidden point removal runs.
     """
+    if frustum is not None:
+        return visibility_of_frustum(frustum, config, keep_shelled, cull_seconds), frustum
     if candidates is None:
         return visibility_and_frustum(xyz, view.camera, view.pose, config, keep_shelled=keep_shelled)
     cand = np.asarray(candidates, np.int64)
@@ -329,13 +360,14 @@ def run_reference(
     view, xyz: np.ndarray, config: BuildConfig = BuildConfig(), with_ground_truth: bool = True,
     spacing: float | None = None, keep_shelled: bool = True, features: Features | None = None,
     reuse: ReferenceStages | None = None, candidates: np.ndarray | None = None,
-    depth: np.ndarray | None = None,
+    depth: np.ndarray | None = None, frustum: FrustumPoints | None = None, cull_seconds: float = 0.0,
 ) -> ReferenceStages:
     """Every stage for one reference image.
 
     Args:
         view: a limloc.dataset.View with a pose (its image and depth are read from disk).
-        xyz: (P, 3) float64 world cloud.
+        xyz: (P, 3) float64 world cloud, or a limloc.tiled.TiledCloud (a tile store read by
+            frustum, its spacing its own: ``spacing``, ``reuse`` and ``candidates`` not taken).
         with_ground_truth: measure visibility and lift error when the view has a depth map.
         spacing: the spacing in metres for splatting and refinement, one float or (P,) per point
             (:func:`resolve_config`, once per cloud); None resolves it here (:func:`resolve_spacing`).
@@ -347,9 +379,24 @@ def run_reference(
             whose config did not change are taken from it.
         candidates: (C,) cloud indices that visibility runs on (a preview); None: the whole cloud.
         depth: the view's depth map when already read (ground truth).
+        frustum: the cull of xyz already done (:func:`stage_visibility`).
     """
     if view.pose is None:
         raise LimlocError(f"{view.image_path}: reference image has no pose")
+    if not isinstance(xyz, np.ndarray) and hasattr(xyz, "frustum"):
+        if spacing is not None or reuse is not None or candidates is not None or frustum is not None:
+            raise LimlocError("a tiled cloud's stages take its own spacing, without reuse or candidates")
+        t0 = time.perf_counter()
+        part = xyz.frustum(view.camera, view.pose, config.visibility)
+        sp = xyz.spacing_at(part.idx)
+        if sp is None:
+            raise LimlocError(f"{xyz.root}: tiled cloud has no spacing (limloc.tiled.resolve_tiled)")
+        read = time.perf_counter() - t0
+        st = run_reference(view, part.xyz, config, with_ground_truth, sp, keep_shelled, features,
+                           depth=depth, frustum=part.frustum, cull_seconds=read)
+        # The frustum read is the cull: its time counts in the visibility step and the total.
+        st = replace(st, seconds=st.seconds + read, timings={**st.timings, "visibility": st.timings["visibility"] + read})
+        return st.in_cloud(part.idx)
     if spacing is None:
         spacing = resolve_spacing(xyz, config.virtual_image)
     if reuse is not None and reuse.name != view.name:
@@ -373,7 +420,7 @@ def run_reference(
     if same_vis:
         vis, frustum = reuse.visibility, reuse.frustum
     else:
-        vis, frustum = stage_visibility(view, xyz, config.visibility, keep_shelled, candidates)
+        vis, frustum = stage_visibility(view, xyz, config.visibility, keep_shelled, candidates, frustum, cull_seconds)
     t2 = time.perf_counter()
     times["visibility"] = t2 - t1
 
@@ -508,7 +555,8 @@ def image_counters(r: ImageResult) -> dict:
 
 
 __all__ = [
-    "GT_TOL", "GT_TOL_LOOSE", "BuildConfig", "ImageResult", "ReferenceStages", "frustum_counts", "image_counters",
+    "GT_TOL", "GT_TOL_LOOSE", "BuildConfig", "ImageResult", "ReferenceStages", "cloud_points", "frustum_counts",
+    "image_counters",
     "lift_errors", "process_reference_image", "resolve_config", "resolve_spacing", "run_reference",
     "spacing_summary",
     "stage_edge_risk", "stage_features", "stage_fates", "stage_ground_truth", "stage_refine", "stage_render", "stage_visibility",

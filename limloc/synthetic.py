@@ -211,12 +211,10 @@ class Scene:
         return rc
 
     @cached_property
-    def textures(self) -> tuple[np.ndarray, ...]:
-        """Per-surface (Nv, Nu, 3) uint8 textures (row = v, column = u)."""
-        return tuple(
-            make_texture(np.random.default_rng([self.seed, i]), s.extent, self.texel)
-            for i, s in enumerate(self.surfaces)
-        )
+    def textures(self) -> "_Textures":
+        """Per-surface (Nv, Nu, 3) uint8 textures (row = v, column = u), each made on first use
+        (a large scene's cloud or views need only some)."""
+        return _Textures(self)
 
     def to_trimesh(self):
         import trimesh
@@ -250,6 +248,22 @@ class Scene:
             if isinstance(e, LimlocError):
                 raise LimlocError(f"{where}: {e}") from e
             raise LimlocError(f"{where}: malformed scene ({e.__class__.__name__}: {e})") from e
+
+
+class _Textures:
+    """scene.textures[k]: surface k's texture, deterministic in (scene seed, k)."""
+
+    def __init__(self, scene: Scene):
+        self._scene, self._made = scene, {}
+
+    def __len__(self) -> int:
+        return len(self._scene.surfaces)
+
+    def __getitem__(self, k: int) -> np.ndarray:
+        if k not in self._made:
+            sc = self._scene
+            self._made[k] = make_texture(np.random.default_rng([sc.seed, k]), sc.surfaces[k].extent, sc.texel)
+        return self._made[k]
 
 
 def save_scene(path: str | os.PathLike, scene: Scene) -> None:
@@ -377,14 +391,14 @@ def surface_colors(scene: Scene, xyz: np.ndarray, surface_ids: np.ndarray) -> np
     xyz = np.asarray(xyz, dtype=np.float64).reshape(-1, 3)
     sid = np.asarray(surface_ids, dtype=np.int64).reshape(-1)
     out = np.zeros((len(xyz), 3), np.float32)
-    order = np.argsort(sid, kind="stable")
-    bounds = np.searchsorted(sid[order], np.arange(len(scene.surfaces) + 1))
-    for k, surf in enumerate(scene.surfaces):  # one vectorised pass per surface
-        idx = order[bounds[k] : bounds[k + 1]]
-        if len(idx):
-            out[idx] = _bilinear(scene.textures[k], surf.local(xyz[idx]), scene.texel)
+    present, inverse = np.unique(sid, return_inverse=True)
+    order = np.argsort(inverse, kind="stable")
+    bounds = np.searchsorted(inverse[order], np.arange(len(present) + 1))
+    for i, k in enumerate(present.tolist()):  # one vectorised pass per surface present
+        idx = order[bounds[i] : bounds[i + 1]]
+        out[idx] = _bilinear(scene.textures[k], scene.surfaces[k].local(xyz[idx]), scene.texel)
     # View-independent diffuse shading from the point light keeps colours consistent across views.
-    normals = np.stack([s.normal for s in scene.surfaces])[sid]
+    normals = np.stack([scene.surfaces[k].normal for k in present.tolist()]).reshape(-1, 3)[inverse.reshape(-1)]
     to_light = np.asarray(scene.light) - xyz
     dist = np.linalg.norm(to_light, axis=1)
     lambert = np.clip((normals * to_light).sum(axis=1) / np.maximum(dist, 1e-9), 0, 1)
@@ -870,6 +884,26 @@ def demo_poses(scene: Scene | None = None, n_ref: int = DEMO_N_REF,
     return refs, queries
 
 
+def write_views(w, scene: Scene, camera: Camera, ref_poses: list[Pose], query_poses: list[Pose],
+                supersample: int = 2, jpeg_quality: int = 95, digits: int = 3, progress: bool = False) -> None:
+    """Render references ``ref_NNN.jpg`` and queries ``query_NNN.jpg`` (``digits`` wide) into a
+    limloc.dataset.DatasetWriter: JPEG images, exact depth maps, intrinsics and poses."""
+    import cv2
+
+    for split, prefix, poses in (("reference", "ref", ref_poses), ("query", "query", query_poses)):
+        for i, pose in enumerate(poses):
+            name = f"{prefix}_{i:0{int(digits)}d}.jpg"
+            r = render(scene, camera, pose, supersample)
+            ok = cv2.imwrite(str(w.image_path(split, name)), cv2.cvtColor(r.image, cv2.COLOR_RGB2BGR),
+                             [cv2.IMWRITE_JPEG_QUALITY, int(jpeg_quality)])
+            if not ok:
+                raise LimlocError(f"{w.image_path(split, name)}: could not write image")
+            w.write_depth(split, name, r.depth)
+            w.add_view(split, name, camera, pose)
+            if progress:
+                print(f"rendered {split}/{name}", file=sys.stderr)
+
+
 def write_scene_dataset(out: str | os.PathLike, scene: Scene, ref_poses: list[Pose], query_poses: list[Pose],
                         camera: Camera, cloud_spacing: float = 0.01, seed: int = 0, overwrite: bool = False,
                         jpeg_quality: int = 95, supersample: int = 2, progress: bool = False) -> Path:
@@ -878,26 +912,13 @@ def write_scene_dataset(out: str | os.PathLike, scene: Scene, ref_poses: list[Po
     Writes JPEG images, uint16 millimetre depth PNGs for references and queries, intrinsics and
     extrinsics (query poses as ground truth), pointcloud.ply and scene.json (the geometry).
     """
-    import cv2
-
     from .cloud import save_cloud
     from .dataset import DatasetWriter
 
     if not ref_poses:
         raise LimlocError("write_scene_dataset: needs at least one reference pose")
     with DatasetWriter(out, overwrite=overwrite) as w:
-        for split, prefix, poses in (("reference", "ref", ref_poses), ("query", "query", query_poses)):
-            for i, pose in enumerate(poses):
-                name = f"{prefix}_{i:03d}.jpg"
-                r = render(scene, camera, pose, supersample)
-                ok = cv2.imwrite(str(w.image_path(split, name)), cv2.cvtColor(r.image, cv2.COLOR_RGB2BGR),
-                                 [cv2.IMWRITE_JPEG_QUALITY, int(jpeg_quality)])
-                if not ok:
-                    raise LimlocError(f"{w.image_path(split, name)}: could not write image")
-                w.write_depth(split, name, r.depth)
-                w.add_view(split, name, camera, pose)
-                if progress:
-                    print(f"rendered {split}/{name}", file=sys.stderr)
+        write_views(w, scene, camera, ref_poses, query_poses, supersample, jpeg_quality, progress=progress)
         xyz, rgb = sample_cloud(scene, cloud_spacing, seed)
         save_cloud(w.cloud_path(), xyz, rgb)
         save_scene(w.tmp / "scene.json", scene)

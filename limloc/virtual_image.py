@@ -139,6 +139,14 @@ def pixel_of(uv: np.ndarray) -> np.ndarray:
     return np.floor(np.asarray(uv, dtype=np.float64) + 0.5).astype(np.int64)
 
 
+def spacing_sample(n: int, sample: int = 20000, seed: int = 0) -> np.ndarray:
+    """(S,) int64 ascending rows of a cloud of n points whose neighbour distances
+    :func:`estimate_spacing` measures (all rows when n <= sample)."""
+    if n <= sample:
+        return np.arange(n, dtype=np.int64)
+    return np.sort(np.random.default_rng(seed).choice(n, int(sample), replace=False)).astype(np.int64)
+
+
 def estimate_spacing(xyz: np.ndarray, sample: int = 20000, seed: int = 0) -> float:
     """Median nearest-neighbour distance of the cloud, in metres, over a deterministic sample.
 
@@ -159,11 +167,16 @@ def estimate_spacing(xyz: np.ndarray, sample: int = 20000, seed: int = 0) -> flo
         raise LimlocError("cloud: points contain NaN or infinite values")
     if int(sample) < 1:
         raise LimlocError(f"spacing sample must be >= 1, got {sample}")
-    rng = np.random.default_rng(seed)
-    rows = np.arange(len(xyz)) if len(xyz) <= sample else np.sort(rng.choice(len(xyz), int(sample), replace=False))
+    rows = spacing_sample(len(xyz), sample, seed)
     k = min(4, len(xyz))
     dist, _ = cKDTree(xyz).query(xyz[rows], k=k)
-    # Column 0 is the point itself; skip exact duplicates, which say nothing about the spacing.
+    return spacing_from_distances(dist)
+
+
+def spacing_from_distances(dist: np.ndarray) -> float:
+    """:func:`estimate_spacing`'s result from the (S, k) distances of its sampled points to their
+    k nearest (column 0: the point itself)."""
+    # Skip exact duplicates, which say nothing about the spacing.
     d = np.where(dist[:, 1:] > 0, dist[:, 1:], np.inf).min(axis=1)
     d = d[np.isfinite(d)]
     if not len(d):
@@ -211,7 +224,20 @@ def local_spacing(xyz: np.ndarray, spacing: float, k: int = LOCAL_K, max_factor:
     typical = float(np.median(d))
     if not typical > 0:
         return np.full(len(xyz), float(spacing))
-    f = np.median(d[nn], axis=1) / typical
+    return spacing_from_neighbours(d[nn], typical, spacing, max_factor, min_factor)
+
+
+def spacing_from_neighbours(dn: np.ndarray, typical: float, spacing: float, max_factor: float = MAX_LOCAL_FACTOR,
+                            min_factor: float = MIN_LOCAL_FACTOR) -> np.ndarray:
+    """:func:`local_spacing`'s last step, for any part of a cloud (a tile store reads it tile by tile).
+
+    Args:
+        dn: (n, k+1) float32 d_k of each point and of its k nearest neighbours.
+        typical: the median of d_k over the whole cloud (> 0). spacing: the cloud's spacing.
+    Returns:
+        (n,) float64 spacing per point.
+    """
+    f = np.median(dn, axis=1) / typical
     f = np.where(f < min_factor, 1.0, np.minimum(f, max(1.0, float(max_factor))))
     # float64, and exactly the cloud's spacing where not raised: an even cloud builds as with one.
     return np.where(f == 1.0, float(spacing), spacing * f.astype(np.float64))

@@ -914,16 +914,37 @@ def visibility_and_frustum(
         only the visible set is wanted.
     """
     t0 = time.perf_counter()
+    fr = frustum_columns(xyz, camera, pose, config, index)
+    return visibility_of_frustum(fr, config, keep_shelled, cull_seconds=time.perf_counter() - t0), fr
+
+
+def frustum_columns(
+    xyz: np.ndarray,
+    camera: Camera,
+    pose: Pose,
+    config: VisibilityConfig = VisibilityConfig(),
+    index: CloudIndex | None = None,
+) -> FrustumPoints:
+    """The cull of :func:`visibility_and_frustum` alone (same arguments): the frustum points
+    with the columns ``config.mode`` needs. Culls of parts of a cloud (the tiles of a store)
+    give, concatenated, the columns of the whole cloud's cull: each point's values are computed
+    on their own."""
     if index is None:
         arr, index = _lazy_index(xyz)
     else:
         arr = _checked_cloud(xyz, index)
-    fr = _cull_columns(arr, index, camera, pose, config.frustum_margin_px, config.near, config.far,
-                       need_xy=config.mode in ("shell-hpr", "hpr"))
-    t1 = time.perf_counter()
+    return _cull_columns(arr, index, camera, pose, config.frustum_margin_px, config.near, config.far,
+                         need_xy=config.mode in ("shell-hpr", "hpr"))
+
+
+def visibility_of_frustum(fr: FrustumPoints, config: VisibilityConfig = VisibilityConfig(),
+                          keep_shelled: bool = True, cull_seconds: float = 0.0) -> Visibility:
+    """The Visibility of culled frustum points (:func:`frustum_columns`): ``config.mode`` applied
+    to them; ``cull_seconds`` is reported as the "cull" timing."""
+    t0 = time.perf_counter()
     visible, shelled, timings = _visible_columns(fr, config, keep_shelled)
-    timings = {"cull": t1 - t0, **timings, "total": time.perf_counter() - t0}
-    return Visibility(fr.idx, visible, shelled, timings), fr
+    timings = {"cull": cull_seconds, **timings, "total": cull_seconds + time.perf_counter() - t0}
+    return Visibility(fr.idx, visible, shelled, timings)
 
 
 def visibility_ground_truth(

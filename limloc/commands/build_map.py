@@ -10,6 +10,7 @@ from ..build import EXECUTORS, BuildConfig, build_map, check_run_options, checkp
 from ..dataset import load_dataset
 from ..features import EXTRACTORS, FeatureConfig, require_extractor
 from ..lift import LiftConfig
+from ..tiled import TILED_MIN_POINTS
 from ..virtual_image import SPACING_MODES, VirtualImageConfig
 from ..visibility import MODES, VisibilityConfig
 from .reduce import add_rir_arguments, rir_config_from_args
@@ -104,6 +105,10 @@ def register(sub) -> None:
                    help="local processes, or a dask.distributed cluster (needs --scheduler; its workers "
                    "must see DATASET at the same path)")
     g.add_argument("--scheduler", metavar="ADDRESS", help="dask scheduler address, e.g. tcp://host:8786")
+    g.add_argument("--cloud-access", choices=("auto", "tiles", "memory"), default="auto",
+                   help="a tile store dataset: read per image only the tiles its frustum meets (tiles), or "
+                   f"the whole store (memory); auto: tiles from {TILED_MIN_POINTS:,} points on, the same map "
+                   "either way")
     g.add_argument("--resume", action="store_true",
                    help="reuse the per-image results an interrupted build left in OUT.partial/ (results "
                    "of another config, cloud, pose or image are recomputed)")
@@ -162,7 +167,7 @@ def run(args) -> int:
         stats = build_map(dataset, args.out, config, progress=not args.quiet, overwrite=args.overwrite,
                           workers=args.workers, executor=args.executor, scheduler=args.scheduler,
                           checkpoint=True, resume=args.resume, on_result=on_result, names=names,
-                          extra_stats=extra)
+                          extra_stats=extra, tiled={"auto": None, "tiles": True, "memory": False}[args.cloud_access])
         if rir_report is not None:
             from ..atomic import write_json_atomic
 

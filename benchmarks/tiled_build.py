@@ -1,0 +1,132 @@
+"""Tiled builds: per-image time and peak memory as the cloud grows while the cameras see the same.
+
+    python benchmarks/tiled_build.py [--blocks 2,4,6] [--spacing 0.05] [--camera-blocks 2] \
+        [--references 40] [--memory-up-to 120000000] [--spacing-mode cloud] \
+        [--json benchmarks/results/tiled_build.json] [--md benchmarks/results/tiled_build.md]
+
+Generated cities (limloc.synthetic_city) of n x n blocks at one cloud spacing, the cameras driving
+around the same first blocks: the cloud grows with the city, the frustums do not. Each city is
+built in a fresh process from its tile store read by frustum (limloc.tiled), and, up to a size,
+from the store read whole, on the same references: per-image median seconds with features
+excluded (reported apart), the cloud's preparation before the first image, peak RSS of the
+process, frustum points, and whether the two maps agree.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from report import write_report  # noqa: E402
+
+CHILD = r"""
+import json, resource, sys, time
+from limloc.build import BuildConfig, build_map
+from limloc.dataset import load_dataset
+from limloc.features import FeatureConfig
+from limloc.virtual_image import VirtualImageConfig
+ds_dir, out, names, mode, tiled = sys.argv[1], sys.argv[2], json.loads(sys.argv[3]), sys.argv[4], sys.argv[5] == "1"
+ds = load_dataset(ds_dir)
+cfg = BuildConfig(virtual_image=VirtualImageConfig(spacing_mode=mode), features=FeatureConfig(max_keypoints=2048))
+t0 = time.perf_counter()
+stats = build_map(ds, out, cfg, progress=False, names=names, tiled=tiled)
+stats["wall_s"] = time.perf_counter() - t0
+stats["peak_rss_gb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024**2
+print(json.dumps(stats))
+"""
+
+
+def run(ds: Path, out: Path, names, mode: str, tiled: bool) -> dict:
+    env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])}
+    p = subprocess.run([sys.executable, "-c", CHILD, str(ds), str(out), json.dumps(names), mode, "1" if tiled else "0"],
+                       capture_output=True, text=True, env=env)
+    if p.returncode:
+        raise SystemExit(p.stderr)
+    return json.loads(p.stdout.strip().splitlines()[-1])
+
+
+def summary(stats: dict) -> dict:
+    ims = list(stats["images"].values())
+    per = [im["seconds"] - im["timings"].get("features", 0.0) for im in ims]
+    return {
+        "per_image_s": float(np.median(per)),
+        "features_s": float(np.median([im["timings"].get("features", 0.0) for im in ims])),
+        "frustum_points": int(np.median([im["frustum_points"] for im in ims])),
+        "cloud_s": stats["timings"].get("cloud"),
+        "wall_s": stats["wall_s"],
+        "peak_rss_gb": stats["peak_rss_gb"],
+        "points3D": stats["totals"]["points3D"],
+        "lifted": stats["totals"]["lifted"],
+    }
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--blocks", default="2,4,6")
+    p.add_argument("--spacing", type=float, default=0.05)
+    p.add_argument("--camera-blocks", type=int, default=2)
+    p.add_argument("--references", type=int, default=40)
+    p.add_argument("--memory-up-to", type=int, default=120_000_000, help="in-memory builds up to this many points")
+    p.add_argument("--spacing-mode", default="cloud", choices=("cloud", "local"))
+    p.add_argument("--scratch", default=None, help="where the generated datasets go (default: a temporary folder)")
+    p.add_argument("--json", default="benchmarks/results/tiled_build.json")
+    p.add_argument("--md", default="benchmarks/results/tiled_build.md")
+    args = p.parse_args(argv)
+    from limloc.synthetic_city import write_city_dataset
+
+    rows = []
+    with tempfile.TemporaryDirectory(dir=args.scratch) as tmp:
+        tmp = Path(tmp)
+        for n in [int(x) for x in args.blocks.split(",")]:
+            t0 = time.perf_counter()
+            ds = write_city_dataset(tmp / f"city{n}", None, (n, n), spacing=args.spacing,
+                                    camera_blocks=(args.camera_blocks,) * 2, max_references=args.references,
+                                    colors=False)
+            gen = time.perf_counter() - t0
+            index = json.loads((ds / "pointcloud.tiles" / "index.json").read_text())
+            names = sorted(p.name for p in (ds / "reference" / "images").iterdir())
+            row = {"blocks": n, "points": index["points"], "tiles": len(index["tiles"]), "references": len(names),
+                   "generate_and_write_s": round(gen, 1)}
+            for key, tiled in (("tiles", True), ("memory", False)):
+                if not tiled and index["points"] > args.memory_up_to:
+                    continue
+                row[key] = summary(run(ds, tmp / f"map-{n}-{key}", names, args.spacing_mode, tiled))
+            if "memory" in row:
+                row["same_map"] = all(row["tiles"][k] == row["memory"][k] for k in ("points3D", "lifted"))
+            rows.append(row)
+            print(json.dumps(row), flush=True)
+            shutil.rmtree(ds)
+            for m in tmp.glob("map-*"):
+                shutil.rmtree(m)
+    lines = ["| points | tiles | access | per image (no features) | features | cloud preparation | "
+             "build wall | peak RSS | frustum points | points3D |", "|---|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        for key in ("tiles", "memory"):
+            if key not in r:
+                continue
+            s = r[key]
+            lines.append(f"| {r['points']:,} | {r['tiles']} | {key} | {s['per_image_s']:.3f} s | {s['features_s']:.3f} s | "
+                         f"{s['cloud_s']:.1f} s | {s['wall_s']:.1f} s | {s['peak_rss_gb']:.2f} GB | "
+                         f"{s['frustum_points']:,} | {s['points3D']:,} |")
+    table = "\n".join(lines) + "\n"
+    write_report(args.json, args.md, {"machine": platform.node(), "spacing_m": args.spacing,
+                                      "camera_blocks": args.camera_blocks, "spacing_mode": args.spacing_mode,
+                                      "rows": rows}, table)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

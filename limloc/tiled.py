@@ -1,0 +1,367 @@
+"""A tile store read by frustum (:mod:`limloc.tiles`): how a map build reads a tiled cloud.
+
+For each reference image only the tiles whose bounds meet the camera's frustum are read
+(:func:`limloc.spatial.boxes_in_frustum`); each is culled with its own cell index and the culls are
+concatenated in the store's order, so the stages see exactly the frustum points an in-memory
+build of the store sees, and the map is the same. Decoded tiles stay in a least-recently-used
+cache shared by consecutive images, bounded in points; memory follows what one camera sees, not
+the size of the cloud.
+
+What a build needs of the whole cloud before its first image is computed tile by tile as well:
+
+* the local origin, from the tiles' bounds (:func:`limloc.geometry.local_origin` of the cloud);
+* the spacing estimate: :func:`limloc.virtual_image.estimate_spacing`'s sample and value;
+* the per-point spacing (:func:`limloc.virtual_image.local_spacing`), into a memory-mapped file.
+
+Neighbours are searched in a point's tile and the part of the tiles around it within a halo;
+a point whose k-th neighbour is farther than the halo is searched again with the halo doubled,
+so every search finds the neighbours a search of the whole cloud finds.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+from collections import OrderedDict
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .errors import LimlocError
+from .tiles import TileStore, open_store
+
+# A build reads a store this large by frustum unless told otherwise; a smaller one is read whole
+# (the same map; reading it whole is faster when it fits in memory several times over).
+TILED_MIN_POINTS = 20_000_000
+# Decoded tiles kept for the next images, in points (24 bytes each, plus their cell index).
+CACHE_POINTS = 16_000_000
+# First halo of a neighbour search, as a fraction of the tile size (widened where needed).
+HALO_FRACTION = 0.125
+
+
+@dataclass(frozen=True)
+class FrustumPart:
+    """The frustum points of one camera read from a store.
+
+    xyz: (K, 3) float64 points in the cloud's run frame (the store minus ``origin``).
+    idx: (K,) int64 ascending rows of the store (its read-as-one-cloud order).
+    frustum: limloc.visibility.FrustumPoints of xyz (its idx 0..K-1).
+    tiles: (T,) int64 tiles read.
+    """
+
+    xyz: np.ndarray
+    idx: np.ndarray
+    frustum: object
+    tiles: np.ndarray
+
+
+class _Tile:
+    __slots__ = ("xyz", "index")
+
+    def __init__(self, xyz, index):
+        self.xyz, self.index = xyz, index
+
+
+class TiledCloud:
+    """A tile store as a build's cloud: frustum reads, point lookups by store row, and the
+    spacing a build runs with. Picklable (a path, the origin and the spacing's file); each process
+    opens the store and keeps its own cache.
+
+    Args:
+        root: the store directory.
+        origin: (3,) the frame the stages run in is the store minus origin (the build's local origin).
+        spacing: one float for every point, or the path of a (P,) float64 .npy of per-point spacings.
+        cache_points: the cache's bound in points.
+    """
+
+    def __init__(self, root: str | os.PathLike, origin=None, spacing: float | str | None = None,
+                 cache_points: int = CACHE_POINTS):
+        self.root = os.fspath(root)
+        self.origin = np.zeros(3) if origin is None else np.asarray(origin, np.float64).reshape(3)
+        self.spacing = spacing
+        self.cache_points = int(cache_points)
+        self._open()
+
+    def _open(self) -> None:
+        self._store: TileStore | None = None
+        self._cache: OrderedDict[int, _Tile] = OrderedDict()
+        self._cached = 0
+        self._spacing_map = None
+        self._box_arrays = None
+        self.reads = 0  # tiles decoded (cache misses)
+
+    def __getstate__(self):
+        return {"root": self.root, "origin": self.origin, "spacing": self.spacing, "cache_points": self.cache_points}
+
+    def __setstate__(self, state):
+        self.__dict__.update(state)
+        self._open()
+
+    @property
+    def store(self) -> TileStore:
+        if self._store is None:
+            self._store = open_store(self.root)
+        return self._store
+
+    def __len__(self) -> int:
+        return len(self.store)
+
+    def with_run_frame(self, origin, spacing) -> "TiledCloud":
+        """This store read in the frame ``store - origin`` with the build's ``spacing``."""
+        out = TiledCloud(self.root, origin, spacing, self.cache_points)
+        out._store = self._store
+        return out
+
+    # ------------------------------------------------------------------ whole-store numbers
+
+    def bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """((3,), (3,)) float64 bounds of all points (from the index)."""
+        lo = np.min([t.lo for t in self.store.tiles], axis=0)
+        hi = np.max([t.hi for t in self.store.tiles], axis=0)
+        return lo, hi
+
+    def local_origin(self) -> np.ndarray:
+        """:func:`limloc.geometry.local_origin` of the store's points."""
+        from .geometry import local_origin
+
+        return local_origin(np.stack(self.bounds()))
+
+    def fingerprint(self) -> str:
+        """Identity of the store's contents for checkpoint keys: its index and each tile file's
+        size and modification time."""
+        h = hashlib.sha256((Path(self.root) / "index.json").read_bytes())
+        for t in self.store.tiles:
+            for suffix in ("xyz", "rgb") if self.store.colors else ("xyz",):
+                st = (Path(self.root) / f"{t.name}.{suffix}").stat()
+                h.update(f"{t.name}.{suffix}:{st.st_size}:{st.st_mtime_ns};".encode())
+        return h.hexdigest()
+
+    def _starts(self) -> np.ndarray:
+        return np.array([t.start for t in self.store.tiles] + [len(self.store)], np.int64)
+
+    def _rows(self, idx: np.ndarray):
+        """Yield (tile position, positions in idx, rows in the tile) for store rows idx."""
+        idx = np.asarray(idx, np.int64)
+        starts = self._starts()
+        if len(idx) and (idx.min() < 0 or idx.max() >= starts[-1]):
+            raise LimlocError(f"{self.root}: store rows out of range")
+        tile = np.searchsorted(starts, idx, side="right") - 1
+        order = np.argsort(tile, kind="stable")
+        ts = tile[order]
+        first = np.flatnonzero(np.r_[True, ts[1:] != ts[:-1]]) if len(ts) else np.zeros(0, np.int64)
+        for a, b in zip(first, np.r_[first[1:], len(ts)]):
+            ti = int(ts[a])
+            pos = order[a:b]
+            yield ti, pos, idx[pos] - starts[ti]
+
+    def points(self, idx: np.ndarray) -> np.ndarray:
+        """(K, 3) float64 points of store rows idx, in the dataset's frame."""
+        out = np.empty((len(idx), 3))
+        for ti, pos, rows in self._rows(idx):
+            out[pos] = self.store.xyz(self.store.tiles[ti])[rows]
+        return out
+
+    def colors(self, idx: np.ndarray) -> np.ndarray | None:
+        """(K, 3) uint8 colours of store rows idx, None when the store has none."""
+        if not self.store.colors:
+            return None
+        out = np.empty((len(idx), 3), np.uint8)
+        for ti, pos, rows in self._rows(idx):
+            out[pos] = self.store.rgb(self.store.tiles[ti])[rows]
+        return out
+
+    def spacing_at(self, idx: np.ndarray):
+        """The spacing of store rows idx: the one float, or (K,) float64."""
+        if self.spacing is None or np.ndim(self.spacing) == 0 and not isinstance(self.spacing, str):
+            return self.spacing
+        if self._spacing_map is None:
+            self._spacing_map = np.load(self.spacing, mmap_mode="r")
+        return np.asarray(self._spacing_map[np.asarray(idx, np.int64)], np.float64)
+
+    # ------------------------------------------------------------------ neighbour searches
+
+    def _boxes(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(keys (T, 3) int64, lo (T, 3), hi (T, 3)) of the tiles, in the dataset's frame."""
+        if self._box_arrays is None:
+            st = self.store
+            self._box_arrays = (np.array([t.key for t in st.tiles], np.int64), np.array([t.lo for t in st.tiles]),
+                                np.array([t.hi for t in st.tiles]))
+        return self._box_arrays
+
+    def _block(self, ti: int, halo: float) -> tuple[np.ndarray, np.ndarray]:
+        """(store rows (m,), points (m, 3)) of tile ti and of the points around it within halo."""
+        st = self.store
+        t = st.tiles[ti]
+        lo, hi = t.lo - halo, t.hi + halo
+        _, tlo, thi = self._boxes()
+        near = np.flatnonzero(~((thi < lo).any(axis=1) | (tlo > hi).any(axis=1)))
+        rows, pts = [], []
+        for j in near.tolist():
+            u = st.tiles[j]
+            p = np.asarray(st.xyz(u))
+            if j != ti:
+                sel = np.flatnonzero(((p >= lo) & (p <= hi)).all(axis=1))
+                p = p[sel]
+            else:
+                sel = np.arange(u.count)
+            rows.append(u.start + sel)
+            pts.append(p)
+        return np.concatenate(rows), np.concatenate(pts)
+
+    def knn(self, ti: int, rows: np.ndarray, k: int, shift):
+        """The k nearest store points of rows ``rows`` of tile ti, searched in ``points - shift``.
+
+        Returns:
+            (dist (n, k) float64, nn (n, k) int64 store rows), what a k-d tree of the whole
+            store's ``points - shift`` answers.
+        """
+        from scipy.spatial import cKDTree
+
+        st = self.store
+        t = st.tiles[ti]
+        q = np.asarray(st.xyz(t))[rows] - shift
+        dist = np.full((len(rows), k), np.inf)
+        nn = np.full((len(rows), k), -1, np.int64)
+        lo, hi = self.bounds()
+        whole = float((hi - lo).max()) + st.tile_size
+        halo = HALO_FRACTION * st.tile_size
+        todo = np.arange(len(rows))
+        while len(todo):
+            brows, bpts = self._block(ti, halo)
+            kk = min(k, len(brows))
+            d, j = cKDTree(bpts - shift).query(q[todo], k=kk, workers=-1)
+            d, j = d.reshape(len(todo), kk), j.reshape(len(todo), kk)
+            # Found: every point outside the block is farther than the halo from a point of the tile.
+            done = (d[:, -1] <= halo) if kk == k else np.zeros(len(todo), bool)
+            if halo >= whole:
+                done[:] = True
+            dist[todo[done], :kk] = d[done]
+            nn[todo[done], :kk] = brows[j[done]]
+            todo = todo[~done]
+            halo *= 2
+        return dist, nn
+
+    def estimate_spacing(self, sample: int = 20000, seed: int = 0) -> float:
+        """:func:`limloc.virtual_image.estimate_spacing` of the store's points (the same sample,
+        the same neighbours, the same value)."""
+        from .virtual_image import spacing_from_distances, spacing_sample
+
+        n = len(self)
+        if n < 2:
+            raise LimlocError(f"{self.root}: spacing needs at least 2 points, got {n}")
+        rows = spacing_sample(n, sample, seed)
+        k = min(4, n)
+        dist = np.empty((len(rows), k))
+        for ti, pos, r in self._rows(rows):
+            dist[pos] = self.knn(ti, r, k, 0.0)[0]
+        return spacing_from_distances(dist)
+
+    def write_local_spacing(self, spacing: float, path: str | os.PathLike) -> str:
+        """:func:`limloc.virtual_image.local_spacing` of the store's points, written as a (P,)
+        float64 .npy at ``path`` tile by tile (two passes: each point's d_k and neighbours, then
+        the median over its neighbours; the neighbours wait in a scratch file beside ``path``,
+        4 bytes a neighbour). Returns the path."""
+        from numpy.lib.format import open_memmap
+
+        from .virtual_image import LOCAL_K, spacing_from_neighbours
+
+        st = self.store
+        n = len(st)
+        if n < 2:
+            raise LimlocError(f"{self.root}: local spacing needs at least 2 points, got {n}")
+        if not np.isfinite(spacing) or spacing <= 0:
+            raise LimlocError(f"local spacing: spacing must be finite and > 0, got {spacing}")
+        k = min(LOCAL_K, n - 1)
+        shift = np.asarray(st.xyz(st.tiles[0])[0], np.float64)  # local_spacing's: the cloud's first point
+        # Scratch beside the output: each point's d_k, and its neighbours (one search per point).
+        dk_path = Path(path).with_name(Path(path).stem + "-dk.npy")
+        nn_path = Path(path).with_name(Path(path).stem + "-nn.npy")
+        dk = open_memmap(dk_path, mode="w+", dtype=np.float32, shape=(n,))
+        nn = open_memmap(nn_path, mode="w+", dtype=np.int32 if n < 2**31 else np.int64, shape=(n, k + 1))
+        try:
+            for ti, t in enumerate(st.tiles):
+                d, j = self.knn(ti, np.arange(t.count), k + 1, shift)
+                dk[t.start:t.start + t.count] = d[:, -1]
+                nn[t.start:t.start + t.count] = j
+            typical = float(np.median(dk))
+            out = open_memmap(path, mode="w+", dtype=np.float64, shape=(n,))
+            for t in st.tiles:
+                rows = slice(t.start, t.start + t.count)
+                out[rows] = (spacing_from_neighbours(np.asarray(dk[np.asarray(nn[rows])]), typical, spacing)
+                             if typical > 0 else float(spacing))
+            out.flush()
+            del out
+        finally:
+            del dk, nn
+            dk_path.unlink(missing_ok=True)
+            nn_path.unlink(missing_ok=True)
+        return os.fspath(path)
+
+    # ------------------------------------------------------------------ frustum reads
+
+    def _tile(self, ti: int) -> _Tile:
+        hit = self._cache.get(ti)
+        if hit is not None:
+            self._cache.move_to_end(ti)
+            return hit
+        from .spatial import build_index
+        from .visibility import LAZY_INDEX_MIN_POINTS
+
+        t = self.store.tiles[ti]
+        xyz = np.array(self.store.xyz(t), np.float64)
+        if self.origin.any():
+            xyz -= self.origin
+        entry = _Tile(xyz, build_index(xyz) if t.count >= LAZY_INDEX_MIN_POINTS else None)
+        self.reads += 1
+        self._cache[ti] = entry
+        self._cached += t.count
+        while self._cached > self.cache_points and len(self._cache) > 1:
+            old, e = self._cache.popitem(last=False)
+            self._cached -= len(e.xyz)
+        return entry
+
+    def frustum(self, camera, pose, config) -> FrustumPart:
+        """The frustum points of the camera at ``pose`` (cam_from_run-frame) under the
+        limloc.visibility.VisibilityConfig ``config``: the tiles that meet the frustum, each culled
+        with :func:`limloc.visibility.frustum_columns`, in store order."""
+        from .spatial import boxes_in_frustum
+        from .visibility import FrustumPoints, frustum_columns
+
+        st = self.store
+        _, lo, hi = self._boxes()
+        ids = boxes_in_frustum(lo - self.origin, hi - self.origin, camera, pose, config.frustum_margin_px, config.near, config.far)
+        idx, xyz, cols = [], [], []
+        for ti in ids.tolist():
+            e = self._tile(ti)
+            fr = frustum_columns(e.xyz, camera, pose, config, e.index)
+            idx.append(st.tiles[ti].start + fr.idx)
+            xyz.append(e.xyz[fr.idx])
+            cols.append(fr)
+        k = int(sum(len(i) for i in idx))
+
+        def cat(name):
+            if not cols or getattr(cols[0], name) is None:
+                return None if cols else np.zeros(0)
+            return np.concatenate([getattr(c, name) for c in cols])
+
+        fr = FrustumPoints(np.arange(k, dtype=np.int64), cat("x"), cat("y"), cat("z"), cat("u"), cat("v"))
+        return FrustumPart(np.concatenate(xyz) if xyz else np.zeros((0, 3)),
+                           np.concatenate(idx) if idx else np.zeros(0, np.int64), fr, ids)
+
+
+def resolve_tiled(cloud: TiledCloud, config, scratch: str | os.PathLike):
+    """:func:`limloc.stages.resolve_config` for a tile store: (config with the spacing set, the
+    spacing the stages use (one float, or the path of the per-point spacing file written into
+    ``scratch``), whether it was estimated)."""
+    from dataclasses import replace
+
+    vi = config.virtual_image
+    estimated = vi.spacing is None
+    if estimated:
+        vi = replace(vi, spacing=cloud.estimate_spacing())
+        config = replace(config, virtual_image=vi)
+    if vi.spacing_mode != "local":
+        return config, float(vi.spacing), estimated
+    path = cloud.write_local_spacing(vi.spacing, Path(scratch) / "tiled-spacing.npy")
+    return config, path, estimated

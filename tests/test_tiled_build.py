@@ -1,0 +1,181 @@
+"""Tiled builds (limloc.tiled): a dataset whose cloud is a tile store is built by reading, per
+reference image, only the tiles its frustum meets; the map is the one reading the store whole
+gives, in this process, in worker processes and on a dask cluster."""
+
+from __future__ import annotations
+
+import json
+import logging
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from limloc.build import build_map
+from limloc.cli import main
+from limloc.dataset import load_dataset
+from limloc.geometry import local_origin
+from limloc.synthetic import write_shifted_dataset
+from limloc.tiled import TiledCloud
+from limloc.tiles import open_store, write_chunks
+from limloc.virtual_image import estimate_spacing, local_spacing
+from limloc.visibility import VisibilityConfig, frustum_cull
+
+from test_build_parallel import CONFIG, NAMES, assert_same_map
+
+
+def _tiled_copy(src: Path, dst: Path, tile_size: float) -> Path:
+    """A copy of the dataset src whose cloud is a tile store (images linked as they are)."""
+    from limloc.cloud import load_cloud
+
+    shutil.copytree(src, dst, ignore=shutil.ignore_patterns("pointcloud.*"), symlinks=True)
+    cloud = load_cloud(next(Path(src).glob("pointcloud.*")))
+    write_chunks([("cloud", [(cloud.xyz, cloud.rgb)])], dst / "pointcloud.tiles", tile_size)
+    return dst
+
+
+@pytest.fixture(scope="module")
+def tiled_demo(demo_dataset, tmp_path_factory) -> Path:
+    return _tiled_copy(demo_dataset, tmp_path_factory.mktemp("tiled") / "ds", tile_size=1.0)
+
+
+@pytest.fixture(scope="module")
+def whole_map(tiled_demo, tmp_path_factory):
+    out = tmp_path_factory.mktemp("whole") / "map"
+    stats = build_map(load_dataset(tiled_demo), out, CONFIG, progress=False, names=NAMES, tiled=False)
+    return out, stats
+
+
+def test_a_tiled_build_is_the_map_of_the_whole_store(tiled_demo, whole_map, tmp_path):
+    ref, ref_stats = whole_map
+    out = tmp_path / "map"
+    stats = build_map(load_dataset(tiled_demo), out, CONFIG, progress=False, names=NAMES, tiled=True)
+    assert stats["cloud_access"] == "tiles" and ref_stats["cloud_access"] == "memory"
+    assert_same_map(ref, out)
+    # The same spacing, estimated and per point, from the tiles as from the whole cloud.
+    assert stats["virtual_image"] == ref_stats["virtual_image"]
+    assert stats["config"] == ref_stats["config"]
+    # Nothing of the build's scratch (the per-point spacing file) stays in the map.
+    assert sorted(p.name for p in out.iterdir()) == ["features.h5", "sfm", "stats.json"]
+
+
+def test_a_frustum_reads_only_the_tiles_it_meets(tiled_demo):
+    """Each reference reads a part of the store, and its frustum points are those of the whole
+    cloud's cull; the cache holds no more than its bound (beyond the one tile being read)."""
+    ds = load_dataset(tiled_demo)
+    store = open_store(tiled_demo / "pointcloud.tiles")
+    whole = store.read_all().xyz
+    cloud = TiledCloud(tiled_demo / "pointcloud.tiles", cache_points=max(t.count for t in store.tiles) * 3)
+    config = VisibilityConfig()
+    fractions = []
+    for view in ds.references:
+        part = cloud.frustum(view.camera, view.pose, config)
+        idx, pts = frustum_cull(whole, view.camera, view.pose, config.frustum_margin_px, config.near, config.far)
+        np.testing.assert_array_equal(part.idx, idx)
+        np.testing.assert_array_equal(part.xyz, whole[idx])
+        np.testing.assert_array_equal(part.frustum.z, pts[:, 2])
+        read = sum(store.tiles[i].count for i in part.tiles)
+        fractions.append(read / len(store))
+        assert sum(len(e.xyz) for e in cloud._cache.values()) <= cloud.cache_points + max(
+            t.count for t in store.tiles)
+    assert max(fractions) < 1.0 and np.median(fractions) < 0.8, fractions
+    assert cloud.reads > len(cloud._cache)  # tiles were evicted and read again
+
+
+def _uneven_cloud(n_dense=20000, n_sparse=600, seed=3) -> np.ndarray:
+    """A dense patch, a sparse shell around it and a few isolated points far out: neighbours
+    from within a point's tile, from the halo, and from widened searches."""
+    rng = np.random.default_rng(seed)
+    dense = rng.uniform([-1, -1, 0], [1, 1, 0.05], (n_dense, 3))
+    d = rng.normal(size=(n_sparse, 3))
+    sparse = d / np.linalg.norm(d, axis=1, keepdims=True) * rng.uniform(3, 6, (n_sparse, 1))
+    far = rng.uniform(-40, 40, (5, 3))
+    return np.concatenate([dense, sparse, far])
+
+
+@pytest.mark.parametrize("shift", [0.0, 2.0e6])
+def test_store_spacings_are_the_whole_clouds(tmp_path, shift):
+    xyz = _uneven_cloud() + shift
+    write_chunks([("uneven", [(xyz, None)])], tmp_path / "c.tiles", tile_size=1.5)
+    store = open_store(tmp_path / "c.tiles")
+    assert len(store.tiles) > 20
+    whole = store.read_all().xyz
+    cloud = TiledCloud(tmp_path / "c.tiles")
+    assert cloud.estimate_spacing() == estimate_spacing(whole)
+    assert cloud.estimate_spacing(sample=500, seed=7) == estimate_spacing(whole, sample=500, seed=7)
+    np.testing.assert_array_equal(cloud.local_origin(), local_origin(whole))
+    s = estimate_spacing(whole)
+    path = cloud.write_local_spacing(s, tmp_path / "sp.npy")
+    got = np.load(path)
+    want = local_spacing(whole, s)
+    np.testing.assert_array_equal(got, want)
+    assert (want > s).mean() > 0.01  # the sparse parts are raised
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["c.tiles", "sp.npy"]  # the d_k scratch is gone
+
+
+def test_tiled_workers_and_dask_give_the_tiled_map(tiled_demo, whole_map, tmp_path):
+    distributed = pytest.importorskip("distributed")
+    ref, _ = whole_map
+    ds = load_dataset(tiled_demo)
+    stats = build_map(ds, tmp_path / "w2", CONFIG, progress=False, names=NAMES, workers=2, tiled=True)
+    assert stats["run"]["workers"] == 2 and stats["cloud_access"] == "tiles"
+    assert_same_map(ref, tmp_path / "w2")
+    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=":0",
+                                  silence_logs=logging.ERROR) as cluster:
+        stats = build_map(ds, tmp_path / "dask", CONFIG, progress=False, names=NAMES, executor="dask",
+                          scheduler=cluster.scheduler_address, tiled=True)
+    assert stats["run"]["executor"] == "dask" and stats["cloud_access"] == "tiles"
+    assert_same_map(ref, tmp_path / "dask")
+
+
+def test_a_far_tiled_store_builds_the_map_of_its_whole_cloud(demo_dataset, tmp_path):
+    """2,000 km from the frame's origin: the tiled build runs on the same local origin."""
+    far = write_shifted_dataset(demo_dataset, tmp_path / "far", (2.0e6, -1.5e6, 300.0))
+    ds_dir = _tiled_copy(far, tmp_path / "far-tiled", tile_size=1.0)
+    ds = load_dataset(ds_dir)
+    names = NAMES[:2]
+    a = build_map(ds, tmp_path / "tiled", CONFIG, progress=False, names=names, tiled=True)
+    b = build_map(ds, tmp_path / "whole", CONFIG, progress=False, names=names, tiled=False)
+    assert a["local_origin"] == b["local_origin"] != [0.0, 0.0, 0.0]
+    assert_same_map(tmp_path / "whole", tmp_path / "tiled")
+
+
+def test_build_map_chooses_the_access_by_store_size(tiled_demo, tmp_path, monkeypatch):
+    out = tmp_path / "map"
+    args = ["build-map", str(tiled_demo), str(out), "--quiet", "--max-keypoints", "100"]
+    assert main(args + ["--cloud-access", "tiles"]) == 0
+    tiled = json.loads((out / "stats.json").read_text())
+    assert tiled["cloud_access"] == "tiles" and tiled["run"]["computed"] == len(tiled["images"])
+    # auto: a store this small is read whole; one past the threshold by frustum. The same map.
+    assert main(args + ["--overwrite"]) == 0
+    whole = json.loads((out / "stats.json").read_text())
+    assert whole["cloud_access"] == "memory" and whole["totals"] == {**tiled["totals"], "seconds": whole["totals"]["seconds"]}
+    monkeypatch.setattr("limloc.build.TILED_MIN_POINTS", 1000)
+    assert main(args + ["--overwrite"]) == 0
+    assert json.loads((out / "stats.json").read_text())["cloud_access"] == "tiles"
+
+
+def test_an_interrupted_tiled_build_resumes(tiled_demo, whole_map, tmp_path):
+    """The checkpoint of a tiled build is keyed by its store: a resumed build reuses it."""
+    ref, _ = whole_map
+    ds = load_dataset(tiled_demo)
+    out = tmp_path / "map"
+
+    def stop(i, *_):
+        if i == 1:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        build_map(ds, out, CONFIG, progress=False, names=NAMES, tiled=True, checkpoint=True, on_result=stop)
+    assert not out.exists() and len(list(out.with_name("map.partial").glob("*.npz"))) >= 2
+    stats = build_map(ds, out, CONFIG, progress=False, names=NAMES, tiled=True, resume=True)
+    assert stats["run"]["reused"] >= 2 and stats["run"]["computed"] <= 1
+    assert_same_map(ref, out)
+
+
+def test_a_tiled_build_needs_a_store(demo_dataset, tmp_path):
+    from limloc.errors import LimlocError
+
+    with pytest.raises(LimlocError, match="not a tile store"):
+        build_map(load_dataset(demo_dataset), tmp_path / "m", CONFIG, progress=False, names=NAMES[:1], tiled=True)
