@@ -36,7 +36,9 @@ from .tiles import TileStore, open_store
 TILED_MIN_POINTS = 20_000_000
 # Decoded tiles kept for the next images, in points (24 bytes each, plus their cell index).
 CACHE_POINTS = 16_000_000
-# First halo of a neighbour search, as a fraction of the tile size (widened where needed).
+# First halo of a neighbour search: this many of the store's spacings, at most this fraction of
+# the tile size (doubled for the points whose neighbours may lie beyond it).
+HALO_SPACINGS = 32
 HALO_FRACTION = 0.125
 
 
@@ -226,11 +228,20 @@ class TiledCloud:
         lo, hi = self.bounds()
         whole = float((hi - lo).max()) + st.tile_size
         halo = HALO_FRACTION * st.tile_size
+        if st.spacing:  # most points' neighbours lie within a few spacings: start there
+            halo = min(halo, HALO_SPACINGS * float(st.spacing))
         todo = np.arange(len(rows))
         while len(todo):
             brows, bpts = self._block(ti, halo)
+            bpts = bpts - shift
+            if len(todo) * 16 < len(brows):  # a few queries (a sample): only the points near them
+                sel = np.flatnonzero(_near(bpts, q[todo], halo))
+                brows, bpts = brows[sel], bpts[sel]
             kk = min(k, len(brows))
-            d, j = cKDTree(bpts - shift).query(q[todo], k=kk, workers=-1)
+            if kk == 0:
+                halo *= 2
+                continue
+            d, j = cKDTree(bpts).query(q[todo], k=kk, workers=-1)
             d, j = d.reshape(len(todo), kk), j.reshape(len(todo), kk)
             # Found: every point outside the block is farther than the halo from a point of the tile.
             done = (d[:, -1] <= halo) if kk == k else np.zeros(len(todo), bool)
@@ -348,6 +359,21 @@ class TiledCloud:
         fr = FrustumPoints(np.arange(k, dtype=np.int64), cat("x"), cat("y"), cat("z"), cat("u"), cat("v"))
         return FrustumPart(np.concatenate(xyz) if xyz else np.zeros((0, 3)),
                            np.concatenate(idx) if idx else np.zeros(0, np.int64), fr, ids)
+
+
+def _near(points: np.ndarray, queries: np.ndarray, h: float) -> np.ndarray:
+    """(m,) bool: the points of cells of side h next to a query's cell (a superset of the points
+    within h of a query in every coordinate)."""
+    lo = queries.min(axis=0) - 2 * h
+    cq = np.floor((queries - lo) / h).astype(np.int64)
+    dims = cq.max(axis=0) + 3
+    cp = np.floor((points - lo) / h)
+    inside = ((cp >= 0) & (cp < dims)).all(axis=1)
+    off = np.stack(np.meshgrid(*[np.arange(-1, 2)] * 3, indexing="ij"), axis=-1).reshape(-1, 3)
+    qcells = np.unique(np.ravel_multi_index((cq[:, None, :] + off[None]).reshape(-1, 3).T, dims))
+    out = np.zeros(len(points), bool)
+    out[inside] = np.isin(np.ravel_multi_index(cp[inside].astype(np.int64).T, dims), qcells)
+    return out
 
 
 def resolve_tiled(cloud: TiledCloud, config, scratch: str | os.PathLike):
