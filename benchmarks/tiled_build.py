@@ -1,11 +1,13 @@
 """Tiled builds: per-image time and peak memory as the cloud grows while the cameras see the same.
 
     python benchmarks/tiled_build.py [--blocks 2,4,6] [--spacing 0.05] [--camera-blocks 2] \
-        [--references 40] [--memory-up-to 120000000] [--spacing-mode cloud] \
+        [--references 40] [--far 60] [--memory-up-to 120000000] [--spacing-mode cloud] \
         [--json benchmarks/results/tiled_build.json] [--md benchmarks/results/tiled_build.md]
 
 Generated cities (limloc.synthetic_city) of n x n blocks at one cloud spacing, the cameras driving
-around the same first blocks: the cloud grows with the city, the frustums do not. Each city is
+around the same first blocks, their frustums ending at --far metres: the cloud grows with the
+city, the frustums do not (without a far plane a camera looking down a street sees the city's
+far end: 1.3M frustum points in a 12M-point city, 12.6M in a 47M one). Each city is
 built in a fresh process from its tile store read by frustum (limloc.tiled), and, up to a size,
 from the store read whole, on the same references: per-image median seconds with features
 excluded (reported apart), the cloud's preparation before the first image, peak RSS of the
@@ -38,9 +40,12 @@ from limloc.build import BuildConfig, build_map
 from limloc.dataset import load_dataset
 from limloc.features import FeatureConfig
 from limloc.virtual_image import VirtualImageConfig
+from limloc.visibility import VisibilityConfig
 ds_dir, out, names, mode, tiled = sys.argv[1], sys.argv[2], json.loads(sys.argv[3]), sys.argv[4], sys.argv[5] == "1"
+far = float(sys.argv[6]) if sys.argv[6] != "none" else None
 ds = load_dataset(ds_dir)
-cfg = BuildConfig(virtual_image=VirtualImageConfig(spacing_mode=mode), features=FeatureConfig(max_keypoints=2048))
+cfg = BuildConfig(visibility=VisibilityConfig(far=far), virtual_image=VirtualImageConfig(spacing_mode=mode),
+                  features=FeatureConfig(max_keypoints=2048))
 t0 = time.perf_counter()
 stats = build_map(ds, out, cfg, progress=False, names=names, tiled=tiled)
 stats["wall_s"] = time.perf_counter() - t0
@@ -49,10 +54,10 @@ print(json.dumps(stats))
 """
 
 
-def run(ds: Path, out: Path, names, mode: str, tiled: bool) -> dict:
+def run(ds: Path, out: Path, names, mode: str, tiled: bool, far: float | None) -> dict:
     env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])}
-    p = subprocess.run([sys.executable, "-c", CHILD, str(ds), str(out), json.dumps(names), mode, "1" if tiled else "0"],
-                       capture_output=True, text=True, env=env)
+    p = subprocess.run([sys.executable, "-c", CHILD, str(ds), str(out), json.dumps(names), mode, "1" if tiled else "0",
+                        "none" if far is None else str(far)], capture_output=True, text=True, env=env)
     if p.returncode:
         raise SystemExit(p.stderr)
     return json.loads(p.stdout.strip().splitlines()[-1])
@@ -73,6 +78,20 @@ def summary(stats: dict) -> dict:
     }
 
 
+def markdown(rows) -> str:
+    lines = ["| points | tiles | access | per image (no features) | features | cloud preparation | "
+             "build wall | peak RSS | frustum points (median) | points3D |", "|---|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        for key in ("tiles", "memory"):
+            if key not in r:
+                continue
+            s = r[key]
+            lines.append(f"| {r['points']:,} | {r.get('tile_count', '')} | {key} | {s['per_image_s']:.3f} s | "
+                         f"{s['features_s']:.3f} s | {s['cloud_s']:.1f} s | {s['wall_s']:.1f} s | "
+                         f"{s['peak_rss_gb']:.2f} GB | {s['frustum_points']:,} | {s['points3D']:,} |")
+    return "\n".join(lines) + "\n"
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--blocks", default="2,4,6")
@@ -81,10 +100,12 @@ def main(argv=None) -> int:
     p.add_argument("--references", type=int, default=40)
     p.add_argument("--memory-up-to", type=int, default=120_000_000, help="in-memory builds up to this many points")
     p.add_argument("--spacing-mode", default="cloud", choices=("cloud", "local"))
+    p.add_argument("--far", type=float, default=60.0, help="frustum depth in metres (0: unbounded)")
     p.add_argument("--scratch", default=None, help="where the generated datasets go (default: a temporary folder)")
     p.add_argument("--json", default="benchmarks/results/tiled_build.json")
     p.add_argument("--md", default="benchmarks/results/tiled_build.md")
     args = p.parse_args(argv)
+    args.far = args.far or None
     from limloc.synthetic_city import write_city_dataset
 
     rows = []
@@ -98,12 +119,12 @@ def main(argv=None) -> int:
             gen = time.perf_counter() - t0
             index = json.loads((ds / "pointcloud.tiles" / "index.json").read_text())
             names = sorted(p.name for p in (ds / "reference" / "images").iterdir())
-            row = {"blocks": n, "points": index["points"], "tiles": len(index["tiles"]), "references": len(names),
+            row = {"blocks": n, "points": index["points"], "tile_count": len(index["tiles"]), "references": len(names),
                    "generate_and_write_s": round(gen, 1)}
             for key, tiled in (("tiles", True), ("memory", False)):
                 if not tiled and index["points"] > args.memory_up_to:
                     continue
-                row[key] = summary(run(ds, tmp / f"map-{n}-{key}", names, args.spacing_mode, tiled))
+                row[key] = summary(run(ds, tmp / f"map-{n}-{key}", names, args.spacing_mode, tiled, args.far))
             if "memory" in row:
                 row["same_map"] = all(row["tiles"][k] == row["memory"][k] for k in ("points3D", "lifted"))
             rows.append(row)
@@ -111,19 +132,9 @@ def main(argv=None) -> int:
             shutil.rmtree(ds)
             for m in tmp.glob("map-*"):
                 shutil.rmtree(m)
-    lines = ["| points | tiles | access | per image (no features) | features | cloud preparation | "
-             "build wall | peak RSS | frustum points | points3D |", "|---|---|---|---|---|---|---|---|---|---|"]
-    for r in rows:
-        for key in ("tiles", "memory"):
-            if key not in r:
-                continue
-            s = r[key]
-            lines.append(f"| {r['points']:,} | {r['tiles']} | {key} | {s['per_image_s']:.3f} s | {s['features_s']:.3f} s | "
-                         f"{s['cloud_s']:.1f} s | {s['wall_s']:.1f} s | {s['peak_rss_gb']:.2f} GB | "
-                         f"{s['frustum_points']:,} | {s['points3D']:,} |")
-    table = "\n".join(lines) + "\n"
+    table = markdown(rows)
     write_report(args.json, args.md, {"machine": platform.node(), "spacing_m": args.spacing,
-                                      "camera_blocks": args.camera_blocks, "spacing_mode": args.spacing_mode,
+                                      "camera_blocks": args.camera_blocks, "spacing_mode": args.spacing_mode, "far_m": args.far,
                                       "rows": rows}, table)
     return 0
 

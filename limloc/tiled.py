@@ -342,23 +342,27 @@ class TiledCloud:
         st = self.store
         _, lo, hi = self._boxes()
         ids = boxes_in_frustum(lo - self.origin, hi - self.origin, camera, pose, config.frustum_margin_px, config.near, config.far)
-        idx, xyz, cols = [], [], []
+        # Each tile's cull goes straight into buffers sized for every point of the tiles read:
+        # only the rows written take memory, and no tile's columns are held twice.
+        cap = int(sum(st.tiles[i].count for i in ids.tolist()))
+        need_xy = config.mode in ("shell-hpr", "hpr")
+        names = ("x", "y", "z", "u", "v") if need_xy else ("z", "u", "v")
+        idx, xyz = np.empty(cap, np.int64), np.empty((cap, 3))
+        cols = {n: np.empty(cap) for n in names}
+        k = 0
         for ti in ids.tolist():
             e = self._tile(ti)
             fr = frustum_columns(e.xyz, camera, pose, config, e.index)
-            idx.append(st.tiles[ti].start + fr.idx)
-            xyz.append(e.xyz[fr.idx])
-            cols.append(fr)
-        k = int(sum(len(i) for i in idx))
-
-        def cat(name):
-            if not cols or getattr(cols[0], name) is None:
-                return None if cols else np.zeros(0)
-            return np.concatenate([getattr(c, name) for c in cols])
-
-        fr = FrustumPoints(np.arange(k, dtype=np.int64), cat("x"), cat("y"), cat("z"), cat("u"), cat("v"))
-        return FrustumPart(np.concatenate(xyz) if xyz else np.zeros((0, 3)),
-                           np.concatenate(idx) if idx else np.zeros(0, np.int64), fr, ids)
+            m = len(fr.idx)
+            idx[k:k + m] = st.tiles[ti].start + fr.idx
+            np.take(e.xyz, fr.idx, axis=0, out=xyz[k:k + m])
+            for n in names:
+                cols[n][k:k + m] = getattr(fr, n)
+            k += m
+            del fr
+        col = {n: cols[n][:k] for n in names}
+        fr = FrustumPoints(np.arange(k, dtype=np.int64), col.get("x"), col.get("y"), col["z"], col["u"], col["v"])
+        return FrustumPart(xyz[:k], idx[:k], fr, ids)
 
 
 def _near(points: np.ndarray, queries: np.ndarray, h: float) -> np.ndarray:

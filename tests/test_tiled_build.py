@@ -179,3 +179,20 @@ def test_a_tiled_build_needs_a_store(demo_dataset, tmp_path):
 
     with pytest.raises(LimlocError, match="not a tile store"):
         build_map(load_dataset(demo_dataset), tmp_path / "m", CONFIG, progress=False, names=NAMES[:1], tiled=True)
+
+
+def test_a_far_plane_bounds_what_a_frustum_reads(tiled_demo, tmp_path):
+    """build-map --far: the frustum (and so the tiles read) ends at that depth."""
+    ds = load_dataset(tiled_demo)
+    view = ds.reference(NAMES[0])
+    cloud = TiledCloud(tiled_demo / "pointcloud.tiles")
+    whole = cloud.frustum(view.camera, view.pose, VisibilityConfig())
+    near = cloud.frustum(view.camera, view.pose, VisibilityConfig(far=2.0))
+    assert len(near.tiles) < len(whole.tiles) and 0 < len(near.idx) < len(whole.idx)
+    assert (near.frustum.z < 2.0).all() and np.isin(near.idx, whole.idx).all()
+    out = tmp_path / "map"
+    assert main(["build-map", str(tiled_demo), str(out), "--quiet", "--max-keypoints", "100", "--far", "2.0",
+                 "--cloud-access", "tiles"]) == 0
+    stats = json.loads((out / "stats.json").read_text())
+    assert stats["config"]["visibility"]["far"] == 2.0
+    assert stats["images"][NAMES[0]]["frustum_points"] == len(near.idx)

@@ -56,6 +56,9 @@ def register(sub) -> None:
     p.add_argument("--s-max", type=float, default=_VIS.s_max, help=f"outer shell radius (default {_VIS.s_max})")
     p.add_argument("--hpr-exponent", type=float, default=_VIS.hpr_exponent,
                    help=f"k in the HPR radius R = s_max * 10**k (default {_VIS.hpr_exponent})")
+    p.add_argument("--far", type=float, default=_VIS.far, metavar="M",
+                   help="the frustum ends this far from the camera, in metres (default: unbounded; in a "
+                   "city a camera need not reach the next district)")
     p.add_argument("--no-splat", action="store_true",
                    help="draw each visible point in its own pixel only (default: discs sized by the cloud spacing)")
     p.add_argument("--splat-scale", type=float, default=_VIMG.splat_scale,
@@ -121,7 +124,7 @@ def register(sub) -> None:
 def config_from_args(args) -> BuildConfig:
     return BuildConfig(
         visibility=replace(_VIS, mode=args.visibility, s_min=args.s_min, s_max=args.s_max,
-                           hpr_exponent=args.hpr_exponent),
+                           hpr_exponent=args.hpr_exponent, far=args.far),
         virtual_image=replace(_VIMG, splat=not args.no_splat, splat_scale=args.splat_scale,
                               max_splat_px=args.max_splat_px, spacing=args.spacing,
                               spacing_mode=args.spacing_mode),
