@@ -91,6 +91,7 @@ class TiledCloud:
         self._cached = 0
         self._spacing_map = None
         self._box_arrays = None
+        self._checked_tiles: set[int] = set()
         self.reads = 0  # tiles decoded (cache misses)
 
     def __getstate__(self):
@@ -191,6 +192,14 @@ class TiledCloud:
                                 np.array([t.hi for t in st.tiles]))
         return self._box_arrays
 
+    def _checked(self, ti: int) -> np.ndarray:
+        """Tile ti's points, checked (:meth:`limloc.tiles.TileStore.read_xyz`) on first read and
+        memory-mapped after."""
+        if ti not in self._checked_tiles:
+            self.store.read_xyz(self.store.tiles[ti])
+            self._checked_tiles.add(ti)
+        return np.asarray(self.store.xyz(self.store.tiles[ti]))
+
     def _block(self, ti: int, halo: float) -> tuple[np.ndarray, np.ndarray]:
         """(store rows (m,), points (m, 3)) of tile ti and of the points around it within halo."""
         st = self.store
@@ -201,7 +210,7 @@ class TiledCloud:
         rows, pts = [], []
         for j in near.tolist():
             u = st.tiles[j]
-            p = np.asarray(st.xyz(u))
+            p = self._checked(j)
             if j != ti:
                 sel = np.flatnonzero(((p >= lo) & (p <= hi)).all(axis=1))
                 p = p[sel]
@@ -221,8 +230,7 @@ class TiledCloud:
         from scipy.spatial import cKDTree
 
         st = self.store
-        t = st.tiles[ti]
-        q = np.asarray(st.xyz(t))[rows] - shift
+        q = self._checked(ti)[rows] - shift
         dist = np.full((len(rows), k), np.inf)
         nn = np.full((len(rows), k), -1, np.int64)
         lo, hi = self.bounds()
@@ -320,7 +328,7 @@ class TiledCloud:
         from .visibility import LAZY_INDEX_MIN_POINTS
 
         t = self.store.tiles[ti]
-        xyz = np.array(self.store.xyz(t), np.float64)
+        xyz = self.store.read_xyz(t)
         if self.origin.any():
             xyz -= self.origin
         entry = _Tile(xyz, build_index(xyz) if t.count >= LAZY_INDEX_MIN_POINTS else None)

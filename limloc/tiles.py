@@ -94,25 +94,30 @@ class TileStore:
             return None
         return np.memmap(self.root / f"{tile.name}.rgb", dtype=np.uint8, mode="r", shape=(tile.count, 3))
 
+    def read_xyz(self, tile: Tile) -> np.ndarray:
+        """(n, 3) float64 copy of a tile's points; LimlocError naming the tile's file when they are
+        not finite or lie outside its cell or its recorded bounds (a store edited by hand)."""
+        p = np.array(self.xyz(tile))
+        f = self.root / f"{tile.name}.xyz"
+        if not np.isfinite(p).all():
+            raise LimlocError(f"{f}: points are NaN or infinite")
+        lo, hi = p.min(axis=0), p.max(axis=0)
+        if not (np.array_equal(lo, tile.lo) and np.array_equal(hi, tile.hi)):
+            raise LimlocError(f"{f}: points span {lo.tolist()}..{hi.tolist()}, "
+                              f"not the bounds {tile.lo.tolist()}..{tile.hi.tolist()} of {INDEX}")
+        if (tile_keys(p, self.tile_size) != np.asarray(tile.key)).any():
+            raise LimlocError(f"{f}: points outside tile {list(tile.key)} of size {self.tile_size:g} m")
+        return p
+
     def read_all(self):
-        """The whole store as one limloc.cloud.Cloud, in the store's order; LimlocError naming a
-        tile whose points lie outside its cell or its recorded bounds (a store edited by hand)."""
+        """The whole store as one limloc.cloud.Cloud, in the store's order (each tile checked by
+        :meth:`read_xyz`)."""
         from .cloud import Cloud
 
         xyz = np.empty((self.points, 3), np.float64)
         rgb = np.empty((self.points, 3), np.uint8) if self.colors else None
         for t in self.tiles:
-            p = np.asarray(self.xyz(t))
-            if not np.isfinite(p).all():
-                raise LimlocError(f"{self.root / (t.name + '.xyz')}: points are NaN or infinite")
-            lo, hi = p.min(axis=0), p.max(axis=0)
-            if not (np.array_equal(lo, t.lo) and np.array_equal(hi, t.hi)):
-                raise LimlocError(f"{self.root / (t.name + '.xyz')}: points span {lo.tolist()}..{hi.tolist()}, "
-                                  f"not the bounds {t.lo.tolist()}..{t.hi.tolist()} of {INDEX}")
-            if (tile_keys(p, self.tile_size) != np.asarray(t.key)).any():
-                raise LimlocError(f"{self.root / (t.name + '.xyz')}: points outside tile {list(t.key)} "
-                                  f"of size {self.tile_size:g} m")
-            xyz[t.start:t.start + t.count] = p
+            xyz[t.start:t.start + t.count] = self.read_xyz(t)
             if rgb is not None:
                 rgb[t.start:t.start + t.count] = self.rgb(t)
         return Cloud(xyz, rgb)

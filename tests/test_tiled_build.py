@@ -15,6 +15,7 @@ import pytest
 from limloc.build import build_map
 from limloc.cli import main
 from limloc.dataset import load_dataset
+from limloc.errors import LimlocError
 from limloc.geometry import local_origin
 from limloc.synthetic import write_shifted_dataset
 from limloc.tiled import TiledCloud
@@ -175,8 +176,6 @@ def test_an_interrupted_tiled_build_resumes(tiled_demo, whole_map, tmp_path):
 
 
 def test_a_tiled_build_needs_a_store(demo_dataset, tmp_path):
-    from limloc.errors import LimlocError
-
     with pytest.raises(LimlocError, match="not a tile store"):
         build_map(load_dataset(demo_dataset), tmp_path / "m", CONFIG, progress=False, names=NAMES[:1], tiled=True)
 
@@ -196,3 +195,23 @@ def test_a_far_plane_bounds_what_a_frustum_reads(tiled_demo, tmp_path):
     stats = json.loads((out / "stats.json").read_text())
     assert stats["config"]["visibility"]["far"] == 2.0
     assert stats["images"][NAMES[0]]["frustum_points"] == len(near.idx)
+
+
+@pytest.mark.parametrize("damage", ["nan", "moved"])
+def test_a_damaged_tile_stops_a_tiled_build_naming_it(tiled_demo, tmp_path, damage):
+    """A tile whose points are not finite or left their tile is refused by the frustum reads as
+    by the whole-store read: one line naming the file, no map."""
+    ds_dir = tmp_path / "ds"
+    shutil.copytree(tiled_demo, ds_dir, symlinks=True)
+    store = open_store(ds_dir / "pointcloud.tiles")
+    t = max(store.tiles, key=lambda t: t.count)
+    f = ds_dir / "pointcloud.tiles" / f"{t.name}.xyz"
+    a = np.fromfile(f, "<f8").reshape(-1, 3)
+    a[len(a) // 2] = np.nan if damage == "nan" else t.hi + 0.001  # past the bounds its index records
+    a.tofile(f)
+    out = tmp_path / "map"
+    with pytest.raises(LimlocError, match=f"{t.name}.xyz: points"):
+        build_map(load_dataset(ds_dir), out, CONFIG, progress=False, tiled=True)
+    assert not out.exists()
+    assert main(["build-map", str(ds_dir), str(out), "--quiet", "--cloud-access", "tiles"]) == 2
+    assert not out.exists()
