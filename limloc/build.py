@@ -323,9 +323,11 @@ def _build(dataset, views, out, config, progress, overwrite, workers, executor, 
                 results.append(_slim(r))
                 bar.update()
         points, used, pok = merge_points(results, xyz, origin=origin)
+        spacing_file = spacing if tiled and isinstance(spacing, str) else None  # the build's, not the map's
         if tiled:
             colors = cloud.colors(used)
-            spacing = np.load(spacing, mmap_mode="r") if isinstance(spacing, str) else spacing
+            if spacing_file:
+                spacing = np.load(spacing_file, mmap_mode="r")
         else:
             colors = cloud.rgb[used] if cloud.rgb is not None else None
         t_write = time.perf_counter()
@@ -337,10 +339,9 @@ def _build(dataset, views, out, config, progress, overwrite, workers, executor, 
         stats["run"] = {"executor": executor, "workers": runner.workers if runner is not None else 0,
                         "reused": reused, "computed": len(views) - reused}
         stats.update(extra_stats)
-        if tiled and np.ndim(spacing):  # the per-point spacing file is the build's, not the map's
-            path = spacing.filename
+        if spacing_file:
             del spacing
-            Path(path).unlink(missing_ok=True)
+            Path(spacing_file).unlink(missing_ok=True)
         writer.finish(views, points, pok, colors, {"stats.json": json.dumps(stats, indent=1)})
     # Now that the map is in place, record the full time including writing (atomic replace).
     stats["timings"]["write"] = time.perf_counter() - t_write

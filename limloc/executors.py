@@ -36,6 +36,7 @@ from .atomic import write_npz_atomic
 from .errors import LimlocError
 from .features import Features
 from .stages import BuildConfig, ImageResult, run_reference
+from .tiled import TiledCloud
 
 EXECUTORS = ("local", "dask")
 CHECKPOINT_SUFFIX = ".partial"
@@ -96,17 +97,11 @@ def build_key(config: BuildConfig, xyz, with_ground_truth: bool) -> str:
     h = hashlib.sha256()
     h.update(json.dumps({"version": __version__, "config": config.to_dict(), "gt": bool(with_ground_truth)},
                         sort_keys=True).encode())
-    if _is_tiled(xyz):
+    if isinstance(xyz, TiledCloud):
         h.update(f"tiles:{xyz.fingerprint()}".encode())
     else:
         _hash_array(h, np.asarray(xyz, np.float64))
     return h.hexdigest()
-
-
-def _is_tiled(xyz) -> bool:
-    from .tiled import TiledCloud
-
-    return isinstance(xyz, TiledCloud)
 
 
 def image_key(key: str, view, with_ground_truth: bool) -> str:
@@ -305,7 +300,7 @@ class _LocalPool:
         self.workers = workers
         self.npy = scratch / "cloud.npy"
         self.spacing_npy = self.index_dir = None
-        if _is_tiled(xyz):
+        if isinstance(xyz, TiledCloud):
             cloud = xyz  # each worker reads the tiles its images see
         else:
             xyz = np.ascontiguousarray(xyz, np.float64)
@@ -379,8 +374,8 @@ class _DaskPool:
         n = len(client.scheduler_info(n_workers=-1).get("workers", {}))
         self.workers = max(n, 1)  # sizes the submission window only
         # A tiled cloud is a path and a frame: each worker keeps one copy and reads its own tiles.
-        self.cloud = client.scatter(xyz if _is_tiled(xyz) else np.ascontiguousarray(xyz, np.float64),
-                                    broadcast=True)
+        tiled = isinstance(xyz, TiledCloud)
+        self.cloud = client.scatter(xyz if tiled else np.ascontiguousarray(xyz, np.float64), broadcast=True)
         if np.ndim(spacing):  # per-point spacing: broadcast once like the cloud, not with every task
             spacing = client.scatter(np.asarray(spacing), broadcast=True)
         self.args = (config, with_gt, spacing, keep_stages)

@@ -33,6 +33,7 @@ from .errors import LimlocError
 from .fates import fate_counts, keypoint_fates
 from .features import FeatureConfig, Features, extract_features
 from .lift import Lift, LiftConfig, Refinement, depth_edge_risk, drop_off_ray, lift_keypoints, refine_on_surface
+from .tiled import TiledCloud
 from .virtual_image import (VirtualImage, VirtualImageConfig, estimate_spacing, local_spacing, pixel_of,
                             render_virtual_image)
 from .visibility import (FrustumPoints, Visibility, VisibilityConfig, visibility_and_frustum, visibility_ground_truth,
@@ -132,7 +133,7 @@ def spacing_summary(config: VirtualImageConfig, spacing, estimated: bool) -> dic
 
 def cloud_points(cloud, idx: np.ndarray) -> np.ndarray:
     """(K, 3) float64 points ``idx`` of a (P, 3) cloud or of a limloc.tiled.TiledCloud (its rows)."""
-    if hasattr(cloud, "points") and not isinstance(cloud, np.ndarray):
+    if isinstance(cloud, TiledCloud):
         return cloud.points(idx)
     return np.asarray(cloud)[np.asarray(idx, np.int64)].astype(np.float64)
 
@@ -383,7 +384,7 @@ def run_reference(
     """
     if view.pose is None:
         raise LimlocError(f"{view.image_path}: reference image has no pose")
-    if not isinstance(xyz, np.ndarray) and hasattr(xyz, "frustum"):
+    if isinstance(xyz, TiledCloud):
         if spacing is not None or reuse is not None or candidates is not None or frustum is not None:
             raise LimlocError("a tiled cloud's stages take its own spacing, without reuse or candidates")
         t0 = time.perf_counter()

@@ -120,9 +120,8 @@ class TiledCloud:
 
     def bounds(self) -> tuple[np.ndarray, np.ndarray]:
         """((3,), (3,)) float64 bounds of all points (from the index)."""
-        lo = np.min([t.lo for t in self.store.tiles], axis=0)
-        hi = np.max([t.hi for t in self.store.tiles], axis=0)
-        return lo, hi
+        lo, hi = self._boxes()
+        return lo.min(axis=0), hi.max(axis=0)
 
     def local_origin(self) -> np.ndarray:
         """:func:`limloc.geometry.local_origin` of the store's points."""
@@ -176,7 +175,7 @@ class TiledCloud:
 
     def spacing_at(self, idx: np.ndarray):
         """The spacing of store rows idx: the one float, or (K,) float64."""
-        if self.spacing is None or np.ndim(self.spacing) == 0 and not isinstance(self.spacing, str):
+        if not isinstance(self.spacing, str):  # one float (or None: not resolved)
             return self.spacing
         if self._spacing_map is None:
             self._spacing_map = np.load(self.spacing, mmap_mode="r")
@@ -184,17 +183,16 @@ class TiledCloud:
 
     # ------------------------------------------------------------------ neighbour searches
 
-    def _boxes(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(keys (T, 3) int64, lo (T, 3), hi (T, 3)) of the tiles, in the dataset's frame."""
+    def _boxes(self) -> tuple[np.ndarray, np.ndarray]:
+        """(lo (T, 3), hi (T, 3)) bounds of the tiles' points, in the dataset's frame."""
         if self._box_arrays is None:
             st = self.store
-            self._box_arrays = (np.array([t.key for t in st.tiles], np.int64), np.array([t.lo for t in st.tiles]),
-                                np.array([t.hi for t in st.tiles]))
+            self._box_arrays = (np.array([t.lo for t in st.tiles]), np.array([t.hi for t in st.tiles]))
         return self._box_arrays
 
     def _checked(self, ti: int) -> np.ndarray:
-        """Tile ti's points, checked (:meth:`limloc.tiles.TileStore.read_xyz`) on first read and
-        memory-mapped after."""
+        """Tile ti's points memory-mapped, checked (:meth:`limloc.tiles.TileStore.read_xyz`) on
+        their first read."""
         if ti not in self._checked_tiles:
             self.store.read_xyz(self.store.tiles[ti])
             self._checked_tiles.add(ti)
@@ -205,7 +203,7 @@ class TiledCloud:
         st = self.store
         t = st.tiles[ti]
         lo, hi = t.lo - halo, t.hi + halo
-        _, tlo, thi = self._boxes()
+        tlo, thi = self._boxes()
         near = np.flatnonzero(~((thi < lo).any(axis=1) | (tlo > hi).any(axis=1)))
         rows, pts = [], []
         for j in near.tolist():
@@ -328,7 +326,7 @@ class TiledCloud:
         from .visibility import LAZY_INDEX_MIN_POINTS
 
         t = self.store.tiles[ti]
-        xyz = self.store.read_xyz(t)
+        xyz = np.array(self._checked(ti))  # checked once per process, however often re-read
         if self.origin.any():
             xyz -= self.origin
         entry = _Tile(xyz, build_index(xyz) if t.count >= LAZY_INDEX_MIN_POINTS else None)
@@ -348,7 +346,7 @@ class TiledCloud:
         from .visibility import FrustumPoints, frustum_columns
 
         st = self.store
-        _, lo, hi = self._boxes()
+        lo, hi = self._boxes()
         ids = boxes_in_frustum(lo - self.origin, hi - self.origin, camera, pose, config.frustum_margin_px, config.near, config.far)
         # Each tile's cull goes straight into buffers sized for every point of the tiles read:
         # only the rows written take memory, and no tile's columns are held twice.
