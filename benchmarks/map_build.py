@@ -1,10 +1,10 @@
 """Whole-map build time for several worker counts, with per-image stage medians.
 
     python benchmarks/map_build.py --dataset out/cache/7scenes-redkitchen [--workers 1,2]
-        [--every 1] [--json out/bench/map_build.json]
+        [--features sift,aliked] [--max-keypoints 2048] [--every 1] [--json out/bench/map_build.json]
 
-Builds the map of the dataset's reference images with the default BuildConfig once per worker
-count (into a temporary directory next to the JSON file, removed afterwards), checks that every
+Builds the map of the dataset's reference images with the default BuildConfig (and each feature
+type of --features) once per worker count (into a temporary directory next to the JSON file, removed afterwards), checks that every
 build gives the same map as the first, prints a table and writes JSON. Wall times are on this
 machine and shared CPUs change them: the load average is recorded with them, and the CPU seconds
 of this process and its worker processes (user + system, from getrusage) next to the wall time.
@@ -23,6 +23,7 @@ import shutil
 import sys
 import tempfile
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -30,6 +31,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from limloc.build import BuildConfig, build_map  # noqa: E402
+from limloc.features import FeatureConfig  # noqa: E402
 from limloc.dataset import load_dataset  # noqa: E402
 from limloc.mapio import load_map, read_features_h5  # noqa: E402
 
@@ -58,11 +60,27 @@ def map_signature(map_dir: Path) -> tuple:
                  for n in m.names)
 
 
+def markdown(report: dict) -> str:
+    lines = ["# Map build", "", f"{report['images']} reference images, {report['cloud_points']:,} cloud points, "
+             f"{report['cpus']} CPUs.", "",
+             "| features | keypoints | workers | wall (s) | per image (s) | features per image (s) | vs sift | load |",
+             "|---|---|---|---|---|---|---|---|"]
+    sift = {r["workers"]: r["wall_s"] for r in report["runs"] if r["features"] == "sift"}
+    for r in report["runs"]:
+        ratio = f"{r['wall_s'] / sift[r['workers']]:.2f}x" if r["workers"] in sift else "-"
+        lines.append(f"| {r['features']} | {r['max_keypoints']} | {r['workers']} | {r['wall_s']:.1f} | "
+                     f"{r['per_image_s']:.2f} | {r['stage_median_s']['features']:.3f} | {ratio} | "
+                     f"{r['loadavg_before']:.1f} |")
+    return "\n".join(lines) + "\n"
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--dataset", required=True, help="dataset directory (native format)")
     p.add_argument("--workers", default="1,2", help="comma-separated worker counts (default 1,2)")
     p.add_argument("--every", type=int, default=1, help="use every N-th reference image (default all)")
+    p.add_argument("--features", default="sift", help="comma-separated feature types, one build each (default sift)")
+    p.add_argument("--max-keypoints", type=int, default=None, help="keypoints per image (default: FeatureConfig's)")
     p.add_argument("--json", default="out/bench/map_build.json", help="output JSON")
     args = p.parse_args(argv)
     try:
@@ -81,6 +99,7 @@ def main(argv=None) -> int:
     load_s = time.perf_counter() - t0
     out_json = Path(args.json)
     out_json.parent.mkdir(parents=True, exist_ok=True)
+    firsts: dict[str, tuple] = {}
     report = {
         "dataset": str(args.dataset),
         "images": len(names),
@@ -90,18 +109,22 @@ def main(argv=None) -> int:
         "platform": platform.platform(),
         "runs": [],
     }
-    first = None
     scratch = Path(tempfile.mkdtemp(prefix=".map_build.", dir=out_json.parent))
     try:
-        for w in counts:
-            out = scratch / f"map-w{w}"
+        for feats, w in [(f.strip(), w) for f in args.features.split(",") if f.strip() for w in counts]:
+            fcfg = FeatureConfig(name=feats)
+            if args.max_keypoints is not None:
+                fcfg = replace(fcfg, max_keypoints=args.max_keypoints)
+            out = scratch / f"map-{feats}-w{w}"
             load_before = os.getloadavg()[0]
             t, c = time.perf_counter(), cpu_seconds()
-            stats = build_map(ds, out, BuildConfig(), progress=False, names=names, workers=w)
+            stats = build_map(ds, out, BuildConfig(features=fcfg), progress=False, names=names, workers=w)
             wall, cpu = time.perf_counter() - t, cpu_seconds() - c
             sig = map_signature(out)
-            first = sig if first is None else first
+            first = firsts.setdefault(feats, sig)
             run = {
+                "features": feats,
+                "max_keypoints": fcfg.max_keypoints,
                 "workers": w,
                 "wall_s": wall,
                 "cpu_s": cpu,
@@ -116,18 +139,19 @@ def main(argv=None) -> int:
             }
             report["runs"].append(run)
             shutil.rmtree(out)
-            print(f"workers={w}: {wall:.1f} s wall, {cpu:.1f} s CPU", file=sys.stderr)
+            print(f"{feats} workers={w}: {wall:.1f} s wall, {cpu:.1f} s CPU", file=sys.stderr)
     finally:
         shutil.rmtree(scratch, ignore_errors=True)
     out_json.write_text(json.dumps(report, indent=1))
+    Path(out_json.with_suffix(".md")).write_text(markdown(report))
 
     print(f"{report['images']} images, {n_points:,} cloud points, {os.cpu_count()} CPUs")
-    head = (f"{'workers':>7} {'wall s':>8} {'CPU s':>7} {'load':>5} {'s/img':>6} "
+    head = (f"{'features':>8} {'workers':>7} {'wall s':>8} {'CPU s':>7} {'load':>5} {'s/img':>6} "
             + " ".join(f"{s[:10]:>10}" for s in (*STAGES, "image")))
     print(head + "   same map")
     for r in report["runs"]:
         med = r["stage_median_s"]
-        print(f"{r['workers']:>7} {r['wall_s']:>8.1f} {r['cpu_s']:>7.1f} {r['loadavg_before']:>5.1f} "
+        print(f"{r['features']:>8} {r['workers']:>7} {r['wall_s']:>8.1f} {r['cpu_s']:>7.1f} {r['loadavg_before']:>5.1f} "
               f"{r['per_image_s']:>6.2f} "
               + " ".join(f"{med[s]:>10.3f}" for s in (*STAGES, "image"))
               + f"   {'yes' if r['same_map_as_first'] else 'NO'}")

@@ -32,6 +32,7 @@ from .baseline import BaselineConfig, build_baseline_map
 from .camera import Pose, pose_error
 from .errors import LimlocError
 from .features import EXTRACTORS, FeatureConfig, Features, extract_features, require_extractor
+from .matching import matcher_precision
 from .localize import LocalizationMap, LocalizeConfig, Localizer, QueryResult, write_run
 from .executors import CHECKPOINT_SUFFIX, checkpoint_dir
 from .reduction import RIRConfig, reduce_views, thin_uniformly
@@ -298,12 +299,19 @@ def run_queries(lmap: LocalizationMap, queries, qfeats: dict[str, Features], ext
     return MethodRun(results, t, r, secs)
 
 
+def inlier_ratio(results: list[QueryResult]) -> float | None:
+    """Median over localized queries of PnP inliers / 2D-3D correspondences (of the pose kept)."""
+    ratios = [res.inliers / res.correspondences for res in results if res.success and res.correspondences]
+    return float(np.median(ratios)) if ratios else None
+
+
 def summarize(run: MethodRun) -> dict:
     return {
         "recall": recall(run.t, run.r),
         "median_t_m": finite_median(run.t),
         "median_r_deg": finite_median(run.r),
         "localized": int(sum(res.success for res in run.results)),
+        "inlier_ratio": inlier_ratio(run.results),
     }
 
 
@@ -476,6 +484,8 @@ def _evaluate(ds, queries, out: Path, state: Checkpoint, methods, names, config,
                 "method": m,
                 "features": fname,
                 "matcher": loc.config.matcher.name,
+                "match_precision": matcher_precision(loc.config.matcher),
+                "match_first": loc.config.match_first,
                 **summarize(run),
                 "reference_images": analysis["reference_images"],
                 "keypoints_per_image": analysis["keypoints_per_image"],
@@ -657,13 +667,15 @@ def format_markdown(results: dict) -> str:
                   f"({100 * r['kept_fraction']:.1f} %) in {r['seconds']:.1f} s; `thin` keeps as many, evenly spaced.", ""]
     lines += [
              "## Localization recall (%)", "",
-             "| Method | " + " | ".join(_threshold_label(k) for k in keys) + " | median t (cm) | median r (°) | localized |",
-             "|---" * (len(keys) + 4) + "|"]
+             "| Method | " + " | ".join(_threshold_label(k) for k in keys)
+             + " | median t (cm) | median r (°) | localized | inlier ratio (%) |",
+             "|---" * (len(keys) + 5) + "|"]
     for m, e in results["methods"].items():
         mt = None if e["median_t_m"] is None else 100 * e["median_t_m"]
         label = m if "+" in m else f"{m} ({e['features']})"
         lines.append(f"| {label} | " + " | ".join(_fmt(e["recall"][k]) for k in keys)
-                     + f" | {_fmt(mt, 2)} | {_fmt(e['median_r_deg'], 2)} | {e['localized']}/{results['queries']} |")
+                     + f" | {_fmt(mt, 2)} | {_fmt(e['median_r_deg'], 2)} | {e['localized']}/{results['queries']} | "
+                     f"{_fmt(None if e.get('inlier_ratio') is None else 100 * e['inlier_ratio'])} |")
     lines += ["", "## Reference maps", "",
               "| Method | Reference images | 2D keypoints | 2D→3D keypoints | 2D→3D ratio (%) | 3D points | map time (s) | query time median (s) | retrieval recall (%) |",
               "|---|---|---|---|---|---|---|---|---|"]

@@ -27,15 +27,17 @@ import hashlib
 import json
 import os
 import shutil
+import time
 import uuid
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 
 from .atomic import write_npz_atomic
 from .errors import LimlocError
-from .features import Features
-from .stages import BuildConfig, ImageResult, run_reference
+from .features import FeatureConfig, Features
+from .stages import BuildConfig, ImageResult, run_reference, stage_features
 from .tiled import TiledCloud
 
 EXECUTORS = ("local", "dask")
@@ -265,8 +267,20 @@ def make_runner(workers: int, client, n: int, args: tuple, scratch: Path):
     return _Sequential(*args)
 
 
+def _timed_features(view, config: FeatureConfig) -> tuple[Features, float]:
+    t0 = time.perf_counter()
+    feats = stage_features(view, config)
+    return feats, time.perf_counter() - t0
+
+
 class _Sequential:
-    """Runs the images one after the other in this process."""
+    """Runs the images one after the other in this process.
+
+    Without given features, the next image's are extracted on a second thread while this image's
+    geometric stages run (torch, OpenCV and numpy release the GIL in their kernels). The image's
+    timings still count its extraction. (Giving torch one core fewer meanwhile did not pay: ALIKED's
+    113-image 7-Scenes map took 90.9 s against 91.2 s, DISK's 122.4 s against 103.5 s.)
+    """
 
     workers = 1
 
@@ -275,12 +289,25 @@ class _Sequential:
         self.keep_stages = keep_stages
 
     def run(self, views, on_done, features=None):
-        for i, view in enumerate(views):
-            st = run_reference(view, *self.args, keep_shelled=self.keep_stages,
-                               features=None if features is None else features[i])
-            out = (st.result(), st if self.keep_stages else None)
-            on_done(i, out)
-            yield i, out
+        from concurrent.futures import ThreadPoolExecutor
+
+        views = list(views)
+        config: BuildConfig = self.args[1]
+        with ThreadPoolExecutor(1) as ahead:
+            pending = ahead.submit(_timed_features, views[0], config.features) if features is None and views else None
+            for i, view in enumerate(views):
+                if pending is not None:
+                    feats, secs = pending.result()
+                    pending = ahead.submit(_timed_features, views[i + 1], config.features) if i + 1 < len(views) else None
+                else:
+                    feats, secs = (None, None) if features is None else (features[i], None)
+                st = run_reference(view, *self.args, keep_shelled=self.keep_stages, features=feats)
+                if secs is not None:
+                    st = replace(st, timings={**st.timings, "features": secs},
+                                 seconds=st.seconds - st.timings["features"] + secs)
+                out = (st.result(), st if self.keep_stages else None)
+                on_done(i, out)
+                yield i, out
 
     def close(self):
         pass

@@ -108,6 +108,7 @@ class FeatureConfig:
     xfeat_threshold: float = 0.05
     superpoint_weights: str | None = None
     superpoint_lightglue_weights: str | None = None
+    precision: str = "auto"
 
     def __post_init__(self):
         mk = self.max_keypoints
@@ -128,6 +129,11 @@ class FeatureConfig:
             raise LimlocError(
                 f"unknown feature extractor {self.name!r} (known: {', '.join(sorted(EXTRACTORS))})"
             )
+        from .learned import LEARNED_EXTRACTORS, PRECISIONS
+
+        if self.precision not in PRECISIONS or (self.name not in LEARNED_EXTRACTORS and self.precision == "bfloat16"):
+            raise LimlocError(f"feature precision must be one of {', '.join(PRECISIONS)} "
+                              f"({self.name}: not bfloat16 unless learned), got {self.precision!r}")
 
 
 Extractor = Callable[[np.ndarray, FeatureConfig], Features]
@@ -203,7 +209,7 @@ def _register_learned(name: str) -> None:
         kp, desc, scores = extract_learned(
             image, name, int(config.max_keypoints), config.resize_max,
             aliked_threshold=float(config.aliked_threshold), xfeat_threshold=float(config.xfeat_threshold),
-            superpoint_weights=config.superpoint_weights,
+            superpoint_weights=config.superpoint_weights, precision=config.precision,
         )
         return Features(kp, desc, scores, (image.shape[1], image.shape[0]))
 

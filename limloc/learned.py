@@ -33,9 +33,14 @@ Conventions at this boundary:
   image axes, of what they fire on, so a mirrored image moves them by about 3 px), which makes
   mirror tests unfit for this. ``tests/test_learned.py`` pins the zoom offsets, the reprojection of
   matches through exact depth, and one-pixel shifts.
-- Models run on CPU in float32, under ``torch.inference_mode``, loaded once per process per
-  setting (``functools.lru_cache``). Torch threads: ``LIMLOC_TORCH_THREADS``, else half the CPUs
-  this process may run on (:func:`torch_threads`).
+- Models run on CPU under ``torch.inference_mode``, loaded once per process per setting
+  (``functools.lru_cache``); ALIKED and DISK in channels-last memory format. Matching runs in the matcher's ``precision`` and extraction in the
+  feature config's: ``bfloat16`` (autocast; the weights stay float32) where the CPU multiplies
+  bfloat16 natively (AMX or AVX512-BF16: a LightGlue pair 2.5x faster there, DISK 2.6x, the same
+  matches to within a few per cent), float32 elsewhere; ``auto`` picks by :func:`native_bfloat16`
+  (extractors: only BF16_EXTRACTORS) and the resolved value is what a run records. Torch threads: ``LIMLOC_TORCH_THREADS``, else ``OMP_NUM_THREADS`` (set to 1 in the
+  build's worker processes, which fill the cores already), else every CPU this process may run on
+  (:func:`torch_threads`).
 """
 
 from __future__ import annotations
@@ -73,18 +78,36 @@ GLUE_ARCH = {
 GLUE_WEIGHTS = {"aliked": "aliked-lightglue", "disk": "disk-lightglue", "xfeat": "xfeat-lighterglue"}
 # Feature types whose weights the user supplies (no package ships them).
 USER_WEIGHTS = ("superpoint",)
-# The adaptive depth/width defaults of each checkpoint's reference configuration.
-GLUE_DEFAULTS = {
+# LightGlue's early stopping (depth) and point pruning (width) per checkpoint. The reference
+# configurations stop at depth 0.95 (XFeat's LighterGlue never); on 7-Scenes query pairs at 2,048
+# keypoints depth 0.9 cut ALIKED's pair from 0.66 to 0.44 s and DISK's from 0.69 to 0.37 s with as
+# many matches (benchmarks/learned_speed.py measures what it costs in recall). LighterGlue keeps
+# its reference: stopping at 0.95 cut its pair from 0.22 to 0.15 s but left more wrong matches
+# (demo pair: 98.3 -> 95.0 % within 2 px of the epipolar line, a 0.1 px bias in the reprojection
+# test). SuperPoint keeps the reference values (no trained weights here to measure).
+GLUE_REFERENCE = {
     "aliked": dict(depth_confidence=0.95, width_confidence=0.99),
     "disk": dict(depth_confidence=0.95, width_confidence=0.99),
     "xfeat": dict(depth_confidence=-1.0, width_confidence=0.95),
     "superpoint": dict(depth_confidence=0.95, width_confidence=0.99),
+}
+GLUE_DEFAULTS = {
+    "aliked": dict(depth_confidence=0.9, width_confidence=0.99),
+    "disk": dict(depth_confidence=0.9, width_confidence=0.99),
+    "xfeat": GLUE_REFERENCE["xfeat"],
+    "superpoint": GLUE_REFERENCE["superpoint"],
 }
 DESCRIPTOR_DIM = {"aliked": 128, "disk": 128, "xfeat": 64, "superpoint": 256}
 # SuperPoint detection (LightGlue's reference setting: probability 5e-4, 4 px NMS and border).
 SUPERPOINT_THRESHOLD = 0.0005
 SUPERPOINT_NMS_RADIUS = 4
 SUPERPOINT_BORDER = 4
+# Arithmetic of the learned matchers and extractors: auto resolves to one of the others.
+PRECISIONS = ("auto", "float32", "bfloat16")
+# Extractors that ``auto`` runs in bfloat16 where native: DISK's full-resolution U-Net is 2.6x faster
+# there. ALIKED (0.50 -> 0.48 s: its time is in full-resolution normalisation and copies) and XFeat
+# (0.038 -> 0.032 s) gain too little to move their keypoints (9 % and 4 % moved by over 0.1 px).
+BF16_EXTRACTORS = ("disk",)
 
 
 # ---------------------------------------------------------------------------- availability
@@ -151,25 +174,48 @@ def _torch():
 
 
 def torch_threads() -> int:
-    """Intra-op threads for torch: ``LIMLOC_TORCH_THREADS``, else half the CPUs this process may use (at least 1).
+    """Intra-op threads for torch: ``LIMLOC_TORCH_THREADS``, else ``OMP_NUM_THREADS``, else every CPU
+    this process may run on.
 
-    Half, because the machines this runs on are small and shared (and ``build-map --workers`` runs
-    one process per core): on two busy cores one thread matched and extracted 2-3x faster than two.
+    ``build-map --workers N`` sets ``OMP_NUM_THREADS=1`` in its N worker processes (N processes fill
+    the cores, and spinning idle threads of one steal the core of another); a single process (a
+    query loop, a sequential build) takes all cores: on 2 idle cores one LightGlue pair at 2,048
+    keypoints took 1.9 s with one thread and 1.1 s with two.
     """
-    env = os.environ.get("LIMLOC_TORCH_THREADS")
-    if env:
-        try:
-            n = int(env)
-        except ValueError:
-            raise LimlocError(f"LIMLOC_TORCH_THREADS must be a positive integer, got {env!r}") from None
-        if n < 1:
-            raise LimlocError(f"LIMLOC_TORCH_THREADS must be a positive integer, got {env!r}")
-        return n
+    for var in ("LIMLOC_TORCH_THREADS", "OMP_NUM_THREADS"):
+        env = os.environ.get(var)
+        if env:
+            try:
+                n = int(env)
+            except ValueError:
+                raise LimlocError(f"{var} must be a positive integer, got {env!r}") from None
+            if n < 1:
+                raise LimlocError(f"{var} must be a positive integer, got {env!r}")
+            return n
     try:
-        cpus = len(os.sched_getaffinity(0))
+        return max(1, len(os.sched_getaffinity(0)))
     except AttributeError:
-        cpus = os.cpu_count() or 1
-    return max(1, cpus // 2)
+        return max(1, os.cpu_count() or 1)
+
+
+def native_bfloat16() -> bool:
+    """Whether this CPU multiplies bfloat16 in hardware (AMX tiles or AVX512-BF16), where torch's
+    bfloat16 autocast is faster than float32; elsewhere it is emulated and slower."""
+    torch = _torch()
+    checks = [getattr(torch.cpu, n, None) for n in ("_is_amx_tile_supported", "_is_avx512_bf16_supported")]
+    return any(bool(c()) for c in checks if c is not None)
+
+
+def resolve_precision(precision: str, extractor: str | None = None) -> str:
+    """``float32`` or ``bfloat16`` for a matcher's precision, or an extractor's when ``extractor`` is
+    given (``auto``: bfloat16 where native, for extractors only those in BF16_EXTRACTORS)."""
+    if precision not in PRECISIONS:
+        raise LimlocError(f"unknown precision {precision!r} (use {', '.join(PRECISIONS)})")
+    if precision != "auto":
+        return precision
+    if extractor is not None and extractor not in BF16_EXTRACTORS:
+        return "float32"
+    return "bfloat16" if native_bfloat16() else "float32"
 
 
 def _load_state(key: str) -> dict:
@@ -238,7 +284,7 @@ def aliked_model(max_keypoints: int, threshold: float, nms_radius: int):
     model = ALIKED(model_name="aliked-n16", max_num_keypoints=int(max_keypoints),
                    detection_threshold=float(threshold), nms_radius=int(nms_radius))
     model.load_state_dict(_load_state("aliked"), strict=True)
-    return model.eval()
+    return model.eval().to(memory_format=_torch().channels_last)
 
 
 @functools.lru_cache(maxsize=2)
@@ -248,7 +294,7 @@ def disk_model():
 
     model = DISK()
     model.load_state_dict(_load_state("disk")["extractor"], strict=True)
-    return model.eval()
+    return model.eval().to(memory_format=_torch().channels_last)
 
 
 @functools.lru_cache(maxsize=2)
@@ -275,14 +321,17 @@ def superpoint_model(path: str, mtime_ns: int):
 
 @functools.lru_cache(maxsize=8)
 def glue_model(features: str, filter_threshold: float, depth_confidence: float, width_confidence: float,
-               weights: str | None = None, mtime_ns: int = 0):
+               weights: str | None = None, mtime_ns: int = 0, precision: str = "float32"):
     """kornia LightGlue (LighterGlue for xfeat) with the checkpoint for ``features``: the shipped one,
-    or the user's file ``weights`` (required for superpoint)."""
+    or the user's file ``weights`` (required for superpoint); ``precision`` bfloat16 runs it under
+    autocast (kornia's ``mp``: the weights stay float32)."""
     _torch()
     from kornia.feature import LightGlue
 
+    if precision not in PRECISIONS[1:]:
+        raise LimlocError(f"LightGlue precision must be float32 or bfloat16, got {precision!r}")
     arch = GLUE_ARCH[features]
-    model = LightGlue(features=None, flash=False, filter_threshold=float(filter_threshold),
+    model = LightGlue(features=None, flash=False, mp=precision == "bfloat16", filter_threshold=float(filter_threshold),
                       depth_confidence=float(depth_confidence), width_confidence=float(width_confidence), **arch)
     if weights is not None:
         source = Path(weights)
@@ -335,13 +384,14 @@ def _mtime(path: Path) -> int:
 
 def extract_learned(image: np.ndarray, name: str, max_keypoints: int, resize_max: int | None = 1024,
                     aliked_threshold: float = 0.0, aliked_nms_radius: int = 2, disk_nms_window: int = 5,
-                    xfeat_threshold: float = 0.05, superpoint_weights: str | None = None
-                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                    xfeat_threshold: float = 0.05, superpoint_weights: str | None = None,
+                    precision: str = "float32") -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Detect and describe with a learned extractor.
 
     Args:
         image: (H, W) or (H, W, 3) RGB uint8 (used as grayscale, see the module notes).
         name: one of LEARNED_EXTRACTORS.
+        precision: one of PRECISIONS (``auto``: :func:`resolve_precision` for this extractor).
     Returns:
         keypoints (N, 2) float32 (pixel centres at integers), descriptors (N, D) float32
         (unit rows; D = 128 for aliked and disk, 64 for xfeat, 256 for superpoint), scores (N,)
@@ -354,12 +404,16 @@ def extract_learned(image: np.ndarray, name: str, max_keypoints: int, resize_max
     torch = _torch()
     gray, scale = _downscale(_gray(image), resize_max)
     x = torch.from_numpy(np.ascontiguousarray(gray)).to(torch.float32).div_(255.0)[None, None]  # (1,1,H,W)
-    with torch.inference_mode():
+    bf16 = resolve_precision(precision, name) == "bfloat16"
+    with torch.inference_mode(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+        # ALIKED and DISK run channels-last (NHWC), which oneDNN's CPU convolutions prefer: ALIKED
+        # 2.3x faster on this machine, the same keypoints to 1e-4 px.
+        rgb = x.expand(1, 3, -1, -1).contiguous(memory_format=torch.channels_last)
         if name == "aliked":
-            f = aliked_model(max_keypoints, aliked_threshold, aliked_nms_radius)(x.expand(1, 3, -1, -1).contiguous())[0]
+            f = aliked_model(max_keypoints, aliked_threshold, aliked_nms_radius)(rgb)[0]
             kp, desc, sc = f.keypoints, f.descriptors, f.keypoint_scores
         elif name == "disk":
-            f = disk_model()(x.expand(1, 3, -1, -1).contiguous(), n=int(max_keypoints), window_size=int(disk_nms_window),
+            f = disk_model()(rgb, n=int(max_keypoints), window_size=int(disk_nms_window),
                              score_threshold=0.0, pad_if_not_divisible=True)[0]
             kp, desc, sc = f.keypoints, f.descriptors, f.detection_scores
         elif name == "xfeat":
@@ -373,6 +427,8 @@ def extract_learned(image: np.ndarray, name: str, max_keypoints: int, resize_max
     kp = kp.detach().to(torch.float32).cpu().numpy().reshape(-1, 2)
     desc = desc.detach().to(torch.float32).cpu().numpy().reshape(len(kp), DESCRIPTOR_DIM[name])
     sc = sc.detach().to(torch.float32).cpu().numpy().reshape(-1)
+    if bf16 and len(desc):  # unit rows in float32 (bfloat16's normalisation is off by ~1e-3)
+        desc = desc / np.maximum(np.linalg.norm(desc, axis=1, keepdims=True), 1e-12)
     return _to_input_pixels(kp, scale).astype(np.float32), desc.astype(np.float32), sc.astype(np.float32)
 
 
@@ -382,15 +438,16 @@ def extract_learned(image: np.ndarray, name: str, max_keypoints: int, resize_max
 def glue_match(kp0: np.ndarray, desc0: np.ndarray, size0: tuple[int, int], kp1: np.ndarray, desc1: np.ndarray,
                size1: tuple[int, int], features: str, filter_threshold: float = 0.1,
                depth_confidence: float | None = None, width_confidence: float | None = None,
-               weights: str | None = None) -> tuple[np.ndarray, np.ndarray]:
+               weights: str | None = None, precision: str = "float32") -> tuple[np.ndarray, np.ndarray]:
     """LightGlue (LighterGlue for xfeat) on one image pair.
 
     Args:
         kp0: (N0, 2) keypoints (pixel centres at integers), desc0: (N0, D), size0: (W, H); same for image 1.
         features: the extractor the checkpoint was trained for (aliked, disk, xfeat, superpoint).
         weights: a LightGlue checkpoint file instead of the shipped one (required for superpoint).
-        depth_confidence, width_confidence: early stopping / point pruning (-1 disables); None takes the
-            checkpoint's reference setting (GLUE_DEFAULTS).
+        depth_confidence, width_confidence: early stopping / point pruning (-1 disables); None takes
+            GLUE_DEFAULTS (GLUE_REFERENCE holds the checkpoints' reference settings).
+        precision: one of PRECISIONS (auto: :func:`resolve_precision`).
     Returns:
         pairs (K, 2) int64 (index in image 0, index in image 1) sorted by the first, scores (K,) float32 in [0, 1].
     """
@@ -410,7 +467,8 @@ def glue_match(kp0: np.ndarray, desc0: np.ndarray, size0: tuple[int, int], kp1: 
     model = glue_model(features, float(filter_threshold),
                        float(dflt["depth_confidence"] if depth_confidence is None else depth_confidence),
                        float(dflt["width_confidence"] if width_confidence is None else width_confidence),
-                       None if path is None else str(path), 0 if path is None else _mtime(path))
+                       None if path is None else str(path), 0 if path is None else _mtime(path),
+                       resolve_precision(precision))
 
     def side(kp, desc, size):
         return {"keypoints": torch.from_numpy(np.ascontiguousarray(kp, np.float32))[None],

@@ -1,9 +1,11 @@
 """Online localization on an hloc-format map: retrieval -> matching -> PnP RANSAC.
 
-Per query: extract features, retrieve the top-k references, match against each (the map's
+Per query: extract features, retrieve the top-k references, match against them (the map's
 feature type decides the matcher: nearest neighbour for SIFT, LightGlue for the learned ones), collect the
 2D-3D correspondences through the matched reference keypoints' 3D points, deduplicate them and
-estimate ``cam_from_world`` with pycolmap's LO-RANSAC + refinement. A failure is reported with a
+estimate ``cam_from_world`` with pycolmap's LO-RANSAC + refinement; then again from the retrieved
+references nearest that pose. A learned matcher matches the best-ranked few first and the rest only
+when their pose is not confident (``LocalizeConfig.match_first``). A failure is reported with a
 reason and no pose; nothing is substituted for it.
 
 Results are written in hloc's format (``name qw qx qy qz tx ty tz``, cam_from_world, one line
@@ -26,12 +28,14 @@ from .camera import COLMAP_PIXEL_OFFSET, Camera, Pose
 from .errors import LimlocError
 from .features import FeatureConfig, Features, extract_features
 from .geometry import local_origin, pose_in_world
-from .matching import MatcherConfig, Matches, match_features, resolve_matcher, write_matches_h5
+from .matching import GLUE_FEATURES, MatcherConfig, Matches, match_features, resolve_matcher, write_matches_h5
 from .retrieval import RETRIEVAL_MODES, RetrievalConfig, RetrievalIndex, build_index, query, query_by_pose
 
 FAIL_NO_RETRIEVAL = "no retrieval candidates"
 FAIL_FEW_MATCHES = "too few 2D-3D matches"
 FAIL_PNP = "PnP failed"
+# References matched first by a learned matcher (LocalizeConfig.match_first=None).
+MATCH_FIRST_LEARNED = 3
 
 
 @dataclass(frozen=True)
@@ -50,6 +54,13 @@ class LocalizeConfig:
         NEAR_MAX_ANGLE_DEG of it): they see the query's view with the least change, while far ones
         add matches that are slightly off yet pass a loose RANSAC threshold. 0 keeps the first pose.
         The second pose is used when it succeeds (at least min_inliers); else the first.
+    match_first: match only the first this-many retrieved references for the first pose, and the
+        other retrieved ones only when that pose fails or has fewer than ``confident_inliers``
+        inliers; the nearest references of the second pose are chosen among all ``top_k`` retrieved
+        (by pose) and matched when they were not yet. 0 matches all ``top_k`` at once. None (the
+        default) takes MATCH_FIRST_LEARNED for the learned matchers, whose pairs cost 0.1-1 s on a
+        CPU, and 0 for nn (a few ms per pair).
+    confident_inliers: see match_first.
     features: query feature extraction; None takes the map's recorded configuration (its
         stats.json), else the SIFT defaults. A :class:`Localizer` holds the resolved config.
     """
@@ -65,6 +76,8 @@ class LocalizeConfig:
     matcher: MatcherConfig = MatcherConfig()
     retrieval_config: RetrievalConfig = RetrievalConfig()
     features: FeatureConfig | None = None
+    match_first: int | None = None
+    confident_inliers: int = 100
 
     def __post_init__(self):
         if self.retrieval not in RETRIEVAL_MODES:
@@ -78,6 +91,12 @@ class LocalizeConfig:
             raise LimlocError(f"ransac max error must be positive, got {self.ransac_max_error_px}")
         if self.min_correspondences < 4 or self.min_inliers < 4:
             raise LimlocError("min_correspondences and min_inliers must be >= 4 (P3P plus one check)")
+        for k in ("match_first", "confident_inliers"):
+            v = getattr(self, k)
+            if v is None and k == "match_first":
+                continue
+            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 0:
+                raise LimlocError(f"{k} must be an integer >= 0, got {v!r}")
 
 
 @dataclass(frozen=True)
@@ -261,22 +280,6 @@ def estimate_pose(points2d: np.ndarray, points3d: np.ndarray, camera: Camera,
     return PoseEstimate(pose_in_world(Pose.from_rigid3d(ret["cam_from_world"]), origin), inliers)
 
 
-def collect_correspondences(
-    query_features: Features, lmap: LocalizationMap, ref_names: list[str], matcher: MatcherConfig
-) -> tuple[np.ndarray, np.ndarray, dict[str, Matches]]:
-    """2D-3D correspondences of a query through its matches to references.
-
-    matcher: ``auto`` is resolved with the map's feature type.
-    Returns:
-        kp_idx (K,) int64 query keypoint index, rows (K,) int64 rows of lmap.xyz, unique pairs;
-        {ref name: Matches} (all matches, lifted or not).
-    """
-    matcher = resolve_matcher(matcher, lmap.feature_config or lmap.feature_name)
-    all_matches = {ref: match_features(query_features, lmap.features[ref], matcher) for ref in ref_names}
-    kp, rows = correspondences_of(all_matches, lmap, ref_names)
-    return kp, rows, all_matches
-
-
 def correspondences_of(matches: dict[str, Matches], lmap: LocalizationMap, ref_names: list[str]
                        ) -> tuple[np.ndarray, np.ndarray]:
     """(kp_idx (K,), rows (K,)) unique 2D-3D pairs through the matches of ``ref_names``."""
@@ -321,7 +324,11 @@ def resolve_config(config: LocalizeConfig, lmap: LocalizationMap) -> LocalizeCon
             f"map features are {lmap.feature_config.name} but queries would use {features.name}: "
             "localize with the map's feature type (drop --features)"
         )
-    return replace(config, features=features, matcher=resolve_matcher(config.matcher, features))
+    matcher = resolve_matcher(config.matcher, features)
+    match_first = config.match_first
+    if match_first is None:
+        match_first = MATCH_FIRST_LEARNED if matcher.name in GLUE_FEATURES else 0
+    return replace(config, features=features, matcher=matcher, match_first=match_first)
 
 
 class Localizer:
@@ -359,23 +366,41 @@ class Localizer:
         timings["retrieval"] = time.perf_counter() - t0
         if not retrieved:
             return QueryResult(name, None, FAIL_NO_RETRIEVAL, [], {}, 0, 0, time.perf_counter() - t0, timings)
-        t1 = time.perf_counter()
-        kp, rows, matches = collect_correspondences(features, self.map, [r for r, _ in retrieved], self.config.matcher)
-        timings["matching"] = time.perf_counter() - t1
-        t2 = time.perf_counter()
-        p2d, p3d = features.keypoints[kp], self.map.xyz[rows]
-        est = estimate_pose(p2d, p3d, camera, self.config)
-        used = tuple(r for r, _ in retrieved)
-        k = self.config.nearest_refs
+        c = self.config
+        names = [r for r, _ in retrieved]
+        matches: dict[str, Matches] = {}
+        spent = {"matching": 0.0, "pnp": 0.0}
+
+        def match(refs):
+            t = time.perf_counter()
+            for r in refs:
+                if r not in matches:
+                    matches[r] = match_features(features, self.map.features[r], c.matcher)
+            spent["matching"] += time.perf_counter() - t
+
+        def pose_from(refs):
+            match(refs)
+            t = time.perf_counter()
+            kp_, rows_ = correspondences_of(matches, self.map, refs)
+            est_ = estimate_pose(features.keypoints[kp_], self.map.xyz[rows_], camera, c)
+            spent["pnp"] += time.perf_counter() - t
+            return kp_, rows_, est_
+
+        # A first pose from the best-ranked references; the rest only when it is not confident.
+        used = names[: c.match_first] if c.match_first else names
+        kp, rows, est = pose_from(used)
+        if len(used) < len(names) and (est.pose is None or est.num_inliers < c.confident_inliers):
+            used = names
+            kp, rows, est = pose_from(used)
+        used = tuple(used)
+        k = c.nearest_refs
         if est.pose is not None and 0 < k < len(retrieved):
-            near = nearest_references(est.pose, [r for r, _ in retrieved], self.map.poses, k)
-            kp2, rows2 = correspondences_of(matches, self.map, near)
-            if len(kp2) >= self.config.min_correspondences:
-                est2 = estimate_pose(features.keypoints[kp2], self.map.xyz[rows2], camera, self.config)
-                if est2.pose is not None:
-                    kp, rows, est, used = kp2, rows2, est2, tuple(near)
-                    p2d, p3d = features.keypoints[kp], self.map.xyz[rows]
-        timings["pnp"] = time.perf_counter() - t2
+            near = nearest_references(est.pose, names, self.map.poses, k)
+            kp2, rows2, est2 = pose_from(near)
+            if est2.pose is not None:
+                kp, rows, est, used = kp2, rows2, est2, tuple(near)
+        p2d, p3d = features.keypoints[kp], self.map.xyz[rows]
+        timings.update(spent)
         ok = est.pose is not None and len(est.inliers) == len(kp)
         inl = est.inliers if ok else np.zeros(len(kp), bool)
         return QueryResult(

@@ -46,9 +46,11 @@ class MatcherConfig:
         :func:`resolve_matcher` from the map's or the extractor's feature type.
     filter_threshold: (lightglue) minimum match confidence (the reference 0.1).
     depth_confidence, width_confidence: (lightglue) early stopping and point pruning, -1
-        disables; None takes the checkpoint's reference setting.
+        disables; None takes :data:`limloc.learned.GLUE_DEFAULTS` for the checkpoint.
     weights: (lightglue) a checkpoint file instead of the shipped one; required for superpoint
         (:func:`resolve_matcher` takes it from the features' ``superpoint_lightglue_weights``).
+    precision: (lightglue) ``auto`` (bfloat16 where the CPU has it natively, else float32),
+        ``float32`` or ``bfloat16``; resolved when matching (:func:`matcher_precision` says how).
     """
 
     ratio: float | None = 0.8
@@ -60,8 +62,13 @@ class MatcherConfig:
     depth_confidence: float | None = None
     width_confidence: float | None = None
     weights: str | None = None
+    precision: str = "auto"
 
     def __post_init__(self):
+        from .learned import PRECISIONS
+
+        if self.precision not in PRECISIONS:
+            raise LimlocError(f"matcher precision must be one of {', '.join(PRECISIONS)}, got {self.precision!r}")
         if self.name not in MATCHERS:
             raise LimlocError(f"unknown matcher {self.name!r} (use {', '.join(MATCHERS)})")
         if self.ratio is not None and not (0.0 < self.ratio <= 1.0):
@@ -116,6 +123,15 @@ def resolve_matcher(config: MatcherConfig, features) -> MatcherConfig:
                                   "pass --superpoint-lightglue-weights PATH (or --matcher nn)")
         return replace(config, name=name, features=feats, weights=weights)
     return replace(config, name=name, features=None, weights=None)
+
+
+def matcher_precision(config: MatcherConfig) -> str | None:
+    """The arithmetic a resolved learned matcher runs in (``float32`` / ``bfloat16``); None for nn."""
+    if config.name not in GLUE_FEATURES:
+        return None
+    from .learned import resolve_precision
+
+    return resolve_precision(config.precision)
 
 
 @dataclass(frozen=True)
@@ -237,7 +253,7 @@ def match_features(f0, f1, config: MatcherConfig = MatcherConfig(), feature_name
     pairs, scores = glue_match(
         f0.keypoints, f0.descriptors, f0.image_size, f1.keypoints, f1.descriptors, f1.image_size,
         config.features, config.filter_threshold, config.depth_confidence, config.width_confidence,
-        config.weights,
+        config.weights, config.precision,
     )
     return Matches(pairs, scores)
 

@@ -206,7 +206,22 @@ def test_markdown_with_degrade_section():
            "degrade": {"method": "limloc", "drop": {"20%": {"recall": rec}}, "shift": {"1cm": {"recall": rec}}}}
     md = format_markdown(res)
     assert "| -20% keypoints |" in md and "| +1cm shift |" in md and "| original |" in md
-    assert "| 1.20 | 0.30 | 4/8 |" in md
+    assert "| 1.20 | 0.30 | 4/8 | - |" in md  # no inlier ratio recorded
+    entry["inlier_ratio"] = 0.875
+    assert "| 1.20 | 0.30 | 4/8 | 87.5 |" in format_markdown(res)
+
+
+def test_inlier_ratio_is_the_median_over_localized_queries():
+    from limloc.camera import Pose
+    from limloc.evaluate import inlier_ratio
+    from limloc.localize import QueryResult
+
+    def res(pose, corr, inl):
+        return QueryResult("q", pose, None if pose else "PnP failed", [], {}, corr, inl, 0.1)
+
+    p = Pose(np.eye(3), np.zeros(3))
+    assert inlier_ratio([res(p, 100, 90), res(p, 100, 50), res(p, 10, 10), res(None, 100, 0)]) == pytest.approx(0.9)
+    assert inlier_ratio([res(None, 100, 3)]) is None
 
 
 def test_rir_methods_on_demo(demo_dataset, tmp_path):

@@ -353,33 +353,151 @@ def test_matched_keypoints_reproject_without_offset(name):
 # ---------------------------------------------------------------------------- matching
 
 
-@needs_learned
-@pytest.mark.parametrize("name", LEARNED)
-def test_learned_matches_satisfy_the_known_epipolar_geometry(name):
+def epipolar_pair(name: str, precision: str = "auto"):
+    """Two renders of the generated demo room with known poses, extracted and matched (with the feature
+    type's own matcher) in ``precision``: (features a, features b, matches, epipolar error of each match
+    in pixels)."""
     from limloc.dataset import load_dataset
     from limloc.features import FeatureConfig, extract_features
     from limloc.geometry import epipolar_errors_px
     from limloc.matching import match_features
 
-    ds = load_dataset(DEMO)
-    refs = {v.name: v for v in ds.references}
+    refs = {v.name: v for v in load_dataset(DEMO).references}
     a, b = refs["ref_000.jpg"], refs["ref_001.jpg"]
-    cfg = FeatureConfig(name=name, max_keypoints=1024)
+    cfg = FeatureConfig(name=name, max_keypoints=1024, precision=precision)
     fa = extract_features(a.load_image(grayscale=True), cfg)
     fb = extract_features(b.load_image(grayscale=True), cfg)
-    m = match_features(fa, fb, MatcherConfig(), name)  # auto: lightglue / lighterglue
-    assert len(m) >= 150
-    assert m.pairs.dtype == np.int64 and m.scores.dtype == np.float32
-    assert np.all(np.diff(m.pairs[:, 0]) > 0) and len(np.unique(m.pairs[:, 1])) == len(m)  # one-to-one
-    assert (m.scores > 0.1).all() and (m.scores <= 1).all()
+    m = match_features(fa, fb, MatcherConfig(precision=precision), name)  # auto: nn / lightglue / lighterglue
     err = epipolar_errors_px(fa.keypoints[m.pairs[:, 0]], fb.keypoints[m.pairs[:, 1]], a.camera, b.camera,
                              a.pose, b.pose)
-    assert np.mean(err < 2.0) > 0.9, np.percentile(err, [50, 90])
+    return fa, fb, m, err
+
+
+# SIFT + nearest neighbours needs no extra; the learned matchers run in both precisions.
+EPIPOLAR_CASES = [("sift", "auto")] + [(n, p) for n in LEARNED for p in ("float32", "bfloat16")]
+
+
+@pytest.mark.parametrize("name, precision", EPIPOLAR_CASES)
+def test_matches_satisfy_the_known_epipolar_geometry(name, precision):
+    """At least 90 % of every feature type's matches lie within 2 px of the true epipolar line."""
+    if name != "sift" and MISSING:
+        pytest.skip(f"learned extra not installed (missing {', '.join(MISSING)}): run `make test-learned`")
+    fa, fb, m, err = epipolar_pair(name, precision)
+    share = float(np.mean(err < 2.0))
+    print(f"{name} {precision}: {len(m)} matches, {100 * share:.1f} % within 2 px of the epipolar line")
+    assert len(m) >= 150
+    assert share >= 0.9, (share, np.percentile(err, [50, 90]))
+    assert m.pairs.dtype == np.int64 and m.scores.dtype == np.float32
+    assert np.all(np.diff(m.pairs[:, 0]) > 0) and len(np.unique(m.pairs[:, 1])) == len(m)  # one-to-one
+    if name == "sift":
+        return
+    assert (m.scores > 0.1).all() and (m.scores <= 1).all()
     # Swapping the images matches (nearly) the same pairs.
-    back = match_features(fb, fa, MatcherConfig(), name)
+    from limloc.matching import match_features
+
+    back = match_features(fb, fa, MatcherConfig(precision=precision), name)
     fwd = {tuple(p) for p in m.pairs.tolist()}
     rev = {(j, i) for i, j in back.pairs.tolist()}
     assert len(fwd & rev) > 0.8 * len(fwd)
+
+
+@needs_learned
+@pytest.mark.parametrize("name", LEARNED)
+def test_bfloat16_keeps_the_float32_matches(name):
+    """The same float32 features matched in both precisions keep 90 % of the pairs; features extracted
+    in bfloat16 keep 90 % of the keypoints within 0.5 px."""
+    from scipy.spatial import cKDTree
+
+    from limloc.features import FeatureConfig, extract_features
+    from limloc.matching import match_features
+
+    fa, fb, m32, _ = epipolar_pair(name, "float32")
+    m16 = match_features(fa, fb, MatcherConfig(precision="bfloat16"), name)
+    a, b = {tuple(p) for p in m32.pairs.tolist()}, {tuple(p) for p in m16.pairs.tolist()}
+    assert len(a & b) >= 0.9 * max(len(a), len(b)), (len(a), len(b), len(a & b))
+    f16 = extract_features(demo_gray("ref_000.jpg"), FeatureConfig(name=name, max_keypoints=1024, precision="bfloat16"))
+    d, _ = cKDTree(fa.keypoints).query(f16.keypoints)
+    assert np.mean(d < 0.5) >= 0.9, np.mean(d < 0.5)
+
+
+@needs_learned
+def test_precision_resolution():
+    from limloc.learned import native_bfloat16, resolve_precision
+    from limloc.matching import matcher_precision
+
+    native = "bfloat16" if native_bfloat16() else "float32"
+    assert resolve_precision("auto") == native
+    assert resolve_precision("float32") == "float32" and resolve_precision("bfloat16") == "bfloat16"
+    # Extraction: auto is bfloat16 only for the extractors it pays for.
+    assert [resolve_precision("auto", n) for n in ("aliked", "disk", "xfeat")] == ["float32", native, "float32"]
+    assert resolve_precision("bfloat16", "aliked") == "bfloat16"
+    lg = resolve_matcher(MatcherConfig(), "aliked")
+    assert lg.precision == "auto" and matcher_precision(lg) == resolve_precision("auto")
+    assert matcher_precision(resolve_matcher(MatcherConfig(precision="float32"), "xfeat")) == "float32"
+    assert matcher_precision(resolve_matcher(MatcherConfig(), "sift")) is None  # nn: numpy float32
+
+
+def test_bad_precision_and_thread_settings(monkeypatch):
+    from limloc.learned import torch_threads
+
+    from limloc.features import FeatureConfig
+
+    with pytest.raises(LimlocError, match="precision must be one of auto, float32, bfloat16"):
+        MatcherConfig(precision="float16")
+    with pytest.raises(LimlocError, match="feature precision"):
+        FeatureConfig(name="sift", precision="bfloat16")
+    with pytest.raises(LimlocError, match="feature precision"):
+        FeatureConfig(name="disk", precision="half")
+    monkeypatch.delenv("LIMLOC_TORCH_THREADS", raising=False)
+    monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
+    import os
+
+    assert torch_threads() == len(os.sched_getaffinity(0))  # a single process takes every core it may use
+    monkeypatch.setenv("OMP_NUM_THREADS", "1")  # what the build's worker processes get
+    assert torch_threads() == 1
+    monkeypatch.setenv("LIMLOC_TORCH_THREADS", "3")
+    assert torch_threads() == 3
+    for bad in ("0", "two"):
+        monkeypatch.setenv("LIMLOC_TORCH_THREADS", bad)
+        with pytest.raises(LimlocError, match="LIMLOC_TORCH_THREADS must be a positive integer"):
+            torch_threads()
+
+
+# Which LightGlue checkpoint goes with which extractor: file, descriptor size, width and depth.
+CHECKPOINTS = {
+    "aliked": ("aliked_lightglue.pth", 128, 256, 9),
+    "disk": ("disk_lightglue.pth", 128, 256, 9),
+    "xfeat": ("xfeat-lighterglue.pt", 64, 96, 6),
+}
+
+
+@needs_learned
+@pytest.mark.parametrize("name", LEARNED)
+def test_each_extractor_has_its_own_lightglue_checkpoint(name):
+    import re
+
+    import torch
+
+    from limloc import learned
+    from limloc.features import FeatureConfig, extract_features
+
+    fname, dim, width, layers = CHECKPOINTS[name]
+    path = learned.weights_path(learned.GLUE_WEIGHTS[name])
+    assert path.name == fname
+    state = torch.load(path, map_location="cpu", weights_only=True)
+    proj = next(v for k, v in state.items() if k.endswith("input_proj.weight"))
+    assert tuple(proj.shape) == (width, dim)  # the extractor's descriptors in, the matcher's width out
+    depth = {int(g) for k in state for g in re.findall(r"(?:self_attn|transformers)\.(\d+)\.", k)}
+    assert depth == set(range(layers))
+    assert learned.GLUE_ARCH[name]["input_dim"] == learned.DESCRIPTOR_DIM[name] == dim == DIM[name]
+    assert (learned.GLUE_ARCH[name]["descriptor_dim"], learned.GLUE_ARCH[name]["n_layers"]) == (width, layers)
+    assert extract_features(demo_gray(), FeatureConfig(name=name, max_keypoints=300)).descriptors.shape[1] == dim
+    # ALIKED's and DISK's checkpoints share a shape (on the demo pair either matches ALIKED features about
+    # as well), so the file name above is what pins them; one of another shape is refused, naming the file.
+    for other in LEARNED:
+        if CHECKPOINTS[other][1:] != CHECKPOINTS[name][1:]:
+            with pytest.raises(LimlocError, match="another shape|lacks"):
+                learned.glue_model(name, 0.1, -1.0, -1.0, str(learned.weights_path(learned.GLUE_WEIGHTS[other])), 1)
 
 
 @needs_learned

@@ -179,6 +179,41 @@ def test_localizer_on_rendered_scene(scene_map, tmp_path):
     assert eres.pose is None and eres.reason.startswith(FAIL_FEW_MATCHES) and eres.correspondences == 0
 
 
+def test_match_first_matches_the_rest_only_when_the_first_pose_is_not_confident(scene_map):
+    """match_first: a confident first pose from the best-ranked references leaves the others unmatched
+    (bar the nearest references of the second pose); an unconfident one matches every retrieved one."""
+    from dataclasses import replace
+
+    scene, lmap = scene_map
+    gt = look_at([1.25, 1.4, 1.45], [3.0, 2.5, 1.05])
+    feats = extract_features(render(scene, CAM, gt, supersample=1).image, FeatureConfig(max_keypoints=1500))
+    base = LocalizeConfig(top_k=5, nearest_refs=2, retrieval_config=RetrievalConfig(num_words=16))
+    every = Localizer(lmap, base).localize_features("q.png", feats, CAM)
+    assert every.success and set(every.matches) == {n for n, _ in every.retrieved}  # nn: all at once
+    assert Localizer(lmap, base).config.match_first == 0
+
+    first = Localizer(lmap, replace(base, match_first=1, confident_inliers=10)).localize_features("q.png", feats, CAM)
+    assert first.success and pose_error(first.pose, gt)[0] < 0.005
+    retrieved = [n for n, _ in first.retrieved]
+    near = list(first.pose_references)
+    assert len(near) == 2 and set(near) <= set(retrieved)
+    # The best-ranked reference and the two nearest to the first pose, nothing else.
+    assert set(first.matches) == {retrieved[0], *near} and len(first.matches) < len(retrieved)
+    for n in first.matches:  # the same pairs as when all are matched
+        assert first.matches[n] == every.matches[n]
+
+    # Not confident: every retrieved reference is matched, and the pose is the all-at-once one.
+    unsure = Localizer(lmap, replace(base, match_first=1, confident_inliers=10**6)).localize_features("q.png", feats, CAM)
+    assert set(unsure.matches) == set(retrieved)
+    assert unsure.pose_references == every.pose_references
+    assert np.allclose(unsure.pose.matrix(), every.pose.matrix())
+
+    with pytest.raises(LimlocError, match="match_first"):
+        LocalizeConfig(match_first=-1)
+    with pytest.raises(LimlocError, match="confident_inliers"):
+        LocalizeConfig(confident_inliers=1.5)
+
+
 def test_map_round_trip_and_hloc_export(scene_map, tmp_path):
     """Written with mapio, loaded back, localized; hloc's input files have hloc's layout."""
     import h5py

@@ -19,8 +19,14 @@ from .reduce import add_rir_arguments, rir_config_from_args
 _VIS, _VIMG, _LIFT, _FEAT = VisibilityConfig(), VirtualImageConfig(), LiftConfig(), FeatureConfig()
 
 
-def add_weight_arguments(p) -> None:
-    """The user-supplied weight files (SuperPoint's are not shipped); shared by the commands that extract."""
+def add_learned_arguments(p) -> None:
+    """The learned extractors' arithmetic and the user-supplied weight files (SuperPoint's are not
+    shipped); shared by the commands that extract."""
+    from ..learned import PRECISIONS
+
+    p.add_argument("--feature-precision", choices=PRECISIONS, default=None,
+                   help="arithmetic of a learned extractor (auto: bfloat16 for disk where the CPU has it "
+                        "natively, else float32; default: auto, or the map's recorded one)")
     g = p.add_argument_group("user-supplied weights (superpoint)")
     g.add_argument("--superpoint-weights", metavar="PATH", default=None,
                    help="SuperPoint weight file (superpoint_v1.pth layout); required for --features superpoint")
@@ -29,9 +35,13 @@ def add_weight_arguments(p) -> None:
                         "superpoint features with LightGlue")
 
 
-def weights_from_args(args, base: FeatureConfig | None = None) -> dict:
-    """FeatureConfig fields set by add_weight_arguments' flags (absolute paths; unset flags keep ``base``'s)."""
+def learned_from_args(args, base: FeatureConfig | None = None) -> dict:
+    """FeatureConfig fields set by add_learned_arguments' flags (absolute paths; unset flags keep ``base``'s)."""
     out = {}
+    if getattr(args, "feature_precision", None) is not None:
+        out["precision"] = args.feature_precision
+    elif base is not None:
+        out["precision"] = base.precision
     for k in ("superpoint_weights", "superpoint_lightglue_weights"):
         v = getattr(args, k, None)
         if v is not None:
@@ -87,7 +97,7 @@ def register(sub) -> None:
                         "superpoint also needs --superpoint-weights (and --superpoint-lightglue-weights)")
     p.add_argument("--max-keypoints", type=int, default=_FEAT.max_keypoints,
                    help=f"keypoints per image, strongest first (default {_FEAT.max_keypoints})")
-    add_weight_arguments(p)
+    add_learned_arguments(p)
     p.add_argument("--overwrite", action="store_true", help="replace OUT (and the --rerun file) if it exists")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     # Finished per-image results are always kept in OUT.partial/ until the map is complete.
@@ -129,7 +139,7 @@ def config_from_args(args) -> BuildConfig:
                               max_splat_px=args.max_splat_px, spacing=args.spacing,
                               spacing_mode=args.spacing_mode),
         lift=replace(_LIFT, max_px=args.max_px, refine=args.refine, max_off_ray=args.max_off_ray),
-        features=replace(_FEAT, name=args.features, max_keypoints=args.max_keypoints, **weights_from_args(args)),
+        features=replace(_FEAT, name=args.features, max_keypoints=args.max_keypoints, **learned_from_args(args)),
     )
 
 

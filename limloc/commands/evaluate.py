@@ -2,16 +2,14 @@
 
 from __future__ import annotations
 
-from .build_map import add_weight_arguments, weights_from_args
+from .build_map import add_learned_arguments, learned_from_args
+from .localize import add_query_arguments, query_config_from_args
 from .reduce import add_rir_arguments, rir_config_from_args
 
 
 def register(sub) -> None:
     from ..evaluate import DEFAULT_METHODS, METHODS
     from ..features import EXTRACTORS, FeatureConfig
-    from ..matching import MATCHERS
-    from ..localize import LocalizeConfig
-
     p = sub.add_parser("evaluate", help="build each method's map, localize the queries, score against ground truth")
     p.add_argument("dataset", help="dataset directory with query ground truth")
     p.add_argument("out", help="output directory: results.json, results.md, recall.png, error_cdf.png, maps/, runs/")
@@ -22,13 +20,7 @@ def register(sub) -> None:
                         "also --superpoint-weights and --superpoint-lightglue-weights)")
     p.add_argument("--max-keypoints", type=int, default=FeatureConfig().max_keypoints,
                    help=f"keypoints per image, strongest first (default {FeatureConfig().max_keypoints})")
-    p.add_argument("--matcher", choices=MATCHERS, default="auto",
-                   help="auto: each extractor's own (nn for sift, lightglue for aliked/disk/superpoint, lighterglue for xfeat)")
-    p.add_argument("--nearest-refs", type=int, default=LocalizeConfig().nearest_refs,
-                   help="re-estimate each pose from this many matched references nearest to the first estimate "
-                        f"(0: off; default {LocalizeConfig().nearest_refs})")
-    p.add_argument("--ransac-px", type=float, default=LocalizeConfig().ransac_max_error_px,
-                   help=f"PnP RANSAC threshold in pixels (default {LocalizeConfig().ransac_max_error_px:g})")
+    add_query_arguments(p)
     p.add_argument("--methods", default=",".join(DEFAULT_METHODS),
                    help=f"comma-separated subset of {','.join(METHODS)} (default {','.join(DEFAULT_METHODS)}); "
                         "image-only uses the default triangulator, image-only-colmap / image-only-dlt name theirs")
@@ -37,7 +29,7 @@ def register(sub) -> None:
     p.add_argument("--max-queries", type=int, default=None, help="evaluate only the first N queries (by name)")
     p.add_argument("--reference-every", type=int, default=1, help="use every N-th reference image (by name)")
     add_rir_arguments(p, prefix="rir-")
-    add_weight_arguments(p)
+    add_learned_arguments(p)
     p.add_argument("--overwrite", action="store_true", help="replace OUT if it exists")
     p.add_argument("--quiet", action="store_true", help="no progress (the results table is still printed)")
     p.add_argument("--resume", action="store_true",
@@ -53,21 +45,19 @@ def run(args) -> int:
 
     from ..evaluate import EvalConfig, format_markdown, parse_features, run_evaluation
     from ..features import FeatureConfig, require_extractor
-    from ..localize import LocalizeConfig
-    from ..matching import MatcherConfig, resolve_matcher
+    from ..matching import resolve_matcher
 
     methods = [m.strip() for m in args.methods.split(",") if m.strip()]
     features = parse_features(args.features)
-    template = FeatureConfig(max_keypoints=args.max_keypoints, **weights_from_args(args))
+    template = FeatureConfig(max_keypoints=args.max_keypoints, **learned_from_args(args))
     for f in features:  # a missing learned extra, weight file or an impossible matcher fails here, before any work
         fcfg = replace(template, name=f)
         require_extractor(fcfg)
-        resolve_matcher(MatcherConfig(name=args.matcher), fcfg)
+        resolve_matcher(query_config_from_args(args).matcher, fcfg)
     config = EvalConfig(max_queries=args.max_queries, reference_every=args.reference_every,
                         rir=rir_config_from_args(args, prefix="rir-"),
                         features=template,
-                        localize=LocalizeConfig(matcher=MatcherConfig(name=args.matcher), nearest_refs=args.nearest_refs,
-                                                ransac_max_error_px=args.ransac_px))
+                        localize=query_config_from_args(args))
     from ..rerun_log import recording
 
     with recording(args.rerun, args.rerun_serve) as log:

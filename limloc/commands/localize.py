@@ -2,11 +2,41 @@
 
 from __future__ import annotations
 
-from ..localize import LocalizeConfig
+from ..localize import MATCH_FIRST_LEARNED, LocalizeConfig
 from ..matching import MATCHERS
-from .build_map import add_weight_arguments, weights_from_args
+from .build_map import add_learned_arguments, learned_from_args
 
 DEFAULTS = LocalizeConfig()
+
+
+def add_query_arguments(p) -> None:
+    """The query loop's options, shared by localize and evaluate."""
+    from ..learned import PRECISIONS
+
+    p.add_argument("--top-k", type=int, default=DEFAULTS.top_k, help="references retrieved per query")
+    p.add_argument("--nearest-refs", type=int, default=DEFAULTS.nearest_refs,
+                   help="re-estimate the pose from this many retrieved references nearest to the first estimate "
+                        f"(0: off; default {DEFAULTS.nearest_refs})")
+    p.add_argument("--match-first", type=int, default=None,
+                   help="match this many best-retrieved references for the first pose and the others only when "
+                        f"it has fewer than {DEFAULTS.confident_inliers} inliers (0: all at once; default "
+                        f"{MATCH_FIRST_LEARNED} for the learned matchers, 0 for nn)")
+    p.add_argument("--ransac-px", type=float, default=DEFAULTS.ransac_max_error_px,
+                   help=f"PnP RANSAC threshold in pixels (default {DEFAULTS.ransac_max_error_px:g})")
+    p.add_argument("--matcher", choices=MATCHERS, default="auto",
+                   help="auto: the feature type's own (nn for sift, lightglue for aliked/disk/superpoint, "
+                        "lighterglue for xfeat)")
+    p.add_argument("--match-precision", choices=PRECISIONS, default="auto",
+                   help="arithmetic of the learned matchers (auto: bfloat16 where the CPU has it natively, "
+                        "else float32)")
+
+
+def query_config_from_args(args, **kw) -> LocalizeConfig:
+    from ..matching import MatcherConfig
+
+    return LocalizeConfig(top_k=args.top_k, nearest_refs=args.nearest_refs, match_first=args.match_first,
+                          ransac_max_error_px=args.ransac_px,
+                          matcher=MatcherConfig(name=args.matcher, precision=args.match_precision), **kw)
 
 
 def register(sub) -> None:
@@ -17,18 +47,11 @@ def register(sub) -> None:
     p.add_argument("--retrieval", choices=("vocab", "poses"), default=DEFAULTS.retrieval,
                    help="vocab: VLAD on local features; poses: nearest references to the query's pose in "
                         "query/extrinsics.json (debugging)")
-    p.add_argument("--top-k", type=int, default=DEFAULTS.top_k, help="references retrieved per query")
-    p.add_argument("--nearest-refs", type=int, default=DEFAULTS.nearest_refs,
-                   help="re-estimate the pose from this many matched references nearest to the first estimate "
-                        f"(0: off; default {DEFAULTS.nearest_refs})")
-    p.add_argument("--ransac-px", type=float, default=DEFAULTS.ransac_max_error_px, help="PnP RANSAC threshold in pixels")
+    add_query_arguments(p)
     p.add_argument("--features", default=None,
                    help="feature extractor (default: the one recorded in MAPDIR/stats.json, else sift); "
                         "it must be the map's")
-    p.add_argument("--matcher", choices=MATCHERS, default="auto",
-                   help="auto: the map's feature type's own (nn for sift, lightglue for aliked/disk/superpoint, "
-                        "lighterglue for xfeat)")
-    add_weight_arguments(p)
+    add_learned_arguments(p)
     p.add_argument("--max-queries", type=int, default=None, help="localize only the first N queries (by name)")
     p.add_argument("--rerun", metavar="PATH.rrd", help="record every query (poses, inliers, errors) for the rerun viewer")
     p.add_argument("--rerun-serve", action="store_true", help="stream to a rerun viewer on 127.0.0.1")
@@ -54,17 +77,15 @@ def _run(args, log) -> int:
     from ..localize import Localizer, export_hloc, localize_queries, map_feature_config, write_run
 
     from ..features import FeatureConfig, require_extractor
-    from ..matching import MatcherConfig, resolve_matcher
+    from ..matching import matcher_precision, resolve_matcher
 
     features = map_feature_config(args.map)
     if args.features is not None:
         features = replace(features or FeatureConfig(), name=args.features)
-    features = replace(features or FeatureConfig(), **weights_from_args(args, features))  # the flags override the map's
+    features = replace(features or FeatureConfig(), **learned_from_args(args, features))  # the flags override the map's
     require_extractor(features)  # a missing learned extra or weight file fails before any work
-    matcher = MatcherConfig(name=args.matcher)
-    resolve_matcher(matcher, features)
-    config = LocalizeConfig(retrieval=args.retrieval, top_k=args.top_k, nearest_refs=args.nearest_refs,
-                            ransac_max_error_px=args.ransac_px, features=features, matcher=matcher)
+    config = query_config_from_args(args, retrieval=args.retrieval, features=features)
+    resolve_matcher(config.matcher, features)
     ds = load_dataset(args.dataset)
     if not ds.queries:
         raise LimlocError(f"{ds.root}: no query images")
@@ -80,7 +101,8 @@ def _run(args, log) -> int:
                                     on_query=log.log_query_result if log is not None else None)
     write_run(args.out, run_, {"map": str(args.map), "dataset": str(ds.root), "retrieval": args.retrieval,
                                "top_k": args.top_k, "nearest_refs": args.nearest_refs, "ransac_px": args.ransac_px,
-                               "features": config.features.name, "matcher": config.matcher.name})
+                               "match_first": config.match_first, "features": config.features.name,
+                               "matcher": config.matcher.name, "match_precision": matcher_precision(config.matcher)})
     if args.export_hloc:
         export_hloc(args.export_hloc, args.map, lmap, qfeats, {q.name: q.camera for q in queries},
                     run_.results, config.matcher)

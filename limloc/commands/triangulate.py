@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from .build_map import add_weight_arguments, weights_from_args
+from .build_map import add_learned_arguments, learned_from_args
 
 
 def register(sub) -> None:
@@ -38,7 +38,7 @@ def register(sub) -> None:
                         "triangulating (default on)")
     p.add_argument("--triangulator", choices=TRIANGULATORS, default=base.triangulator,
                    help=f"colmap: COLMAP's point triangulator; dlt: limloc's multi-view DLT (default {base.triangulator})")
-    add_weight_arguments(p)
+    add_learned_arguments(p)
     p.add_argument("--overwrite", action="store_true", help="replace MAP if it exists")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=run, writes=("map",))
@@ -50,7 +50,7 @@ def run(args) -> int:
     from ..features import FeatureConfig, require_extractor
     from ..mapio import read_reference_features
 
-    fcfg = FeatureConfig(name=args.features, max_keypoints=args.max_keypoints, **weights_from_args(args))
+    fcfg = FeatureConfig(name=args.features, max_keypoints=args.max_keypoints, **learned_from_args(args))
     require_extractor(fcfg)
     config = BaselineConfig(features=fcfg, pairs_per_image=args.pairs_per_image,
                             max_pair_angle_deg=args.max_pair_angle, triangulator=args.triangulator,

@@ -2,8 +2,9 @@
 
 Skipped without the data or without the learned extra (``make test-learned``). All 113 references
 and 50 queries, ALIKED in top-k mode (the default) with 2,048 keypoints per image: LightGlue's CPU
-time grows with the square of the count (one pair: 0.3 s at 480, 2 s at 2,048, 6.6 s at 4,096
-keypoints on two shared cores), and 2,048 keeps a query at about ten pairs. The image-only
+time grows with the square of the count (one float32 pair: 0.3 s at 480, 2 s at 2,048, 6.6 s at
+4,096 keypoints on two shared cores); a query matches its three best-retrieved references first
+(``match_first``) and the nearest ones of its first pose, 3-4 pairs. The image-only
 comparison, which matches 1,300 reference pairs with LightGlue, is left to ``limloc evaluate``.
 At the reference threshold 0.2 ALIKED found only about 480 keypoints per image here and localized
 worse than SIFT (92 % at (5 cm, 5 deg), median 1.28 cm).
@@ -41,6 +42,8 @@ def aliked_eval(realdata_dataset, tmp_path_factory):
 def test_aliked_lightglue_on_real_data(aliked_eval):
     e = aliked_eval["methods"]["limloc"]
     assert e["features"] == "aliked" and e["matcher"] == "lightglue"
+    assert e["match_first"] == 3 and e["match_precision"] in ("float32", "bfloat16")
+    assert e["inlier_ratio"] >= 0.8
     assert e["localized"] >= 48
     assert e["median_t_m"] <= 0.02
     assert e["recall"]["5cm_5deg"] >= 85.0
