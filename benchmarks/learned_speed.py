@@ -52,13 +52,13 @@ def variants(learned: bool, cpus: int) -> list[tuple[str, dict]]:
                 ("match_first 3", dict(threads=cpus, match_first=3))]
     before = dict(threads=1, precision="float32", match_first=0, adaptive="reference")
     steps = dict(threads=cpus, precision="bfloat16", match_first=3, adaptive="reference")
-    today = dict(threads=cpus, precision="bfloat16", match_first=3, adaptive="default")
+    today = dict(threads=cpus, precision="auto", match_first=3, adaptive="default")
     return [
         ("before: 1 thread, float32, all 10 matched, reference depth/width", before),
         (f"{cpus} threads", {**before, "threads": cpus}),
         (f"{cpus} threads, bfloat16", {**before, "threads": cpus, "precision": "bfloat16"}),
         (f"{cpus} threads, bfloat16, match_first 3", steps),
-        ("today's defaults (+ depth/width of GLUE_DEFAULTS)", today),
+        ("today's defaults (precision auto, depth/width of GLUE_DEFAULTS)", today),
         ("today's, match_first 5", {**today, "match_first": 5}),
         ("today's, all 10 matched", {**today, "match_first": 0}),
         ("today's, depth/width off", {**today, "adaptive": "off"}),

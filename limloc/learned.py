@@ -34,13 +34,14 @@ Conventions at this boundary:
   mirror tests unfit for this. ``tests/test_learned.py`` pins the zoom offsets, the reprojection of
   matches through exact depth, and one-pixel shifts.
 - Models run on CPU under ``torch.inference_mode``, loaded once per process per setting
-  (``functools.lru_cache``); ALIKED and DISK in channels-last memory format. Matching runs in the matcher's ``precision`` and extraction in the
-  feature config's: ``bfloat16`` (autocast; the weights stay float32) where the CPU multiplies
-  bfloat16 natively (AMX or AVX512-BF16: a LightGlue pair 2.5x faster there, DISK 2.6x, the same
-  matches to within a few per cent), float32 elsewhere; ``auto`` picks by :func:`native_bfloat16`
-  (extractors: only BF16_EXTRACTORS) and the resolved value is what a run records. Torch threads: ``LIMLOC_TORCH_THREADS``, else ``OMP_NUM_THREADS`` (set to 1 in the
-  build's worker processes, which fill the cores already), else every CPU this process may run on
-  (:func:`torch_threads`).
+  (``functools.lru_cache``); ALIKED and DISK in channels-last memory format. Matching runs in the
+  matcher's ``precision`` and extraction in the feature config's: ``bfloat16`` (autocast; the
+  weights stay float32) where the CPU multiplies bfloat16 natively (AMX or AVX512-BF16: a LightGlue
+  pair 1.3-2.5x faster there, DISK 2.6x, the same matches to within a few per cent), float32
+  elsewhere; ``auto`` picks by :func:`native_bfloat16`, for the extractors in BF16_EXTRACTORS and
+  the matchers in BF16_MATCHERS only, and the resolved value is what a run records. Torch threads:
+  ``LIMLOC_TORCH_THREADS``, else ``OMP_NUM_THREADS`` (set to 1 in the build's worker processes,
+  which fill the cores already), else every CPU this process may run on (:func:`torch_threads`).
 """
 
 from __future__ import annotations
@@ -108,6 +109,10 @@ PRECISIONS = ("auto", "float32", "bfloat16")
 # there. ALIKED (0.50 -> 0.48 s: its time is in full-resolution normalisation and copies) and XFeat
 # (0.038 -> 0.032 s) gain too little to move their keypoints (9 % and 4 % moved by over 0.1 px).
 BF16_EXTRACTORS = ("disk",)
+# Matchers that ``auto`` runs in bfloat16 where native: LightGlue (256 wide, 4 heads) is 1.3-2.5x
+# faster per pair there; XFeat's LighterGlue (96 wide, one head) is slower (10 query pairs 3.3 ->
+# 4.2 s: autocast's casts outweigh its small matrix products).
+BF16_MATCHERS = ("aliked", "disk", "superpoint")
 
 
 # ---------------------------------------------------------------------------- availability
@@ -206,14 +211,16 @@ def native_bfloat16() -> bool:
     return any(bool(c()) for c in checks if c is not None)
 
 
-def resolve_precision(precision: str, extractor: str | None = None) -> str:
-    """``float32`` or ``bfloat16`` for a matcher's precision, or an extractor's when ``extractor`` is
-    given (``auto``: bfloat16 where native, for extractors only those in BF16_EXTRACTORS)."""
+def resolve_precision(precision: str, features: str, stage: str) -> str:
+    """``float32`` or ``bfloat16`` for ``features``' extractor (stage ``extract``) or its matcher
+    (``match``); ``auto``: bfloat16 where native, for those in BF16_EXTRACTORS / BF16_MATCHERS."""
     if precision not in PRECISIONS:
         raise LimlocError(f"unknown precision {precision!r} (use {', '.join(PRECISIONS)})")
+    if stage not in ("extract", "match"):
+        raise ValueError(f"stage must be extract or match, got {stage!r}")
     if precision != "auto":
         return precision
-    if extractor is not None and extractor not in BF16_EXTRACTORS:
+    if features not in (BF16_EXTRACTORS if stage == "extract" else BF16_MATCHERS):
         return "float32"
     return "bfloat16" if native_bfloat16() else "float32"
 
@@ -404,10 +411,10 @@ def extract_learned(image: np.ndarray, name: str, max_keypoints: int, resize_max
     torch = _torch()
     gray, scale = _downscale(_gray(image), resize_max)
     x = torch.from_numpy(np.ascontiguousarray(gray)).to(torch.float32).div_(255.0)[None, None]  # (1,1,H,W)
-    bf16 = resolve_precision(precision, name) == "bfloat16"
+    bf16 = resolve_precision(precision, name, "extract") == "bfloat16"
     with torch.inference_mode(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
         # ALIKED and DISK run channels-last (NHWC), which oneDNN's CPU convolutions prefer: ALIKED
-        # 2.3x faster on this machine, the same keypoints to 1e-4 px.
+        # 0.40 -> 0.32 s per image on 2 threads here, the same keypoints and descriptors.
         rgb = x.expand(1, 3, -1, -1).contiguous(memory_format=torch.channels_last)
         if name == "aliked":
             f = aliked_model(max_keypoints, aliked_threshold, aliked_nms_radius)(rgb)[0]
@@ -447,7 +454,7 @@ def glue_match(kp0: np.ndarray, desc0: np.ndarray, size0: tuple[int, int], kp1: 
         weights: a LightGlue checkpoint file instead of the shipped one (required for superpoint).
         depth_confidence, width_confidence: early stopping / point pruning (-1 disables); None takes
             GLUE_DEFAULTS (GLUE_REFERENCE holds the checkpoints' reference settings).
-        precision: one of PRECISIONS (auto: :func:`resolve_precision`).
+        precision: one of PRECISIONS (auto: :func:`resolve_precision` for this matcher).
     Returns:
         pairs (K, 2) int64 (index in image 0, index in image 1) sorted by the first, scores (K,) float32 in [0, 1].
     """
@@ -468,7 +475,7 @@ def glue_match(kp0: np.ndarray, desc0: np.ndarray, size0: tuple[int, int], kp1: 
                        float(dflt["depth_confidence"] if depth_confidence is None else depth_confidence),
                        float(dflt["width_confidence"] if width_confidence is None else width_confidence),
                        None if path is None else str(path), 0 if path is None else _mtime(path),
-                       resolve_precision(precision))
+                       resolve_precision(precision, features, "match"))
 
     def side(kp, desc, size):
         return {"keypoints": torch.from_numpy(np.ascontiguousarray(kp, np.float32))[None],

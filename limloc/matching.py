@@ -49,8 +49,9 @@ class MatcherConfig:
         disables; None takes :data:`limloc.learned.GLUE_DEFAULTS` for the checkpoint.
     weights: (lightglue) a checkpoint file instead of the shipped one; required for superpoint
         (:func:`resolve_matcher` takes it from the features' ``superpoint_lightglue_weights``).
-    precision: (lightglue) ``auto`` (bfloat16 where the CPU has it natively, else float32),
-        ``float32`` or ``bfloat16``; resolved when matching (:func:`matcher_precision` says how).
+    precision: (lightglue) ``auto`` (bfloat16 for LightGlue where the CPU has it natively, else
+        float32; LighterGlue float32), ``float32`` or ``bfloat16``; resolved when matching
+        (:func:`matcher_precision` says how).
     """
 
     ratio: float | None = 0.8
@@ -131,7 +132,7 @@ def matcher_precision(config: MatcherConfig) -> str | None:
         return None
     from .learned import resolve_precision
 
-    return resolve_precision(config.precision)
+    return resolve_precision(config.precision, config.features, "match")
 
 
 @dataclass(frozen=True)

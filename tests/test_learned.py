@@ -426,14 +426,17 @@ def test_precision_resolution():
     from limloc.matching import matcher_precision
 
     native = "bfloat16" if native_bfloat16() else "float32"
-    assert resolve_precision("auto") == native
-    assert resolve_precision("float32") == "float32" and resolve_precision("bfloat16") == "bfloat16"
-    # Extraction: auto is bfloat16 only for the extractors it pays for.
-    assert [resolve_precision("auto", n) for n in ("aliked", "disk", "xfeat")] == ["float32", native, "float32"]
-    assert resolve_precision("bfloat16", "aliked") == "bfloat16"
+    for stage in ("extract", "match"):
+        for n in ("aliked", "disk", "xfeat"):
+            assert resolve_precision("float32", n, stage) == "float32"
+            assert resolve_precision("bfloat16", n, stage) == "bfloat16"
+    # auto is bfloat16 only where it paid: DISK's extractor, LightGlue (not XFeat's LighterGlue).
+    assert [resolve_precision("auto", n, "extract") for n in ("aliked", "disk", "xfeat")] == ["float32", native, "float32"]
+    assert [resolve_precision("auto", n, "match") for n in ("aliked", "disk", "xfeat")] == [native, native, "float32"]
     lg = resolve_matcher(MatcherConfig(), "aliked")
-    assert lg.precision == "auto" and matcher_precision(lg) == resolve_precision("auto")
-    assert matcher_precision(resolve_matcher(MatcherConfig(precision="float32"), "xfeat")) == "float32"
+    assert lg.precision == "auto" and matcher_precision(lg) == native
+    assert matcher_precision(resolve_matcher(MatcherConfig(), "xfeat")) == "float32"
+    assert matcher_precision(resolve_matcher(MatcherConfig(precision="bfloat16"), "xfeat")) == "bfloat16"
     assert matcher_precision(resolve_matcher(MatcherConfig(), "sift")) is None  # nn: numpy float32
 
 
