@@ -3,9 +3,11 @@
     python benchmarks/map_build.py --dataset out/cache/7scenes-redkitchen [--workers 1,2]
         [--features sift,aliked] [--max-keypoints 2048] [--every 1] [--json out/bench/map_build.json]
 
-Builds the map of the dataset's reference images with the default BuildConfig (and each feature
-type of --features) once per worker count (into a temporary directory next to the JSON file, removed afterwards), checks that every
-build gives the same map as the first, prints a table and writes JSON. Wall times are on this
+Builds the map of the dataset's reference images with the default BuildConfig, for each feature
+type of --features once per worker count (into a temporary directory next to the JSON file,
+removed afterwards), checks that every build of a feature type gives the same map as its first,
+prints a table and writes JSON and Markdown (with each build's time against SIFT's at the same
+worker count). Wall times are on this
 machine and shared CPUs change them: the load average is recorded with them, and the CPU seconds
 of this process and its worker processes (user + system, from getrusage) next to the wall time.
 Stage medians come from each build's stats.json (per-image timings); with several workers they
