@@ -193,8 +193,19 @@ def test_localize_cli_on_demo_map(demo_eval, demo_dataset, tmp_path):
     assert len((tmp_path / "hloc" / "pairs-query.txt").read_text().splitlines()) == 6
     for f in ("features.h5", "matches.h5", "queries_with_intrinsics.txt", "sfm/points3D.bin"):
         assert (tmp_path / "hloc" / f).is_file()
+    assert log["match_first"] == 0 and log["match_precision"] is None  # sift: nn, every retrieved pair
+    # --match-first: the best-ranked reference first; its pose is confident, so at most the nearest
+    # references of the second pose are matched besides it.
+    rc = cli_main(["localize", map_dir, str(demo_dataset), str(tmp_path / "loc1"), "--max-queries", "2",
+                   "--top-k", "5", "--nearest-refs", "1", "--match-first", "1", "--quiet"])
+    assert rc == 0
+    log1 = json.loads((tmp_path / "loc1" / "log.json").read_text())
+    assert log1["match_first"] == 1 and log1["localized"] == 2
+    assert all(len(q["matches"]) <= 2 < len(q["retrieved"]) for q in log1["per_query"])
     # Bad input: a CLI error, exit code 2.
     assert cli_main(["localize", str(tmp_path / "nomap"), str(demo_dataset), str(tmp_path / "x")]) == 2
+    assert cli_main(["localize", map_dir, str(demo_dataset), str(tmp_path / "x"), "--match-first", "-1"]) == 2
+    assert not (tmp_path / "x").exists()
 
 
 def test_markdown_with_degrade_section():

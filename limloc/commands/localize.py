@@ -27,8 +27,8 @@ def add_query_arguments(p) -> None:
                    help="auto: the feature type's own (nn for sift, lightglue for aliked/disk/superpoint, "
                         "lighterglue for xfeat)")
     p.add_argument("--match-precision", choices=PRECISIONS, default="auto",
-                   help="arithmetic of the learned matchers (auto: bfloat16 where the CPU has it natively, "
-                        "else float32)")
+                   help="arithmetic of the learned matchers (auto: LightGlue in bfloat16 where the CPU has it "
+                        "natively; float32 elsewhere and for XFeat's LighterGlue)")
 
 
 def query_config_from_args(args, **kw) -> LocalizeConfig:
