@@ -299,8 +299,8 @@ class _Sequential:
                 if pending is not None:
                     feats, secs = pending.result()
                     pending = ahead.submit(_timed_features, views[i + 1], config.features) if i + 1 < len(views) else None
-                else:
-                    feats, secs = (None, None) if features is None else (features[i], None)
+                else:  # given features (pending is set for every image otherwise)
+                    feats, secs = features[i], None
                 st = run_reference(view, *self.args, keep_shelled=self.keep_stages, features=feats)
                 if secs is not None:
                     st = replace(st, timings={**st.timings, "features": secs},

@@ -203,6 +203,7 @@ def torch_threads() -> int:
         return max(1, os.cpu_count() or 1)
 
 
+@functools.lru_cache(maxsize=1)
 def native_bfloat16() -> bool:
     """Whether this CPU multiplies bfloat16 in hardware (AMX tiles or AVX512-BF16), where torch's
     bfloat16 autocast is faster than float32; elsewhere it is emulated and slower."""
