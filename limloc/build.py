@@ -39,8 +39,7 @@ from .geometry import local_origin, pose_in_local
 from .lift import REASONS
 from .stages import (GT_TOL, GT_TOL_LOOSE, BuildConfig, ImageResult, cloud_points, image_counters,
                      process_reference_image, ratio, resolve_config, resolve_spacing, run_reference, spacing_summary)
-from .tiled import TILED_MIN_POINTS, TiledCloud, resolve_tiled
-from .tiles import open_store
+from .tiled import TiledCloud, read_by_tiles, resolve_tiled
 
 LIFT_ERROR_THRESHOLDS = (0.01, 0.03, 0.10)
 # Refined points of one cloud point closer than this are one physical point (merge_points).
@@ -221,12 +220,7 @@ def build_map(
     out = Path(out_dir)
     if out.exists() and not overwrite:
         raise LimlocError(f"{out}: output exists (pass --overwrite to replace it)")
-    is_store = Path(dataset.cloud_path).is_dir()
-    if tiled and not is_store:
-        raise LimlocError(f"{dataset.cloud_path}: not a tile store (limloc tile makes one); a tiled build reads one")
-    if tiled is None:
-        tiled = is_store and len(open_store(dataset.cloud_path)) >= TILED_MIN_POINTS
-    tiled = bool(tiled)
+    tiled = read_by_tiles(dataset.cloud_path, {None: "auto", True: "tiles", False: "memory"}[tiled])
     # Connect before loading anything: an unreachable scheduler fails at once.
     client = connect_dask(scheduler) if executor == "dask" else None
     try:
@@ -338,6 +332,13 @@ def _build(dataset, views, out, config, progress, overwrite, workers, executor, 
         stats["local_origin"] = origin.tolist()
         stats["run"] = {"executor": executor, "workers": runner.workers if runner is not None else 0,
                         "reused": reused, "computed": len(views) - reused}
+        if getattr(runner, "placed", None):  # a dask build: which worker ran which image
+            by_worker: dict[str, list[str]] = {}
+            for j, address in sorted(runner.placed.items()):
+                by_worker.setdefault(address, []).append(views[todo[j]].name)
+            stats["run"]["dask_workers"] = by_worker
+            if runner.tile_reads:
+                stats["run"]["tile_reads"] = int(sum(runner.tile_reads.values()))
         stats.update(extra_stats)
         if spacing_file:
             del spacing

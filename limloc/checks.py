@@ -22,6 +22,8 @@ DATASET_COMMANDS = ("info", "validate", "build-map", "reduce", "triangulate", "l
 DECODE_REFERENCES = ("validate", "build-map", "reduce", "triangulate", "evaluate", "refine-poses")
 DECODE_QUERIES = ("validate", "localize", "evaluate")
 READ_CLOUD = ("info", "validate", "build-map", "evaluate", "refine-poses", "view")
+# The commands that read a tile store's points (info reads its index only: O(1) on a city's store).
+READ_TILE_POINTS = tuple(c for c in READ_CLOUD if c != "info")
 READ_DEPTH = ("validate", "build-map", "evaluate")
 # The commands that open a map directory.
 MAP_COMMANDS = ("localize", "qa", "view")
@@ -100,7 +102,7 @@ CHECKS: tuple[Check, ...] = (
        "but the tiles hold", READ_CLOUD),
     _c("tiles-tile-missing", "pointcloud.tiles", "a listed tile file missing", "tile file missing", READ_CLOUD),
     _c("tiles-tile-truncated", "pointcloud.tiles", "a tile file truncated", "truncated", READ_CLOUD),
-    _c("tiles-outside", "pointcloud.tiles", "points moved out of their tile", "not the bounds", READ_CLOUD),
+    _c("tiles-outside", "pointcloud.tiles", "points moved out of their tile", "not the bounds", READ_TILE_POINTS),
 )
 
 

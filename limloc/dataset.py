@@ -360,16 +360,23 @@ def write_with_reference_poses(src: str | os.PathLike, out: str | os.PathLike, p
 
 
 def summary(ds: Dataset) -> dict:
-    """Counts, cloud size/extent, camera models, ground truth presence."""
-    cloud = ds.cloud
-    lo, hi = cloud.extent
+    """Counts, cloud size/extent, camera models, ground truth presence. A tile store's come from
+    its index (checked when opened), without reading a tile."""
+    store = open_store(ds.cloud_path) if ds.cloud_path.is_dir() else None
+    if store is not None:
+        lo = np.min([t.lo for t in store.tiles], axis=0)
+        hi = np.max([t.hi for t in store.tiles], axis=0)
+        points, colors = len(store), bool(store.colors)
+    else:
+        lo, hi = ds.cloud.extent
+        points, colors = len(ds.cloud), ds.cloud.rgb is not None
     models = sorted({v.camera.model for v in ds.references + ds.queries})
     return {
         "dataset": str(ds.root),
         "reference_images": len(ds.references),
         "query_images": len(ds.queries),
-        "cloud_points": len(cloud),
-        "cloud_colors": cloud.rgb is not None,
+        "cloud_points": points,
+        "cloud_colors": colors,
         "cloud_min": [round(float(x), 4) for x in lo],
         "cloud_max": [round(float(x), 4) for x in hi],
         "cloud_extent_m": [round(float(x), 4) for x in hi - lo],
@@ -378,7 +385,7 @@ def summary(ds: Dataset) -> dict:
         "reference_depth": ds.has_depth,
         "query_depth": bool(ds.queries) and all(q.depth_path is not None for q in ds.queries),
         "capture": capture_summary(ds.root),
-        "cloud_tiles": store_summary(open_store(ds.cloud_path)) if ds.cloud_path.is_dir() else None,
+        "cloud_tiles": store_summary(store) if store is not None else None,
     }
 
 

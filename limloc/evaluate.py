@@ -435,7 +435,7 @@ def _evaluate(ds, queries, out: Path, state: Checkpoint, methods, names, config,
     lidar = ("limloc", "no-hpr", *RIR_METHODS)
     recorded = next((m for m in methods if m in lidar), None) if rerun else None
     if recorded is not None:
-        rerun.log_cloud(ds.cloud.xyz, ds.cloud.rgb)
+        rerun.log_dataset_cloud(ds)
         recorded = method_key(recorded, names[0], several)
     fcfgs: dict[str, EvalConfig] = {}
     for fname in names:

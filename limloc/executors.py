@@ -44,6 +44,9 @@ EXECUTORS = ("local", "dask")
 CHECKPOINT_SUFFIX = ".partial"
 # Results buffered ahead of the next one in reference order, per worker (bounds parent memory).
 WINDOW_PER_WORKER = 3
+# A dask build sends consecutive images (neighbours on a capture's trajectory, which read the same
+# tiles) to one worker in runs of this many, so that the worker's tile cache serves them.
+AFFINITY_RUN = 4
 DASK_CONNECT_TIMEOUT_S = 20
 
 
@@ -229,8 +232,12 @@ def _dask_task(view, xyz, config: BuildConfig, with_gt: bool, spacing: float | N
                features: Features | None = None):
     # xyz is the worker's copy of the broadcast cloud: the same object for every task on that
     # worker, so limloc.visibility's per-array index cache builds the index once per worker.
-    return _pack(run_reference(view, xyz, config, with_gt, spacing, keep_shelled=False, features=features),
-                 keep_stages)
+    from distributed import get_worker
+
+    packed = _pack(run_reference(view, xyz, config, with_gt, spacing, keep_shelled=False, features=features),
+                   keep_stages)
+    # Where it ran, and the tiles that worker has decoded so far (its cache misses).
+    return packed, get_worker().address, xyz.reads if isinstance(xyz, TiledCloud) else None
 
 
 def _in_order(n: int, submit, wait_first, window: int, on_done):
@@ -398,8 +405,10 @@ class _DaskPool:
 
     def __init__(self, client, xyz, config, with_gt, spacing, keep_stages):
         self.client = client
-        n = len(client.scheduler_info(n_workers=-1).get("workers", {}))
-        self.workers = max(n, 1)  # sizes the submission window only
+        self.addresses = sorted(client.scheduler_info(n_workers=-1).get("workers", {}))
+        self.workers = max(len(self.addresses), 1)  # sizes the submission window and the runs
+        self.placed: dict[int, str] = {}  # image position -> the worker that ran it
+        self.tile_reads: dict[str, int] = {}  # worker -> tiles it decoded (a tiled cloud)
         # A tiled cloud is a path and a frame: each worker keeps one copy and reads its own tiles.
         tiled = isinstance(xyz, TiledCloud)
         self.cloud = client.scatter(xyz if tiled else np.ascontiguousarray(xyz, np.float64), broadcast=True)
@@ -412,15 +421,28 @@ class _DaskPool:
         from distributed import wait
 
         def submit(i):
+            # Runs of AFFINITY_RUN images per worker, in turn; a worker that leaves does not
+            # strand its runs (allow_other_workers).
+            where = [self.addresses[(i // AFFINITY_RUN) % len(self.addresses)]] if self.addresses else None
             fut = self.client.submit(_dask_task, views[i], self.cloud, *self.args,
                                      None if features is None else features[i], pure=False,
-                                     key=f"limloc-build-{i}-{uuid.uuid4().hex}")
+                                     key=f"limloc-build-{i}-{uuid.uuid4().hex}", workers=where,
+                                     allow_other_workers=True)
             self.futures.append(fut)
             return fut
 
-        yield from _in_order(len(views), submit,
-                             lambda fs: wait(fs, return_when="FIRST_COMPLETED").done,
-                             WINDOW_PER_WORKER * self.workers, on_done)
+        def done(i, out):
+            packed, address, reads = out
+            self.placed[i] = address
+            if reads is not None:
+                self.tile_reads[address] = max(reads, self.tile_reads.get(address, 0))
+            on_done(i, packed)
+
+        # The window holds a run for every worker, so that each has its next images queued.
+        window = max(WINDOW_PER_WORKER, AFFINITY_RUN) * self.workers
+        for i, out in _in_order(len(views), submit, lambda fs: wait(fs, return_when="FIRST_COMPLETED").done,
+                                window, done):
+            yield i, out[0]
 
     def close(self):
         # The client belongs to build_map, which closes it.

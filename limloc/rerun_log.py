@@ -253,22 +253,41 @@ class RerunLogger:
         self.rec.reset_time()
         self.rec.set_time(timeline, sequence=int(index))
 
-    def log_cloud(self, xyz: np.ndarray, rgb: np.ndarray | None = None) -> None:
+    def log_cloud(self, xyz, rgb: np.ndarray | None = None) -> None:
         """The LiDAR cloud, static. Keeps ``xyz`` (no copy) for the lift lines of later images.
 
         Args:
-            xyz: (P, 3) world points. rgb: (P, 3) uint8 or None.
+            xyz: (P, 3) world points, or a limloc.tiled.TiledCloud: its per-tile sample
+                (``TiledCloud.overview``) is logged and its rows are read by tile later.
+            rgb: (P, 3) uint8 or None (a tiled cloud's own colours are used).
         """
+        from .tiled import TiledCloud
+
         rr = self._rr
-        xyz = np.asarray(xyz)
-        self._xyz = xyz
-        if self.config.frustum_size is None and len(xyz):
-            lo, hi = xyz.min(axis=0), xyz.max(axis=0)
+        if isinstance(xyz, TiledCloud):
+            self._xyz = xyz
+            lo, hi = xyz.bounds()
+            _, pts, cols = xyz.overview(self.config.max_cloud_points)
+        else:
+            xyz = np.asarray(xyz)
+            self._xyz = xyz
+            lo, hi = (xyz.min(axis=0), xyz.max(axis=0)) if len(xyz) else (None, None)
+            keep = _subsample(len(xyz), self.config.max_cloud_points, self._rng)
+            pts = xyz if keep is None else xyz[keep]
+            cols = None if rgb is None else (rgb if keep is None else rgb[keep])
+        if self.config.frustum_size is None and lo is not None:
             self._frustum = max(0.03 * float(np.linalg.norm(hi - lo)), 1e-3)
-        keep = _subsample(len(xyz), self.config.max_cloud_points, self._rng)
-        pts = xyz if keep is None else xyz[keep]
-        cols = None if rgb is None else (rgb if keep is None else rgb[keep])
         self.rec.log("world/cloud", rr.Points3D(pts.astype(np.float32), colors=cols), static=True)
+
+    def log_dataset_cloud(self, dataset, access: str = "auto") -> None:
+        """:meth:`log_cloud` of a dataset's cloud, read as a build with this cloud ``access`` reads it
+        (limloc.tiled.read_by_tiles): a tile store by tiles is never loaded whole."""
+        from .tiled import TiledCloud, read_by_tiles
+
+        if read_by_tiles(dataset.cloud_path, access):
+            self.log_cloud(TiledCloud(dataset.cloud_path))
+        else:
+            self.log_cloud(dataset.cloud.xyz, dataset.cloud.rgb)
 
     def log_reference(
         self, index: int, view, result, visible_xyz: np.ndarray | None = None,
@@ -365,6 +384,8 @@ class RerunLogger:
         """
         if self._xyz is None:
             raise LimlocError("rerun: log_cloud must come before on_build_result")
+        from .stages import cloud_points
+
         if stages is None:
             # Images reused from a checkpoint come without their stage outputs.
             self.log_reference(index, view, result)
@@ -373,7 +394,7 @@ class RerunLogger:
         # Subsample the indices before gathering: only the kept rows are copied.
         keep = _subsample(len(vis_idx), self.config.max_visible_points, self._rng)
         vis_idx = vis_idx if keep is None else vis_idx[keep]
-        self.log_reference(index, view, result, self._xyz[vis_idx], stages.vimg.depth)
+        self.log_reference(index, view, result, cloud_points(self._xyz, vis_idx), stages.vimg.depth)
 
     def log_query_result(self, index: int, view, result) -> None:
         """localize's per-query hook, from a limloc.localize.QueryResult (its inlier arrays,

@@ -23,6 +23,7 @@ from __future__ import annotations
 import hashlib
 import os
 from collections import OrderedDict
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -34,6 +35,8 @@ from .tiles import TileStore, open_store
 # A build reads a store this large by frustum unless told otherwise; a smaller one is read whole
 # (the same map; reading it whole is faster when it fits in memory several times over).
 TILED_MIN_POINTS = 20_000_000
+# How a command reads a dataset's cloud (:func:`read_by_tiles`).
+CLOUD_ACCESS = ("auto", "tiles", "memory")
 # Decoded tiles kept for the next images, in points (24 bytes each, plus their cell index).
 CACHE_POINTS = 16_000_000
 # First halo of a neighbour search: this many of the store's spacings, at most this fraction of
@@ -89,7 +92,6 @@ class TiledCloud:
         self._store: TileStore | None = None
         self._cache: OrderedDict[int, _Tile] = OrderedDict()
         self._cached = 0
-        self._spacing_map = None
         self._box_arrays = None
         self._checked_tiles: set[int] = set()
         self.reads = 0  # tiles decoded (cache misses)
@@ -120,7 +122,7 @@ class TiledCloud:
 
     def bounds(self) -> tuple[np.ndarray, np.ndarray]:
         """((3,), (3,)) float64 bounds of all points (from the index)."""
-        lo, hi = self._boxes()
+        lo, hi = self.tile_boxes()
         return lo.min(axis=0), hi.max(axis=0)
 
     def local_origin(self) -> np.ndarray:
@@ -173,24 +175,58 @@ class TiledCloud:
             out[pos] = self.store.rgb(self.store.tiles[ti])[rows]
         return out
 
+    def overview(self, max_points: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+        """A level-of-detail sample of the whole store for drawing: from every tile the same share
+        of its points (``floor(count * max_points / total)``, drawn at random so that a scan order
+        does not alias), read from the memory-mapped tiles without decoding them.
+
+        Returns:
+            idx (K,) int64 ascending store rows (K <= max_points), xyz (K, 3) float64 in the
+            dataset's frame, rgb (K, 3) uint8 or None.
+        Raises LimlocError naming a tile's file when its sampled points are not finite or leave
+        the tile's recorded bounds (the frustum reads check every point).
+        """
+        st = self.store
+        total = len(st)
+        share = 1.0 if total <= max_points else max_points / total
+        idx, xyz, rgb = [], [], []
+        for ti, t in enumerate(st.tiles):
+            n = t.count if share == 1.0 else int(t.count * share)
+            if n == 0:
+                continue
+            rows = np.arange(t.count) if n == t.count else np.sort(
+                np.random.default_rng([seed, ti]).choice(t.count, n, replace=False))
+            p = np.asarray(st.xyz(t)[rows], np.float64)
+            if not np.isfinite(p).all() or (p < t.lo).any() or (p > t.hi).any():
+                raise LimlocError(f"{Path(self.root) / (t.name + '.xyz')}: points are not finite or lie outside "
+                                  f"the tile's recorded bounds")
+            idx.append(t.start + rows)
+            xyz.append(p)
+            if st.colors:
+                rgb.append(np.asarray(st.rgb(t)[rows], np.uint8))
+        if not idx:
+            return np.zeros(0, np.int64), np.zeros((0, 3)), (np.zeros((0, 3), np.uint8) if st.colors else None)
+        return np.concatenate(idx), np.concatenate(xyz), (np.concatenate(rgb) if st.colors else None)
+
     def spacing_at(self, idx: np.ndarray):
         """The spacing of store rows idx: the one float, or (K,) float64."""
         if not isinstance(self.spacing, str):  # one float (or None: not resolved)
             return self.spacing
-        if self._spacing_map is None:
-            self._spacing_map = np.load(self.spacing, mmap_mode="r")
-        return np.asarray(self._spacing_map[np.asarray(idx, np.int64)], np.float64)
+        # Mapped for this read only: pages a long-lived map has touched stay in the process's
+        # resident set, which would grow to the whole file over a build's frustums.
+        with _mapped(self.spacing, "r") as m:
+            return np.asarray(m[np.asarray(idx, np.int64)], np.float64)
 
     # ------------------------------------------------------------------ neighbour searches
 
-    def _boxes(self) -> tuple[np.ndarray, np.ndarray]:
+    def tile_boxes(self) -> tuple[np.ndarray, np.ndarray]:
         """(lo (T, 3), hi (T, 3)) bounds of the tiles' points, in the dataset's frame."""
         if self._box_arrays is None:
             st = self.store
             self._box_arrays = (np.array([t.lo for t in st.tiles]), np.array([t.hi for t in st.tiles]))
         return self._box_arrays
 
-    def _checked(self, ti: int) -> np.ndarray:
+    def tile_points(self, ti: int) -> np.ndarray:
         """Tile ti's points memory-mapped, checked (:meth:`limloc.tiles.TileStore.read_xyz`) on
         their first read."""
         if ti not in self._checked_tiles:
@@ -203,12 +239,12 @@ class TiledCloud:
         st = self.store
         t = st.tiles[ti]
         lo, hi = t.lo - halo, t.hi + halo
-        tlo, thi = self._boxes()
+        tlo, thi = self.tile_boxes()
         near = np.flatnonzero(~((thi < lo).any(axis=1) | (tlo > hi).any(axis=1)))
         rows, pts = [], []
         for j in near.tolist():
             u = st.tiles[j]
-            p = self._checked(j)
+            p = self.tile_points(j)
             if j != ti:
                 sel = np.flatnonzero(((p >= lo) & (p <= hi)).all(axis=1))
                 p = p[sel]
@@ -228,7 +264,7 @@ class TiledCloud:
         from scipy.spatial import cKDTree
 
         st = self.store
-        q = self._checked(ti)[rows] - shift
+        q = self.tile_points(ti)[rows] - shift
         dist = np.full((len(rows), k), np.inf)
         nn = np.full((len(rows), k), -1, np.int64)
         lo, hi = self.bounds()
@@ -294,23 +330,30 @@ class TiledCloud:
         # Scratch beside the output: each point's d_k, and its neighbours (one search per point).
         dk_path = Path(path).with_name(Path(path).stem + "-dk.npy")
         nn_path = Path(path).with_name(Path(path).stem + "-nn.npy")
-        dk = open_memmap(dk_path, mode="w+", dtype=np.float32, shape=(n,))
-        nn = open_memmap(nn_path, mode="w+", dtype=np.int32 if n < 2**31 else np.int64, shape=(n, k + 1))
+        # Every file is mapped per tile and unmapped after it (_mapped): memory stays one tile's
+        # (a map held over the whole pass keeps every page it wrote resident: 5 GB at 100M points).
+        # (Each file is created and sized here; the map open_memmap returns is dropped at once.)
+        open_memmap(dk_path, mode="w+", dtype=np.float32, shape=(n,))
+        open_memmap(nn_path, mode="w+", dtype=np.int32 if n < 2**31 else np.int64, shape=(n, k + 1))
+        open_memmap(path, mode="w+", dtype=np.float64, shape=(n,))
         try:
             for ti, t in enumerate(st.tiles):
                 d, j = self.knn(ti, np.arange(t.count), k + 1, shift)
-                dk[t.start:t.start + t.count] = d[:, -1]
-                nn[t.start:t.start + t.count] = j
-            typical = float(np.median(dk))
-            out = open_memmap(path, mode="w+", dtype=np.float64, shape=(n,))
+                with _mapped(dk_path, "r+") as dk, _mapped(nn_path, "r+") as nn:
+                    dk[t.start:t.start + t.count] = d[:, -1]
+                    nn[t.start:t.start + t.count] = j
+            # Read, not mapped, and partitioned in place: one (P,) float32 array, the pass's largest.
+            typical = float(np.median(np.load(dk_path), overwrite_input=True))
             for t in st.tiles:
                 rows = slice(t.start, t.start + t.count)
-                out[rows] = (spacing_from_neighbours(np.asarray(dk[np.asarray(nn[rows])]), typical, spacing)
-                             if typical > 0 else float(spacing))
-            out.flush()
-            del out
+                if typical > 0:
+                    with _mapped(dk_path, "r") as dk, _mapped(nn_path, "r") as nn:
+                        value = spacing_from_neighbours(np.asarray(dk[np.asarray(nn[rows])]), typical, spacing)
+                else:
+                    value = float(spacing)
+                with _mapped(path, "r+") as out:
+                    out[rows] = value
         finally:
-            del dk, nn
             dk_path.unlink(missing_ok=True)
             nn_path.unlink(missing_ok=True)
         return os.fspath(path)
@@ -326,7 +369,7 @@ class TiledCloud:
         from .visibility import LAZY_INDEX_MIN_POINTS
 
         t = self.store.tiles[ti]
-        xyz = np.array(self._checked(ti))  # checked once per process, however often re-read
+        xyz = np.array(self.tile_points(ti))  # checked once per process, however often re-read
         if self.origin.any():
             xyz -= self.origin
         entry = _Tile(xyz, build_index(xyz) if t.count >= LAZY_INDEX_MIN_POINTS else None)
@@ -346,7 +389,7 @@ class TiledCloud:
         from .visibility import FrustumPoints, frustum_columns
 
         st = self.store
-        lo, hi = self._boxes()
+        lo, hi = self.tile_boxes()
         ids = boxes_in_frustum(lo - self.origin, hi - self.origin, camera, pose, config.frustum_margin_px, config.near, config.far)
         # Each tile's cull goes straight into buffers sized for every point of the tiles read:
         # only the rows written take memory, and no tile's columns are held twice.
@@ -369,6 +412,34 @@ class TiledCloud:
         col = {n: cols[n][:k] for n in names}
         fr = FrustumPoints(np.arange(k, dtype=np.int64), col.get("x"), col.get("y"), col["z"], col["u"], col["v"])
         return FrustumPart(xyz[:k], idx[:k], fr, ids)
+
+
+@contextmanager
+def _mapped(path, mode: str):
+    """A .npy file memory-mapped for one block of work, flushed (when writable) and unmapped after."""
+    m = np.load(path, mmap_mode=mode)
+    try:
+        yield m
+        if mode != "r":
+            m.flush()
+    finally:
+        del m
+
+
+def read_by_tiles(cloud_path: str | os.PathLike, access: str = "auto") -> bool:
+    """Whether a command reads the dataset cloud at ``cloud_path`` by frustum from its tile store.
+
+    access: ``tiles`` (the cloud must be a store), ``memory`` (read whole), ``auto``: by frustum
+    when it is a store of at least TILED_MIN_POINTS points. The one rule for build-map and view.
+    """
+    if access not in CLOUD_ACCESS:
+        raise LimlocError(f"unknown cloud access {access!r} (use {', '.join(CLOUD_ACCESS)})")
+    store = Path(cloud_path).is_dir()
+    if access == "tiles" and not store:
+        raise LimlocError(f"{cloud_path}: not a tile store (limloc tile makes one); reading by tiles needs one")
+    if access == "auto":
+        return store and len(open_store(cloud_path)) >= TILED_MIN_POINTS
+    return access == "tiles"
 
 
 def _near(points: np.ndarray, queries: np.ndarray, h: float) -> np.ndarray:

@@ -30,6 +30,7 @@ import numpy as np
 
 from .camera import Camera, Pose
 from .cloud import load_cloud
+from .tiled import TiledCloud, read_by_tiles
 from .dataset import check_image_name, find_cloud, parse_camera, parse_pose, read_depth, read_json
 from .images import read_image
 from .errors import LimlocError
@@ -229,40 +230,113 @@ def _summary(values: list[int]) -> dict | None:
     return {"min": int(a.min()), "median": float(np.median(a)), "max": int(a.max())}
 
 
-def _check_cloud_shape(c: _Collector, path: Path, xyz: np.ndarray, stats: dict) -> None:
-    uniq = np.unique(xyz, axis=0)
-    dup = len(xyz) - len(uniq)
-    stats["duplicate_points"] = int(dup)
-    if dup:
-        c.warn("cloud", f"{path}: {dup} of {len(xyz)} points are exact duplicates ({len(uniq)} distinct)")
-    rows = np.random.default_rng(0).choice(len(uniq), SAMPLE_POINTS, replace=False) if len(uniq) > SAMPLE_POINTS else slice(None)
-    p = uniq[rows]
-    p = p - p.mean(axis=0)
+def _shape_warnings(c: _Collector, path: Path, n: int, distinct: int, sample: np.ndarray) -> None:
+    """Coincident, collinear or planar clouds, from a sample of their distinct points."""
+    p = sample - sample.mean(axis=0)
     # Principal extents measured directly (singular values lose digits on flat clouds).
     _, _, vt = np.linalg.svd(p, full_matrices=False)
     extent = np.abs(p @ vt.T).max(axis=0)
-    if len(uniq) == 1 or extent[0] == 0:
-        c.warn("cloud", f"{path}: all {len(xyz)} points coincide")
+    if distinct == 1 or extent[0] == 0:
+        c.warn("cloud", f"{path}: all {n} points coincide")
     elif len(extent) < 2 or extent[1] <= FLAT_TOL * extent[0]:
         c.warn("cloud", f"{path}: the cloud is collinear (all points on one line)")
     elif len(extent) < 3 or extent[2] <= FLAT_TOL * extent[0]:
         c.warn("cloud", f"{path}: the cloud is planar (all points on one plane)")
 
 
-def _check_cameras(c: _Collector, cloud_path: Path, xyz: np.ndarray, entries: list[_Entry], visibility: bool,
-                   stats: dict) -> None:
-    from scipy.spatial import cKDTree
+def _duplicate_warning(c: _Collector, path: Path, n: int, distinct: int, stats: dict) -> None:
+    stats["duplicate_points"] = int(n - distinct)
+    if n - distinct:
+        c.warn("cloud", f"{path}: {n - distinct} of {n} points are exact duplicates ({distinct} distinct)")
 
-    from .spatial import build_index
-    from .visibility import LAZY_INDEX_MIN_POINTS, VisibilityConfig, compute_visibility, frustum_cull
+
+def _check_cloud_shape(c: _Collector, path: Path, xyz: np.ndarray, stats: dict) -> bool:
+    uniq = np.unique(xyz, axis=0)
+    _duplicate_warning(c, path, len(xyz), len(uniq), stats)
+    rows = np.random.default_rng(0).choice(len(uniq), SAMPLE_POINTS, replace=False) if len(uniq) > SAMPLE_POINTS else slice(None)
+    _shape_warnings(c, path, len(xyz), len(uniq), uniq[rows])
+    return True
+
+
+def _check_store_shape(c: _Collector, path: Path, cloud, stats: dict) -> bool:
+    """:func:`_check_cloud_shape` of a tile store read one tile at a time (every tile checked as a
+    build's read checks it): equal points share a tile, so duplicates are counted per tile; the
+    shape comes from a per-tile sample."""
+    distinct = 0
+    for ti in range(len(cloud.store.tiles)):
+        distinct += len(np.unique(cloud.tile_points(ti), axis=0))
+    _duplicate_warning(c, path, len(cloud), distinct, stats)
+    _shape_warnings(c, path, len(cloud), distinct, cloud.overview(SAMPLE_POINTS)[1])
+    return True
+
+
+class _WholeCloud:
+    """The camera checks' questions answered on a cloud in memory."""
+
+    def __init__(self, xyz: np.ndarray):
+        from scipy.spatial import cKDTree
+
+        from .spatial import build_index
+        from .visibility import LAZY_INDEX_MIN_POINTS
+
+        self.xyz = xyz
+        self.lo, self.hi = xyz.min(axis=0), xyz.max(axis=0)
+        self.tree = cKDTree(xyz)
+        self.index = build_index(xyz) if len(xyz) >= LAZY_INDEX_MIN_POINTS else None
+        rng = np.random.default_rng(0)
+        self.sample = xyz[rng.choice(len(xyz), SAMPLE_POINTS, replace=False)] if len(xyz) > SAMPLE_POINTS else xyz
+
+    def near(self, centre: np.ndarray, r: float) -> int:
+        return int(self.tree.query_ball_point(centre, r, return_length=True))
+
+    def frustum(self, camera, pose, cfg) -> int:
+        from .visibility import frustum_cull
+
+        return len(frustum_cull(self.xyz, camera, pose, cfg.frustum_margin_px, cfg.near, cfg.far, index=self.index)[0])
+
+    def visible(self, camera, pose, cfg) -> int:
+        from .visibility import compute_visibility
+
+        return int(compute_visibility(self.xyz, camera, pose, cfg, index=self.index).visible.sum())
+
+
+class _StoreCloud:
+    """The same questions answered on a tile store (limloc.tiled.TiledCloud) by frustum and by
+    the tiles near a point, as a tiled build reads it."""
+
+    def __init__(self, cloud):
+        self.cloud = cloud
+        self.lo, self.hi = cloud.bounds()
+        self.sample = cloud.overview(SAMPLE_POINTS)[1]
+        self._part = None
+
+    def near(self, centre: np.ndarray, r: float) -> int:
+        lo, hi = self.cloud.tile_boxes()
+        gap = np.maximum(0, np.maximum(lo - centre, centre - hi))
+        n = 0
+        for ti in np.flatnonzero(np.linalg.norm(gap, axis=1) <= r).tolist():
+            n += int((np.linalg.norm(self.cloud.tile_points(ti) - centre, axis=1) <= r).sum())
+        return n
+
+    def frustum(self, camera, pose, cfg) -> int:
+        self._part = (pose, self.cloud.frustum(camera, pose, cfg))
+        return len(self._part[1].idx)
+
+    def visible(self, camera, pose, cfg) -> int:
+        from .visibility import visibility_of_frustum
+
+        part = self._part[1] if self._part is not None and self._part[0] is pose else self.cloud.frustum(camera, pose, cfg)
+        return int(visibility_of_frustum(part.frustum, cfg, keep_shelled=False).visible.sum())
+
+
+def _check_cameras(c: _Collector, cloud, entries: list[_Entry], visibility: bool, stats: dict) -> None:
+    """Camera centres, frustums and visible sets against the cloud (a :class:`_WholeCloud` or a
+    :class:`_StoreCloud`)."""
+    from .visibility import VisibilityConfig
 
     cfg = VisibilityConfig()
-    lo, hi = xyz.min(axis=0), xyz.max(axis=0)
+    lo, hi = cloud.lo, cloud.hi
     diag = float(np.linalg.norm(hi - lo))
-    tree = cKDTree(xyz)
-    index = build_index(xyz) if len(xyz) >= LAZY_INDEX_MIN_POINTS else None
-    rng = np.random.default_rng(0)
-    sample = xyz[rng.choice(len(xyz), SAMPLE_POINTS, replace=False)] if len(xyz) > SAMPLE_POINTS else xyz
     frustum, visible = [], []
     for e in entries:
         if e.camera is None or e.pose is None:
@@ -273,26 +347,25 @@ def _check_cameras(c: _Collector, cloud_path: Path, xyz: np.ndarray, entries: li
         if outside > FAR_OUTSIDE_DIAGONALS * max(diag, 1e-12):
             c.warn("camera", f"{where}: camera centre is {outside:.3g} m outside the cloud's bounding box "
                              f"(diagonal {diag:.3g} m)")
-        near = tree.query_ball_point(centre, AT_CENTRE_M, return_length=True)
+        near = cloud.near(centre, AT_CENTRE_M)
         if near:
             c.warn("camera", f"{where}: {int(near)} cloud points lie within {AT_CENTRE_M * 1000:g} mm of the camera centre")
-        idx, _ = frustum_cull(xyz, e.camera, e.pose, cfg.frustum_margin_px, cfg.near, cfg.far, index=index)
-        frustum.append(len(idx))
-        if len(idx) < MIN_FRUSTUM_POINTS:
-            front = float((e.pose.transform(sample)[:, 2] > cfg.near).mean())
+        n_frustum = cloud.frustum(e.camera, e.pose, cfg)
+        frustum.append(n_frustum)
+        if n_frustum < MIN_FRUSTUM_POINTS:
+            front = float((e.pose.transform(cloud.sample)[:, 2] > cfg.near).mean())
             if front < MIN_FRONT_FRACTION:
                 c.warn("frustum", f"{where}: the cloud is behind the camera ({100 * front:.2g} % of points in front;"
                                   " is the pose cam_from_world instead of world_from_cam?)")
             else:
-                c.warn("frustum", f"{where}: only {len(idx)} cloud points in the camera's frustum")
+                c.warn("frustum", f"{where}: only {n_frustum} cloud points in the camera's frustum")
             continue
         if visibility and e.split == "reference":
-            vis = compute_visibility(xyz, e.camera, e.pose, cfg, index=index)
-            n = int(vis.visible.sum())
+            n = cloud.visible(e.camera, e.pose, cfg)
             visible.append(n)
             if n < MIN_VISIBLE_POINTS:
                 c.warn("visible", f"{where}: only {n} cloud points visible after hidden point removal "
-                                  f"({len(idx)} in the frustum)")
+                                  f"({n_frustum} in the frustum)")
     stats["frustum_points"] = _summary(frustum)
     stats["visible_points"] = _summary(visible) if visibility else None
 
@@ -317,7 +390,14 @@ def validate_dataset(path: str | os.PathLike, visibility: bool = True, check_ima
         c.error("dataset", f"{root}: dataset directory not found")
         return c.finish(stats)
     cloud_path = c.run("cloud", str(root), find_cloud, root)
-    cloud = c.run("cloud", str(cloud_path), load_cloud, cloud_path) if cloud_path is not None else None
+    # A store past the build's threshold is checked as a tiled build reads it: tile by tile.
+    tiled = c.run("cloud", str(cloud_path), read_by_tiles, cloud_path) if cloud_path is not None else None
+    if tiled is None:  # no cloud, or a store whose index was refused
+        cloud = None
+    elif tiled:
+        cloud = TiledCloud(cloud_path)
+    else:
+        cloud = c.run("cloud", str(cloud_path), load_cloud, cloud_path)
     refs = _load_split(c, root, "reference", need_poses=True, check_images=check_images)
     if not refs and (root / "reference" / "intrinsics.json").is_file():
         c.error("dataset", f"{root / 'reference' / 'intrinsics.json'}: no reference images")
@@ -328,11 +408,17 @@ def validate_dataset(path: str | os.PathLike, visibility: bool = True, check_ima
                         f"(e.g. {no_gt[0]!r}); evaluate cannot score them")
     stats.update(reference_images=len(refs), query_images=len(queries), query_ground_truth=len(queries) - len(no_gt))
     if cloud is not None:
-        xyz = cloud.xyz
-        lo, hi = cloud.extent
-        stats.update(cloud_points=len(xyz), cloud_min=[float(x) for x in lo], cloud_max=[float(x) for x in hi])
-        c.run("cloud", str(cloud_path), _check_cloud_shape, c, cloud_path, xyz, stats)
-        c.run("camera", str(root), _check_cameras, c, cloud_path, xyz, refs + queries, visibility, stats)
+        lo, hi = cloud.bounds() if tiled else cloud.extent
+        stats.update(cloud_points=len(cloud), cloud_min=[float(x) for x in lo], cloud_max=[float(x) for x in hi],
+                     cloud_access="tiles" if tiled else "memory")
+        if tiled:  # a damaged tile is reported once, by the pass that reads every tile
+            read = c.run("cloud", str(cloud_path), _check_store_shape, c, cloud_path, cloud, stats) is not None
+        else:
+            read = c.run("cloud", str(cloud_path), _check_cloud_shape, c, cloud_path, cloud.xyz, stats) is not None
+        readers = c.run("camera", str(root), _StoreCloud if tiled else _WholeCloud, cloud if tiled else cloud.xyz) \
+            if read else None
+        if readers is not None:
+            c.run("camera", str(root), _check_cameras, c, readers, refs + queries, visibility, stats)
     stats["seconds"] = time.perf_counter() - t0
     return c.finish(stats)
 

@@ -115,8 +115,9 @@ def test_store_spacings_are_the_whole_clouds(tmp_path, shift):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["c.tiles", "sp.npy"]  # the d_k scratch is gone
 
 
-def test_tiled_workers_and_dask_give_the_tiled_map(tiled_demo, whole_map, tmp_path):
+def test_tiled_workers_and_dask_give_the_tiled_map(tiled_demo, whole_map, tmp_path, monkeypatch):
     distributed = pytest.importorskip("distributed")
+    monkeypatch.setattr("limloc.executors.AFFINITY_RUN", 2)  # three images: a run of two, then one
     ref, _ = whole_map
     ds = load_dataset(tiled_demo)
     stats = build_map(ds, tmp_path / "w2", CONFIG, progress=False, names=NAMES, workers=2, tiled=True)
@@ -126,8 +127,12 @@ def test_tiled_workers_and_dask_give_the_tiled_map(tiled_demo, whole_map, tmp_pa
                                   silence_logs=logging.ERROR) as cluster:
         stats = build_map(ds, tmp_path / "dask", CONFIG, progress=False, names=NAMES, executor="dask",
                           scheduler=cluster.scheduler_address, tiled=True)
+        workers = sorted(cluster.scheduler_info["workers"])
     assert stats["run"]["executor"] == "dask" and stats["cloud_access"] == "tiles"
     assert_same_map(ref, tmp_path / "dask")
+    # Neighbouring images went to one worker, in runs, and each worker read its own tiles.
+    assert stats["run"]["dask_workers"] == {workers[0]: NAMES[:2], workers[1]: NAMES[2:]}
+    assert stats["run"]["tile_reads"] >= 2
 
 
 def test_a_far_tiled_store_builds_the_map_of_its_whole_cloud(demo_dataset, tmp_path):
@@ -152,7 +157,7 @@ def test_build_map_chooses_the_access_by_store_size(tiled_demo, tmp_path, monkey
     assert main(args + ["--overwrite"]) == 0
     whole = json.loads((out / "stats.json").read_text())
     assert whole["cloud_access"] == "memory" and whole["totals"] == {**tiled["totals"], "seconds": whole["totals"]["seconds"]}
-    monkeypatch.setattr("limloc.build.TILED_MIN_POINTS", 1000)
+    monkeypatch.setattr("limloc.tiled.TILED_MIN_POINTS", 1000)
     assert main(args + ["--overwrite"]) == 0
     assert json.loads((out / "stats.json").read_text())["cloud_access"] == "tiles"
 
@@ -215,3 +220,97 @@ def test_a_damaged_tile_stops_a_tiled_build_naming_it(tiled_demo, tmp_path, dama
     assert not out.exists()
     assert main(["build-map", str(ds_dir), str(out), "--quiet", "--cloud-access", "tiles"]) == 2
     assert not out.exists()
+
+
+@pytest.mark.parametrize("damage", ["nan", "moved"])
+def test_the_overview_refuses_a_damaged_tile_naming_it(tiled_demo, tmp_path, damage):
+    ds_dir = tmp_path / "ds"
+    shutil.copytree(tiled_demo, ds_dir, symlinks=True)
+    store = open_store(ds_dir / "pointcloud.tiles")
+    t = max(store.tiles, key=lambda t: t.count)
+    f = ds_dir / "pointcloud.tiles" / f"{t.name}.xyz"
+    a = np.fromfile(f, "<f8").reshape(-1, 3)
+    a[:] = np.nan if damage == "nan" else t.hi + 0.001  # every point: any sample meets one
+    a.tofile(f)
+    with pytest.raises(LimlocError, match=f"{t.name}.xyz: points are not finite or lie outside"):
+        TiledCloud(ds_dir / "pointcloud.tiles").overview(1000)
+
+
+def test_info_reads_a_stores_index_only(tiled_demo, tmp_path, capsys):
+    """info's numbers of a store equal those of its whole read, without reading a tile: a tile
+    whose points moved out still gives them (validate and the commands reading points refuse it)."""
+    from limloc.dataset import summary
+
+    whole = load_dataset(tiled_demo)
+    expect = summary(whole)
+    assert whole._cloud == []  # summary did not read the cloud
+    cloud = whole.cloud
+    assert expect["cloud_points"] == len(cloud) and expect["cloud_colors"] == (cloud.rgb is not None)
+    assert expect["cloud_min"] == [round(float(x), 4) for x in cloud.xyz.min(axis=0)]
+    assert expect["cloud_max"] == [round(float(x), 4) for x in cloud.xyz.max(axis=0)]
+    ds_dir = tmp_path / "ds"
+    shutil.copytree(tiled_demo, ds_dir, symlinks=True)
+    t = open_store(ds_dir / "pointcloud.tiles").tiles[0]
+    f = ds_dir / "pointcloud.tiles" / f"{t.name}.xyz"
+    a = np.fromfile(f, "<f8").reshape(-1, 3)
+    a[0] += 5.0
+    a.tofile(f)
+    capsys.readouterr()
+    assert main(["info", str(ds_dir)]) == 0
+    assert f"cloud points     {len(cloud):,}" in capsys.readouterr().out
+    assert main(["validate", str(ds_dir), "--no-visibility"]) == 2
+
+
+def test_a_tiled_build_logs_to_rerun_from_its_tiles(tiled_demo, tmp_path):
+    """build-map --rerun on a store read by tiles: the cloud entity is the store's per-tile sample
+    (all of it at the demo's size), each reference's visible points are store rows read by tile."""
+    pytest.importorskip("rerun")
+    from test_rerun_log import n_instances, read_rrd
+
+    from limloc.rerun_log import RerunConfig
+
+    rrd = tmp_path / "build.rrd"
+    out = tmp_path / "map"
+    assert main(["build-map", str(tiled_demo), str(out), "--quiet", "--cloud-access", "tiles",
+                 "--max-keypoints", "300", "--rerun", str(rrd)]) == 0
+    data = read_rrd(rrd)
+    store = open_store(tiled_demo / "pointcloud.tiles")
+    assert n_instances(data["/world/cloud"]["Points3D:positions"]) == len(store)
+    cloud = load_dataset(tiled_demo).cloud
+    stats = json.loads((out / "stats.json").read_text())
+    ds = load_dataset(tiled_demo)
+    from scipy.spatial import cKDTree
+
+    for view in ds.references[:2]:
+        pts = np.array(data[f"/world/refs/{view.name}/visible"]["Points3D:positions"][0])
+        assert len(pts) == min(stats["images"][view.name]["visible_points"], RerunConfig().max_visible_points)
+        dist, _ = cKDTree(view.pose.transform(cloud.xyz).astype(np.float32)).query(pts)
+        assert dist.max() < 1e-4  # every logged point is a store point, in the camera's frame
+
+
+def test_validate_reads_a_large_store_tile_by_tile(tiled_demo, tmp_path, monkeypatch):
+    """Past the threshold validate checks a store as a tiled build reads it (each tile checked,
+    duplicates per tile, frustums and visible sets by frustum reads): the report is the one of
+    the whole read, and a damaged tile is an error naming its file."""
+    from limloc.validate import validate_dataset
+
+    ds_dir = tmp_path / "ds"
+    shutil.copytree(tiled_demo, ds_dir, ignore=shutil.ignore_patterns("pointcloud.*"), symlinks=True)
+    cloud = load_dataset(tiled_demo).cloud
+    dup = np.r_[np.arange(len(cloud.xyz)), np.arange(0, len(cloud.xyz), 97)]  # some points twice
+    write_chunks([("cloud", [(cloud.xyz[dup], cloud.rgb[dup])])], ds_dir / "pointcloud.tiles", 1.0)
+    whole = validate_dataset(ds_dir, check_images=False)
+    monkeypatch.setattr("limloc.tiled.TILED_MIN_POINTS", 1000)
+    tiled = validate_dataset(ds_dir, check_images=False)
+    assert whole.stats["cloud_access"] == "memory" and tiled.stats["cloud_access"] == "tiles"
+    keys = ("cloud_points", "cloud_min", "cloud_max", "duplicate_points", "frustum_points", "visible_points")
+    assert {k: tiled.stats[k] for k in keys} == {k: whole.stats[k] for k in keys}
+    assert tiled.stats["duplicate_points"] == len(dup) - len(cloud.xyz)
+    assert tiled.errors == whole.errors == [] and tiled.warnings == whole.warnings
+    t = open_store(ds_dir / "pointcloud.tiles").tiles[-1]
+    f = ds_dir / "pointcloud.tiles" / f"{t.name}.xyz"
+    a = np.fromfile(f, "<f8").reshape(-1, 3)
+    a[0] = np.nan
+    a.tofile(f)
+    bad = validate_dataset(ds_dir, check_images=False, visibility=False)
+    assert len(bad.errors) == 1 and f"{t.name}.xyz: points are NaN" in bad.errors[0]

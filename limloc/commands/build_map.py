@@ -10,7 +10,7 @@ from ..build import EXECUTORS, BuildConfig, build_map, check_run_options, checkp
 from ..dataset import load_dataset
 from ..features import EXTRACTORS, FeatureConfig, require_extractor
 from ..lift import LiftConfig
-from ..tiled import TILED_MIN_POINTS
+from ..tiled import CLOUD_ACCESS, TILED_MIN_POINTS
 from ..virtual_image import SPACING_MODES, VirtualImageConfig
 from ..visibility import MODES, VisibilityConfig
 from .reduce import add_rir_arguments, rir_config_from_args
@@ -118,7 +118,7 @@ def register(sub) -> None:
                    help="local processes, or a dask.distributed cluster (needs --scheduler; its workers "
                    "must see DATASET at the same path)")
     g.add_argument("--scheduler", metavar="ADDRESS", help="dask scheduler address, e.g. tcp://host:8786")
-    g.add_argument("--cloud-access", choices=("auto", "tiles", "memory"), default="auto",
+    g.add_argument("--cloud-access", choices=CLOUD_ACCESS, default="auto",
                    help="a tile store dataset: read per image only the tiles its frustum meets (tiles), or "
                    f"the whole store (memory); auto: tiles from {TILED_MIN_POINTS:,} points on, the same map "
                    "either way")
@@ -153,8 +153,7 @@ def run(args) -> int:
         dataset = load_dataset(args.dataset)
         on_result = None
         if log is not None:
-            cloud = dataset.cloud
-            log.log_cloud(cloud.xyz, cloud.rgb)
+            log.log_dataset_cloud(dataset, args.cloud_access)
             on_result = log.on_build_result
         names, rir_report = None, None
         if args.rir:

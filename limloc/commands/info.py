@@ -47,6 +47,6 @@ def format_summary(s: dict) -> str:
 
 
 def run(args) -> int:
-    s = summary(load_dataset(args.dataset, load_points=True))
+    s = summary(load_dataset(args.dataset))
     print(json.dumps(s, indent=1) if args.json else format_summary(s))
     return 0
