@@ -266,7 +266,7 @@ class Viewer:
                  max_points: int = DEFAULT_CLOUD_POINTS, cache_dir=None, build_map: bool | None = None,
                  prepare: bool = True, preview_points: int | None = None,
                  max_frustum_points: int = DEFAULT_FRUSTUM_POINTS, max_thumbnails: int = DEFAULT_MAX_THUMBNAILS,
-                 per_client: bool = True, qa_dir=None):
+                 per_client: bool = True, qa_dir=None, cloud_access: str = "auto"):
         """prepare: at start, draw thumbnails and prepare the map for localization (build_map: None =
         for the demo scene only), on a worker thread. RIR metrics are computed when asked for."""
         dataset_path = Path(dataset_path) if dataset_path is not None else DEMO_SCENE
@@ -274,7 +274,7 @@ class Viewer:
         if max_thumbnails < 0:
             raise LimlocError(f"--max-thumbnails must be 0 or more, got {max_thumbnails}")
         self.model = ViewerModel(dataset_path, map_dir, max_points, cache_dir, max_frustum_points=max_frustum_points,
-                                 qa_dir=qa_dir, **extra)
+                                 qa_dir=qa_dir, cloud_access=cloud_access, **extra)
         self.max_thumbnails = int(max_thumbnails)
         self.prepare = prepare
         lo, hi = self.model.extent
@@ -771,13 +771,14 @@ class Session:
         up = -np.mean([v.pose.R[1] for v in refs], axis=0)  # image "up" of the references
         scene.set_up_direction(up / np.linalg.norm(up))
         idx = m.display_idx
-        colors = m.rgb[idx] if m.rgb is not None else draw.height_colors(m.xyz[idx])
-        self._cloud = scene.add_point_cloud("/world/cloud", m.xyz[idx].astype(np.float32), colors,
+        colors = m.display_rgb if m.display_rgb is not None else draw.height_colors(m.display_xyz)
+        self._cloud = scene.add_point_cloud("/world/cloud", m.display_xyz.astype(np.float32), colors,
                                             point_size=self.point_size, precision="float32")
         scene.add_line_segments("/world/extent", draw.bbox_segments(lo, hi), (120, 120, 120), thickness=1.5,
                                 thickness_units="screen")
         self.gui.scene_info.content = (
-            f"- cloud: **{len(m.xyz):,}** points (showing {len(idx):,})\n"
+            f"- cloud: **{len(m.xyz):,}** points (showing {len(idx):,}"
+            f"{f', a per-tile sample of {len(m.xyz.store.tiles)} tiles read by frustum' if m.tiled else ''})\n"
             f"- extent: {' × '.join(f'{x:.2f}' for x in hi - lo)} m\n"
             f"- references: {len(m.refs)}, queries: {len(m.queries)}\n"
             f"- frustum thumbnails: {'on' if self.thumbnails else 'off'} "
@@ -815,7 +816,7 @@ class Session:
         rows, vis = self._frustum_sample(visibility)
         centre = v.pose.center
         # Positions relative to the camera keep float16 precise.
-        pts = (self.model.xyz[visibility.frustum_idx[rows]] - centre).astype(np.float16)
+        pts = (self.model.points(visibility.frustum_idx[rows]) - centre).astype(np.float16)
         size = self.point_size * 1.2  # a little larger than the cloud, drawn over it
         self._visible = scene.add_point_cloud("/visibility/visible", pts[vis], draw.VISIBLE, point_size=size,
                                               position=centre, precision="float16")
@@ -940,7 +941,7 @@ class Session:
         if fr is not None:
             near = np.flatnonzero(np.hypot(fr.u - info.uv[0], fr.v - info.uv[1]) <= draw.RAY_NEAR_PX)
             vis = rv.stages.visibility.visible[near]
-            pts = self.model.xyz[fr.idx[near]]
+            pts = self.model.points(fr.idx[near])
             for path, sel, color in (("/lift/near_visible", vis, draw.VISIBLE), ("/lift/near_removed", ~vis, draw.HIDDEN)):
                 if sel.any():
                     add(scene.add_point_cloud(path, pts[sel].astype(np.float32), color,

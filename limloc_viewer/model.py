@@ -18,6 +18,7 @@ from __future__ import annotations
 import hashlib
 import logging
 import os
+import tempfile
 import threading
 import time
 from collections import OrderedDict
@@ -36,8 +37,9 @@ from limloc.features import Features, extract_features
 from limloc.geometry import local_origin, pose_in_local, pose_in_world
 from limloc.lift import REASONS
 from limloc.reduction import PairMetrics, RIRConfig, Selection, compute_pair_metrics, select
-from limloc.stages import (BuildConfig, ReferenceStages, image_counters, resolve_config, resolve_spacing,
+from limloc.stages import (BuildConfig, ReferenceStages, cloud_points, image_counters, resolve_config, resolve_spacing,
                            run_reference)
+from limloc.tiled import TiledCloud, read_by_tiles, resolve_tiled
 from limloc.virtual_image import pixel_of
 from limloc.visibility import MODES
 
@@ -257,7 +259,10 @@ def reference_table_md(images: dict, order: list[str], rows: int = 12) -> str:
     lines = ["| reference | lift % | visible | prec. % | recall % | lift err cm | edge risk % |",
              "|---|---|---|---|---|---|---|"]
     for n in order[:rows]:
-        e = images[n]
+        e = images.get(n)
+        if e is None:  # a reference the map was built without (RIR, a subset)
+            lines.append(f"| {n} | not in the map | | | | | |")
+            continue
         err = counter_value(e, ("lift_error_m", "median"))
         lines.append(f"| {n} | {pct(e.get('lift_ratio'))} | {e.get('visible_points', 0):,} | "
                      f"{pct(counter_value(e, ('visibility', 'precision')))} | "
@@ -289,25 +294,38 @@ class ViewerModel:
     def __init__(self, dataset_path: str | os.PathLike, map_dir: str | os.PathLike | None = None,
                  max_points: int = DEFAULT_CLOUD_POINTS, cache_dir: str | os.PathLike | None = None,
                  preview_points: int = PREVIEW_POINTS, max_frustum_points: int = DEFAULT_FRUSTUM_POINTS,
-                 qa_dir: str | os.PathLike | None = None):
+                 qa_dir: str | os.PathLike | None = None, cloud_access: str = "auto"):
         if max_points < 1:
             raise LimlocError(f"--max-points must be positive, got {max_points}")
         if max_frustum_points < 1:
             raise LimlocError(f"--max-frustum-points must be positive, got {max_frustum_points}")
         self.max_frustum_points = int(max_frustum_points)
-        self.dataset = load_dataset(dataset_path, load_points=True)
+        self.dataset = load_dataset(dataset_path)
         self.cache_dir = Path(cache_dir) if cache_dir is not None else default_cache_dir()
         self.max_points = int(max_points)
         self.preview_points = int(preview_points)
-        cloud = self.dataset.cloud
+        # A tile store past the build's threshold is read as the build reads it: by frustum, one
+        # reference at a time; the scene draws a per-tile sample of it (TiledCloud.overview).
+        self.tiled = read_by_tiles(self.dataset.cloud_path, cloud_access)
         # The viewer works where the build ran its stages: relative to the cloud's local origin
         # (zero near the frame's origin). Far from it (a projected or ECEF frame) the stages
         # stay as built and the drawing's float32 keeps millimetres.
-        self.origin = local_origin(cloud.xyz)
-        far = bool(self.origin.any())
-        self.xyz = cloud.xyz - self.origin if far else cloud.xyz
-        self.rgb = cloud.rgb
-        self.display_idx = display_indices(len(self.xyz), self.max_points)
+        if self.tiled:
+            self._store = store = TiledCloud(self.dataset.cloud_path)  # the build resolves spacing on it
+            self.origin = store.local_origin()
+            # xyz: what the stages take (the store in the run frame; its spacing is set per config).
+            self.xyz = store.with_run_frame(self.origin, None)
+            self.display_idx, shown, self.display_rgb = store.overview(self.max_points)
+            self.display_xyz = shown - self.origin
+            self._scratch = tempfile.TemporaryDirectory(prefix="limloc-viewer-")  # per-point spacing files
+        else:
+            cloud = self.dataset.cloud
+            self.origin = local_origin(cloud.xyz)
+            far = bool(self.origin.any())
+            self.xyz = cloud.xyz - self.origin if far else cloud.xyz
+            self.display_idx = display_indices(len(self.xyz), self.max_points)
+            self.display_xyz = self.xyz[self.display_idx]
+            self.display_rgb = None if cloud.rgb is None else cloud.rgb[self.display_idx]
         self.refs = {v.name: self._local_view(v) for v in self.dataset.references}
         self.queries = {v.name: self._local_view(v) for v in self.dataset.queries}
         self.map_dir = Path(map_dir) if map_dir is not None else None
@@ -318,9 +336,13 @@ class ViewerModel:
             self._open_map(self.map_dir)
             self.config = self.map_config
         else:
-            config, spacing, _ = resolve_config(BuildConfig(), self.xyz)
+            if self.tiled:
+                config = replace(BuildConfig(), virtual_image=replace(
+                    BuildConfig().virtual_image, spacing=self._store.estimate_spacing()))
+            else:
+                config, spacing, _ = resolve_config(BuildConfig(), self.xyz)
+                self._spacings[(config.virtual_image.spacing, config.virtual_image.spacing_mode)] = spacing
             self.map_config = self.config = config
-            self._spacings[(self.config.virtual_image.spacing, self.config.virtual_image.spacing_mode)] = spacing
         # The map's QA as limloc qa wrote it (qa.json and its residual arrows), read once.
         self.qa: dict | None = None
         self.qa_arrows: dict[str, tuple] = {}
@@ -365,8 +387,14 @@ class ViewerModel:
 
     @property
     def extent(self) -> tuple[np.ndarray, np.ndarray]:
-        lo, hi = self.dataset.cloud.extent
+        lo, hi = self.xyz.bounds() if self.tiled else self.dataset.cloud.extent
         return lo - self.origin, hi - self.origin
+
+    def points(self, idx: np.ndarray) -> np.ndarray:
+        """(K, 3) float64 viewer-frame points of cloud indices ``idx`` (store rows of a tiled cloud)."""
+        if self.tiled:
+            return cloud_points(self.xyz, idx) - self.origin
+        return np.asarray(self.xyz[np.asarray(idx, np.int64)], np.float64)
 
     @property
     def in_map(self) -> set[str]:
@@ -423,7 +451,13 @@ class ViewerModel:
         vi = config.virtual_image
         key = (vi.spacing, vi.spacing_mode)
         if key not in self._spacings:
-            self._spacings[key] = resolve_spacing(self.xyz, vi)
+            if self.tiled:  # the store in the run frame carrying this spacing, as a tiled build's
+                scratch = Path(self._scratch.name) / str(len(self._spacings))
+                scratch.mkdir()
+                _, spacing, _ = resolve_tiled(self._store, config, scratch)
+                self._spacings[key] = self.xyz.with_run_frame(self.origin, spacing)
+            else:
+                self._spacings[key] = resolve_spacing(self.xyz, vi)
         return self._spacings[key]
 
     def _compute_stages(self, name: str, config: BuildConfig, preview: bool, key: tuple) -> ReferenceStages:
@@ -436,6 +470,13 @@ class ViewerModel:
             candidates = idx[display_indices(len(idx), self.preview_points, seed=2)]
         spacing = self.spacing(config)
         run_config = config
+        if self.tiled:  # read by frustum like the build: its own spacing, no reuse, no preview
+            st = run_reference(v, spacing, config, with_ground_truth=True, features=self.features(v, config),
+                               depth=self.depth(v) if v.depth_path is not None else None)
+            self._latest[name] = st
+            if config == self.map_config:
+                self._built[name] = st
+            return self._stages.put(key, st)
         if preview:
             # A preview is approximate anyway: a sample is sparser than the cloud's spacing, so its
             # splats would not close the holes, and the refinement's fits wait for the exact result.
@@ -451,8 +492,9 @@ class ViewerModel:
         return self._stages.put(key, st)
 
     def needs_preview(self, name: str, config: BuildConfig) -> bool:
-        """True when the exact result is not cached and the frustum is larger than the preview sample."""
-        if config == self.map_config or self.has_stages(name, config):
+        """True when the exact result is not cached and the frustum is larger than the preview sample
+        (never for a tiled cloud: its stages run on the frustum read, as the build's)."""
+        if self.tiled or config == self.map_config or self.has_stages(name, config):
             return False
         latest = self._latest.get(name)
         if latest is not None and latest.config.visibility == config.visibility:
@@ -504,7 +546,7 @@ class ViewerModel:
         cloud_pt = point = depth = pixel = None
         observers: tuple[str, ...] = ()
         if pidx >= 0:
-            cloud_pt = self.xyz[pidx].astype(np.float64)
+            cloud_pt = self.points([pidx])[0]
             point = st.refinement.xyz[index].astype(np.float64)
             if rv.as_built:
                 mp = self.map_point(rv.name, index)

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import logging
 
+from ..tiled import CLOUD_ACCESS, TILED_MIN_POINTS
+
 
 def register(sub) -> None:
     p = sub.add_parser("view", help="serve the web viewer on a dataset (default: the embedded demo scene)")
@@ -26,6 +28,10 @@ def register(sub) -> None:
     p.add_argument("--qa", dest="qa_dir", default=None,
                    help="limloc qa output of the map (with --map): frustums coloured by each reference's score, "
                         "the worst references listed, the selected one's residual arrows on its photo")
+    p.add_argument("--cloud-access", choices=CLOUD_ACCESS, default="auto",
+                   help="a tile store dataset: read by frustum per reference as build-map does (tiles), or whole "
+                        f"(memory); auto: tiles from {TILED_MIN_POINTS:,} points on. Read by tiles, the scene draws "
+                        "a per-tile sample of the store")
     p.add_argument("--cache-dir", default=None, help="where built maps are cached (default ~/.cache/limloc/viewer)")
     p.set_defaults(func=run)
 
@@ -43,7 +49,7 @@ def run(args) -> int:
     app = serve_viewer(args.dataset, map_dir=args.map_dir, host=args.host, port=args.port, block=False,
                        max_points=args.max_points, max_frustum_points=args.max_frustum_points,
                        max_thumbnails=args.max_thumbnails, qa_dir=args.qa_dir,
-                       cache_dir=args.cache_dir)
+                       cache_dir=args.cache_dir, cloud_access=args.cloud_access)
     print(f"viewer: open {app.url} (Ctrl-C to stop)", flush=True)
     try:
         import threading
