@@ -2,6 +2,7 @@
 
     python benchmarks/tiled_build.py [--blocks 2,4,6] [--spacing 0.05] [--camera-blocks 2] \
         [--references 40] [--far 60] [--memory-up-to 120000000] [--spacing-mode cloud] \
+        [--city DATASET ...] [--trees PATH,PATH] \
         [--json benchmarks/results/tiled_build.json] [--md benchmarks/results/tiled_build.md]
 
 Generated cities (limloc.synthetic_city) of n x n blocks at one cloud spacing, the cameras driving
@@ -11,7 +12,9 @@ far end: 1.3M frustum points in a 12M-point city, 12.6M in a 47M one). Each city
 built in a fresh process from its tile store read by frustum (limloc.tiled), and, up to a size,
 from the store read whole, on the same references: per-image median seconds with features
 excluded (reported apart), the cloud's preparation before the first image, peak RSS of the
-process, frustum points, and whether the two maps agree.
+process (and the peaks of its anonymous and file-backed parts: mapped files count in RSS), frustum
+points, and whether the two maps agree. --city reuses generated datasets (limloc.synthetic_city)
+instead of generating; --trees builds with other checkouts of limloc too (before/after a change).
 """
 
 from __future__ import annotations
@@ -35,7 +38,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from report import write_report  # noqa: E402
 
 CHILD = r"""
-import json, resource, sys, time
+import json, resource, sys, threading, time
 from limloc.build import BuildConfig, build_map
 from limloc.dataset import load_dataset
 from limloc.features import FeatureConfig
@@ -43,6 +46,18 @@ from limloc.virtual_image import VirtualImageConfig
 from limloc.visibility import VisibilityConfig
 ds_dir, out, names, mode, tiled = sys.argv[1], sys.argv[2], json.loads(sys.argv[3]), sys.argv[4], sys.argv[5] == "1"
 far = float(sys.argv[6]) if sys.argv[6] != "none" else None
+peak = {"RssAnon": 0, "RssFile": 0}
+
+def sample():  # /proc/self/status every 0.1 s: which part of the resident set peaks
+    while True:
+        with open("/proc/self/status") as f:
+            for line in f:
+                key = line.split(":")[0]
+                if key in peak:
+                    peak[key] = max(peak[key], int(line.split()[1]))
+        time.sleep(0.1)
+
+threading.Thread(target=sample, daemon=True).start()
 ds = load_dataset(ds_dir)
 cfg = BuildConfig(visibility=VisibilityConfig(far=far), virtual_image=VirtualImageConfig(spacing_mode=mode),
                   features=FeatureConfig(max_keypoints=2048))
@@ -50,12 +65,13 @@ t0 = time.perf_counter()
 stats = build_map(ds, out, cfg, progress=False, names=names, tiled=tiled)
 stats["wall_s"] = time.perf_counter() - t0
 stats["peak_rss_gb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024**2
+stats["peak_anon_gb"], stats["peak_file_gb"] = peak["RssAnon"] / 1024**2, peak["RssFile"] / 1024**2
 print(json.dumps(stats))
 """
 
 
-def run(ds: Path, out: Path, names, mode: str, tiled: bool, far: float | None) -> dict:
-    env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])}
+def run(ds: Path, out: Path, names, mode: str, tiled: bool, far: float | None, tree: Path) -> dict:
+    env = {**os.environ, "PYTHONPATH": str(tree)}
     p = subprocess.run([sys.executable, "-c", CHILD, str(ds), str(out), json.dumps(names), mode, "1" if tiled else "0",
                         "none" if far is None else str(far)], capture_output=True, text=True, env=env)
     if p.returncode:
@@ -73,23 +89,43 @@ def summary(stats: dict) -> dict:
         "cloud_s": stats["timings"].get("cloud"),
         "wall_s": stats["wall_s"],
         "peak_rss_gb": stats["peak_rss_gb"],
+        "peak_anon_gb": stats["peak_anon_gb"],
+        "peak_file_gb": stats["peak_file_gb"],
         "points3D": stats["totals"]["points3D"],
         "lifted": stats["totals"]["lifted"],
     }
 
 
 def markdown(rows) -> str:
-    lines = ["| points | tiles | access | per image (no features) | features | cloud preparation | "
-             "build wall | peak RSS | frustum points (median) | points3D |", "|---|---|---|---|---|---|---|---|---|---|"]
+    lines = ["| points | tiles | tree | access | per image (no features) | features | cloud preparation | "
+             "build wall | peak RSS | peak anon / file | frustum points (median) | points3D |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         for key in ("tiles", "memory"):
             if key not in r:
                 continue
             s = r[key]
-            lines.append(f"| {r['points']:,} | {r.get('tile_count', '')} | {key} | {s['per_image_s']:.3f} s | "
-                         f"{s['features_s']:.3f} s | {s['cloud_s']:.1f} s | {s['wall_s']:.1f} s | "
-                         f"{s['peak_rss_gb']:.2f} GB | {s['frustum_points']:,} | {s['points3D']:,} |")
+            parts = (f"{s['peak_anon_gb']:.2f} / {s['peak_file_gb']:.2f} GB" if "peak_anon_gb" in s else "")
+            lines.append(f"| {r['points']:,} | {r.get('tile_count', '')} | {r.get('tree', '')} | {key} | "
+                         f"{s['per_image_s']:.3f} s | {s['features_s']:.3f} s | {s['cloud_s']:.1f} s | "
+                         f"{s['wall_s']:.1f} s | {s['peak_rss_gb']:.2f} GB | {parts} | {s['frustum_points']:,} | "
+                         f"{s['points3D']:,} |")
     return "\n".join(lines) + "\n"
+
+
+def cpu_model() -> str:
+    try:
+        return next(line.split(":", 1)[1].strip() for line in open("/proc/cpuinfo") if line.startswith("model name"))
+    except (OSError, StopIteration):
+        return platform.processor()
+
+
+def describe(tree: Path) -> str:
+    """The checkout's commit, marked when its tracked files differ from it."""
+    git = ["git", "-C", str(tree)]
+    head = subprocess.run(git + ["rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip()
+    dirty = subprocess.run(git + ["diff", "--quiet", "HEAD"]).returncode != 0
+    return (head or str(tree)) + (" + changes" if dirty else "")
 
 
 def main(argv=None) -> int:
@@ -102,38 +138,49 @@ def main(argv=None) -> int:
     p.add_argument("--spacing-mode", default="cloud", choices=("cloud", "local"))
     p.add_argument("--far", type=float, default=60.0, help="frustum depth in metres (0: unbounded)")
     p.add_argument("--scratch", default=None, help="where the generated datasets go (default: a temporary folder)")
+    p.add_argument("--city", nargs="*", default=None, help="generated city datasets to build instead of --blocks")
+    p.add_argument("--trees", default=str(Path(__file__).resolve().parents[1]),
+                   help="comma-separated limloc checkouts to build with (default: this one)")
     p.add_argument("--json", default="benchmarks/results/tiled_build.json")
     p.add_argument("--md", default="benchmarks/results/tiled_build.md")
     args = p.parse_args(argv)
     args.far = args.far or None
     from limloc.synthetic_city import write_city_dataset
 
+    trees = [Path(t).resolve() for t in args.trees.split(",")]
     rows = []
     with tempfile.TemporaryDirectory(dir=args.scratch) as tmp:
         tmp = Path(tmp)
-        for n in [int(x) for x in args.blocks.split(",")]:
+        cities = [Path(c) for c in args.city] if args.city else [int(x) for x in args.blocks.split(",")]
+        for n in cities:
             t0 = time.perf_counter()
-            ds = write_city_dataset(tmp / f"city{n}", None, (n, n), spacing=args.spacing,
-                                    camera_blocks=(args.camera_blocks,) * 2, max_references=args.references,
-                                    colors=False)
-            gen = time.perf_counter() - t0
+            if isinstance(n, Path):
+                ds, gen = n, None
+            else:
+                ds = write_city_dataset(tmp / f"city{n}", None, (n, n), spacing=args.spacing,
+                                        camera_blocks=(args.camera_blocks,) * 2, max_references=args.references,
+                                        colors=False)
+                gen = round(time.perf_counter() - t0, 1)
             index = json.loads((ds / "pointcloud.tiles" / "index.json").read_text())
-            names = sorted(p.name for p in (ds / "reference" / "images").iterdir())
-            row = {"blocks": n, "points": index["points"], "tile_count": len(index["tiles"]), "references": len(names),
-                   "generate_and_write_s": round(gen, 1)}
-            for key, tiled in (("tiles", True), ("memory", False)):
-                if not tiled and index["points"] > args.memory_up_to:
-                    continue
-                row[key] = summary(run(ds, tmp / f"map-{n}-{key}", names, args.spacing_mode, tiled, args.far))
-            if "memory" in row:
-                row["same_map"] = all(row["tiles"][k] == row["memory"][k] for k in ("points3D", "lifted"))
-            rows.append(row)
-            print(json.dumps(row), flush=True)
-            shutil.rmtree(ds)
-            for m in tmp.glob("map-*"):
-                shutil.rmtree(m)
+            names = sorted(p.name for p in (ds / "reference" / "images").iterdir())[:args.references]
+            for tree in trees:
+                row = {"city": str(n), "points": index["points"], "tile_count": len(index["tiles"]),
+                       "references": len(names), "generate_and_write_s": gen, "tree": describe(tree)}
+                for key, tiled in (("tiles", True), ("memory", False)):
+                    if not tiled and index["points"] > args.memory_up_to:
+                        continue
+                    row[key] = summary(run(ds, tmp / f"map-{n.name if isinstance(n, Path) else n}-{key}", names,
+                                           args.spacing_mode, tiled, args.far, tree))
+                if "memory" in row:
+                    row["same_map"] = all(row["tiles"][k] == row["memory"][k] for k in ("points3D", "lifted"))
+                rows.append(row)
+                print(json.dumps(row), flush=True)
+                for m in tmp.glob("map-*"):
+                    shutil.rmtree(m)
+            if not isinstance(n, Path):
+                shutil.rmtree(ds)
     table = markdown(rows)
-    write_report(args.json, args.md, {"machine": platform.node(), "spacing_m": args.spacing,
+    write_report(args.json, args.md, {"machine": platform.node(), "cpu": cpu_model(), "spacing_m": args.spacing,
                                       "camera_blocks": args.camera_blocks, "spacing_mode": args.spacing_mode, "far_m": args.far,
                                       "rows": rows}, table)
     return 0
