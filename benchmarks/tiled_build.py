@@ -73,7 +73,8 @@ print(json.dumps(stats))
 def run(ds: Path, out: Path, names, mode: str, tiled: bool, far: float | None, tree: Path) -> dict:
     env = {**os.environ, "PYTHONPATH": str(tree)}
     p = subprocess.run([sys.executable, "-c", CHILD, str(ds), str(out), json.dumps(names), mode, "1" if tiled else "0",
-                        "none" if far is None else str(far)], capture_output=True, text=True, env=env)
+                        "none" if far is None else str(far)], capture_output=True, text=True, env=env,
+                       cwd=tree)  # `python -c` puts the working directory first on sys.path
     if p.returncode:
         raise SystemExit(p.stderr)
     return json.loads(p.stdout.strip().splitlines()[-1])

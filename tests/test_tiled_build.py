@@ -18,7 +18,7 @@ from limloc.dataset import load_dataset
 from limloc.errors import LimlocError
 from limloc.geometry import local_origin
 from limloc.synthetic import write_shifted_dataset
-from limloc.tiled import TiledCloud
+from limloc.tiled import TiledCloud, median_by_blocks
 from limloc.tiles import open_store, write_chunks
 from limloc.virtual_image import estimate_spacing, local_spacing
 from limloc.visibility import VisibilityConfig, frustum_cull
@@ -82,6 +82,22 @@ def test_a_frustum_reads_only_the_tiles_it_meets(tiled_demo):
             t.count for t in store.tiles)
     assert max(fractions) < 1.0 and np.median(fractions) < 0.8, fractions
     assert cloud.reads > len(cloud._cache)  # tiles were evicted and read again
+
+
+@pytest.mark.parametrize("kind", ["uniform", "ties", "signed", "constant"])
+def test_the_median_by_blocks_is_numpys(tmp_path, kind):
+    """The per-point spacing pass takes the median of every point's d_k without holding them:
+    the same float as np.median, for odd and even counts, ties, infinities and any blocks."""
+    rng = np.random.default_rng(["uniform", "ties", "signed", "constant"].index(kind))
+    for n in (1, 2, 7, 1000, 4097):
+        a = {"uniform": lambda: rng.random(n),
+             "ties": lambda: rng.choice([0.0, 0.05, 0.05, 0.1, np.inf], n),
+             "signed": lambda: rng.standard_normal(n) * 1e3,
+             "constant": lambda: np.full(n, 0.0499)}[kind]().astype(np.float32)
+        np.save(tmp_path / "a.npy", a)
+        edges = [0, *np.sort(rng.integers(0, n + 1, 3)).tolist(), n]
+        blocks = [slice(x, y) for x, y in zip(edges[:-1], edges[1:])]
+        assert median_by_blocks(tmp_path / "a.npy", blocks) == float(np.median(a))
 
 
 def _uneven_cloud(n_dense=20000, n_sparse=600, seed=3) -> np.ndarray:
@@ -202,18 +218,30 @@ def test_a_far_plane_bounds_what_a_frustum_reads(tiled_demo, tmp_path):
     assert stats["images"][NAMES[0]]["frustum_points"] == len(near.idx)
 
 
+def _damage_tile(store_dir: Path, tile, rows, value) -> None:
+    """Overwrite rows of a tile's .xyz file in place (a tile damaged after the index was written)."""
+    f = store_dir / f"{tile.name}.xyz"
+    a = np.fromfile(f, "<f8").reshape(-1, 3)
+    a[rows] = value
+    a.tofile(f)
+
+
+def _damaged_copy(tiled_demo: Path, tmp_path: Path, damage: str, every: bool):
+    """A copy of the tiled demo whose largest tile has one point (or every point) not finite
+    ("nan") or past the bounds its index records ("moved"). Returns (dataset dir, the tile)."""
+    ds_dir = tmp_path / "ds"
+    shutil.copytree(tiled_demo, ds_dir, symlinks=True)
+    t = max(open_store(ds_dir / "pointcloud.tiles").tiles, key=lambda t: t.count)
+    _damage_tile(ds_dir / "pointcloud.tiles", t, slice(None) if every else t.count // 2,
+                 np.nan if damage == "nan" else t.hi + 0.001)
+    return ds_dir, t
+
+
 @pytest.mark.parametrize("damage", ["nan", "moved"])
 def test_a_damaged_tile_stops_a_tiled_build_naming_it(tiled_demo, tmp_path, damage):
     """A tile whose points are not finite or left their tile is refused by the frustum reads as
     by the whole-store read: one line naming the file, no map."""
-    ds_dir = tmp_path / "ds"
-    shutil.copytree(tiled_demo, ds_dir, symlinks=True)
-    store = open_store(ds_dir / "pointcloud.tiles")
-    t = max(store.tiles, key=lambda t: t.count)
-    f = ds_dir / "pointcloud.tiles" / f"{t.name}.xyz"
-    a = np.fromfile(f, "<f8").reshape(-1, 3)
-    a[len(a) // 2] = np.nan if damage == "nan" else t.hi + 0.001  # past the bounds its index records
-    a.tofile(f)
+    ds_dir, t = _damaged_copy(tiled_demo, tmp_path, damage, every=False)
     out = tmp_path / "map"
     with pytest.raises(LimlocError, match=f"{t.name}.xyz: points"):
         build_map(load_dataset(ds_dir), out, CONFIG, progress=False, tiled=True)
@@ -224,14 +252,7 @@ def test_a_damaged_tile_stops_a_tiled_build_naming_it(tiled_demo, tmp_path, dama
 
 @pytest.mark.parametrize("damage", ["nan", "moved"])
 def test_the_overview_refuses_a_damaged_tile_naming_it(tiled_demo, tmp_path, damage):
-    ds_dir = tmp_path / "ds"
-    shutil.copytree(tiled_demo, ds_dir, symlinks=True)
-    store = open_store(ds_dir / "pointcloud.tiles")
-    t = max(store.tiles, key=lambda t: t.count)
-    f = ds_dir / "pointcloud.tiles" / f"{t.name}.xyz"
-    a = np.fromfile(f, "<f8").reshape(-1, 3)
-    a[:] = np.nan if damage == "nan" else t.hi + 0.001  # every point: any sample meets one
-    a.tofile(f)
+    ds_dir, t = _damaged_copy(tiled_demo, tmp_path, damage, every=True)  # any sample meets one
     with pytest.raises(LimlocError, match=f"{t.name}.xyz: points are not finite or lie outside"):
         TiledCloud(ds_dir / "pointcloud.tiles").overview(1000)
 
@@ -251,10 +272,7 @@ def test_info_reads_a_stores_index_only(tiled_demo, tmp_path, capsys):
     ds_dir = tmp_path / "ds"
     shutil.copytree(tiled_demo, ds_dir, symlinks=True)
     t = open_store(ds_dir / "pointcloud.tiles").tiles[0]
-    f = ds_dir / "pointcloud.tiles" / f"{t.name}.xyz"
-    a = np.fromfile(f, "<f8").reshape(-1, 3)
-    a[0] += 5.0
-    a.tofile(f)
+    _damage_tile(ds_dir / "pointcloud.tiles", t, 0, np.asarray(t.hi) + 5.0)  # moved out of its tile
     capsys.readouterr()
     assert main(["info", str(ds_dir)]) == 0
     assert f"cloud points     {len(cloud):,}" in capsys.readouterr().out
@@ -308,9 +326,6 @@ def test_validate_reads_a_large_store_tile_by_tile(tiled_demo, tmp_path, monkeyp
     assert tiled.stats["duplicate_points"] == len(dup) - len(cloud.xyz)
     assert tiled.errors == whole.errors == [] and tiled.warnings == whole.warnings
     t = open_store(ds_dir / "pointcloud.tiles").tiles[-1]
-    f = ds_dir / "pointcloud.tiles" / f"{t.name}.xyz"
-    a = np.fromfile(f, "<f8").reshape(-1, 3)
-    a[0] = np.nan
-    a.tofile(f)
+    _damage_tile(ds_dir / "pointcloud.tiles", t, 0, np.nan)
     bad = validate_dataset(ds_dir, check_images=False, visibility=False)
     assert len(bad.errors) == 1 and f"{t.name}.xyz: points are NaN" in bad.errors[0]
