@@ -47,14 +47,20 @@ from limloc.visibility import VisibilityConfig
 ds_dir, out, names, mode, tiled = sys.argv[1], sys.argv[2], json.loads(sys.argv[3]), sys.argv[4], sys.argv[5] == "1"
 far = float(sys.argv[6]) if sys.argv[6] != "none" else None
 peak = {"RssAnon": 0, "RssFile": 0}
+steps = []  # (seconds since start, GB): where the kernel's high-water mark grew by 0.25 GB or more
+t_start = time.perf_counter()
 
-def sample():  # /proc/self/status every 0.1 s: which part of the resident set peaks
+def sample():  # /proc/self/status every 0.1 s: which part of the resident set peaks, and when
     while True:
         with open("/proc/self/status") as f:
             for line in f:
                 key = line.split(":")[0]
                 if key in peak:
                     peak[key] = max(peak[key], int(line.split()[1]))
+                elif key == "VmHWM":
+                    hwm = int(line.split()[1]) / 1024**2
+                    if not steps or hwm >= steps[-1][1] + 0.25:
+                        steps.append((round(time.perf_counter() - t_start, 1), round(hwm, 2)))
         time.sleep(0.1)
 
 threading.Thread(target=sample, daemon=True).start()
@@ -66,6 +72,7 @@ stats = build_map(ds, out, cfg, progress=False, names=names, tiled=tiled)
 stats["wall_s"] = time.perf_counter() - t0
 stats["peak_rss_gb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024**2
 stats["peak_anon_gb"], stats["peak_file_gb"] = peak["RssAnon"] / 1024**2, peak["RssFile"] / 1024**2
+stats["hwm_steps"] = steps
 print(json.dumps(stats))
 """
 
@@ -92,6 +99,7 @@ def summary(stats: dict) -> dict:
         "peak_rss_gb": stats["peak_rss_gb"],
         "peak_anon_gb": stats["peak_anon_gb"],
         "peak_file_gb": stats["peak_file_gb"],
+        "hwm_steps": stats.get("hwm_steps"),
         "points3D": stats["totals"]["points3D"],
         "lifted": stats["totals"]["lifted"],
     }

@@ -318,15 +318,11 @@ def _build(dataset, views, out, config, progress, overwrite, workers, executor, 
                 bar.update()
         points, used, pok = merge_points(results, xyz, origin=origin)
         spacing_file = spacing if tiled and isinstance(spacing, str) else None  # the build's, not the map's
-        if tiled:
-            colors = cloud.colors(used)
-            if spacing_file:
-                spacing = np.load(spacing_file, mmap_mode="r")
-        else:
-            colors = cloud.rgb[used] if cloud.rgb is not None else None
+        colors = cloud.colors(used) if tiled else (cloud.rgb[used] if cloud.rgb is not None else None)
         t_write = time.perf_counter()
         stats = summarize(results, len(used), t_write - t0, config)
-        stats["virtual_image"] = spacing_summary(config.virtual_image, spacing, estimated)
+        stats["virtual_image"] = spacing_summary(config.virtual_image, spacing, estimated,
+                                                 xyz.tile_slices() if spacing_file else None)
         stats["cloud_access"] = "tiles" if tiled else "memory"
         stats["timings"]["cloud"] = t_cloud  # reading the cloud (or its tiles' index) and its spacing
         stats["local_origin"] = origin.tolist()

@@ -23,12 +23,14 @@ Ground truth (reference depth maps):
 from __future__ import annotations
 
 import json
+import os
 import time
 from dataclasses import asdict, dataclass, field, fields, replace
 from typing import Sequence
 
 import numpy as np
 
+from .blockstats import array_blocks, file_blocks, percentiles
 from .errors import LimlocError
 from .fates import fate_counts, keypoint_fates
 from .features import FeatureConfig, Features, extract_features
@@ -116,18 +118,30 @@ def resolve_config(config: BuildConfig, xyz: np.ndarray):
     return config, resolve_spacing(xyz, config.virtual_image), estimated
 
 
-def spacing_summary(config: VirtualImageConfig, spacing, estimated: bool) -> dict:
+def spacing_summary(config: VirtualImageConfig, spacing, estimated: bool, blocks_of=None) -> dict:
     """A map's stats.json ``virtual_image`` section: the cloud's spacing (None without splatting),
     whether it was estimated, the spacing mode and, per point, how the spacings spread
-    (quantiles in metres; ``raised``: the share of points sparser than the cloud's spacing)."""
+    (quantiles in metres; ``raised``: the share of points sparser than the cloud's spacing).
+
+    spacing: one float, a (P,) array, or the path of a (P,) float64 .npy file read by the slices
+    ``blocks_of`` (a tiled cloud's tiles: limloc.tiled.TiledCloud.tile_slices)."""
     out = {"spacing": config.spacing if config.splat else None, "spacing_estimated": bool(estimated),
            "spacing_mode": config.spacing_mode}
-    if np.ndim(spacing):
+    if isinstance(spacing, (str, os.PathLike)):  # a tiled build's per-point file, read tile by tile
+        blocks, n = file_blocks(spacing, blocks_of), blocks_of[-1].stop if blocks_of else 0
+    elif np.ndim(spacing):
         sp = np.asarray(spacing, np.float64)
-        q = np.percentile(sp, [50, 90, 99])
-        out["local_spacing"] = {"median_m": float(q[0]), "p90_m": float(q[1]), "p99_m": float(q[2]),
-                                "max_m": float(sp.max()),
-                                "raised": float(np.count_nonzero(sp > config.spacing * (1 + 1e-6)) / len(sp))}
+        blocks, n = array_blocks(sp), len(sp)
+    else:
+        return out
+    # By blocks (limloc.blockstats): np.percentile's values without a copy of every point's spacing.
+    q = percentiles(blocks, n, [50, 90, 99])
+    top, raised = -np.inf, 0
+    for b in blocks():
+        top = max(top, float(b.max()))
+        raised += int(np.count_nonzero(b > config.spacing * (1 + 1e-6)))
+    out["local_spacing"] = {"median_m": float(q[0]), "p90_m": float(q[1]), "p99_m": float(q[2]),
+                            "max_m": top, "raised": float(raised / n)}
     return out
 
 

@@ -30,6 +30,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import LimlocError
+from .blockstats import file_blocks, median
 from .tiles import TileStore, open_store
 
 # A build reads a store this large by frustum unless told otherwise; a smaller one is read whole
@@ -219,6 +220,10 @@ class TiledCloud:
 
     # ------------------------------------------------------------------ neighbour searches
 
+    def tile_slices(self) -> list[slice]:
+        """Each tile's rows of the store (and of a per-point file in store order)."""
+        return [slice(t.start, t.start + t.count) for t in self.store.tiles]
+
     def tile_boxes(self) -> tuple[np.ndarray, np.ndarray]:
         """(lo (T, 3), hi (T, 3)) bounds of the tiles' points, in the dataset's frame."""
         if self._box_arrays is None:
@@ -342,7 +347,8 @@ class TiledCloud:
                 with _mapped(dk_path, "r+") as dk, _mapped(nn_path, "r+") as nn:
                     dk[t.start:t.start + t.count] = d[:, -1]
                     nn[t.start:t.start + t.count] = j
-            typical = median_by_blocks(dk_path, [slice(t.start, t.start + t.count) for t in st.tiles])
+            # The median over every point, two counting passes over the tiles (limloc.blockstats).
+            typical = median(file_blocks(dk_path, self.tile_slices()), n)
             for t in st.tiles:
                 rows = slice(t.start, t.start + t.count)
                 if typical > 0:
@@ -423,44 +429,6 @@ def _mapped(path, mode: str):
             m.flush()
     finally:
         del m
-
-
-def _order_keys(bits: np.ndarray) -> np.ndarray:
-    """uint32 keys of float32 bit patterns that sort as the floats do (negatives flipped)."""
-    neg = (bits >> 31).astype(bool)
-    return np.where(neg, ~bits, bits | np.uint32(0x80000000))
-
-
-def median_by_blocks(path: str | os.PathLike, blocks) -> float:
-    """``np.median`` of a (N,) float32 .npy file without holding it: two passes over its blocks
-    (slices), the first counting the upper 16 bits of each value's order key, the second the lower
-    16 bits inside the bins that hold the middle ranks; memory is one block plus 2 x 65536 counts.
-    The value is np.median's to the bit (no NaN in the file)."""
-    n = sum(b.stop - b.start for b in blocks)
-    if n == 0:
-        raise LimlocError(f"{path}: median of no values")
-    ranks = (n // 2,) if n % 2 else (n // 2 - 1, n // 2)
-
-    def counts(select):
-        c = np.zeros(1 << 16, np.int64)
-        for b in blocks:
-            with _mapped(path, "r") as m:
-                keys = _order_keys(np.asarray(m[b]).view(np.uint32))
-            c += select(keys)
-        return c
-
-    high = np.cumsum(counts(lambda k: np.bincount(k >> 16, minlength=1 << 16)))
-    picked = {}
-    for h in sorted({int(np.searchsorted(high, r, side="right")) for r in ranks}):
-        low = np.cumsum(counts(lambda k, h=h: np.bincount(k[(k >> 16) == h] & 0xFFFF, minlength=1 << 16)))
-        below = int(high[h - 1]) if h else 0
-        for r in ranks:
-            if int(np.searchsorted(high, r, side="right")) == h:
-                key = np.uint32((h << 16) | int(np.searchsorted(low, r - below, side="right")))
-                bits = ~key if not key >> 31 else key ^ np.uint32(0x80000000)
-                picked[r] = np.array([bits], np.uint32).view(np.float32)[0]
-    # np.median's own arithmetic for the even case: the float32 mean of the two middle values.
-    return float(np.mean(np.array([picked[r] for r in ranks], np.float32)))
 
 
 def read_by_tiles(cloud_path: str | os.PathLike, access: str = "auto") -> bool:

@@ -18,7 +18,7 @@ from limloc.dataset import load_dataset
 from limloc.errors import LimlocError
 from limloc.geometry import local_origin
 from limloc.synthetic import write_shifted_dataset
-from limloc.tiled import TiledCloud, median_by_blocks
+from limloc.tiled import TiledCloud
 from limloc.tiles import open_store, write_chunks
 from limloc.virtual_image import estimate_spacing, local_spacing
 from limloc.visibility import VisibilityConfig, frustum_cull
@@ -84,22 +84,6 @@ def test_a_frustum_reads_only_the_tiles_it_meets(tiled_demo):
     assert cloud.reads > len(cloud._cache)  # tiles were evicted and read again
 
 
-@pytest.mark.parametrize("kind", ["uniform", "ties", "signed", "constant"])
-def test_the_median_by_blocks_is_numpys(tmp_path, kind):
-    """The per-point spacing pass takes the median of every point's d_k without holding them:
-    the same float as np.median, for odd and even counts, ties, infinities and any blocks."""
-    rng = np.random.default_rng(["uniform", "ties", "signed", "constant"].index(kind))
-    for n in (1, 2, 7, 1000, 4097):
-        a = {"uniform": lambda: rng.random(n),
-             "ties": lambda: rng.choice([0.0, 0.05, 0.05, 0.1, np.inf], n),
-             "signed": lambda: rng.standard_normal(n) * 1e3,
-             "constant": lambda: np.full(n, 0.0499)}[kind]().astype(np.float32)
-        np.save(tmp_path / "a.npy", a)
-        edges = [0, *np.sort(rng.integers(0, n + 1, 3)).tolist(), n]
-        blocks = [slice(x, y) for x, y in zip(edges[:-1], edges[1:])]
-        assert median_by_blocks(tmp_path / "a.npy", blocks) == float(np.median(a))
-
-
 def _uneven_cloud(n_dense=20000, n_sparse=600, seed=3) -> np.ndarray:
     """A dense patch, a sparse shell around it and a few isolated points far out: neighbours
     from within a point's tile, from the halo, and from widened searches."""
@@ -133,14 +117,19 @@ def test_store_spacings_are_the_whole_clouds(tmp_path, shift):
 
 def test_tiled_workers_and_dask_give_the_tiled_map(tiled_demo, whole_map, tmp_path, monkeypatch):
     distributed = pytest.importorskip("distributed")
+    import dask
+
     monkeypatch.setattr("limloc.executors.AFFINITY_RUN", 2)  # three images: a run of two, then one
     ref, _ = whole_map
     ds = load_dataset(tiled_demo)
     stats = build_map(ds, tmp_path / "w2", CONFIG, progress=False, names=NAMES, workers=2, tiled=True)
     assert stats["run"]["workers"] == 2 and stats["cloud_access"] == "tiles"
     assert_same_map(ref, tmp_path / "w2")
-    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=":0",
-                                  silence_logs=logging.ERROR) as cluster:
+    # Without work stealing an idle worker does not take a queued image of the other's run: the
+    # placement is then the submission's alone.
+    with dask.config.set({"distributed.scheduler.work-stealing": False}), distributed.LocalCluster(
+            n_workers=2, threads_per_worker=1, processes=True, dashboard_address=":0",
+            silence_logs=logging.ERROR) as cluster:
         stats = build_map(ds, tmp_path / "dask", CONFIG, progress=False, names=NAMES, executor="dask",
                           scheduler=cluster.scheduler_address, tiled=True)
         workers = sorted(cluster.scheduler_info["workers"])
