@@ -12,7 +12,8 @@ far end: 1.3M frustum points in a 12M-point city, 12.6M in a 47M one). Each city
 built in a fresh process from its tile store read by frustum (limloc.tiled), and, up to a size,
 from the store read whole, on the same references: per-image median seconds with features
 excluded (reported apart), the cloud's preparation before the first image, peak RSS of the
-process (and the peaks of its anonymous and file-backed parts: mapped files count in RSS), frustum
+process (its own high-water mark, VmHWM, and the peaks of its anonymous and file-backed parts: mapped
+files count in RSS), frustum
 points, and whether the two maps agree. --city reuses generated datasets (limloc.synthetic_city)
 instead of generating; --trees builds with other checkouts of limloc too (before/after a change).
 """
@@ -70,7 +71,11 @@ cfg = BuildConfig(visibility=VisibilityConfig(far=far), virtual_image=VirtualIma
 t0 = time.perf_counter()
 stats = build_map(ds, out, cfg, progress=False, names=names, tiled=tiled)
 stats["wall_s"] = time.perf_counter() - t0
-stats["peak_rss_gb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024**2
+# The kernel's high-water mark of this process's own memory: ru_maxrss would also count the
+# parent's at the spawn (exec keeps the larger), and the parent may have just generated the city.
+with open("/proc/self/status") as f:
+    stats["peak_rss_gb"] = next(int(l.split()[1]) for l in f if l.startswith("VmHWM")) / 1024**2
+stats["ru_maxrss_gb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024**2
 stats["peak_anon_gb"], stats["peak_file_gb"] = peak["RssAnon"] / 1024**2, peak["RssFile"] / 1024**2
 stats["hwm_steps"] = steps
 print(json.dumps(stats))
