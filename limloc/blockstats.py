@@ -11,6 +11,7 @@ the default linear method) to the bit. The values must not be NaN.
 from __future__ import annotations
 
 from collections.abc import Callable, Iterable, Sequence
+from itertools import chain
 
 import numpy as np
 
@@ -42,31 +43,35 @@ def order_statistics(blocks: Callable[[], Iterable[np.ndarray]], ranks: Sequence
     blocks: called once per pass, yields the (n_i,) float32 or float64 blocks, the same each time.
     Returns {rank: value} in the blocks' dtype.
     """
-    dtype = None
-    n = 0
-    for b in blocks():
-        dtype = b.dtype if dtype is None else dtype
-        if b.dtype != dtype or dtype not in _UINT:
-            raise LimlocError(f"order statistics need float32 or float64 blocks of one dtype, got {b.dtype}")
-        n += len(b)
-    if any(not 0 <= r < n for r in ranks):
-        raise LimlocError(f"ranks {list(ranks)} outside 0..{n - 1}")
+    # The first block gives the dtype; the first pass's counts give n (no pass of its own).
+    first_pass = iter(blocks())
+    first = next(first_pass, None)
+    dtype = first.dtype if first is not None else np.dtype(np.float64)
+    if dtype not in _UINT:
+        raise LimlocError(f"order statistics need float32 or float64 blocks of one dtype, got {dtype}")
     bits = 8 * dtype.itemsize
     u = _UINT[dtype]
     # Per rank: the key bits found so far (prefix) and the rank left inside that prefix's values.
     state = {r: (0, r) for r in ranks}
     for shift in range(bits - DIGIT_BITS, -1, -DIGIT_BITS):
+        top = shift + DIGIT_BITS == bits  # the first pass: every value has the empty prefix
         prefixes = sorted({p for p, _ in state.values()})
         counts = {p: np.zeros(1 << DIGIT_BITS, np.int64) for p in prefixes}
-        for b in blocks():
+        for b in (chain([] if first is None else [first], first_pass) if top else blocks()):
+            if b.dtype != dtype:
+                raise LimlocError(f"order statistics need float32 or float64 blocks of one dtype, got {b.dtype}")
             k = _keys(np.ascontiguousarray(b))
             digit = ((k >> u(shift)) & u((1 << DIGIT_BITS) - 1)).astype(np.int64)
-            if shift + DIGIT_BITS == bits:  # first pass: every value has the empty prefix
+            if top:
                 counts[0] += np.bincount(digit, minlength=1 << DIGIT_BITS)
                 continue
             high = k >> u(shift + DIGIT_BITS)
             for p in prefixes:
                 counts[p] += np.bincount(digit[high == u(p)], minlength=1 << DIGIT_BITS)
+        if top:
+            n = int(counts[0].sum())
+            if any(not 0 <= r < n for r in ranks):
+                raise LimlocError(f"ranks {list(ranks)} outside 0..{n - 1}")
         for r, (p, left) in state.items():
             cum = np.cumsum(counts[p])
             d = int(np.searchsorted(cum, left, side="right"))

@@ -463,26 +463,22 @@ class ViewerModel:
     def _compute_stages(self, name: str, config: BuildConfig, preview: bool, key: tuple) -> ReferenceStages:
         v = self.refs[name]
         base = self._latest.get(name)  # the last exact stages of this image: what an edit leaves alone is reused
+        preview = preview and not self.tiled  # a tiled cloud's stages always run on the frustum read
         candidates = None
         if preview:
             built = self._built.get(name) or self.stages(name, self.map_config)
             idx = built.visibility.frustum_idx
             candidates = idx[display_indices(len(idx), self.preview_points, seed=2)]
-        spacing = self.spacing(config)
+        cloud, spacing = self.xyz, self.spacing(config)
+        if self.tiled:  # read by frustum like the build: the store carries its spacing; nothing reused
+            cloud, spacing, base = spacing, None, None
         run_config = config
-        if self.tiled:  # read by frustum like the build: its own spacing, no reuse, no preview
-            st = run_reference(v, spacing, config, with_ground_truth=True, features=self.features(v, config),
-                               depth=self.depth(v) if v.depth_path is not None else None)
-            self._latest[name] = st
-            if config == self.map_config:
-                self._built[name] = st
-            return self._stages.put(key, st)
         if preview:
             # A preview is approximate anyway: a sample is sparser than the cloud's spacing, so its
             # splats would not close the holes, and the refinement's fits wait for the exact result.
             run_config = replace(config, lift=replace(config.lift, refine="none"),
                                  virtual_image=replace(config.virtual_image, splat=False))
-        st = run_reference(v, self.xyz, run_config, with_ground_truth=True, spacing=spacing,
+        st = run_reference(v, cloud, run_config, with_ground_truth=True, spacing=spacing,
                            features=self.features(v, config), reuse=base, candidates=candidates,
                            depth=self.depth(v) if v.depth_path is not None else None)
         if not preview:
