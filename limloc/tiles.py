@@ -230,25 +230,62 @@ def iter_points(path: Path, chunk: int = CHUNK_POINTS):
         raise LimlocError(f"{path}: unsupported cloud format {suffix!r} (use {', '.join(CLOUD_SUFFIXES)})")
 
 
-def _group_by_tile(keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _group_by_tile(xyz: np.ndarray, tile_size: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(order (N,) int64 sorting the points by tile, stably: a tile's points keep their input order;
-    first (G,) int64 position in that order where each tile's run starts) for (N, 3) tile keys."""
-    lo = keys.min(axis=0)
-    span = keys.max(axis=0) - lo + 1
+    first (G,) int64 position in that order where each tile's run starts; keys (G, 3) int64 of those
+    tiles, in key order) for (N, 3) world points: the keys of :func:`tile_keys`.
+    """
+    # Column by column: reductions over the rows of an (N, 3) array run several times slower.
+    cols = [np.floor(xyz[:, c] / float(tile_size)).astype(np.int64) for c in range(3)]
+    lo = np.array([c.min() for c in cols])
+    span = np.array([c.max() for c in cols]) - lo + 1
     if float(np.prod(span.astype(np.float64))) < 2.0**62:
         # One integer per point, as small as the chunk's tile range allows: numpy sorts 8- and
         # 16-bit integers stably by radix, in linear time.
-        lin = np.ravel_multi_index((keys - lo).T, span)
-        if lin.max() < 2**16:
+        lin = ((cols[0] - lo[0]) * span[1] + (cols[1] - lo[1])) * span[2] + (cols[2] - lo[2])
+        if span.prod() <= 2**16:
             lin = lin.astype(np.uint16)
         order = np.argsort(lin, kind="stable")
         s = lin[order]
         first = np.flatnonzero(np.r_[True, s[1:] != s[:-1]])
+        g = s[first].astype(np.int64)
+        keys = np.stack([g // (span[1] * span[2]), g // span[2] % span[1], g % span[2]], axis=1) + lo
     else:
+        keys = np.stack(cols, axis=1)
         order = np.lexsort((keys[:, 2], keys[:, 1], keys[:, 0]))
         s = keys[order]
         first = np.flatnonzero(np.r_[True, (s[1:] != s[:-1]).any(axis=1)])
-    return order, first
+        keys = s[first]
+    return order, first, keys
+
+
+class _Appenders:
+    """Append handles of the tile files being written, the least recently used closed past ``cap``:
+    each chunk touches most of the tiles the previous one did, and reopening them costs more than
+    writing a chunk's rows."""
+
+    def __init__(self, root: Path, cap: int | None = None):
+        if cap is None:
+            import resource
+
+            # Half the process's descriptors, leaving the rest to the inputs and the libraries.
+            soft = resource.getrlimit(resource.RLIMIT_NOFILE)[0]
+            cap = 4096 if soft == resource.RLIM_INFINITY else max(16, min(4096, soft // 2))
+        self.root, self.cap, self.files = root, int(cap), {}
+
+    def write(self, name: str, data) -> None:
+        f = self.files.pop(name, None)
+        if f is None:
+            if len(self.files) >= self.cap:
+                self.files.pop(next(iter(self.files))).close()
+            f = open(self.root / name, "ab")
+        self.files[name] = f
+        f.write(data)
+
+    def close(self) -> None:
+        for f in self.files.values():
+            f.close()
+        self.files.clear()
 
 
 def write_store(inputs, out: str | os.PathLike, tile_size: float = TILE_SIZE, overwrite: bool = False,
@@ -286,37 +323,38 @@ def write_chunks(sources, out: str | os.PathLike, tile_size: float = TILE_SIZE, 
         hi: dict[tuple, np.ndarray] = {}
         colors = True
         rgb_written = False
-        for src, chunks in sources:
-            names.append(src)
-            for xyz, rgb in chunks:
-                xyz = validate_xyz(xyz, src)
-                if not len(xyz):
-                    continue
-                if rgb is None:
-                    colors = False
-                elif np.shape(rgb) != (len(xyz), 3):
-                    raise LimlocError(f"{src}: colours must have shape ({len(xyz)}, 3), got {np.shape(rgb)}")
-                keys = tile_keys(xyz, tile_size)
-                order, first = _group_by_tile(keys)
-                xyz = np.ascontiguousarray(xyz[order], dtype="<f8")
-                rgb = np.ascontiguousarray(rgb[order], np.uint8) if rgb is not None else None
-                ends = np.r_[first[1:], len(xyz)]
-                # Bounds of every group in one pass each.
-                glo, ghi = np.minimum.reduceat(xyz, first, axis=0), np.maximum.reduceat(xyz, first, axis=0)
-                for g, (a, b) in enumerate(zip(first.tolist(), ends.tolist())):
-                    key = tuple(keys[order[a]].tolist())
-                    name = "_".join(str(k) for k in key)
-                    with open(tmp / f"{name}.xyz", "ab") as f:
-                        f.write(xyz[a:b].data)
-                    if colors and rgb is not None:
-                        with open(tmp / f"{name}.rgb", "ab") as f:
-                            f.write(rgb[a:b].data)
-                        rgb_written = True
-                    counts[key] = counts.get(key, 0) + (b - a)
-                    lo[key] = np.minimum(lo[key], glo[g]) if key in lo else glo[g]
-                    hi[key] = np.maximum(hi[key], ghi[g]) if key in hi else ghi[g]
-            if progress:
-                progress(f"{src}: {sum(counts.values()):,} points in {len(counts)} tiles")
+        files = _Appenders(tmp)
+        try:
+            for src, chunks in sources:
+                names.append(src)
+                for xyz, rgb in chunks:
+                    xyz = validate_xyz(xyz, src)
+                    if not len(xyz):
+                        continue
+                    if rgb is None:
+                        colors = False
+                    elif np.shape(rgb) != (len(xyz), 3):
+                        raise LimlocError(f"{src}: colours must have shape ({len(xyz)}, 3), got {np.shape(rgb)}")
+                    order, first, gkeys = _group_by_tile(xyz, tile_size)
+                    # np.take gathers whole rows several times faster than xyz[order].
+                    xyz = np.take(np.asarray(xyz, "<f8"), order, axis=0)
+                    rgb = np.take(np.asarray(rgb, np.uint8), order, axis=0) if rgb is not None else None
+                    ends = np.r_[first[1:], len(xyz)]
+                    # Bounds of every group in one pass each.
+                    glo, ghi = np.minimum.reduceat(xyz, first, axis=0), np.maximum.reduceat(xyz, first, axis=0)
+                    for g, (a, b, key) in enumerate(zip(first.tolist(), ends.tolist(), map(tuple, gkeys.tolist()))):
+                        name = "_".join(str(k) for k in key)
+                        files.write(f"{name}.xyz", xyz[a:b].data)
+                        if colors and rgb is not None:
+                            files.write(f"{name}.rgb", rgb[a:b].data)
+                            rgb_written = True
+                        counts[key] = counts.get(key, 0) + (b - a)
+                        lo[key] = np.minimum(lo[key], glo[g]) if key in lo else glo[g]
+                        hi[key] = np.maximum(hi[key], ghi[g]) if key in hi else ghi[g]
+                if progress:
+                    progress(f"{src}: {sum(counts.values()):,} points in {len(counts)} tiles")
+        finally:
+            files.close()
         if not counts:
             raise LimlocError(f"tile: the inputs hold no points ({', '.join(names)})")
         if not colors and rgb_written:
@@ -330,7 +368,7 @@ def write_chunks(sources, out: str | os.PathLike, tile_size: float = TILE_SIZE, 
         index = {"format": FORMAT, "version": VERSION, "tile_size": float(tile_size), "points": start,
                  "colors": bool(colors), "spacing": None, "sources": names,
                  "tiles": tiles}
-        (tmp / INDEX).write_text(json.dumps(index, indent=1))
+        (tmp / INDEX).write_text(json.dumps(index))  # read back by open_store's checks, then rewritten
         store = open_store(tmp)
         index["spacing"] = store_spacing(store)
         (tmp / INDEX).write_text(json.dumps(index, indent=1))

@@ -172,3 +172,32 @@ def test_chunks_stream_into_tiles_far_apart_or_not(tmp_path):
     with pytest.raises(LimlocError, match="NaN or infinite"):
         write_chunks([("bad", iter([(np.array([[0.0, np.nan, 1.0]]), None)]))], tmp_path / "bad.tiles", 1.0)
     assert not (tmp_path / "bad.tiles").exists()
+
+
+@pytest.mark.parametrize("spread", [3.0, 60.0, 1.0e9])  # 16-bit keys, 64-bit keys, keys no integer spans
+def test_points_group_by_tile_stably_in_key_order(spread):
+    from limloc.tiles import _group_by_tile
+
+    rng = np.random.default_rng(2)
+    xyz = rng.uniform(-spread, spread, (5000, 3))
+    order, first, keys = _group_by_tile(xyz, 0.5)
+    want = tile_keys(xyz, 0.5)
+    assert sorted(order.tolist()) == list(range(len(xyz)))
+    assert [tuple(k) for k in keys] == sorted({tuple(k) for k in want.tolist()})
+    ends = np.r_[first[1:], len(xyz)]
+    for a, b, key in zip(first, ends, keys):
+        rows = order[a:b]
+        assert (want[rows] == key).all() and (np.diff(rows) > 0).all()  # a tile keeps the input's order
+
+
+def test_tile_files_append_in_order_past_the_open_file_cap(tmp_path):
+    from limloc.tiles import _Appenders
+
+    files = _Appenders(tmp_path, cap=2)
+    for i in range(12):
+        files.write(f"{i % 5}.bin", bytes([i]))
+        assert len(files.files) <= 2
+    files.close()
+    assert not files.files
+    for j in range(5):
+        assert (tmp_path / f"{j}.bin").read_bytes() == bytes(range(j, 12, 5))
