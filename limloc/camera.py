@@ -133,7 +133,7 @@ class Camera:
                 uv[valid, 1] = K[1, 1] * p[:, 1] / p[:, 2] + K[1, 2]
             else:
                 uv[valid] = self.colmap.img_from_cam(pts[valid]) - COLMAP_PIXEL_OFFSET
-        valid &= np.isfinite(uv).all(axis=1)
+        valid &= np.isfinite(uv[:, 0]) & np.isfinite(uv[:, 1])
         return uv, valid
 
     def unproject(self, uv: np.ndarray) -> np.ndarray:

@@ -30,7 +30,9 @@ class Cloud:
 
     @property
     def extent(self) -> tuple[np.ndarray, np.ndarray]:
-        return self.xyz.min(axis=0), self.xyz.max(axis=0)
+        from .rows import bounds
+
+        return bounds(self.xyz)
 
 
 def validate_xyz(xyz: np.ndarray, what: str = "cloud") -> np.ndarray:
@@ -41,7 +43,9 @@ def validate_xyz(xyz: np.ndarray, what: str = "cloud") -> np.ndarray:
     xyz = xyz.astype(np.float64, copy=False)
     if np.isfinite(xyz).all():  # the common case, without a per-row pass
         return xyz
-    bad = ~np.isfinite(xyz).all(axis=1)
+    from .rows import finite_rows
+
+    bad = ~finite_rows(xyz)
     if bad.any():
         raise LimlocError(f"{what}: {int(bad.sum())} of {len(xyz)} points are NaN or infinite")
     return xyz

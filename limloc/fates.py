@@ -26,6 +26,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .errors import LimlocError
+from .rows import finite_rows
 
 
 @dataclass(frozen=True)
@@ -81,10 +82,12 @@ def near_points(keypoints: np.ndarray, uv: np.ndarray, size: tuple[int, int], ra
     uv = np.asarray(uv, np.float64).reshape(-1, 2)
     if not len(kp) or not len(uv):
         return out
-    pix = pixel_of(uv[np.isfinite(uv).all(axis=1)])
-    pix = pix[(pix[:, 0] >= 0) & (pix[:, 0] < w) & (pix[:, 1] >= 0) & (pix[:, 1] < h)]
+    # pixel_of column by column, on floats: NaN and infinite pixels fail the tests (the points of a
+    # frustum are millions, the keypoints to test a few).
+    cu, cv = np.floor(uv[:, 0] + 0.5), np.floor(uv[:, 1] + 0.5)
+    ok = (cu >= 0) & (cu < w) & (cv >= 0) & (cv < h)
     occupied = np.zeros((h, w), bool)
-    occupied[pix[:, 1], pix[:, 0]] = True
+    occupied.reshape(-1)[(cv[ok] * w + cu[ok]).astype(np.int64)] = True
     base = pixel_of(kp)
     off = _square(radius)
     cols = base[:, None, 0] + off[None, :, 0]
@@ -116,7 +119,7 @@ def keypoint_fates(keypoints: np.ndarray, point_idx: np.ndarray, reason: np.ndar
         raise LimlocError(f"fates: {len(kp)} keypoints, {len(idx)} point indices, {len(reason)} reasons")
     w, h = size
     fates = np.full(len(kp), FATE_NO_POINT.id, np.uint8)
-    finite = np.isfinite(kp).all(axis=1)
+    finite = finite_rows(kp)
     pix = np.full((len(kp), 2), -1, np.int64)
     pix[finite] = pixel_of(kp[finite])
     inside = finite & (pix[:, 0] >= 0) & (pix[:, 0] < w) & (pix[:, 1] >= 0) & (pix[:, 1] < h)

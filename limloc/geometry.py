@@ -6,6 +6,7 @@ from __future__ import annotations
 import numpy as np
 
 from .camera import Camera, Pose
+from .rows import bounds
 
 
 def skew(v: np.ndarray) -> np.ndarray:
@@ -64,7 +65,8 @@ def local_origin(xyz: np.ndarray) -> np.ndarray:
     xyz = np.asarray(xyz, dtype=np.float64).reshape(-1, 3)
     if len(xyz) == 0:
         return np.zeros(3)
-    centre = (xyz.min(axis=0) + xyz.max(axis=0)) / 2.0
+    lo, hi = bounds(xyz)
+    centre = (lo + hi) / 2.0
     return np.round(centre / LOCAL_ORIGIN_GRID_M) * LOCAL_ORIGIN_GRID_M + 0.0  # no -0.0
 
 

@@ -21,6 +21,7 @@ import numpy as np
 from .camera import Camera, Pose
 from .cloud import validate_xyz
 from .errors import LimlocError
+from .rows import bounds
 
 # Average points per cell the automatic cell size aims at (for points filling the bounding box;
 # surface clouds put more in each occupied cell).
@@ -104,7 +105,7 @@ def build_index(xyz: np.ndarray, cell_size: float | None = None) -> CloudIndex:
         z = np.zeros((0, 3))
         return CloudIndex(1.0 if cell_size is None else float(cell_size), np.zeros(0, np.int64),
                           np.zeros(1, np.int64), z, z.copy(), np.zeros(1))
-    lo, hi = xyz.min(axis=0), xyz.max(axis=0)
+    lo, hi = bounds(xyz)
     if cell_size is None:
         cell_size = auto_cell_size(lo, hi, n)
     if not np.isfinite(cell_size) or cell_size <= 0:
@@ -118,7 +119,7 @@ def build_index(xyz: np.ndarray, cell_size: float | None = None) -> CloudIndex:
     ks = key[order]
     first = np.flatnonzero(np.r_[True, ks[1:] != ks[:-1]])
     starts = np.r_[first, n].astype(np.int64)
-    pts = xyz[order]
+    pts = np.take(xyz, order, axis=0)  # whole rows: several times faster than xyz[order]
     cell_lo = np.minimum.reduceat(pts, first, axis=0)
     cell_hi = np.maximum.reduceat(pts, first, axis=0)
     return CloudIndex(float(cell_size), order, starts, cell_lo, cell_hi, cloud_checksum(xyz))

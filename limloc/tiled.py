@@ -31,6 +31,7 @@ import numpy as np
 
 from .errors import LimlocError
 from .blockstats import file_blocks, median
+from .rows import bounds, box_rows, in_box
 from .tiles import TileStore, open_store
 
 # A build reads a store this large by frustum unless told otherwise; a smaller one is read whole
@@ -43,6 +44,7 @@ CACHE_POINTS = 16_000_000
 # First halo of a neighbour search: this many of the store's spacings, at most this fraction of
 # the tile size (doubled for the points whose neighbours may lie beyond it).
 HALO_SPACINGS = 32
+HALO_SPACINGS_SAMPLE = 4
 HALO_FRACTION = 0.125
 
 
@@ -251,7 +253,9 @@ class TiledCloud:
             u = st.tiles[j]
             p = self.tile_points(j)
             if j != ti:
-                sel = np.flatnonzero(((p >= lo) & (p <= hi)).all(axis=1))
+                # Test first the axis the box cuts most of this tile's extent away on.
+                inter = np.minimum(hi, u.hi) - np.maximum(lo, u.lo)
+                sel = box_rows(p, lo, hi, int(np.argmin(inter / np.maximum(u.hi - u.lo, 1e-12))))
                 p = p[sel]
             else:
                 sel = np.arange(u.count)
@@ -275,13 +279,15 @@ class TiledCloud:
         lo, hi = self.bounds()
         whole = float((hi - lo).max()) + st.tile_size
         halo = HALO_FRACTION * st.tile_size
+        sample = len(rows) * 16 < st.tiles[ti].count  # a few queries: only the points near them
         if st.spacing:  # most points' neighbours lie within a few spacings: start there
-            halo = min(halo, HALO_SPACINGS * float(st.spacing))
+            # A sample's block holds only the cells around its queries: small cells, a small tree.
+            halo = min(halo, (HALO_SPACINGS_SAMPLE if sample else HALO_SPACINGS) * float(st.spacing))
         todo = np.arange(len(rows))
         while len(todo):
             brows, bpts = self._block(ti, halo)
             bpts = bpts - shift
-            if len(todo) * 16 < len(brows):  # a few queries (a sample): only the points near them
+            if sample or len(todo) * 16 < len(brows):
                 sel = np.flatnonzero(_near(bpts, q[todo], halo))
                 brows, bpts = brows[sel], bpts[sel]
             kk = min(k, len(brows))
@@ -450,15 +456,18 @@ def read_by_tiles(cloud_path: str | os.PathLike, access: str = "auto") -> bool:
 def _near(points: np.ndarray, queries: np.ndarray, h: float) -> np.ndarray:
     """(m,) bool: the points of cells of side h next to a query's cell (a superset of the points
     within h of a query in every coordinate)."""
-    lo = queries.min(axis=0) - 2 * h
+    lo = bounds(queries)[0] - 2 * h
     cq = np.floor((queries - lo) / h).astype(np.int64)
     dims = cq.max(axis=0) + 3
     cp = np.floor((points - lo) / h)
-    inside = ((cp >= 0) & (cp < dims)).all(axis=1)
+    inside = in_box(cp, 0, dims - 1)  # cp holds whole numbers
     off = np.stack(np.meshgrid(*[np.arange(-1, 2)] * 3, indexing="ij"), axis=-1).reshape(-1, 3)
     qcells = np.unique(np.ravel_multi_index((cq[:, None, :] + off[None]).reshape(-1, 3).T, dims))
     out = np.zeros(len(points), bool)
-    out[inside] = np.isin(np.ravel_multi_index(cp[inside].astype(np.int64).T, dims), qcells)
+    # A lookup in the few sorted query cells, not a sort of every point's cell (np.isin).
+    pc = np.ravel_multi_index(cp[inside].astype(np.int64).T, dims)
+    at = np.searchsorted(qcells, pc).clip(max=len(qcells) - 1)
+    out[inside] = qcells[at] == pc
     return out
 
 

@@ -30,6 +30,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import LimlocError
+from .rows import bounds
 
 FORMAT = "limloc-tiles"
 VERSION = 1
@@ -101,11 +102,12 @@ class TileStore:
         f = self.root / f"{tile.name}.xyz"
         if not np.isfinite(p).all():
             raise LimlocError(f"{f}: points are NaN or infinite")
-        lo, hi = p.min(axis=0), p.max(axis=0)
+        lo, hi = bounds(p)
         if not (np.array_equal(lo, tile.lo) and np.array_equal(hi, tile.hi)):
             raise LimlocError(f"{f}: points span {lo.tolist()}..{hi.tolist()}, "
                               f"not the bounds {tile.lo.tolist()}..{tile.hi.tolist()} of {INDEX}")
-        if (tile_keys(p, self.tile_size) != np.asarray(tile.key)).any():
+        # floor is monotonic: every point is in the tile's cell when its bounds are.
+        if (tile_keys(np.stack([lo, hi]), self.tile_size) != np.asarray(tile.key)).any():
             raise LimlocError(f"{f}: points outside tile {list(tile.key)} of size {self.tile_size:g} m")
         return p
 

@@ -34,6 +34,7 @@ from .tiled import TiledCloud, read_by_tiles
 from .dataset import check_image_name, find_cloud, parse_camera, parse_pose, read_depth, read_json
 from .images import read_image
 from .errors import LimlocError
+from .rows import bounds
 
 # Messages listed per kind of check; the rest are counted.
 MAX_PER_CHECK = 20
@@ -280,7 +281,7 @@ class _WholeCloud:
         from .visibility import LAZY_INDEX_MIN_POINTS
 
         self.xyz = xyz
-        self.lo, self.hi = xyz.min(axis=0), xyz.max(axis=0)
+        self.lo, self.hi = bounds(xyz)
         self.tree = cKDTree(xyz)
         self.index = build_index(xyz) if len(xyz) >= LAZY_INDEX_MIN_POINTS else None
         rng = np.random.default_rng(0)

@@ -427,7 +427,7 @@ def render_virtual_image(
         # Validates the splat parameters with the config's messages.
         VirtualImageConfig(True, splat_scale, max_splat_px, None if per_point else spacing, occlusion, depth_band)
     w, h = camera.size
-    pts = pose.transform(xyz[point_idx])
+    pts = pose.transform(np.take(xyz, point_idx, axis=0))
     if not np.isfinite(pts).all():
         raise LimlocError("cloud: points to render contain NaN or infinite values")
     uv, ok = camera.project(pts)

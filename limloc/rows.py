@@ -1,0 +1,53 @@
+"""Per-row tests and per-column bounds of (N, C) arrays, computed one column at a time.
+
+numpy reduces an (N, 3) array over its rows (``a.min(axis=0)``, ``(a >= lo).all(axis=1)``) several
+times slower than it reduces each strided column (70 ms against 8 ms for 2M points here): the
+inner loop runs over 3 values. Clouds, pixels and tiles pass through these on every image.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def bounds(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(lo (C,), hi (C,)) = a.min(axis=0), a.max(axis=0) of an (N, C) array, N >= 1 (NaN where
+    a column holds one, as numpy's)."""
+    a = np.asarray(a)
+    return (np.array([a[:, c].min() for c in range(a.shape[1])]),
+            np.array([a[:, c].max() for c in range(a.shape[1])]))
+
+
+def in_box(a: np.ndarray, lo, hi) -> np.ndarray:
+    """(N,) bool: ((a >= lo) & (a <= hi)).all(axis=1) for an (N, C) array and (C,) bounds."""
+    a = np.asarray(a)
+    lo, hi = np.broadcast_to(lo, a.shape[1:]), np.broadcast_to(hi, a.shape[1:])
+    out = np.ones(len(a), bool)
+    for c in range(a.shape[1]):
+        col = a[:, c]
+        out &= (col >= lo[c]) & (col <= hi[c])
+    return out
+
+
+def box_rows(a: np.ndarray, lo, hi, first: int = 0) -> np.ndarray:
+    """(m,) int64 ascending rows of ``a`` (N, C) inside [lo, hi] (:func:`in_box`), column ``first``
+    tested on every row and the others only on its survivors: a box cutting a thin slab of the
+    rows across that column (a halo around a neighbouring tile) costs little more than one
+    column's pass."""
+    a = np.asarray(a)
+    lo, hi = np.broadcast_to(lo, a.shape[1:]), np.broadcast_to(hi, a.shape[1:])
+    col = a[:, first]
+    rows = np.flatnonzero((col >= lo[first]) & (col <= hi[first]))
+    rest = [c for c in range(a.shape[1]) if c != first]
+    if rest and len(rows):
+        rows = rows[in_box(a[rows][:, rest], lo[rest], hi[rest])]
+    return rows
+
+
+def finite_rows(a: np.ndarray) -> np.ndarray:
+    """(N,) bool: np.isfinite(a).all(axis=1) for an (N, C) array."""
+    a = np.asarray(a)
+    out = np.ones(len(a), bool)
+    for c in range(a.shape[1]):
+        out &= np.isfinite(a[:, c])
+    return out

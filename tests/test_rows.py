@@ -1,0 +1,29 @@
+"""limloc.rows: the column-by-column forms equal numpy's row reductions, NaN and infinities included."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from limloc.rows import bounds, box_rows, finite_rows, in_box
+
+
+@pytest.mark.parametrize("cols", [2, 3])
+def test_row_tests_and_bounds_equal_numpys(cols):
+    rng = np.random.default_rng(3)
+    a = rng.uniform(-2, 2, (4000, cols)).round(1)  # values on the box's faces too
+    a[rng.integers(0, len(a), 40), rng.integers(0, cols, 40)] = np.nan
+    a[rng.integers(0, len(a), 40), rng.integers(0, cols, 40)] = -np.inf
+    lo, hi = np.full(cols, -0.5), np.linspace(0.3, 1.0, cols)
+    want = ((a >= lo) & (a <= hi)).all(axis=1)
+    assert 0 < want.sum() < len(a)
+    assert np.array_equal(in_box(a, lo, hi), want)
+    for first in range(cols):
+        assert np.array_equal(box_rows(a, lo, hi, first), np.flatnonzero(want))
+    assert np.array_equal(in_box(a, -0.5, 0.5), ((a >= -0.5) & (a <= 0.5)).all(axis=1))
+    assert np.array_equal(finite_rows(a), np.isfinite(a).all(axis=1))
+    clean = a[finite_rows(a)]
+    got_lo, got_hi = bounds(clean)
+    assert np.array_equal(got_lo, clean.min(axis=0)) and np.array_equal(got_hi, clean.max(axis=0))
+    assert np.array_equal(bounds(a)[0], a.min(axis=0), equal_nan=True)  # NaN where a column holds one
+    assert box_rows(a[:0], lo, hi).shape == (0,)
