@@ -294,7 +294,7 @@ class TiledCloud:
             if kk == 0:
                 halo *= 2
                 continue
-            d, j = cKDTree(bpts).query(q[todo], k=kk, workers=-1)
+            d, j = cKDTree(bpts, balanced_tree=False).query(q[todo], k=kk, workers=-1)
             d, j = d.reshape(len(todo), kk), j.reshape(len(todo), kk)
             # Found: every point outside the block is farther than the halo from a point of the tile.
             done = (d[:, -1] <= halo) if kk == k else np.zeros(len(todo), bool)

@@ -363,24 +363,26 @@ def surrounded(depth: np.ndarray, radius: np.ndarray, band) -> np.ndarray:
     common = int(np.floor(np.percentile(drawn, COMMON_REACH_PERCENTILE))) if drawn.size else 0
     big_y, big_x = np.nonzero(radius > common)
     big_r2 = r2[big_y, big_x]
-    # A loop over pixel offsets (a, b) to the covering pixel, not over points.
-    for b in range(-reach, reach + 1):
-        for a in range(-reach, reach + 1):
-            d2 = a * a + b * b
-            if d2 == 0 or d2 > reach * reach:
-                continue
-            q = int(a >= 0) + 2 * int(b >= 0)
-            if d2 <= common * common:
-                xs = (slice(max(0, -b), h - max(0, b)), slice(max(0, -a), w - max(0, a)))
-                ys = (slice(max(0, b), h + min(0, b)), slice(max(0, a), w + min(0, a)))
-                covered[q][xs] |= (r2[ys] >= d2) & (depth[ys] < limit[xs])
-                continue
-            # The covering pixel is (y, x); the covered one (y - b, x - a).
-            sel = big_r2 >= d2
-            ty, tx = big_y[sel] - b, big_x[sel] - a
-            ok = (ty >= 0) & (ty < h) & (tx >= 0) & (tx < w)
-            sy, sx, ty, tx = big_y[sel][ok], big_x[sel][ok], ty[ok], tx[ok]
-            covered[q][ty, tx] |= depth[sy, sx] < limit[ty, tx]
+    # A loop over pixel offsets (a, b) to the covering pixel, not over points; the offsets of one
+    # distance share the image of the depths whose discs reach that far.
+    offsets = sorted(((a * a + b * b, b, a) for b in range(-reach, reach + 1) for a in range(-reach, reach + 1)
+                      if 0 < a * a + b * b <= reach * reach))
+    reaching, reaching_d2 = None, None
+    for d2, b, a in offsets:
+        q = int(a >= 0) + 2 * int(b >= 0)
+        if d2 <= common * common:
+            if d2 != reaching_d2:
+                reaching, reaching_d2 = np.where(r2 >= d2, depth, np.inf), d2
+            xs = (slice(max(0, -b), h - max(0, b)), slice(max(0, -a), w - max(0, a)))
+            ys = (slice(max(0, b), h + min(0, b)), slice(max(0, a), w + min(0, a)))
+            covered[q][xs] |= reaching[ys] < limit[xs]
+            continue
+        # The covering pixel is (y, x); the covered one (y - b, x - a).
+        sel = big_r2 >= d2
+        ty, tx = big_y[sel] - b, big_x[sel] - a
+        ok = (ty >= 0) & (ty < h) & (tx >= 0) & (tx < w)
+        sy, sx, ty, tx = big_y[sel][ok], big_x[sel][ok], ty[ok], tx[ok]
+        covered[q][ty, tx] |= depth[sy, sx] < limit[ty, tx]
     return covered.all(axis=0)
 
 
