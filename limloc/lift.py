@@ -386,7 +386,11 @@ def _drawn_near(vimg: VirtualImage, kp: np.ndarray, z: np.ndarray, f_radius: np.
     pix = pixel_of(kp)
     inside = (pix[:, 0] >= 0) & (pix[:, 0] < w) & (pix[:, 1] >= 0) & (pix[:, 1] < h)
     seed[pix[inside, 1], pix[inside, 0]] = True
-    near = ndimage.binary_dilation(seed, structure=np.ones((3, 3), bool), iterations=reach)
+    # reach dilations by a 3 x 3 square = one by a (2 reach + 1) square, separable into two
+    # running maxima whose cost does not grow with the reach.
+    side = 2 * reach + 1
+    near = ndimage.maximum_filter1d(ndimage.maximum_filter1d(seed, side, axis=0, mode="constant"), side, axis=1,
+                                    mode="constant")
     ids = vimg.index[near & (vimg.index >= 0)]
     mark = np.zeros(n_cloud, bool)  # cheaper than np.unique on many repeats (splatted pixels)
     mark[ids] = True
