@@ -1,7 +1,8 @@
 """Whole-map build time for several worker counts, with per-image stage medians.
 
     python benchmarks/map_build.py --dataset out/cache/7scenes-redkitchen [--workers 1,2]
-        [--features sift,aliked] [--max-keypoints 2048] [--every 1] [--json out/bench/map_build.json]
+        [--features sift,aliked] [--max-keypoints 2048] [--every 1] [--executors local,dask]
+        [--far 60] [--spacing-mode cloud] [--json out/bench/map_build.json]
 
 Builds the map of the dataset's reference images with the default BuildConfig, for each feature
 type of --features once per worker count (into a temporary directory next to the JSON file,
@@ -11,7 +12,10 @@ worker count). Wall times are on this
 machine and shared CPUs change them: the load average is recorded with them, and the CPU seconds
 of this process and its worker processes (user + system, from getrusage) next to the wall time.
 Stage medians come from each build's stats.json (per-image timings); with several workers they
-include the slow-down of sharing the cores.
+include the slow-down of sharing the cores. --executors dask runs each worker count > 1 also on a
+dask.distributed LocalCluster of that many single-threaded worker processes (a tile store goes to
+them as its path: each worker opens it). A tiled dataset's cloud is counted from its index, never
+read whole.
 """
 
 from __future__ import annotations
@@ -40,6 +44,24 @@ from limloc.mapio import load_map, read_features_h5  # noqa: E402
 STAGES = ("features", "visibility", "render", "lift", "ground_truth")
 
 
+def cloud_points(ds) -> int:
+    """Points of the dataset's cloud, from a tile store's index (not read) or the cloud read whole."""
+    from limloc.tiles import is_store, open_store
+
+    return open_store(ds.cloud_path).points if is_store(ds.cloud_path) else len(ds.cloud)
+
+
+def run_build(ds, out: Path, config: BuildConfig, names, workers: int, executor: str) -> dict:
+    """build_map with ``workers`` local processes, or on a LocalCluster of ``workers`` processes."""
+    if executor == "local":
+        return build_map(ds, out, config, progress=False, names=names, workers=workers)
+    from distributed import LocalCluster
+
+    with LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None) as cluster:
+        return build_map(ds, out, config, progress=False, names=names, executor="dask",
+                         scheduler=cluster.scheduler_address)
+
+
 def stage_medians(stats: dict) -> dict[str, float]:
     """{stage: median seconds per image, "image": median per-image total} from a build's stats."""
     images = list(stats["images"].values())
@@ -65,13 +87,18 @@ def map_signature(map_dir: Path) -> tuple:
 def markdown(report: dict) -> str:
     lines = ["# Map build", "", f"{report['images']} reference images, {report['cloud_points']:,} cloud points, "
              f"{report['cpus']} CPUs.", "",
-             "| features | keypoints | workers | wall (s) | per image (s) | features per image (s) | vs sift | load |",
-             "|---|---|---|---|---|---|---|---|"]
-    sift = {r["workers"]: r["wall_s"] for r in report["runs"] if r["features"] == "sift"}
+             "| features | keypoints | executor | workers | wall (s) | vs 1 worker | cloud preparation (s) | "
+             "per image (s) | features per image (s) | vs sift | same map | load |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    sift = {(r["executor"], r["workers"]): r["wall_s"] for r in report["runs"] if r["features"] == "sift"}
+    one = {r["features"]: r["wall_s"] for r in report["runs"] if r["workers"] == 1}
     for r in report["runs"]:
-        ratio = f"{r['wall_s'] / sift[r['workers']]:.2f}x" if r["workers"] in sift else "-"
-        lines.append(f"| {r['features']} | {r['max_keypoints']} | {r['workers']} | {r['wall_s']:.1f} | "
-                     f"{r['per_image_s']:.2f} | {r['stage_median_s']['features']:.3f} | {ratio} | "
+        key = (r["executor"], r["workers"])
+        ratio = f"{r['wall_s'] / sift[key]:.2f}x" if key in sift else "-"
+        vs1 = f"{r['wall_s'] / one[r['features']]:.2f}x" if r["features"] in one else "-"
+        lines.append(f"| {r['features']} | {r['max_keypoints']} | {r['executor']} | {r['workers']} | "
+                     f"{r['wall_s']:.1f} | {vs1} | {r['stage_sum_s'].get('cloud', 0.0):.1f} | {r['per_image_s']:.2f} | "
+                     f"{r['stage_median_s']['features']:.3f} | {ratio} | {'yes' if r['same_map_as_first'] else 'NO'} | "
                      f"{r['loadavg_before']:.1f} |")
     return "\n".join(lines) + "\n"
 
@@ -83,8 +110,15 @@ def main(argv=None) -> int:
     p.add_argument("--every", type=int, default=1, help="use every N-th reference image (default all)")
     p.add_argument("--features", default="sift", help="comma-separated feature types, one build each (default sift)")
     p.add_argument("--max-keypoints", type=int, default=None, help="keypoints per image (default: FeatureConfig's)")
+    p.add_argument("--executors", default="local", help="comma-separated: local, dask (default local)")
+    p.add_argument("--far", type=float, default=None, help="frustum depth in metres (default: unbounded)")
+    p.add_argument("--spacing-mode", default=None, choices=("cloud", "local"), help="default: BuildConfig's")
     p.add_argument("--json", default="out/bench/map_build.json", help="output JSON")
     args = p.parse_args(argv)
+    executors = [e.strip() for e in args.executors.split(",") if e.strip()]
+    if not executors or set(executors) - {"local", "dask"}:
+        print(f"error: --executors takes local and/or dask, got {args.executors!r}", file=sys.stderr)
+        return 2
     try:
         counts = [int(w) for w in args.workers.split(",") if w.strip()]
     except ValueError:
@@ -97,7 +131,7 @@ def main(argv=None) -> int:
     ds = load_dataset(args.dataset)
     names = [v.name for v in ds.references[:: args.every]]
     t0 = time.perf_counter()
-    n_points = len(ds.cloud)
+    n_points = cloud_points(ds)
     load_s = time.perf_counter() - t0
     out_json = Path(args.json)
     out_json.parent.mkdir(parents=True, exist_ok=True)
@@ -108,25 +142,35 @@ def main(argv=None) -> int:
         "cloud_points": n_points,
         "cloud_load_s": load_s,
         "cpus": os.cpu_count(),
+        "far_m": args.far,
+        "spacing_mode": args.spacing_mode,
         "platform": platform.platform(),
         "runs": [],
     }
     scratch = Path(tempfile.mkdtemp(prefix=".map_build.", dir=out_json.parent))
     try:
-        for feats, w in [(f.strip(), w) for f in args.features.split(",") if f.strip() for w in counts]:
+        runs = [(f.strip(), w, e) for f in args.features.split(",") if f.strip() for w in counts for e in executors
+                if e == "local" or w > 1]
+        for feats, w, executor in runs:
             fcfg = FeatureConfig(name=feats)
             if args.max_keypoints is not None:
                 fcfg = replace(fcfg, max_keypoints=args.max_keypoints)
-            out = scratch / f"map-{feats}-w{w}"
+            config = BuildConfig(features=fcfg)
+            if args.far is not None:
+                config = replace(config, visibility=replace(config.visibility, far=args.far))
+            if args.spacing_mode is not None:
+                config = replace(config, virtual_image=replace(config.virtual_image, spacing_mode=args.spacing_mode))
+            out = scratch / f"map-{feats}-{executor}-w{w}"
             load_before = os.getloadavg()[0]
             t, c = time.perf_counter(), cpu_seconds()
-            stats = build_map(ds, out, BuildConfig(features=fcfg), progress=False, names=names, workers=w)
+            stats = run_build(ds, out, config, names, w, executor)
             wall, cpu = time.perf_counter() - t, cpu_seconds() - c
             sig = map_signature(out)
             first = firsts.setdefault(feats, sig)
             run = {
                 "features": feats,
                 "max_keypoints": fcfg.max_keypoints,
+                "executor": executor,
                 "workers": w,
                 "wall_s": wall,
                 "cpu_s": cpu,
@@ -141,19 +185,19 @@ def main(argv=None) -> int:
             }
             report["runs"].append(run)
             shutil.rmtree(out)
-            print(f"{feats} workers={w}: {wall:.1f} s wall, {cpu:.1f} s CPU", file=sys.stderr)
+            print(f"{feats} {executor} workers={w}: {wall:.1f} s wall, {cpu:.1f} s CPU", file=sys.stderr)
     finally:
         shutil.rmtree(scratch, ignore_errors=True)
     out_json.write_text(json.dumps(report, indent=1))
     Path(out_json.with_suffix(".md")).write_text(markdown(report))
 
     print(f"{report['images']} images, {n_points:,} cloud points, {os.cpu_count()} CPUs")
-    head = (f"{'features':>8} {'workers':>7} {'wall s':>8} {'CPU s':>7} {'load':>5} {'s/img':>6} "
+    head = (f"{'features':>8} {'executor':>8} {'workers':>7} {'wall s':>8} {'CPU s':>7} {'load':>5} {'s/img':>6} "
             + " ".join(f"{s[:10]:>10}" for s in (*STAGES, "image")))
     print(head + "   same map")
     for r in report["runs"]:
         med = r["stage_median_s"]
-        print(f"{r['features']:>8} {r['workers']:>7} {r['wall_s']:>8.1f} {r['cpu_s']:>7.1f} {r['loadavg_before']:>5.1f} "
+        print(f"{r['features']:>8} {r['executor']:>8} {r['workers']:>7} {r['wall_s']:>8.1f} {r['cpu_s']:>7.1f} {r['loadavg_before']:>5.1f} "
               f"{r['per_image_s']:>6.2f} "
               + " ".join(f"{med[s]:>10.3f}" for s in (*STAGES, "image"))
               + f"   {'yes' if r['same_map_as_first'] else 'NO'}")
