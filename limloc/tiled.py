@@ -45,6 +45,8 @@ CACHE_POINTS = 16_000_000
 # the tile size (doubled for the points whose neighbours may lie beyond it).
 HALO_SPACINGS = 32
 HALO_SPACINGS_SAMPLE = 4
+# Threads of the passes over every tile before the first image (spacing estimate, per-point spacing).
+PREP_THREADS = 4
 HALO_FRACTION = 0.125
 
 
@@ -317,8 +319,10 @@ class TiledCloud:
         rows = spacing_sample(n, sample, seed)
         k = min(4, n)
         dist = np.empty((len(rows), k))
-        for ti, pos, r in self._rows(rows):
-            dist[pos] = self.knn(ti, r, k, 0.0)[0]
+        parts = list(self._rows(rows))
+        # Tile by tile, in threads: the searches release the GIL, each fills its own rows.
+        for (ti, pos, r), d in zip(parts, _threaded(lambda part: self.knn(part[0], part[2], k, 0.0)[0], parts)):
+            dist[pos] = d
         return spacing_from_distances(dist)
 
     def write_local_spacing(self, spacing: float, path: str | os.PathLike) -> str:
@@ -348,8 +352,9 @@ class TiledCloud:
         open_memmap(nn_path, mode="w+", dtype=np.int32 if n < 2**31 else np.int64, shape=(n, k + 1))
         open_memmap(path, mode="w+", dtype=np.float64, shape=(n,))
         try:
-            for ti, t in enumerate(st.tiles):
-                d, j = self.knn(ti, np.arange(t.count), k + 1, shift)
+            searches = _threaded(lambda ti: self.knn(ti, np.arange(st.tiles[ti].count), k + 1, shift),
+                                 range(len(st.tiles)))
+            for t, (d, j) in zip(st.tiles, searches):
                 with _mapped(dk_path, "r+") as dk, _mapped(nn_path, "r+") as nn:
                     dk[t.start:t.start + t.count] = d[:, -1]
                     nn[t.start:t.start + t.count] = j
@@ -423,6 +428,25 @@ class TiledCloud:
         col = {n: cols[n][:k] for n in names}
         fr = FrustumPoints(np.arange(k, dtype=np.int64), col.get("x"), col.get("y"), col["z"], col["u"], col["v"])
         return FrustumPart(xyz[:k], idx[:k], fr, ids)
+
+
+def _threaded(fn, items):
+    """fn over items on a pool of one thread per CPU, results in the items' order, consumed as they
+    come (a few ahead at most, so memory stays a few items' worth)."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    n = max(1, min(os.cpu_count() or 1, PREP_THREADS))
+    if n == 1:
+        yield from map(fn, items)
+        return
+    with ThreadPoolExecutor(n) as pool:
+        pending = []
+        for item in items:
+            pending.append(pool.submit(fn, item))
+            if len(pending) > n:
+                yield pending.pop(0).result()
+        for f in pending:
+            yield f.result()
 
 
 @contextmanager
