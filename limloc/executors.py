@@ -228,12 +228,40 @@ def _local_task(view, features: Features | None = None):
                                features=features), w["keep_stages"])
 
 
+# distributed's nanny starts workers with MALLOC_TRIM_THRESHOLD_=65536, which also freezes glibc's
+# mmap threshold at 128 KiB: every frustum-sized array is then a fresh mmap whose pages fault in
+# again (47M-point city, 2 workers: 2.26 s per image and 13 s of system time against 1.32 s and
+# 6 s). A worker restores glibc's own ceilings (arrays up to 32 MiB reuse the heap) once.
+MMAP_THRESHOLD = 32 << 20
+_HEAP = {"set": False}
+
+
+def _reuse_heap() -> None:
+    if _HEAP["set"] or "MALLOC_TRIM_THRESHOLD_" not in os.environ:
+        return
+    _HEAP["set"] = True
+    import ctypes
+
+    try:
+        libc = ctypes.CDLL("libc.so.6")
+    except OSError:  # not glibc: nothing to restore
+        return
+    libc.mallopt(-3, MMAP_THRESHOLD)  # M_MMAP_THRESHOLD
+    libc.mallopt(-1, 2 * MMAP_THRESHOLD)  # M_TRIM_THRESHOLD, glibc's rule: twice the mmap threshold
+
+
 def _dask_task(view, xyz, config: BuildConfig, with_gt: bool, spacing: float | None, keep_stages: bool,
                features: Features | None = None):
     # xyz is the worker's copy of the broadcast cloud: the same object for every task on that
     # worker, so limloc.visibility's per-array index cache builds the index once per worker.
+    import cv2
     from distributed import get_worker
 
+    # One task thread per worker process (dask worker --nthreads 1, as many processes as cores):
+    # OpenCV's own pool spinning in one worker steals the core of the other, as in the local
+    # workers (distributed's nanny already sets OMP/MKL/OPENBLAS_NUM_THREADS=1 for BLAS).
+    cv2.setNumThreads(1)
+    _reuse_heap()
     packed = _pack(run_reference(view, xyz, config, with_gt, spacing, keep_shelled=False, features=features),
                    keep_stages)
     # Where it ran, and the tiles that worker has decoded so far (its cache misses).
