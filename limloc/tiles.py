@@ -232,15 +232,13 @@ def iter_points(path: Path, chunk: int = CHUNK_POINTS):
         raise LimlocError(f"{path}: unsupported cloud format {suffix!r} (use {', '.join(CLOUD_SUFFIXES)})")
 
 
-def _group_by_tile(xyz: np.ndarray, tile_size: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _group_by_tile(keys: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(order (N,) int64 sorting the points by tile, stably: a tile's points keep their input order;
     first (G,) int64 position in that order where each tile's run starts; keys (G, 3) int64 of those
-    tiles, in key order) for (N, 3) world points: the keys of :func:`tile_keys`.
-    """
-    # Column by column: reductions over the rows of an (N, 3) array run several times slower.
-    cols = [np.floor(xyz[:, c] / float(tile_size)).astype(np.int64) for c in range(3)]
-    lo = np.array([c.min() for c in cols])
-    span = np.array([c.max() for c in cols]) - lo + 1
+    tiles, in key order) for (N, 3) tile keys (:func:`tile_keys`)."""
+    cols = [keys[:, c] for c in range(3)]
+    lo, hi = bounds(keys)
+    span = hi - lo + 1
     if float(np.prod(span.astype(np.float64))) < 2.0**62:
         # One integer per point, as small as the chunk's tile range allows: numpy sorts 8- and
         # 16-bit integers stably by radix, in linear time.
@@ -250,15 +248,11 @@ def _group_by_tile(xyz: np.ndarray, tile_size: float) -> tuple[np.ndarray, np.nd
         order = np.argsort(lin, kind="stable")
         s = lin[order]
         first = np.flatnonzero(np.r_[True, s[1:] != s[:-1]])
-        g = s[first].astype(np.int64)
-        keys = np.stack([g // (span[1] * span[2]), g // span[2] % span[1], g % span[2]], axis=1) + lo
     else:
-        keys = np.stack(cols, axis=1)
         order = np.lexsort((keys[:, 2], keys[:, 1], keys[:, 0]))
         s = keys[order]
         first = np.flatnonzero(np.r_[True, (s[1:] != s[:-1]).any(axis=1)])
-        keys = s[first]
-    return order, first, keys
+    return order, first, keys[order[first]]
 
 
 class _Appenders:
@@ -337,7 +331,7 @@ def write_chunks(sources, out: str | os.PathLike, tile_size: float = TILE_SIZE, 
                         colors = False
                     elif np.shape(rgb) != (len(xyz), 3):
                         raise LimlocError(f"{src}: colours must have shape ({len(xyz)}, 3), got {np.shape(rgb)}")
-                    order, first, gkeys = _group_by_tile(xyz, tile_size)
+                    order, first, gkeys = _group_by_tile(tile_keys(xyz, tile_size))
                     # np.take gathers whole rows several times faster than xyz[order].
                     xyz = np.take(np.asarray(xyz, "<f8"), order, axis=0)
                     rgb = np.take(np.asarray(rgb, np.uint8), order, axis=0) if rgb is not None else None

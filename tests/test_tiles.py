@@ -180,7 +180,7 @@ def test_points_group_by_tile_stably_in_key_order(spread):
 
     rng = np.random.default_rng(2)
     xyz = rng.uniform(-spread, spread, (5000, 3))
-    order, first, keys = _group_by_tile(xyz, 0.5)
+    order, first, keys = _group_by_tile(tile_keys(xyz, 0.5))
     want = tile_keys(xyz, 0.5)
     assert sorted(order.tolist()) == list(range(len(xyz)))
     assert [tuple(k) for k in keys] == sorted({tuple(k) for k in want.tolist()})
