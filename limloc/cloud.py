@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import LimlocError
+from .rows import bounds, finite_rows
 
 CLOUD_SUFFIXES = (".ply", ".pcd", ".las", ".laz", ".e57")
 # LiDAR sweep files (load_scan): per-point time fields.
@@ -30,8 +31,6 @@ class Cloud:
 
     @property
     def extent(self) -> tuple[np.ndarray, np.ndarray]:
-        from .rows import bounds
-
         return bounds(self.xyz)
 
 
@@ -43,8 +42,6 @@ def validate_xyz(xyz: np.ndarray, what: str = "cloud") -> np.ndarray:
     xyz = xyz.astype(np.float64, copy=False)
     if np.isfinite(xyz).all():  # the common case, without a per-row pass
         return xyz
-    from .rows import finite_rows
-
     bad = ~finite_rows(xyz)
     if bad.any():
         raise LimlocError(f"{what}: {int(bad.sum())} of {len(xyz)} points are NaN or infinite")

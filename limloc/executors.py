@@ -23,6 +23,7 @@ the images' features when they are already extracted (pose refinement's re-lifts
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import os
@@ -233,13 +234,12 @@ def _local_task(view, features: Features | None = None):
 # again (47M-point city, 2 workers: 2.26 s per image and 13 s of system time against 1.32 s and
 # 6 s). A worker restores glibc's own ceilings (arrays up to 32 MiB reuse the heap) once.
 MMAP_THRESHOLD = 32 << 20
-_HEAP = {"set": False}
 
 
+@functools.cache  # once per worker process
 def _reuse_heap() -> None:
-    if _HEAP["set"] or "MALLOC_TRIM_THRESHOLD_" not in os.environ:
+    if "MALLOC_TRIM_THRESHOLD_" not in os.environ:
         return
-    _HEAP["set"] = True
     import ctypes
 
     try:

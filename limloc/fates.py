@@ -82,12 +82,13 @@ def near_points(keypoints: np.ndarray, uv: np.ndarray, size: tuple[int, int], ra
     uv = np.asarray(uv, np.float64).reshape(-1, 2)
     if not len(kp) or not len(uv):
         return out
-    # pixel_of column by column, on floats: NaN and infinite pixels fail the tests (the points of a
+    # Non-finite pixels go to -1 (outside); the tests run column by column (the points of a
     # frustum are millions, the keypoints to test a few).
-    cu, cv = np.floor(uv[:, 0] + 0.5), np.floor(uv[:, 1] + 0.5)
+    pix = pixel_of(np.where(finite_rows(uv)[:, None], uv, -1.0))
+    cu, cv = pix[:, 0], pix[:, 1]
     ok = (cu >= 0) & (cu < w) & (cv >= 0) & (cv < h)
     occupied = np.zeros((h, w), bool)
-    occupied.reshape(-1)[(cv[ok] * w + cu[ok]).astype(np.int64)] = True
+    occupied.reshape(-1)[cv[ok] * w + cu[ok]] = True
     base = pixel_of(kp)
     off = _square(radius)
     cols = base[:, None, 0] + off[None, :, 0]

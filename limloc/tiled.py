@@ -431,22 +431,19 @@ class TiledCloud:
 
 
 def _threaded(fn, items):
-    """fn over items on a pool of one thread per CPU, results in the items' order, consumed as they
-    come (a few ahead at most, so memory stays a few items' worth)."""
-    from concurrent.futures import ThreadPoolExecutor
+    """fn over items on a pool of one thread per CPU, results in the items' order through the
+    builds' own window (limloc.executors._in_order: a few ahead at most, so memory stays a few
+    items' worth)."""
+    from concurrent.futures import FIRST_COMPLETED, ThreadPoolExecutor, wait
 
+    from .executors import _in_order
+
+    items = list(items)
     n = max(1, min(os.cpu_count() or 1, PREP_THREADS))
-    if n == 1:
-        yield from map(fn, items)
-        return
     with ThreadPoolExecutor(n) as pool:
-        pending = []
-        for item in items:
-            pending.append(pool.submit(fn, item))
-            if len(pending) > n:
-                yield pending.pop(0).result()
-        for f in pending:
-            yield f.result()
+        for _, out in _in_order(len(items), lambda i: pool.submit(fn, items[i]),
+                                lambda fs: wait(fs, return_when=FIRST_COMPLETED).done, n + 1, lambda i, out: None):
+            yield out
 
 
 @contextmanager
