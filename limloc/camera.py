@@ -124,14 +124,19 @@ class Camera:
         """
         pts = np.asarray(points_cam, dtype=np.float64).reshape(-1, 3)
         valid = pts[:, 2] > 1e-9
-        uv = np.full((len(pts), 2), np.nan)
-        if valid.any():
-            if self.is_pinhole:
-                K = self.K()
-                p = pts[valid]
-                uv[valid, 0] = K[0, 0] * p[:, 0] / p[:, 2] + K[0, 2]
-                uv[valid, 1] = K[1, 1] * p[:, 1] / p[:, 2] + K[1, 2]
-            else:
+        if self.is_pinhole:
+            # Every point through the formula, then NaN behind the camera: no masked copies.
+            K = self.K()
+            uv = np.empty((len(pts), 2))
+            with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+                np.divide(K[0, 0] * pts[:, 0], pts[:, 2], out=uv[:, 0])
+                np.divide(K[1, 1] * pts[:, 1], pts[:, 2], out=uv[:, 1])
+            uv += K[:2, 2]
+            if not valid.all():
+                uv[~valid] = np.nan
+        else:
+            uv = np.full((len(pts), 2), np.nan)
+            if valid.any():
                 uv[valid] = self.colmap.img_from_cam(pts[valid]) - COLMAP_PIXEL_OFFSET
         valid &= np.isfinite(uv[:, 0]) & np.isfinite(uv[:, 1])
         return uv, valid

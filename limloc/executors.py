@@ -289,6 +289,23 @@ def _in_order(n: int, submit, wait_first, window: int, on_done):
             next_yield += 1
 
 
+def threaded(fn, items, threads: int):
+    """fn over items on a pool of ``threads`` threads (for work whose kernels release the GIL),
+    results yielded in the items' order through the builds' own window (:func:`_in_order`: a few
+    ahead at most, so memory stays a few items' worth). One thread runs them in this one."""
+    from concurrent.futures import FIRST_COMPLETED, ThreadPoolExecutor, wait
+
+    items = list(items)
+    n = max(1, int(threads))
+    if n == 1:
+        yield from map(fn, items)
+        return
+    with ThreadPoolExecutor(n) as pool:
+        for _, out in _in_order(len(items), lambda i: pool.submit(fn, items[i]),
+                                lambda fs: wait(fs, return_when=FIRST_COMPLETED).done, n + 1, lambda i, out: None):
+            yield out
+
+
 def make_runner(workers: int, client, n: int, args: tuple, scratch: Path):
     """The runner for n images (None when there is nothing to compute). client: a dask Client or
     None (local); args: (xyz, config, with_gt, spacing, keep_stages); scratch: a directory for the

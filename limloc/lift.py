@@ -468,9 +468,12 @@ def _refine_at(kp, p0, ray, vimg, xyz, camera, pose, spacing, radius, k, config)
     drawn = _drawn_near(vimg, kp, p0[:, 2], float(np.max(camera.focal_lengths)) * radius, len(xyz))
     if len(drawn) < MIN_PLANE_POINTS:
         return none, np.full((K, 3), np.nan), ~none
-    cam_pts = pose.transform(xyz[drawn])
+    cam_pts = pose.transform(np.take(xyz, drawn, axis=0))
     k = min(int(k), len(drawn))
-    dist, nn = cKDTree(cam_pts).query(p0, k=k, distance_upper_bound=float(radius.max()))
+    # Built once per image and queried once: an unbalanced, uncompacted tree builds in half the
+    # time and finds the same neighbours.
+    tree = cKDTree(cam_pts, balanced_tree=False, compact_nodes=False)
+    dist, nn = tree.query(p0, k=k, distance_upper_bound=float(radius.max()))
     dist, nn = dist.reshape(K, k), nn.reshape(K, k)
     valid = np.isfinite(dist) & (dist <= radius[:, None])
     nbr = cam_pts[np.where(valid, nn, 0)]  # (K, k, 3)

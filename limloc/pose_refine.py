@@ -33,6 +33,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from .camera import Pose, pose_error
+from .executors import threaded
 from .errors import LimlocError
 from .features import Features
 from .matching import MatcherConfig, match_features, resolve_matcher
@@ -338,7 +339,7 @@ def _refine_each(views, build_config, config: RefineConfig, lift: Lifter, progre
     start = {v.name: v.pose for v in views}
     poses = dict(start)
     lifted = lift(views, progress=progress)
-    matches = _pair_matcher(lifted, config, build_config)
+    matches = _PairMatcher(lifted, config, build_config)
     pnp = _pnp_config(config)
     failed: dict[str, str] = {}
     inliers: dict[str, int] = {}
@@ -346,11 +347,23 @@ def _refine_each(views, build_config, config: RefineConfig, lift: Lifter, progre
     converged = False
     rounds = 0
     for rounds in range(1, config.max_rounds + 1):
+        near = {n: neighbours(n, poses, config.neighbors, config.max_angle_deg) for n in poses}
+        matches.prefetch([(n, m) for n in poses for m in near[n]], lift.workers)
+
+        def relocalize(n, poses=poses, near=near):
+            kp, pts, src = correspondences(n, near[n], lifted, matches)
+            return _refine_one(poses[n], kp, pts, src, len(near[n]), by_name[n].camera, pnp)
+
+        # Each image's PnP reads the last round's points only, so the images run on threads
+        # (pycolmap and numpy release the GIL), one per lifting worker; results are taken in order.
         new = {}
-        for n in poses:
-            near = neighbours(n, poses, config.neighbors, config.max_angle_deg)
-            kp, pts, src = correspondences(n, near, lifted, matches)
-            new[n] = _refine_one(n, poses[n], kp, pts, src, len(near), by_name[n].camera, pnp, failed, inliers)
+        for n, (pose, reason, count) in zip(poses, threaded(relocalize, poses, lift.workers)):
+            new[n] = pose
+            if reason is not None:
+                failed[n] = reason
+            else:
+                failed.pop(n, None)
+                inliers[n] = count
         steps = {n: pose_error(new[n], poses[n]) for n in poses}
         moving = [n for n, (dt, dr) in steps.items() if dt > config.tol_m or dr > config.tol_deg]
         far = max(steps, key=lambda k: steps[k][1])
@@ -392,20 +405,34 @@ def _refine_each(views, build_config, config: RefineConfig, lift: Lifter, progre
     return Refinement(poses, moved, failed, rounds, history, converged, time.perf_counter() - t0, inliers)
 
 
-def _pair_matcher(lifted: dict[str, Lifted], config: RefineConfig, build_config):
+class _PairMatcher:
     """matches(a, b) -> (M, 2) keypoint index pairs; features do not change with the pose, so
-    each pair is matched once."""
-    matcher = resolve_matcher(config.matcher, build_config.features)
-    cache: dict[tuple[str, str], np.ndarray] = {}
+    each pair is matched once, in the orientation it was first asked for."""
 
-    def matches(a: str, b: str) -> np.ndarray:
-        if (a, b) not in cache:
-            if (b, a) in cache:
-                return cache[(b, a)][:, ::-1]
-            cache[(a, b)] = match_features(lifted[a].features, lifted[b].features, matcher).pairs
-        return cache[(a, b)]
+    def __init__(self, lifted: dict[str, Lifted], config: RefineConfig, build_config):
+        self.lifted = lifted
+        self.matcher = resolve_matcher(config.matcher, build_config.features)
+        self.cache: dict[tuple[str, str], np.ndarray] = {}
 
-    return matches
+    def _match(self, pair: tuple[str, str]) -> np.ndarray:
+        a, b = pair
+        return match_features(self.lifted[a].features, self.lifted[b].features, self.matcher).pairs
+
+    def __call__(self, a: str, b: str) -> np.ndarray:
+        if (a, b) not in self.cache:
+            if (b, a) in self.cache:
+                return self.cache[(b, a)][:, ::-1]
+            self.cache[(a, b)] = self._match((a, b))
+        return self.cache[(a, b)]
+
+    def prefetch(self, pairs, threads: int) -> None:
+        """Match the pairs not matched yet, on threads; which orientation a pair is kept in
+        follows the order of ``pairs`` (as if asked for one by one), not the threads' timing."""
+        new: dict[tuple[str, str], None] = {}
+        for a, b in pairs:
+            if (a, b) not in self.cache and (b, a) not in self.cache and (b, a) not in new:
+                new[(a, b)] = None
+        self.cache.update(zip(new, threaded(self._match, new, threads)))
 
 
 def _pnp_config(config: RefineConfig):
@@ -493,7 +520,7 @@ def refine_offsets(views, build_config, config: RefineConfig, lift: Lifter, prog
         pick = np.unique(np.linspace(0, len(group) - 1, min(len(group), config.offset_images)).round().astype(int))
         sample = [group[i] for i in pick]
         lifted = lift([by_name[n] for n in sample], progress=progress)
-        matches = _pair_matcher(lifted, config, build_config)
+        matches = _PairMatcher(lifted, config, build_config)
         near = {n: neighbours(n, {m: start[m] for m in sample}, config.neighbors, config.max_angle_deg)
                 for n in sample}
         features = {n: lifted[n].features for n in sample}
@@ -575,19 +602,17 @@ def _median_score(values: list[float]) -> float:
     return float(np.median(v)) if v else np.inf
 
 
-def _refine_one(n, pose, kp, pts, src, n_near, camera, pnp, failed, inliers) -> Pose:
-    """One image's new pose in a "poses" round (its current one when nothing better is found)."""
+def _refine_one(pose, kp, pts, src, n_near, camera, pnp) -> tuple[Pose, str | None, int | None]:
+    """One image's new pose in a "poses" round (its current one when nothing better is found),
+    with the reason its PnP failed (None when it did not) and the PnP's inliers."""
     est, _ = localize_on_neighbours(kp, pts, src, n_near, camera, pnp)
     if est.pose is None:
-        failed[n] = est.reason
-        return pose
-    failed.pop(n, None)
-    inliers[n] = est.num_inliers
+        return pose, est.reason, None
     # A move must fit the neighbours better than the current pose does: with neighbours that are
     # themselves moving, this keeps the rounds from chasing each other.
     if neighbour_score(est.pose, kp, pts, src, n_near, camera) >= neighbour_score(pose, kp, pts, src, n_near, camera):
-        return pose
-    return est.pose
+        return pose, None, est.num_inliers
+    return est.pose, None, est.num_inliers
 
 
 def refinement_report(ref: Refinement) -> dict:

@@ -431,19 +431,11 @@ class TiledCloud:
 
 
 def _threaded(fn, items):
-    """fn over items on a pool of one thread per CPU, results in the items' order through the
-    builds' own window (limloc.executors._in_order: a few ahead at most, so memory stays a few
-    items' worth)."""
-    from concurrent.futures import FIRST_COMPLETED, ThreadPoolExecutor, wait
+    """fn over items on one thread per CPU (at most PREP_THREADS), results in the items' order
+    (:func:`limloc.executors.threaded`)."""
+    from .executors import threaded
 
-    from .executors import _in_order
-
-    items = list(items)
-    n = max(1, min(os.cpu_count() or 1, PREP_THREADS))
-    with ThreadPoolExecutor(n) as pool:
-        for _, out in _in_order(len(items), lambda i: pool.submit(fn, items[i]),
-                                lambda fs: wait(fs, return_when=FIRST_COMPLETED).done, n + 1, lambda i, out: None):
-            yield out
+    return threaded(fn, items, min(os.cpu_count() or 1, PREP_THREADS))
 
 
 @contextmanager

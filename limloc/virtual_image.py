@@ -357,33 +357,64 @@ def surrounded(depth: np.ndarray, radius: np.ndarray, band) -> np.ndarray:
     limit = depth - band
     r2 = radius**2
     # Offsets up to the reach of nearly all discs: whole-image shifts. Beyond it only the few
-    # large discs (near points, sparse points) can cover: those pixels are visited one by one, so
-    # one near point does not make every pixel pay for its reach.
+    # large discs (near points, sparse points) can cover: only their pixels are visited
+    # (:func:`_cover_far`), so one near point does not make every pixel pay for its reach.
     drawn = radius[radius > 0]
     common = int(np.floor(np.percentile(drawn, COMMON_REACH_PERCENTILE))) if drawn.size else 0
-    big_y, big_x = np.nonzero(radius > common)
-    big_r2 = r2[big_y, big_x]
     # A loop over pixel offsets (a, b) to the covering pixel, not over points; the offsets of one
     # distance share the image of the depths whose discs reach that far.
     offsets = sorted(((a * a + b * b, b, a) for b in range(-reach, reach + 1) for a in range(-reach, reach + 1)
                       if 0 < a * a + b * b <= reach * reach))
     reaching, reaching_d2 = None, None
+    far = []
     for d2, b, a in offsets:
         q = int(a >= 0) + 2 * int(b >= 0)
-        if d2 <= common * common:
-            if d2 != reaching_d2:
-                reaching, reaching_d2 = np.where(r2 >= d2, depth, np.inf), d2
-            xs = (slice(max(0, -b), h - max(0, b)), slice(max(0, -a), w - max(0, a)))
-            ys = (slice(max(0, b), h + min(0, b)), slice(max(0, a), w + min(0, a)))
-            covered[q][xs] |= reaching[ys] < limit[xs]
+        if d2 > common * common:
+            far.append((d2, b, a, q))
             continue
-        # The covering pixel is (y, x); the covered one (y - b, x - a).
-        sel = big_r2 >= d2
-        ty, tx = big_y[sel] - b, big_x[sel] - a
-        ok = (ty >= 0) & (ty < h) & (tx >= 0) & (tx < w)
-        sy, sx, ty, tx = big_y[sel][ok], big_x[sel][ok], ty[ok], tx[ok]
-        covered[q][ty, tx] |= depth[sy, sx] < limit[ty, tx]
+        if d2 != reaching_d2:
+            reaching, reaching_d2 = np.where(r2 >= d2, depth, np.inf), d2
+        xs = (slice(max(0, -b), h - max(0, b)), slice(max(0, -a), w - max(0, a)))
+        ys = (slice(max(0, b), h + min(0, b)), slice(max(0, a), w + min(0, a)))
+        covered[q][xs] |= reaching[ys] < limit[xs]
+    if far:
+        _cover_far(covered, depth, limit, r2, np.flatnonzero(radius.ravel() > common), np.array(far, np.int64))
     return covered.all(axis=0)
+
+
+# Most (pixel, offset) pairs of the large discs tested in one step (bounds the temporaries).
+FAR_PAIRS_STEP = 1 << 20
+
+
+def _cover_far(covered, depth, limit, r2, big, far) -> None:
+    """The far offsets of :func:`surrounded`, all at once: every (pixel, offset) pair of the big
+    discs whose offset is within the disc.
+
+    covered: (4, H, W) bool, set in place; big: (B,) linear indices of the big discs' pixels;
+    far: (F, 4) int64 offsets (d2, b, a, quadrant), d2 ascending.
+    """
+    h, w = depth.shape
+    # Big pixels by decreasing reach: the pixels reaching an offset are a prefix.
+    big_r2 = r2.ravel()[big]
+    order = np.argsort(-big_r2, kind="stable")
+    big, big_r2 = big[order], big_r2[order]
+    count = np.searchsorted(-big_r2, -far[:, 0], side="right")
+    ends = np.cumsum(count)
+    s = 0
+    while s < len(far):
+        # Offsets [s, e) hold at most FAR_PAIRS_STEP pairs (or one offset's).
+        e = max(s + 1, int(np.searchsorted(ends, ends[s] - count[s] + FAR_PAIRS_STEP, side="right")))
+        c = count[s:e]
+        pair_offset = np.repeat(np.arange(s, e), c)
+        src = big[np.arange(len(pair_offset)) - np.repeat(np.cumsum(c) - c, c)]
+        # The covering pixel is (sy, sx); the covered one (sy - b, sx - a).
+        sy, sx = np.divmod(src, w)
+        ty, tx = sy - far[pair_offset, 1], sx - far[pair_offset, 2]
+        ok = (ty >= 0) & (ty < h) & (tx >= 0) & (tx < w)
+        sy, sx, ty, tx, q = sy[ok], sx[ok], ty[ok], tx[ok], far[pair_offset[ok], 3]
+        hit = depth[sy, sx] < limit[ty, tx]
+        covered[q[hit], ty[hit], tx[hit]] = True
+        s = e
 
 
 def render_virtual_image(
@@ -466,8 +497,10 @@ def render_virtual_image(
         return VirtualImage(np.full((h, w), -1, np.int64), np.zeros((h, w), np.float32))
     # Each pixel takes the kept point projecting closest (pixel centres), if its disc reaches.
     dist, (rr, cc) = ndimage.distance_transform_edt(~keep, return_indices=True)
-    fill = dist <= rimg[rr, cc]
+    # Only the image's own pixels are looked up (the padding was context), by linear index.
     crop = (slice(pad, pad + h), slice(pad, pad + w))
-    index = np.where(fill, index[rr, cc], -1)[crop]
-    depth = np.where(fill, zpix[rr, cc], 0).astype(np.float32)[crop]
+    near = rr[crop] * W + cc[crop]
+    fill = dist[crop] <= np.take(rimg, near)
+    index = np.where(fill, np.take(index, near), -1)
+    depth = np.where(fill, np.take(zpix, near), 0).astype(np.float32)
     return VirtualImage(index, depth)

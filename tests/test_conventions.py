@@ -122,6 +122,7 @@ def test_points_behind_camera_are_invalid():
     for cam in CAMERAS:
         uv, valid = cam.project(np.array([[0.0, 0.0, -1.0], [0.1, 0.0, 0.0], [0.0, 0.0, 2.0]]))
         assert valid.tolist() == [False, False, True], cam.model
+        assert np.isnan(uv[:2]).all() and np.isfinite(uv[2]).all(), cam.model
 
 
 def test_camera_from_colmap_round_trip():

@@ -168,3 +168,22 @@ def test_lifts_on_worker_processes_equal_the_sequential_ones(demo_dataset):
             np.testing.assert_array_equal(x[n].normals, y[n].normals)
     assert np.isfinite(a[views[0].name].normals).all(axis=1).mean() > 0.5
     assert not np.array_equal(a2[views[0].name].xyz, a[views[0].name].xyz, equal_nan=True)
+
+
+def test_rounds_on_threads_give_the_one_thread_poses(demo_dataset, tmp_path):
+    """With --workers N each round's PnP runs on N threads and its pairs are matched on them: the
+    poses, inliers, failures and history are those of the one-thread run."""
+    from limloc.pose_refine import RefineConfig, refine_poses
+    from limloc.stages import BuildConfig, resolve_spacing
+
+    ds = load_dataset(write_perturbed_dataset(demo_dataset, tmp_path / "ds", PERTURBED))
+    views = [v for v in ds.references if v.name <= "ref_012.jpg"]
+    spacing = resolve_spacing(ds.cloud.xyz, BuildConfig().virtual_image)
+    config = RefineConfig(max_rounds=2, neighbors=4)
+    one, two = (refine_poses(views, ds.cloud.xyz, BuildConfig(), config, spacing, workers=w) for w in (1, 2))
+    assert list(one.poses) == list(two.poses)
+    for n in one.poses:
+        np.testing.assert_array_equal(one.poses[n].matrix(), two.poses[n].matrix())
+    assert (one.inliers, one.failed, one.history) == (two.inliers, two.failed, two.history)
+    # The rounds did something: the perturbed image moved.
+    assert one.moved["ref_004.jpg"]["dt_m"] > 0.005

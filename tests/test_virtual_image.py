@@ -244,6 +244,10 @@ def test_large_discs_pixel_by_pixel_equal_whole_image_shifts(monkeypatch):
                                                    rng.uniform(0.5, 3, (60, 80))), 0.0)
     band = np.where(np.isfinite(depth), rng.uniform(0.0, 0.2, (60, 80)), 0.0)
     split = vi.surrounded(depth, radius, band)
+    # The large discs' pairs in steps of any size: a step smaller than one offset's pairs too.
+    for step in (1, 97):
+        monkeypatch.setattr(vi, "FAR_PAIRS_STEP", step)
+        np.testing.assert_array_equal(split, vi.surrounded(depth, radius, band))
     monkeypatch.setattr(vi, "COMMON_REACH_PERCENTILE", 100.0)  # every offset as a whole-image shift
     np.testing.assert_array_equal(split, vi.surrounded(depth, radius, band))
     assert split.any() and not split.all()
