@@ -36,7 +36,7 @@ from visibility_speed import Clock  # noqa: E402  (the sibling benchmark script)
 STAGES = {
     "features": ("extract_features",),
     "visibility": ("visibility_and_frustum",),
-    "render": ("render_virtual_image",),
+    "render": ("stage_render",),
     "lift": ("lift_keypoints", "refine_on_surface"),
     "ground_truth": ("frustum_counts", "lift_errors"),
 }

@@ -175,6 +175,22 @@ class Camera:
         return Camera(cam.model.name, int(cam.width), int(cam.height), tuple(float(p) for p in cam.params))
 
 
+# Points per step of Pose.transform.
+TRANSFORM_CHUNK = 1 << 15
+
+
+def rigid_row(cols, R: np.ndarray, t: np.ndarray, k: int) -> np.ndarray:
+    """Row k of ``R @ p + t`` for points given as their three coordinate columns (each (N,)
+    float64): ``((x R[k, 0] + y R[k, 1]) + z R[k, 2]) + t[k]`` in that order. The one arithmetic
+    of a rigid transform: :meth:`Pose.transform` and the frustum cull compute the same bits for
+    the same point."""
+    r = cols[0] * R[k, 0]
+    r += cols[1] * R[k, 1]
+    r += cols[2] * R[k, 2]
+    r += t[k]
+    return r
+
+
 @dataclass(frozen=True)
 class Pose:
     """A rigid transform ``cam_from_world``: ``x_cam = R @ x_world + t``."""
@@ -232,9 +248,18 @@ class Pose:
         return self.R[2].copy()
 
     def transform(self, points_world: np.ndarray) -> np.ndarray:
-        """(N, 3) world points -> (N, 3) camera-frame points."""
-        # einsum, not BLAS: a (N,3)x(3,3) gemm gains nothing from threads and stalls under load.
-        return np.einsum("ij,kj->ik", np.asarray(points_world, dtype=np.float64), self.R) + self.t
+        """(N, 3) world points -> (N, 3) camera-frame points (:func:`rigid_row`'s arithmetic)."""
+        p = np.asarray(points_world, dtype=np.float64)
+        if p.ndim != 2 or p.shape[1] != 3:
+            raise ValueError(f"points must have shape (N, 3), got {p.shape}")
+        out = np.empty((len(p), 3))
+        # In steps whose temporaries stay in the CPU cache; elementwise, so no BLAS threads.
+        for s in range(0, len(p), TRANSFORM_CHUNK):
+            c = p[s:s + TRANSFORM_CHUNK]
+            cols = (c[:, 0], c[:, 1], c[:, 2])
+            for k in range(3):
+                out[s:s + TRANSFORM_CHUNK, k] = rigid_row(cols, self.R, self.t, k)
+        return out
 
     def to_rigid3d(self) -> pycolmap.Rigid3d:
         return pycolmap.Rigid3d(self.matrix()[:3, :])

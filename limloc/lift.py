@@ -321,9 +321,10 @@ def _fit_planes(nbr: np.ndarray, w: np.ndarray):
     """
     w = np.asarray(w, dtype=np.float64)
     count = w.sum(axis=1)
-    centre = np.einsum("nk,nki->ni", w, nbr) / np.maximum(count, 1)[:, None]
-    dev = (nbr - centre[:, None]) * w[..., None]
-    cov = np.einsum("nki,nkj->nij", dev, nbr - centre[:, None]) / np.maximum(count, 1)[:, None, None]
+    # Batched matmuls: a small loop per neighbourhood, several times faster than einsum here.
+    centre = np.matmul(w[:, None, :], nbr)[:, 0] / np.maximum(count, 1)[:, None]
+    rel = nbr - centre[:, None]
+    cov = np.matmul((rel * w[..., None]).transpose(0, 2, 1), rel) / np.maximum(count, 1)[:, None, None]
     evals, evecs = np.linalg.eigh(cov)  # ascending: column 0 is the normal
     tiny = np.finfo(np.float64).tiny
     curvature = evals[:, 0] / np.maximum(evals.sum(axis=1), tiny)
@@ -352,7 +353,7 @@ def robust_planes(nbr: np.ndarray, valid: np.ndarray, p0: np.ndarray, spacing, i
     ok = count >= MIN_PLANE_POINTS
     if not ok.any():
         return normal, centre, count, curvature, spread
-    d = np.abs(np.einsum("nki,ni->nk", nbr - centre[:, None], normal))
+    d = np.abs(np.matmul(nbr - centre[:, None], normal[:, :, None])[..., 0])
     rms = np.sqrt((np.where(valid, d, 0.0) ** 2).sum(axis=1) / np.maximum(count, 1))
     tol = np.broadcast_to(np.maximum(inlier_tol * np.asarray(spacing, np.float64), 2.5 * float(np.median(rms[ok]))),
                           (len(nbr),))
@@ -365,7 +366,7 @@ def robust_planes(nbr: np.ndarray, valid: np.ndarray, p0: np.ndarray, spacing, i
     norm = np.linalg.norm(cand, axis=2)
     usable = valid[:, i] & valid[:, j] & (norm > 1e-12)
     cand = cand / np.where(norm > 0, norm, 1)[..., None]
-    dist = np.abs(np.einsum("nci,nki->nck", cand, nbr - p0[:, None]))  # (K, C, k)
+    dist = np.abs(np.matmul(cand, (nbr - p0[:, None]).transpose(0, 2, 1)))  # (K, C, k)
     inl = (dist <= tol[:, None, None]) & valid[:, None, :] & usable[..., None]
     score = inl.sum(axis=2) - np.where(usable, 0, 1)  # unusable candidates lose ties
     best = np.argmax(score, axis=1)

@@ -38,8 +38,8 @@ from .lift import Lift, LiftConfig, Refinement, depth_edge_risk, drop_off_ray, l
 from .tiled import TiledCloud
 from .virtual_image import (VirtualImage, VirtualImageConfig, estimate_spacing, local_spacing, pixel_of,
                             render_virtual_image)
-from .visibility import (FrustumPoints, Visibility, VisibilityConfig, visibility_and_frustum, visibility_ground_truth,
-                         visibility_of_frustum)
+from .visibility import (CHUNK, FrustumPoints, Visibility, VisibilityConfig, visibility_and_frustum,
+                         visibility_ground_truth, visibility_of_frustum)
 
 # Ground-truth tolerances max(abs m, rel * depth): strict and loose.
 GT_TOL = (0.03, 0.02)
@@ -305,14 +305,19 @@ def stage_visibility(view, xyz: np.ndarray, config: VisibilityConfig, keep_shell
 
 
 def stage_render(view, xyz: np.ndarray, visibility: Visibility, config: VirtualImageConfig,
-                 spacing) -> VirtualImage:
+                 spacing, frustum: FrustumPoints | None = None) -> VirtualImage:
     """The virtual image of the visible points (splatted with ``spacing``, one or per point, when
-    config.splat; else exact pixels)."""
+    config.splat; else exact pixels). frustum: the cull ``visibility`` ran on, whose depths and
+    pixels of the visible points are drawn instead of projecting them again."""
+    projected = None
+    if frustum is not None:
+        v = np.flatnonzero(visibility.visible)
+        projected = (np.take(frustum.z, v), np.stack([np.take(frustum.u, v), np.take(frustum.v, v)], axis=1))
     if spacing is None or not config.splat:
-        return render_virtual_image(xyz, visibility.visible_idx, view.camera, view.pose)
+        return render_virtual_image(xyz, visibility.visible_idx, view.camera, view.pose, projected=projected)
     return render_virtual_image(xyz, visibility.visible_idx, view.camera, view.pose, spacing=spacing,
                                 splat_scale=config.splat_scale, max_splat_px=config.max_splat_px,
-                                occlusion=config.occlusion, depth_band=config.depth_band)
+                                occlusion=config.occlusion, depth_band=config.depth_band, projected=projected)
 
 
 def stage_refine(view, xyz: np.ndarray, features: Features, lift: Lift, vimg: VirtualImage, config: BuildConfig,
@@ -441,7 +446,7 @@ def run_reference(
 
     same_vimg = (same_vis and _same(prev.virtual_image, config.virtual_image)
                  and _same_spacing(reuse.spacing, spacing))
-    vimg = reuse.vimg if same_vimg else stage_render(view, xyz, vis, config.virtual_image, spacing)
+    vimg = reuse.vimg if same_vimg else stage_render(view, xyz, vis, config.virtual_image, spacing, frustum)
     t3 = time.perf_counter()
     times["render"] = t3 - t2
 
@@ -503,20 +508,23 @@ def frustum_counts(
         predicted: (M,) bool; depth: (H, W) metres, 0 unknown.
     """
     h, w = depth.shape
-    cu = np.floor(frustum.u + 0.5).astype(np.int64)
-    cv = np.floor(frustum.v + 0.5).astype(np.int64)
-    inside = np.flatnonzero((cu >= 0) & (cu < w) & (cv >= 0) & (cv < h))
-    ref = depth[cv[inside], cu[inside]].astype(np.float64)
-    ok = (ref > 0) & np.isfinite(ref)
-    inside, ref = inside[ok], ref[ok]
-    p = predicted[inside]
-    err = np.abs(frustum.z[inside] - ref)
-    out = []
-    for abs_tol, rel_tol in tols:
-        t = err <= np.maximum(abs_tol, rel_tol * ref)
-        tp = int(np.count_nonzero(p & t))
-        out.append((tp, int(np.count_nonzero(p)) - tp, int(np.count_nonzero(t)) - tp))
-    return out
+    flat = depth.ravel()
+    counts = np.zeros((len(tols), 3), np.int64)
+    # In cache-sized steps (the cull's): these are a few passes over every frustum point.
+    for s in range(0, len(frustum.z), CHUNK):
+        cu = np.floor(frustum.u[s:s + CHUNK] + 0.5)
+        cv = np.floor(frustum.v[s:s + CHUNK] + 0.5)
+        inside = np.flatnonzero((cu >= 0) & (cu < w) & (cv >= 0) & (cv < h))
+        ref = np.take(flat, (np.take(cv, inside) * w + np.take(cu, inside)).astype(np.int64)).astype(np.float64)
+        ok = np.flatnonzero((ref > 0) & np.isfinite(ref))
+        inside, ref = np.take(inside, ok) + s, np.take(ref, ok)
+        p = np.take(predicted, inside)
+        err = np.abs(np.take(frustum.z, inside) - ref)
+        for i, (abs_tol, rel_tol) in enumerate(tols):
+            t = err <= np.maximum(abs_tol, rel_tol * ref)
+            tp = int(np.count_nonzero(p & t))
+            counts[i] += (tp, int(np.count_nonzero(p)) - tp, int(np.count_nonzero(t)) - tp)
+    return [tuple(int(c) for c in row) for row in counts]
 
 
 def lift_errors(

@@ -428,6 +428,7 @@ def render_virtual_image(
     max_splat_px: float = MAX_SPLAT_PX,
     occlusion: str = OCCLUSION,
     depth_band: float = DEPTH_BAND,
+    projected: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> VirtualImage:
     """Project the points ``xyz[point_idx]`` into the camera and z-buffer (or splat) them.
 
@@ -440,6 +441,8 @@ def render_virtual_image(
             None draws each point in its own pixel only.
         splat_scale, max_splat_px, occlusion, depth_band: splat parameters (VirtualImageConfig),
             used with spacing.
+        projected: the points' camera depths (K,) and pixel coordinates (K, 2) when already known
+            (the frustum cull's, the same values as Pose.transform and Camera.project give).
     Returns:
         VirtualImage of the camera's size; points behind the camera or outside the image are dropped
         (with "surround", points up to max_splat_px outside still take part in the occlusion test).
@@ -460,18 +463,27 @@ def render_virtual_image(
         # Validates the splat parameters with the config's messages.
         VirtualImageConfig(True, splat_scale, max_splat_px, None if per_point else spacing, occlusion, depth_band)
     w, h = camera.size
-    pts = pose.transform(np.take(xyz, point_idx, axis=0))
-    if not np.isfinite(pts).all():
-        raise LimlocError("cloud: points to render contain NaN or infinite values")
-    uv, ok = camera.project(pts)
+    if projected is None:
+        pts = pose.transform(np.take(xyz, point_idx, axis=0))
+        if not np.isfinite(pts).all():
+            raise LimlocError("cloud: points to render contain NaN or infinite values")
+        uv, ok = camera.project(pts)
+        z = pts[:, 2]
+    else:
+        z, uv = (np.asarray(a, np.float64) for a in projected)
+        if z.shape != point_idx.shape or uv.shape != (len(point_idx), 2):
+            raise LimlocError(f"projected: expected ({len(point_idx)},) depths and ({len(point_idx)}, 2) pixels, "
+                              f"got {z.shape} and {uv.shape}")
+        # Camera.project's validity.
+        ok = (z > 1e-9) & np.isfinite(uv[:, 0]) & np.isfinite(uv[:, 1])
     if spacing is None:
         ok &= camera.in_image(np.nan_to_num(uv, nan=-1e9))
-        index, depth = zbuffer_pixels(pixel_of(uv[ok]), pts[ok, 2], point_idx[ok], w, h)
+        index, depth = zbuffer_pixels(pixel_of(uv[ok]), z[ok], point_idx[ok], w, h)
         return VirtualImage(index, depth)
     focal = float(np.mean(camera.focal_lengths))
     if occlusion == "nearest":
         ok &= camera.in_image(np.nan_to_num(uv, nan=-1e9))
-        uv, z, ids = uv[ok], pts[ok, 2], point_idx[ok]
+        uv, z, ids = uv[ok], z[ok], point_idx[ok]
         sp = spacing_at(spacing, ids)
         radius = splat_radii(z, focal, sp, splat_scale, max_splat_px)
         lin, src, off = splat_candidates(uv, radius, w, h)
@@ -482,7 +494,7 @@ def render_virtual_image(
     # they are neighbours of the border pixels in the surround test.
     pad = int(np.ceil(max_splat_px))
     ok &= camera.in_image(np.nan_to_num(uv, nan=-1e9), pad)
-    uv, z, ids = uv[ok] + pad, pts[ok, 2], point_idx[ok]
+    uv, z, ids = uv[ok] + pad, z[ok], point_idx[ok]
     W, H = w + 2 * pad, h + 2 * pad
     # Occlusion and hole filling work on the nearest point per pixel: a farther point in the same
     # pixel has the same neighbours and is hidden whenever the nearest one is.

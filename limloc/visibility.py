@@ -51,7 +51,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.spatial import ConvexHull, QhullError
 
-from .camera import Camera, Pose
+from .camera import Camera, Pose, rigid_row
 from .cloud import validate_xyz
 from .errors import LimlocError
 from .spatial import CloudIndex, build_index, cell_points, cloud_checksum, frustum_cells
@@ -254,17 +254,13 @@ def _cull_columns(xyz, index, camera, pose, margin_px, near, far, need_xy: bool 
 
 def _project_chunk(c, rows, camera, pose, margin_px, near, far):
     """(rows, x, y, z, u, v) of the (K, 3) world points c (cloud rows ``rows``) in the frustum."""
-    # Row by row with elementwise ufuncs (no BLAS, no einsum reduction order): the indexed and
-    # brute-force culls then compute bit-identical values for the same point.
+    # Row by row with elementwise ufuncs (camera.rigid_row: no BLAS, no einsum reduction order):
+    # the indexed and brute-force culls and Pose.transform compute the same bits for a point.
     R, t = pose.R, pose.t
     cols = (c[:, 0], c[:, 1], c[:, 2])
 
     def row(k):
-        r = cols[0] * R[k, 0]
-        r += cols[1] * R[k, 1]
-        r += cols[2] * R[k, 2]
-        r += t[k]
-        return r
+        return rigid_row(cols, R, t, k)
 
     z = row(2)
     keep = z > near
