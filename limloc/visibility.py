@@ -470,7 +470,8 @@ def _certified_vertices(flipped: np.ndarray, rho: np.ndarray, dirs: np.ndarray) 
         area = max(float(np.ptp(u) * np.ptp(v)), 1e-300)
         if n * np.pi * np.tan(theta) ** 2 / area > LOCAL_HULL_MAX_NEIGHBOURS:
             return None
-    tree = cKDTree(dirs)
+    # Unbalanced: faster to build, and every search below is used as a set (order-free).
+    tree = cKDTree(dirs, balanced_tree=False)
     r = float(_chord(theta)) * (1 + tol) + 1e-12
     # On a sample first: dense input (e.g. every frustum point, not one per pixel block) has many
     # points within the angle and most of them uncertified; the full hull is cheaper then.
