@@ -67,6 +67,9 @@ def main(argv=None) -> int:
              f"| limloc qa | {row['qa_s']:.1f} | {row['qa_s_per_image']:.3f} |"]
     for mode, r in row["refine"].items():
         state = "converged" if r["converged"] else "not converged"
+        failed = [o["failed"] for o in r.get("offsets", []) if "failed" in o]
+        if failed:
+            state += "; " + "; ".join(failed)
         lines.append(f"| refine-poses mode {mode}, {r['workers']} worker(s) ({r['rounds']} rounds, {state}, "
                      f"lifting included) | {r['s']:.1f} | {r['s_per_image']:.3f} |")
     write_report(args.json, args.md, report, "\n".join(lines) + "\n")

@@ -22,7 +22,9 @@ per round and settles centimetres from the truth. Instead each neighbour's point
 neighbour's ray, moved by O, on the cloud's plane around it (:func:`sliding_residuals`), and O is
 scipy's robust least-squares fit of those points' reprojections onto the matching keypoints
 (:func:`offset_least_squares`); the images are lifted again with the new O, and the rounds stop
-when O moves less than the tolerance.
+when O moves less than the tolerance. An O that brings fewer than ``min_offset_share`` of the pooled
+correspondences within the RANSAC threshold explains too little of the data (the images are off
+each their own way) and is not applied.
 """
 
 from __future__ import annotations
@@ -57,6 +59,9 @@ class RefineConfig:
     max_pooled: most correspondences in one camera's pooled least-squares fit ("offset"; evenly picked).
     offset_images: most images of one camera lifted and localized per round ("offset"; evenly
         picked in dataset order, neighbours among them): the offset is shared, so a sample fixes it.
+    min_offset_share: least share of the pooled correspondences that the fitted offset must bring
+        within ransac_px ("offset"). Below it the images' errors are not one shared offset (each
+        image is off its own way): the camera keeps its recorded poses, failed with the share.
     """
 
     neighbors: int = 6
@@ -70,12 +75,15 @@ class RefineConfig:
     mode: str = "poses"
     max_pooled: int = 200000
     offset_images: int = 24
+    min_offset_share: float = 0.2
 
     def __post_init__(self):
         if self.mode not in MODES:
             raise LimlocError(f"refine mode must be one of {', '.join(MODES)}, got {self.mode!r}")
         if self.max_pooled < 100:
             raise LimlocError(f"refine max_pooled must be >= 100, got {self.max_pooled}")
+        if not 0 <= self.min_offset_share <= 1:
+            raise LimlocError(f"refine min_offset_share must be in [0, 1], got {self.min_offset_share}")
         if self.offset_images < 2:
             raise LimlocError(f"refine offset_images must be >= 2, got {self.offset_images}")
         if self.neighbors < 1 or self.max_rounds < 1:
@@ -542,25 +550,36 @@ def refine_offsets(views, build_config, config: RefineConfig, lift: Lifter, prog
                 c = {k: v[sel] for k, v in c.items()}
             return c
 
-        offset, converged, count = Pose.identity(), False, 0
+        offset, converged, count, size = Pose.identity(), False, 0, 0
         for rounds in range(1, config.max_rounds + 1):
             rounds_run = max(rounds_run, rounds)
-            new, count = offset_least_squares(pooled(), R_s, t_s, cam, offset, config)
+            c = pooled()
+            size = len(c["kp"])
+            new, count = offset_least_squares(c, R_s, t_s, cam, offset, config)
             dt, dr = pose_error(new, offset)
-            history.append({"round": rounds, "camera": gi, "step_dt_m": dt, "step_dr_deg": dr, "inliers": count})
+            history.append({"round": rounds, "camera": gi, "step_dt_m": dt, "step_dr_deg": dr, "inliers": count,
+                            "pooled": size})
             if log is not None:
                 log(f"round {rounds}: the camera offset moved {1000 * dt:.2f} mm, {dr:.4f} deg "
-                    f"({count} correspondences within {config.ransac_px:g} px over {len(sample)} images)")
+                    f"({count} of {size} correspondences within {config.ransac_px:g} px over {len(sample)} images)")
             offset = new
             if dt <= config.tol_m and dr <= config.tol_deg:
                 converged = True
                 break
             lifted.update(lift([replace(by_name[n], pose=offset @ start[n]) for n in sample], features))
+        share = count / size if size else 0.0
+        reason = None
         if count < config.min_inliers:
             reason = f"camera offset: {count} correspondences fit (< {config.min_inliers})"
+        elif share < config.min_offset_share:
+            reason = (f"camera offset: it brings {100 * share:.1f} % of {size} pooled correspondences within "
+                      f"{config.ransac_px:g} px (< {100 * config.min_offset_share:g} %): the images are not off "
+                      f"by one shared offset (refine each pose instead)")
+        if reason is not None:
             failed.update({n: reason for n in group})
             converged_all = False
-            offsets.append({"camera": cam.to_json(), "images": len(group), "sampled": len(sample), "failed": reason})
+            offsets.append({"camera": cam.to_json(), "images": len(group), "sampled": len(sample), "failed": reason,
+                            "inliers": count, "pooled": size})
             continue
         converged_all &= converged
         # Final check against the final points: an offset that fits worse than none goes back.
@@ -580,7 +599,8 @@ def refine_offsets(views, build_config, config: RefineConfig, lift: Lifter, prog
         dt, dr = pose_error(offset, Pose.identity())
         offsets.append({"camera": cam.to_json(), "images": len(group), "sampled": len(sample),
                         "cam_from_sensor": offset.matrix().tolist(), "dt_m": dt, "dr_deg": dr,
-                        "inliers": count, "converged": converged, **({"reverted": True} if revert else {})})
+                        "inliers": count, "pooled": size, "converged": converged,
+                        **({"reverted": True} if revert else {})})
     moved = {}
     for n in poses:
         dt, dr = pose_error(poses[n], start[n])

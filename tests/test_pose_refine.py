@@ -12,7 +12,7 @@ import pytest
 
 from limloc.camera import Pose, pose_error
 from limloc.dataset import load_dataset
-from limloc.pose_refine import localize_on_neighbours, neighbour_medians
+from limloc.pose_refine import RefineConfig, localize_on_neighbours, neighbour_medians
 from limloc.synthetic import write_perturbed_dataset
 
 PERTURBED = {"ref_004.jpg": (0.02, 0.5), "ref_012.jpg": (0.05, 2.0), "ref_019.jpg": (0.03, 1.0)}
@@ -120,6 +120,7 @@ def test_a_shared_camera_offset_comes_back_as_one_offset(demo_dataset, tmp_path)
     assert report["mode"] == "offset" and report["converged"] and report["failed"] == 0
     [offset] = report["offsets"]
     assert offset["images"] == 26 and offset["inliers"] > 1000 and not offset.get("reverted")
+    assert offset["inliers"] / offset["pooled"] > RefineConfig().min_offset_share, offset
     dt, dr = pose_error(Pose.from_matrix(np.array(offset["cam_from_sensor"])), error.inverse())
     assert dt < 0.001 and dr < 0.02, (dt, dr)
     truth = true_poses(demo_dataset)
@@ -129,6 +130,23 @@ def test_a_shared_camera_offset_comes_back_as_one_offset(demo_dataset, tmp_path)
     # One offset moves every image alike.
     moved = {round(e["dr_deg"], 6) for e in report["images"].values()}
     assert len(moved) == 1 and abs(moved.pop() - 1.0) < 0.05
+
+
+def test_images_off_each_their_own_way_are_not_one_offset(demo_dataset, tmp_path):
+    """Every reference off by its own 3 cm / 1 deg: no shared offset explains the matches, so
+    --shared-offset keeps the recorded poses and says why (rather than a confident small offset)."""
+    names = [v.name for v in load_dataset(demo_dataset).references]
+    ds = write_perturbed_dataset(demo_dataset, tmp_path / "ds", {n: (0.03, 1.0) for n in names})
+    r = cli("refine-poses", ds, tmp_path / "out", "--quiet", "--shared-offset", "--workers", "2")
+    assert r.returncode == 0, r.stderr
+    assert "kept its recorded poses" in r.stdout and "not off by one shared offset" in r.stdout, r.stdout
+    report = json.loads((tmp_path / "out" / "pose_refinement.json").read_text())
+    [offset] = report["offsets"]
+    assert "cam_from_sensor" not in offset and offset["inliers"] / offset["pooled"] < RefineConfig().min_offset_share
+    assert report["failed"] == len(names) and not report["converged"]
+    recorded = {v.name: v.pose for v in load_dataset(ds).references}
+    for v in load_dataset(tmp_path / "out").references:
+        np.testing.assert_allclose(v.pose.matrix(), recorded[v.name].matrix(), atol=1e-12)  # as written
 
 
 def test_refine_config_checks():

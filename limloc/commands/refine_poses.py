@@ -20,6 +20,9 @@ def add_refine_arguments(p, prefix: str = "") -> None:
     p.add_argument(f"--{prefix}shared-offset", action="store_true",
                    help="estimate one camera-from-sensor offset per camera, shared by all its images, instead of "
                         "independent poses (the poses are a sensor's and the camera's calibration to it is off)")
+    p.add_argument(f"--{prefix}min-offset-share", type=float, default=c.min_offset_share,
+                   help="with --shared-offset: least share of the pooled correspondences the offset must fit within "
+                        f"the RANSAC threshold, else the camera keeps its poses (default {c.min_offset_share:g})")
 
 
 def refine_config_from_args(args, prefix: str = ""):
@@ -28,6 +31,7 @@ def refine_config_from_args(args, prefix: str = ""):
     p = prefix.replace("-", "_")
     return RefineConfig(neighbors=getattr(args, f"{p}neighbors"), ransac_px=getattr(args, f"{p}ransac_px"),
                         max_rounds=getattr(args, f"{p}max_rounds"),
+                        min_offset_share=getattr(args, f"{p}min_offset_share"),
                         mode="offset" if getattr(args, f"{p}shared_offset") else "poses")
 
 
@@ -88,6 +92,10 @@ def run(args) -> int:
           f"{s['max_dr_deg']:.3f} deg; {ref.seconds:.1f} s")
     for o in report.get("offsets", []):
         c = o["camera"]
-        print(f"camera {c['model']} {c['width']}x{c['height']} ({o['images']} images): camera-from-sensor offset "
-              f"{1000 * o['dt_m']:.1f} mm / {o['dr_deg']:.3f} deg{' (reverted: fits worse)' if o.get('reverted') else ''}")
+        head = f"camera {c['model']} {c['width']}x{c['height']} ({o['images']} images)"
+        if "failed" in o:
+            print(f"{head}: kept its recorded poses ({o['failed']})")
+            continue
+        print(f"{head}: camera-from-sensor offset {1000 * o['dt_m']:.1f} mm / {o['dr_deg']:.3f} deg"
+              f"{' (reverted: fits worse)' if o.get('reverted') else ''}")
     return 0
