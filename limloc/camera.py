@@ -29,6 +29,8 @@ COLMAP_PIXEL_OFFSET = 0.5
 
 # Largest image side COLMAP can store (int32).
 MAX_SIZE = 2**31 - 1
+# Camera depth in metres a projected point must exceed (in front of the camera).
+MIN_DEPTH = 1e-9
 
 # COLMAP model name -> number of parameters.
 CAMERA_MODELS: dict[str, int] = {
@@ -123,23 +125,32 @@ class Camera:
             valid: (N,) bool, in front of the camera (z > 0) and finite.
         """
         pts = np.asarray(points_cam, dtype=np.float64).reshape(-1, 3)
-        valid = pts[:, 2] > 1e-9
+        front = pts[:, 2] > MIN_DEPTH
         if self.is_pinhole:
             # Every point through the formula, then NaN behind the camera: no masked copies.
-            K = self.K()
-            uv = np.empty((len(pts), 2))
-            with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-                np.divide(K[0, 0] * pts[:, 0], pts[:, 2], out=uv[:, 0])
-                np.divide(K[1, 1] * pts[:, 1], pts[:, 2], out=uv[:, 1])
-            uv += K[:2, 2]
-            if not valid.all():
-                uv[~valid] = np.nan
+            uv = np.stack(self.pinhole_uv(pts[:, 0], pts[:, 1], pts[:, 2]), axis=1)
+            if not front.all():
+                uv[~front] = np.nan
         else:
             uv = np.full((len(pts), 2), np.nan)
-            if valid.any():
-                uv[valid] = self.colmap.img_from_cam(pts[valid]) - COLMAP_PIXEL_OFFSET
-        valid &= np.isfinite(uv[:, 0]) & np.isfinite(uv[:, 1])
-        return uv, valid
+            if front.any():
+                uv[front] = self.colmap.img_from_cam(pts[front]) - COLMAP_PIXEL_OFFSET
+        return uv, projected_valid(pts[:, 2], uv)
+
+    def pinhole_uv(self, x: np.ndarray, y: np.ndarray, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(u, v) pixel columns (centres at integers) of (N,) camera-frame coordinate columns, for a
+        pinhole model: ``f x / z + c`` in that order of operations, the one pinhole formula
+        (:meth:`project` and the frustum cull compute the same bits for the same point). No check
+        of z: points behind the camera give meaningless values."""
+        K = self.K()
+        with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+            u = K[0, 0] * x
+            u /= z
+            u += K[0, 2]
+            v = K[1, 1] * y
+            v /= z
+            v += K[1, 2]
+        return u, v
 
     def unproject(self, uv: np.ndarray) -> np.ndarray:
         """Rays through pixels.
@@ -173,6 +184,12 @@ class Camera:
     @staticmethod
     def from_colmap(cam: pycolmap.Camera) -> "Camera":
         return Camera(cam.model.name, int(cam.width), int(cam.height), tuple(float(p) for p in cam.params))
+
+
+def projected_valid(z: np.ndarray, uv: np.ndarray) -> np.ndarray:
+    """(N,) bool: the points of camera depths z (N,) whose pixels uv (N, 2) :meth:`Camera.project`
+    calls valid: in front of the camera (z > MIN_DEPTH) and finite."""
+    return (z > MIN_DEPTH) & np.isfinite(uv[:, 0]) & np.isfinite(uv[:, 1])
 
 
 # Points per step of Pose.transform.

@@ -47,7 +47,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import ndimage
 
-from .camera import Camera, Pose
+from .camera import Camera, Pose, projected_valid
 from .errors import LimlocError
 
 # Defaults chosen on the demo scene and 7-Scenes (module docstring).
@@ -474,8 +474,7 @@ def render_virtual_image(
         if z.shape != point_idx.shape or uv.shape != (len(point_idx), 2):
             raise LimlocError(f"projected: expected ({len(point_idx)},) depths and ({len(point_idx)}, 2) pixels, "
                               f"got {z.shape} and {uv.shape}")
-        # Camera.project's validity.
-        ok = (z > 1e-9) & np.isfinite(uv[:, 0]) & np.isfinite(uv[:, 1])
+        ok = projected_valid(z, uv)
     if spacing is None:
         ok &= camera.in_image(np.nan_to_num(uv, nan=-1e9))
         index, depth = zbuffer_pixels(pixel_of(uv[ok]), z[ok], point_idx[ok], w, h)

@@ -276,17 +276,10 @@ def _project_chunk(c, rows, camera, pose, margin_px, near, far):
         ok &= camera.in_image(np.nan_to_num(uv, nan=-1e9), margin_px)
         sel = np.flatnonzero(ok)
         return rows[sel], x[sel], y[sel], z[sel], uv[sel, 0], uv[sel, 1]
-    # Pinhole: project every candidate (most pass) and select once; Camera.project's formula
-    # (same operations), without its masks. Points with z <= near are dropped by keep.
+    # Pinhole: project every candidate (most pass) and select once, with Camera.project's formula
+    # (Camera.pinhole_uv) without its masks. Points with z <= near are dropped by keep.
     x, y = row(0), row(1)
-    K = camera.K()
-    with np.errstate(divide="ignore", invalid="ignore"):
-        u = K[0, 0] * x
-        u /= z
-        u += K[0, 2]
-        v = K[1, 1] * y
-        v /= z
-        v += K[1, 2]
+    u, v = camera.pinhole_uv(x, y, z)
     w, h, m = camera.width, camera.height, float(margin_px)
     keep &= u >= -0.5 - m
     keep &= u < w - 0.5 + m
