@@ -1,18 +1,23 @@
 """Cost of map QA (`limloc qa`) and of pose refinement (`limloc refine-poses`) on one dataset.
 
     python benchmarks/map_qa.py --map MAP --dataset DATASET [--modes poses,offset] [--workers N] \
-        [--json benchmarks/results/map_qa.json] [--md benchmarks/results/map_qa.md]
+        [--build-added] [--json benchmarks/results/map_qa.json] [--md benchmarks/results/map_qa.md]
 
 QA runs on the given map (built from DATASET); refinement on DATASET's references in each of
 ``--modes`` (independent poses, one shared camera offset; its lifting is the build's per-image
-stage, timed inside). Wall-clock on this machine, with the load average.
+stage, timed inside). ``--build-added``: what refinement adds to a map build, the wall time of
+`limloc build-map DATASET OUT --refine-poses` minus that of `limloc build-map DATASET OUT` (same
+workers; the build takes the refinement's lifts at the refined poses). Wall-clock on this
+machine, with the load average.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import platform
+import subprocess
 import sys
 import tempfile
 import time
@@ -34,6 +39,8 @@ def main(argv=None) -> int:
     p.add_argument("--dataset", required=True)
     p.add_argument("--modes", default="poses,offset", help="refinement modes to time (empty: none)")
     p.add_argument("--workers", type=int, default=1, help="local processes that lift the images")
+    p.add_argument("--build-added", action="store_true",
+                   help="also time build-map with and without --refine-poses (the refinement's added cost)")
     p.add_argument("--json", default="benchmarks/results/map_qa.json")
     p.add_argument("--md", default="benchmarks/results/map_qa.md")
     args = p.parse_args(argv)
@@ -58,6 +65,21 @@ def main(argv=None) -> int:
                                "s_per_image": round(ref.seconds / n, 3),
                                "rounds": ref.rounds, "converged": ref.converged, "summary": rep["summary"],
                                **({"offsets": rep["offsets"]} if "offsets" in rep else {})}
+    if args.build_added:
+        row["build"] = {}
+        with tempfile.TemporaryDirectory() as tmp:
+            for label, extra in (("plain", []), ("refine_poses", ["--refine-poses"])):
+                out = Path(tmp) / label
+                t0 = time.perf_counter()
+                r = subprocess.run([sys.executable, "-m", "limloc.cli", "build-map", str(ds.root), str(out), "--quiet",
+                                    "--workers", str(args.workers), *extra], capture_output=True, text=True)
+                if r.returncode != 0:
+                    sys.exit(f"build-map {' '.join(extra)} failed: {r.stderr.strip()}")
+                stats = json.loads((out / "stats.json").read_text())
+                row["build"][label] = {"s": round(time.perf_counter() - t0, 2), "run": stats["run"]}
+        added = row["build"]["refine_poses"]["s"] - row["build"]["plain"]["s"]
+        row["build"]["added_s"] = round(added, 2)
+        row["build"]["added_s_per_image"] = round(added / n, 3)
     report = {"dataset": str(ds.root), "map": args.map, **row,
               "machine": {"cpus": os.cpu_count(), "load_avg": os.getloadavg(), "python": platform.python_version()},
               "date": time.strftime("%Y-%m-%d")}
@@ -72,6 +94,12 @@ def main(argv=None) -> int:
             state += "; " + "; ".join(failed)
         lines.append(f"| refine-poses mode {mode}, {r['workers']} worker(s) ({r['rounds']} rounds, {state}, "
                      f"lifting included) | {r['s']:.1f} | {r['s_per_image']:.3f} |")
+    if "build" in row:
+        b = row["build"]
+        lines += [f"| build-map, {args.workers} worker(s) | {b['plain']['s']:.1f} | {b['plain']['s'] / n:.3f} |",
+                  f"| build-map --refine-poses ({b['refine_poses']['run']['lifted_before']} images' lifts taken "
+                  f"from the refinement) | {b['refine_poses']['s']:.1f} | {b['refine_poses']['s'] / n:.3f} |",
+                  f"| added by the refinement | {b['added_s']:.1f} | {b['added_s_per_image']:.3f} |"]
     write_report(args.json, args.md, report, "\n".join(lines) + "\n")
     return 0
 

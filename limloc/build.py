@@ -172,6 +172,7 @@ def build_map(
     on_result=None,
     extra_stats: dict | None = None,
     tiled: bool | None = None,
+    lifted: dict | None = None,
 ) -> dict:
     """Build a LiM-Loc map of the dataset's reference images into ``out_dir``.
 
@@ -198,6 +199,11 @@ def build_map(
         tiled: read the cloud by frustum from the dataset's tile store (limloc.tiled; the same
             map as reading it whole); False: read the whole cloud into memory; None: by frustum
             when the dataset's cloud is a tile store of at least limloc.tiled.TILED_MIN_POINTS.
+        lifted: {limloc.executors.image_key: ImageResult} made by this build's stage at some
+            images' poses already (limloc.pose_refine.Refinement.results); an image whose key is
+            among them takes that result instead of being lifted again. Their key covers the
+            config, cloud, ground-truth switch, camera, pose and image bytes; a cloud run in a local
+            frame (far from the origin) never takes them (they were made in the dataset's frame).
     Returns:
         The stats dict, also written to out_dir/stats.json: ``images`` {name: {keypoints, lifted,
         lift_ratio, visible_points, frustum_points, fates {key: count}, seconds, timings (seconds per
@@ -225,7 +231,7 @@ def build_map(
     client = connect_dask(scheduler) if executor == "dask" else None
     try:
         return _build(dataset, views, out, config, progress, overwrite, workers, executor, client, checkpoint,
-                      resume, on_result, t0, extra_stats or {}, tiled)
+                      resume, on_result, t0, extra_stats or {}, tiled, lifted or {})
     except LimlocError as e:
         kept = remove_empty_checkpoint(out)  # nothing to resume from: leave nothing behind
         if kept:  # say what stays behind, and why
@@ -240,7 +246,7 @@ def build_map(
 
 
 def _build(dataset, views, out, config, progress, overwrite, workers, executor, client, checkpoint, resume,
-           on_result, t0, extra_stats, tiled) -> dict:
+           on_result, t0, extra_stats, tiled, lifted) -> dict:
     from tqdm import tqdm
 
     from .mapio import MapWriter
@@ -272,12 +278,15 @@ def _build(dataset, views, out, config, progress, overwrite, workers, executor, 
         views_run = [replace(v, pose=pose_in_local(v.pose, origin)) for v in views] if far else views
         store = keys = None
         cached = [False] * len(views)
-        if checkpoint or resume:
+        lifted = {} if far else lifted
+        if checkpoint or resume or lifted:
             key = build_key(config, xyz, with_gt)
             keys = [image_key(key, v, with_gt) for v in views]
+        if checkpoint or resume:
             store = ResultStore(checkpoint_dir(out), keep=resume)
             cached = [resume and store.has(k) for k in keys]
-        todo = [i for i, c in enumerate(cached) if not c]
+        given = [bool(lifted) and not cached[i] and keys[i] in lifted for i in range(len(views))]
+        todo = [i for i in range(len(views)) if not cached[i] and not given[i]]
         keep_stages = on_result is not None
         reused = 0
         if resume and progress:
@@ -297,7 +306,9 @@ def _build(dataset, views, out, config, progress, overwrite, workers, executor, 
                                            disable=not progress))
             for i, view in enumerate(views):
                 stages = None
-                if cached[i]:
+                if given[i]:
+                    r = lifted[keys[i]]
+                elif cached[i]:
                     r = store.load(keys[i], view.name)
                     if r is None:  # unreadable: compute it here
                         stages = run_reference(views_run[i], xyz_run, config, with_gt, stage_spacing)
@@ -327,7 +338,8 @@ def _build(dataset, views, out, config, progress, overwrite, workers, executor, 
         stats["timings"]["cloud"] = t_cloud  # reading the cloud (or its tiles' index) and its spacing
         stats["local_origin"] = origin.tolist()
         stats["run"] = {"executor": executor, "workers": runner.workers if runner is not None else 0,
-                        "reused": reused, "computed": len(views) - reused}
+                        "reused": reused, "computed": len(views) - reused - sum(given),
+                        "lifted_before": sum(given)}
         if getattr(runner, "placed", None):  # a dask build: which worker ran which image
             by_worker: dict[str, list[str]] = {}
             for j, address in sorted(runner.placed.items()):

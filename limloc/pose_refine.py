@@ -6,8 +6,9 @@ rounds: each image's keypoints are matched with its pose neighbours' (the map's 
 neighbours' lifted points give 2D-3D correspondences for it, and pycolmap's PnP RANSAC with its
 robust pose-only refinement (:func:`limloc.localize.estimate_pose`) gives its new pose. The image's
 own lifted points are not used, so the estimate does not depend on where its pose started. Images
-that moved more than the tolerance are lifted again with their new pose, and the rounds repeat
-until no pose moves more than the tolerance. An image whose PnP fails keeps its pose, with the
+that moved more than the tolerance are lifted again with their new pose (a smaller step is not
+taken: each pose stays the one its points were lifted at), and the rounds repeat until no pose
+moves more than the tolerance. An image whose PnP fails keeps its pose, with the
 reason recorded; so does one whose refined pose fits its neighbours' final points worse than its
 start pose (``reverted``). Each image's fit is the lower median over its neighbours of their
 matches' median reprojection residual (:func:`neighbour_score`), reported before and after
@@ -109,7 +110,10 @@ class Refinement:
     """poses: {name: refined cam_from_world}; moved: {name: {"dt_m", "dr_deg"}} from the start;
     failed: {name: reason} for images that kept their pose; rounds: rounds run; history: max
     movement per round; seconds: wall time. offsets ("offset" mode): per camera
-    {"camera", "images", "cam_from_sensor" (4x4), "dt_m", "dr_deg", "inliers"}."""
+    {"camera", "images", "cam_from_sensor" (4x4), "dt_m", "dr_deg", "inliers"}. results (asked
+    for with ``keep_results``): the build's limloc.stages.ImageResult of each image lifted at its
+    refined pose, by its limloc.executors.image_key: a build of the refined poses with the same
+    cloud, config and ground-truth switch finds them under its own keys instead of lifting again."""
 
     poses: dict[str, Pose]
     moved: dict[str, dict]
@@ -120,6 +124,7 @@ class Refinement:
     seconds: float
     inliers: dict[str, int] = field(default_factory=dict)
     offsets: list[dict] = field(default_factory=list)
+    results: dict[str, object] = field(default_factory=dict)
 
 
 def lifted_from(result, stages, xyz: np.ndarray) -> Lifted:
@@ -137,13 +142,18 @@ class Lifter:
     started once for the whole refinement. ``normals``: with the surface normals ("offset" mode).
     Use as a context manager."""
 
-    def __init__(self, xyz: np.ndarray, build_config, spacing, workers: int = 1, normals: bool = False):
+    def __init__(self, xyz: np.ndarray, build_config, spacing, workers: int = 1, normals: bool = False,
+                 with_ground_truth: bool = False, keep: bool = False):
         import tempfile
 
         self.xyz, self.config, self.spacing, self.normals = xyz, build_config, spacing, normals
+        self.with_gt, self.keep = bool(with_ground_truth), keep
         self.workers = max(1, int(workers))
         self._scratch = tempfile.TemporaryDirectory(prefix="limloc-refine-") if self.workers > 1 else None
         self._runner = None
+        # keep: each image's first and latest ImageResult with the pose it was lifted at.
+        self.first: dict[str, tuple] = {}
+        self.latest: dict[str, tuple] = {}
 
     def __enter__(self) -> "Lifter":
         return self
@@ -172,14 +182,37 @@ class Lifter:
         if self._runner is None:
             scratch = Path(self._scratch.name) if self._scratch is not None else None
             self._runner = make_runner(self.workers, None, max(len(views), self.workers),
-                                       (self.xyz, self.config, False, self.spacing, self.normals), scratch)
+                                       (self.xyz, self.config, self.with_gt, self.spacing, self.normals), scratch)
         feats = None if features is None else [features[v.name] for v in views]
         it = self._runner.run(views, lambda i, r: None, feats)
         if progress:
             from tqdm import tqdm
 
             it = tqdm(it, total=len(views), desc="lift", unit="img")
-        return {views[i].name: lifted_from(r, st, self.xyz) for i, (r, st) in it}
+        out = {}
+        for i, (r, st) in it:
+            v = views[i]
+            out[v.name] = lifted_from(r, st, self.xyz)
+            if self.keep:
+                self.latest[v.name] = (v, r)
+                self.first.setdefault(v.name, (v, r))
+        return out
+
+    def results_at(self, poses: dict[str, Pose]) -> dict[str, object]:
+        """{image_key: ImageResult} of the kept lifts made at exactly these poses (the keys a build
+        of this cloud, config and ground-truth switch gives those images)."""
+        from .executors import build_key, image_key
+
+        if not self.keep:
+            return {}
+        key = build_key(self.config, self.xyz, self.with_gt)
+        out = {}
+        for name, pose in poses.items():
+            for v, r in (self.latest.get(name), self.first.get(name)):
+                if v is not None and np.array_equal(v.pose.R, pose.R) and np.array_equal(v.pose.t, pose.t):
+                    out[image_key(key, v, self.with_gt)] = r
+                    break
+        return out
 
 
 def surface_normals(keypoints: np.ndarray, vimg, xyz: np.ndarray, radius_px: float = 3.0) -> np.ndarray:
@@ -278,7 +311,7 @@ def neighbour_score(pose, kp: np.ndarray, pts: np.ndarray, src: np.ndarray, n_ne
 
 
 def localize_on_neighbours(kp: np.ndarray, pts: np.ndarray, src: np.ndarray, n_near: int, camera, pnp,
-                           factor: float = 2.0, floor_px: float = 0.5):
+                           factor: float = 2.0, floor_px: float = 0.5, estimate=None):
     """A pose that most neighbours agree with, then PnP on the neighbours that agree with it.
 
     One RANSAC over every neighbour's correspondences lets a close neighbour whose own pose is off
@@ -288,19 +321,27 @@ def localize_on_neighbours(kp: np.ndarray, pts: np.ndarray, src: np.ndarray, n_n
     whose median residual under it is within ``factor`` times the typical one (+ ``floor_px``) give
     the final PnP. Returns limloc.localize.PoseEstimate over the kept correspondences, and the
     (n_near,) bool of kept neighbours.
+
+    estimate: optional ``estimate(used, kp, pts)`` -> PoseEstimate, the PnP of the correspondences
+    of the neighbours ``used`` (a tuple of indices); it must equal
+    ``limloc.localize.estimate_pose(kp, pts, camera, pnp)`` (a memo of it, say).
     """
     from .localize import PoseEstimate, estimate_pose
     from .qa import reprojection_residuals
+
+    if estimate is None:
+        def estimate(used, k, p):
+            return estimate_pose(k, p, camera, pnp)
 
     cands = []
     for i in range(n_near):
         sel = src == i
         if sel.sum() >= pnp.min_correspondences:
-            e = estimate_pose(kp[sel], pts[sel], camera, pnp)
+            e = estimate((i,), kp[sel], pts[sel])
             if e.pose is not None:
                 cands.append(e.pose)
     if not cands:
-        return estimate_pose(kp, pts, camera, pnp), np.ones(n_near, bool)
+        return estimate(tuple(range(n_near)), kp, pts), np.ones(n_near, bool)
 
     def score(pose):
         return neighbour_score(pose, kp, pts, src, n_near, camera)
@@ -308,14 +349,15 @@ def localize_on_neighbours(kp: np.ndarray, pts: np.ndarray, src: np.ndarray, n_n
     best = min(cands, key=score)
     med = neighbour_medians(reprojection_residuals(pts, kp, camera, best), src, n_near)
     keep = med <= factor * score(best) + floor_px
-    est = estimate_pose(kp[keep[src]], pts[keep[src]], camera, pnp)
+    est = estimate(tuple(np.flatnonzero(keep).tolist()), kp[keep[src]], pts[keep[src]])
     if est.pose is None:
         return PoseEstimate(None, np.zeros(len(kp), bool), est.reason), keep
     return est, keep
 
 
 def refine_poses(views, xyz: np.ndarray, build_config, config: RefineConfig = RefineConfig(),
-                 spacing: float | None = None, progress: bool = False, log=None, workers: int = 1) -> Refinement:
+                 spacing: float | None = None, progress: bool = False, log=None, workers: int = 1,
+                 with_ground_truth: bool = False, keep_results: bool = False) -> Refinement:
     """Re-localize every reference on its neighbours' lifted points, re-lift, repeat until converged.
 
     Args:
@@ -325,6 +367,10 @@ def refine_poses(views, xyz: np.ndarray, build_config, config: RefineConfig = Re
         spacing: the cloud spacing for splatting (limloc.build.resolve_spacing), estimated when None.
         log: optional callable(str) for one line per round.
         workers: local processes that lift the images (the build's runner; the same result).
+        with_ground_truth, keep_results: lift with the build's ground-truth switch and return the
+            lifts made at the refined poses (Refinement.results) for a build of them to reuse; that
+            build must run with this cloud array, config (its spacing resolved,
+            limloc.stages.resolve_config) and switch, else its keys differ and it lifts anew.
     """
     from .stages import resolve_spacing
 
@@ -334,10 +380,14 @@ def refine_poses(views, xyz: np.ndarray, build_config, config: RefineConfig = Re
         raise LimlocError(f"pose refinement needs at least two reference images, got {len(views)}")
     if spacing is None:
         spacing = resolve_spacing(xyz, build_config.virtual_image)
-    with Lifter(xyz, build_config, spacing, workers, normals=config.mode == "offset") as lift:
+    with Lifter(xyz, build_config, spacing, workers, normals=config.mode == "offset",
+                with_ground_truth=with_ground_truth, keep=keep_results) as lift:
         if config.mode == "offset":
-            return refine_offsets(views, build_config, config, lift, progress, log, t0)
-        return _refine_each(views, build_config, config, lift, progress, log, t0)
+            ref = refine_offsets(views, build_config, config, lift, progress, log, t0)
+        else:
+            ref = _refine_each(views, build_config, config, lift, progress, log, t0)
+        ref.results = lift.results_at(ref.poses)
+    return ref
 
 
 def _refine_each(views, build_config, config: RefineConfig, lift: Lifter, progress: bool, log, t0: float
@@ -349,6 +399,7 @@ def _refine_each(views, build_config, config: RefineConfig, lift: Lifter, progre
     lifted = lift(views, progress=progress)
     matches = _PairMatcher(lifted, config, build_config)
     pnp = _pnp_config(config)
+    pnp_memo = _PnPMemo(pnp)
     failed: dict[str, str] = {}
     inliers: dict[str, int] = {}
     history = []
@@ -360,7 +411,8 @@ def _refine_each(views, build_config, config: RefineConfig, lift: Lifter, progre
 
         def relocalize(n, poses=poses, near=near):
             kp, pts, src = correspondences(n, near[n], lifted, matches)
-            return _refine_one(poses[n], kp, pts, src, len(near[n]), by_name[n].camera, pnp)
+            return _refine_one(poses[n], kp, pts, src, len(near[n]), by_name[n].camera, pnp,
+                               pnp_memo.estimator(n, near[n], by_name[n].camera))
 
         # Each image's PnP reads the last round's points only, so the images run on threads
         # (pycolmap and numpy release the GIL), one per lifting worker; results are taken in order.
@@ -375,7 +427,8 @@ def _refine_each(views, build_config, config: RefineConfig, lift: Lifter, progre
         steps = {n: pose_error(new[n], poses[n]) for n in poses}
         moving = [n for n, (dt, dr) in steps.items() if dt > config.tol_m or dr > config.tol_deg]
         far = max(steps, key=lambda k: steps[k][1])
-        history.append({"round": rounds, "moved": len(moving),
+        runs, memo = pnp_memo.round_counts()
+        history.append({"round": rounds, "moved": len(moving), "pnp_runs": runs, "pnp_reused": memo,
                         "max_dt_m": max(dt for dt, _ in steps.values()),
                         "max_dr_deg": steps[far][1], "max_dr_image": far,
                         "median_dr_deg": float(np.median([dr for _, dr in steps.values()]))})
@@ -384,12 +437,16 @@ def _refine_each(views, build_config, config: RefineConfig, lift: Lifter, progre
             log(f"round {rounds}: {h['moved']} poses moved more than the tolerance "
                 f"(largest {1000 * h['max_dt_m']:.2f} mm, {h['max_dr_deg']:.3f} deg: {far}; median "
                 f"{h['median_dr_deg']:.3f} deg)")
-        poses = new
+        # A step within the tolerance is not taken: every pose stays the one its points were lifted
+        # at, so the final poses are those of the final lifts (which a build of them reuses).
+        step = set(moving)
+        poses = {n: new[n] if n in step else poses[n] for n in poses}
         if not moving:
             converged = True
             break
         lifted.update(lift([replace(by_name[n], pose=poses[n]) for n in moving],
                            {n: lifted[n].features for n in moving}))
+        pnp_memo.relifted(moving)
     # The final poses against the final points: a pose that fits its neighbours worse than the one
     # it started from (an image the rounds dragged along with wrong neighbours) goes back.
     scores, reverted = {}, []
@@ -441,6 +498,48 @@ class _PairMatcher:
             if (a, b) not in self.cache and (b, a) not in self.cache and (b, a) not in new:
                 new[(a, b)] = None
         self.cache.update(zip(new, threaded(self._match, new, threads)))
+
+
+class _PnPMemo:
+    """The PnP of an image on some neighbours' points, remembered until one of those neighbours is
+    lifted again: the correspondences (the pair's matches, the neighbour's points) and the seeded
+    RANSAC are then the same, so is its result. Most neighbours of a round did not move."""
+
+    def __init__(self, pnp):
+        self.pnp = pnp
+        self.version: dict[str, int] = {}
+        self.memo: dict[str, dict] = {}  # image -> {(neighbour, version) pairs: PoseEstimate}
+        self.counts: dict[str, list[int]] = {}  # image -> [PnP runs, taken from the memo] this round
+
+    def relifted(self, names) -> None:
+        for n in names:
+            self.version[n] = self.version.get(n, 0) + 1
+
+    def estimator(self, name: str, near: list[str], camera):
+        from .localize import estimate_pose
+
+        # Only this round's keys stay: a neighbour lifted again never comes back to its old points.
+        old, self.memo[name] = self.memo.get(name, {}), {}
+        new = self.memo[name]
+        count = self.counts[name] = [0, 0]  # each image's own: its thread alone writes it
+
+        def estimate(used, kp, pts):
+            key = tuple((near[i], self.version.get(near[i], 0)) for i in used)
+            e = old.get(key)
+            if e is None:
+                e = new.get(key)
+            if e is None:
+                e = estimate_pose(kp, pts, camera, self.pnp)
+                count[0] += 1
+            else:
+                count[1] += 1
+            new[key] = e
+            return e
+        return estimate
+
+    def round_counts(self) -> tuple[int, int]:
+        """(PnP runs, PnP results taken from the memo) of this round's images."""
+        return sum(c[0] for c in self.counts.values()), sum(c[1] for c in self.counts.values())
 
 
 def _pnp_config(config: RefineConfig):
@@ -622,10 +721,10 @@ def _median_score(values: list[float]) -> float:
     return float(np.median(v)) if v else np.inf
 
 
-def _refine_one(pose, kp, pts, src, n_near, camera, pnp) -> tuple[Pose, str | None, int | None]:
+def _refine_one(pose, kp, pts, src, n_near, camera, pnp, estimate=None) -> tuple[Pose, str | None, int | None]:
     """One image's new pose in a "poses" round (its current one when nothing better is found),
     with the reason its PnP failed (None when it did not) and the PnP's inliers."""
-    est, _ = localize_on_neighbours(kp, pts, src, n_near, camera, pnp)
+    est, _ = localize_on_neighbours(kp, pts, src, n_near, camera, pnp, estimate=estimate)
     if est.pose is None:
         return pose, est.reason, None
     # A move must fit the neighbours better than the current pose does: with neighbours that are

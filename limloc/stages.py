@@ -105,17 +105,43 @@ def resolve_spacing(xyz: np.ndarray, config: VirtualImageConfig):
     return local_spacing(xyz, spacing) if config.spacing_mode == "local" else spacing
 
 
+# The last cloud's resolved spacing: (weakref to the array, its coordinate sum, virtual-image
+# config, the estimate, the stages' spacing). A build after a refinement of the same cloud asks again.
+_RESOLVED: list = []
+
+
 def resolve_config(config: BuildConfig, xyz: np.ndarray):
     """The config a build of this (P, 3) cloud runs with: the spacing estimated once and recorded.
 
+    The result for the last cloud array is kept while that array object lives with the same
+    coordinate sum (a refinement and the build after it resolve it once).
+
     Returns:
         (config with virtual_image.spacing set, the spacing the stages use
-        (:func:`resolve_spacing`: one float or per point), whether the spacing was estimated).
+        (:func:`resolve_spacing`: one float or per point, read-only), whether the spacing was estimated).
     """
+    import weakref
+
+    from .spatial import cloud_checksum
+
     estimated = config.virtual_image.spacing is None
-    if estimated:
-        config = replace(config, virtual_image=replace(config.virtual_image, spacing=estimate_spacing(xyz)))
-    return config, resolve_spacing(xyz, config.virtual_image), estimated
+    vi = config.virtual_image
+    sums = cloud_checksum(xyz) if isinstance(xyz, np.ndarray) else None
+    if sums is not None and _RESOLVED:
+        ref, had, for_vi, value, spacing = _RESOLVED[0]
+        if ref() is xyz and for_vi == vi and np.array_equal(had, sums):
+            return replace(config, virtual_image=replace(vi, spacing=value)), spacing, estimated
+    value = estimate_spacing(xyz) if estimated else vi.spacing
+    config = replace(config, virtual_image=replace(vi, spacing=value))
+    spacing = resolve_spacing(xyz, config.virtual_image)
+    if np.ndim(spacing):
+        spacing.flags.writeable = False  # shared by every build of this cloud
+    _RESOLVED.clear()
+    if sums is not None:
+        # Forgotten with the array (the per-point spacing is as long as the cloud).
+        ref = weakref.ref(xyz, lambda r: _RESOLVED.clear() if _RESOLVED and _RESOLVED[0][0] is r else None)
+        _RESOLVED.append((ref, sums, vi, value, spacing))
+    return config, spacing, estimated
 
 
 def spacing_summary(config: VirtualImageConfig, spacing, estimated: bool, blocks_of=None) -> dict:

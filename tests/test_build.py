@@ -91,7 +91,7 @@ def test_stats_schema(built):
     assert e["median"] < 0.02 and e["frac_below_0.10"] > 0.95
     assert e["frac_below_0.01"] <= e["frac_below_0.03"] <= e["frac_below_0.10"]
     assert sum(stats["lift_reasons"].values()) == t["keypoints"]
-    assert stats["run"] == {"executor": "local", "workers": 1, "reused": 0, "computed": 3}
+    assert stats["run"] == {"executor": "local", "workers": 1, "reused": 0, "computed": 3, "lifted_before": 0}
 
 
 @pytest.fixture(scope="module")

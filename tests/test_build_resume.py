@@ -151,5 +151,6 @@ def test_resume_with_workers(small, uninterrupted, tmp_path):
     out = tmp_path / "map"
     interrupted_build(ds, out)
     stats = build_map(ds, out, CONFIG, progress=False, resume=True, workers=2)
-    assert stats["run"] == {"executor": "local", "workers": 2, "reused": 2, "computed": len(NAMES) - 2}
+    assert stats["run"] == {"executor": "local", "workers": 2, "reused": 2, "computed": len(NAMES) - 2,
+                            "lifted_before": 0}
     assert_same_map(uninterrupted, out)

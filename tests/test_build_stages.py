@@ -80,3 +80,27 @@ def test_per_point_spacing_is_resolved_once_and_recorded(demo):
     _, single, _ = resolve_config(one, demo.cloud.xyz)
     assert single == config.virtual_image.spacing
     assert "local_spacing" not in spacing_summary(one.virtual_image, single, True)
+
+
+def test_the_last_clouds_spacing_is_resolved_once(demo):
+    """A second resolve_config of the same array (a build after a refinement) takes the first's
+    spacing; another array, changed coordinates or another spacing config resolve anew."""
+    from limloc.stages import resolve_config
+    from limloc.virtual_image import VirtualImageConfig, local_spacing
+
+    xyz = np.array(demo.cloud.xyz)
+    config, spacing, estimated = resolve_config(CONFIG, xyz)
+    again = resolve_config(CONFIG, xyz)
+    assert again[0] == config and again[1] is spacing and again[2] == estimated
+    assert not spacing.flags.writeable
+    copy = xyz.copy()
+    assert resolve_config(CONFIG, copy)[1] is not spacing
+    # The memo follows the last array: the first resolves anew, then is remembered again.
+    first = resolve_config(CONFIG, xyz)[1]
+    assert first is not spacing and np.array_equal(first, spacing)
+    xyz[:100] *= 3.0  # edited in place: the sums differ
+    moved = resolve_config(CONFIG, xyz)[1]
+    assert moved is not first
+    np.testing.assert_array_equal(moved, local_spacing(xyz, resolve_config(CONFIG, xyz)[0].virtual_image.spacing))
+    other = BuildConfig(virtual_image=VirtualImageConfig(spacing_mode="cloud"))
+    assert np.ndim(resolve_config(other, xyz)[1]) == 0

@@ -54,6 +54,8 @@ def test_perturbed_poses_come_back(runs, demo_dataset):
     stats = json.loads((root / "map" / "stats.json").read_text())
     pr = stats["pose_refinement"]
     assert pr["converged"] and pr["failed"] == 0 and set(pr["images"]) == set(truth)
+    # The build took the refinement's lifts at the refined poses instead of lifting again.
+    assert stats["run"]["lifted_before"] == len(truth) and stats["run"]["computed"] == 0
     # How far each pose moved: the perturbation, for the perturbed ones.
     for n, (dt, dr) in PERTURBED.items():
         assert pr["images"][n]["dt_m"] == pytest.approx(dt, abs=0.002)
@@ -205,3 +207,65 @@ def test_rounds_on_threads_give_the_one_thread_poses(demo_dataset, tmp_path):
     assert (one.inliers, one.failed, one.history) == (two.inliers, two.failed, two.history)
     # The rounds did something: the perturbed image moved.
     assert one.moved["ref_004.jpg"]["dt_m"] > 0.005
+
+
+def test_the_build_takes_the_lifts_made_at_the_refined_poses(demo_dataset, tmp_path):
+    """build_map(lifted=Refinement.results) gives the map a build lifting every image again gives,
+    without lifting them; lifts made under another config are not taken."""
+    from dataclasses import replace
+
+    from limloc.build import build_map
+    from limloc.pose_refine import refine_poses
+    from limloc.stages import BuildConfig, resolve_config
+
+    ds = load_dataset(write_perturbed_dataset(demo_dataset, tmp_path / "ds", PERTURBED))
+    names = [v.name for v in ds.references if v.name <= "ref_012.jpg"]
+    views = [ds.reference(n) for n in names]
+    resolved, spacing, _ = resolve_config(BuildConfig(), ds.cloud.xyz)
+    ref = refine_poses(views, ds.cloud.xyz, resolved, RefineConfig(max_rounds=2, neighbors=4), spacing,
+                       workers=2, with_ground_truth=True, keep_results=True)
+    assert len(ref.results) == len(names) and ref.moved["ref_004.jpg"]["dt_m"] > 0.005
+    refined = replace(ds, references=tuple(replace(v, pose=ref.poses.get(v.name, v.pose)) for v in ds.references))
+    given = build_map(refined, tmp_path / "given", BuildConfig(), progress=False, names=names, lifted=ref.results)
+    fresh = build_map(refined, tmp_path / "fresh", BuildConfig(), progress=False, names=names)
+    assert given["run"]["lifted_before"] == len(names) and given["run"]["computed"] == 0
+    assert fresh["run"]["lifted_before"] == 0 and fresh["run"]["computed"] == len(names)
+    for f in ("sfm/cameras.bin", "sfm/images.bin", "sfm/points3D.bin", "features.h5"):
+        assert (tmp_path / "given" / f).read_bytes() == (tmp_path / "fresh" / f).read_bytes(), f
+    for n in names:
+        a, b = given["images"][n], fresh["images"][n]
+        assert {k: v for k, v in a.items() if k not in ("seconds", "timings")} == \
+            {k: v for k, v in b.items() if k not in ("seconds", "timings")}
+    assert given["lift_error_m"] == fresh["lift_error_m"] and given["visibility"] == fresh["visibility"]
+    # Lifts made with another config are another build's: lifted again.
+    other = replace(BuildConfig(), lift=replace(BuildConfig().lift, max_px=BuildConfig().lift.max_px + 1))
+    s = build_map(refined, tmp_path / "other", other, progress=False, names=names[:2], lifted=ref.results)
+    assert s["run"]["lifted_before"] == 0 and s["run"]["computed"] == 2
+
+
+def test_pnp_results_are_remembered_until_a_neighbour_is_lifted_again(demo_dataset, tmp_path, monkeypatch):
+    """A round takes the PnP of an image on neighbours that were not lifted again from the last
+    round (the same correspondences and seeded RANSAC): the poses, inliers, failures and moves are
+    those of running every PnP, with fewer runs."""
+    from limloc import pose_refine
+    from limloc.pose_refine import refine_poses
+    from limloc.stages import BuildConfig, resolve_spacing
+
+    ds = load_dataset(write_perturbed_dataset(demo_dataset, tmp_path / "ds", PERTURBED))
+    views = [v for v in ds.references if v.name <= "ref_012.jpg"]
+    spacing = resolve_spacing(ds.cloud.xyz, BuildConfig().virtual_image)
+    config = RefineConfig(max_rounds=3, neighbors=4)
+    kept = refine_poses(views, ds.cloud.xyz, BuildConfig(), config, spacing)
+    with monkeypatch.context() as m:  # every PnP run again (localize_on_neighbours' own estimate)
+        m.setattr(pose_refine._PnPMemo, "estimator", lambda self, name, near, camera: None)
+        every = refine_poses(views, ds.cloud.xyz, BuildConfig(), config, spacing)
+    for n in kept.poses:
+        np.testing.assert_array_equal(kept.poses[n].matrix(), every.poses[n].matrix())
+    assert (kept.inliers, kept.failed, kept.moved) == (every.inliers, every.failed, every.moved)
+    assert [h["moved"] for h in kept.history] == [h["moved"] for h in every.history]
+    # The first round takes only an image's final PnP when it is on one neighbour, whose candidate
+    # it is; later rounds the PnP on neighbours that were not lifted again.
+    assert len(kept.history) >= 2 and kept.history[0]["pnp_reused"] <= len(views)
+    later = kept.history[1:]
+    assert sum(h["pnp_reused"] for h in later) > sum(h["pnp_runs"] for h in later)
+    assert all(h["pnp_runs"] + h["pnp_reused"] >= len(views) for h in kept.history)

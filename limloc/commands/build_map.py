@@ -163,23 +163,34 @@ def run(args) -> int:
                                                     feature_config=config.features, progress=not args.quiet)
             names = selection.kept_names
             print(f"RIR kept {rir_report['kept_count']} of {rir_report['images']} reference images", file=sys.stderr)
-        extra = {}
+        extra, lifted = {}, None
         if args.refine_poses:
             from ..pose_refine import refine_poses, refinement_report
+            from ..stages import resolve_config
             from .refine_poses import refine_config_from_args
 
             refs = [v for v in dataset.references if names is None or v.name in set(names)]
             log = None if args.quiet else (lambda m: print(m, file=sys.stderr, flush=True))
-            ref = refine_poses(refs, dataset.cloud.xyz, config, refine_config_from_args(args, "refine-"),
+            # Lifted as the build lifts (its resolved config, spacing and ground-truth switch), so
+            # that the build takes the lifts made at the refined poses instead of repeating them.
+            # A rerun recording needs every image's stage outputs, which those lifts do not keep.
+            xyz = dataset.cloud.xyz
+            resolved, spacing, _ = resolve_config(config, xyz)
+            ref = refine_poses(refs, xyz, resolved, refine_config_from_args(args, "refine-"), spacing=spacing,
                                progress=not args.quiet, log=log,
-                               workers=args.workers if args.executor == "local" else 1)
+                               workers=args.workers if args.executor == "local" else 1,
+                               with_ground_truth=all(v.depth_path is not None for v in refs),
+                               keep_results=on_result is None)
+            del spacing
             dataset = replace(dataset, references=tuple(replace(v, pose=ref.poses.get(v.name, v.pose))
                                                         for v in dataset.references))
             extra["pose_refinement"] = refinement_report(ref)
+            lifted = ref.results
         stats = build_map(dataset, args.out, config, progress=not args.quiet, overwrite=args.overwrite,
                           workers=args.workers, executor=args.executor, scheduler=args.scheduler,
                           checkpoint=True, resume=args.resume, on_result=on_result, names=names,
-                          extra_stats=extra, tiled={"auto": None, "tiles": True, "memory": False}[args.cloud_access])
+                          extra_stats=extra, tiled={"auto": None, "tiles": True, "memory": False}[args.cloud_access],
+                          lifted=lifted)
         if rir_report is not None:
             from ..atomic import write_json_atomic
 
@@ -187,6 +198,7 @@ def run(args) -> int:
     print(f"map written to {args.out}")
     if args.resume:
         r = stats["run"]
-        print(f"reused {r['reused']} of {r['reused'] + r['computed']} images from {checkpoint_dir(args.out)}")
+        print(f"reused {r['reused']} of {r['reused'] + r['computed'] + r['lifted_before']} images from "
+              f"{checkpoint_dir(args.out)}")
     print(format_stats(stats))
     return 0
