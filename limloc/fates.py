@@ -66,12 +66,45 @@ def _square(radius: float) -> np.ndarray:
     return np.stack([du.ravel(), dv.ravel()], axis=1)
 
 
+def occupancy(u: np.ndarray, v: np.ndarray, size: tuple[int, int], select: np.ndarray | None = None) -> np.ndarray:
+    """(H, W) bool: the pixels holding a point.
+
+    Args:
+        u, v: (M,) pixel coordinates of points (centres at integers); outside or non-finite ones
+            are ignored. select: (M,) bool, only these points (all when None).
+        size: (width, height).
+    """
+    from .visibility import CHUNK
+
+    w, h = size
+    occ = np.zeros(h * w, bool)
+    u, v = np.asarray(u, np.float64).reshape(-1), np.asarray(v, np.float64).reshape(-1)
+    # In cache-sized steps over the columns (a frustum's points are millions). A point's pixel is
+    # floor(x + 0.5): the image test runs on x + 0.5 in floats (NaN and huge values fall outside
+    # before any cast), and inside it the cast's truncation is that floor (x + 0.5 >= 0).
+    for s in range(0, len(u), CHUNK):
+        cu = u[s:s + CHUNK] + 0.5
+        cv = v[s:s + CHUNK] + 0.5
+        ok = cu >= 0
+        ok &= cu < w
+        ok &= cv >= 0
+        ok &= cv < h
+        if select is not None:
+            ok &= select[s:s + CHUNK]
+        lin = cv[ok].astype(np.int64)
+        lin *= w
+        lin += cu[ok].astype(np.int64)
+        occ[lin] = True
+    return occ.reshape(h, w)
+
+
 def near_points(keypoints: np.ndarray, uv: np.ndarray, size: tuple[int, int], radius: float) -> np.ndarray:
     """(N,) bool: some point of ``uv`` has its pixel centre within ``radius`` px of the keypoint.
 
     Args:
         keypoints: (N, 2) pixel coordinates (centres at integers), inside the image.
-        uv: (M, 2) pixel coordinates of points (centres at integers); outside ones are ignored.
+        uv: (M, 2) pixel coordinates of points (centres at integers); outside ones are ignored;
+            or their (H, W) bool :func:`occupancy`.
         size: (width, height).
     """
     from .virtual_image import pixel_of
@@ -79,16 +112,14 @@ def near_points(keypoints: np.ndarray, uv: np.ndarray, size: tuple[int, int], ra
     w, h = size
     kp = np.asarray(keypoints, np.float64).reshape(-1, 2)
     out = np.zeros(len(kp), bool)
-    uv = np.asarray(uv, np.float64).reshape(-1, 2)
-    if not len(kp) or not len(uv):
+    uv = np.asarray(uv)
+    if uv.dtype == bool and uv.shape == (h, w):
+        occupied = uv
+    else:
+        uv = uv.astype(np.float64).reshape(-1, 2)
+        occupied = occupancy(uv[:, 0], uv[:, 1], size) if len(uv) else None
+    if not len(kp) or occupied is None:
         return out
-    # Non-finite pixels go to -1 (outside); the tests run column by column (the points of a
-    # frustum are millions, the keypoints to test a few).
-    pix = pixel_of(np.where(finite_rows(uv)[:, None], uv, -1.0))
-    cu, cv = pix[:, 0], pix[:, 1]
-    ok = (cu >= 0) & (cu < w) & (cv >= 0) & (cv < h)
-    occupied = np.zeros((h, w), bool)
-    occupied.reshape(-1)[cv[ok] * w + cu[ok]] = True
     base = pixel_of(kp)
     off = _square(radius)
     cols = base[:, None, 0] + off[None, :, 0]
@@ -107,7 +138,8 @@ def keypoint_fates(keypoints: np.ndarray, point_idx: np.ndarray, reason: np.ndar
         point_idx: (N,) int64 cloud index per keypoint, -1 not lifted (limloc.lift.Lift).
         reason: (N,) uint8 limloc.lift LIFT_* codes.
         refined: (N,) bool, the point was moved onto the surface (limloc.lift.Refinement); None: none was.
-        removed_uv: (M, 2) pixels of the frustum points the visibility step removed.
+        removed_uv: (M, 2) pixels of the frustum points the visibility step removed, or their
+            (H, W) bool :func:`occupancy`.
         size: (width, height). max_px: the lift's radius (LiftConfig.max_px).
     """
     from .lift import LIFT_AMBIGUOUS, LIFT_OFF_RAY

@@ -32,7 +32,7 @@ import numpy as np
 
 from .blockstats import array_blocks, file_blocks, percentiles
 from .errors import LimlocError
-from .fates import fate_counts, keypoint_fates
+from .fates import fate_counts, keypoint_fates, occupancy
 from .features import FeatureConfig, Features, extract_features
 from .lift import Lift, LiftConfig, Refinement, depth_edge_risk, drop_off_ray, lift_keypoints, refine_on_surface
 from .tiled import TiledCloud
@@ -363,9 +363,8 @@ def stage_refine(view, xyz: np.ndarray, features: Features, lift: Lift, vimg: Vi
 def stage_fates(view, features: Features, lift: Lift, refinement: Refinement, visibility: Visibility,
                 frustum: FrustumPoints, config: LiftConfig) -> np.ndarray:
     """(N,) uint8 fate per keypoint (limloc.fates), from the lift and the removed frustum points."""
-    removed = ~visibility.visible
-    uv = np.stack([frustum.u[removed], frustum.v[removed]], axis=1)
-    return keypoint_fates(features.keypoints, lift.point_idx, lift.reason, refinement.refined, uv,
+    removed = occupancy(frustum.u, frustum.v, view.camera.size, ~visibility.visible)
+    return keypoint_fates(features.keypoints, lift.point_idx, lift.reason, refinement.refined, removed,
                           view.camera.size, config.max_px)
 
 

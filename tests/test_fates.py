@@ -12,7 +12,7 @@ from limloc.dataset import load_dataset
 from limloc.errors import LimlocError
 from limloc.fates import (BY_KEY, FATE_EDGE, FATE_LIFTED, FATE_NO_POINT, FATE_OFF_RAY, FATE_OUTSIDE, FATE_REFINED,
                           FATE_REMOVED,
-                          FATES, LIFTED_IDS, fate_counts, keypoint_fates, legend_markdown, near_points)
+                          FATES, LIFTED_IDS, fate_counts, keypoint_fates, legend_markdown, near_points, occupancy)
 from limloc.features import FeatureConfig
 from limloc.lift import LIFT_AMBIGUOUS, LIFT_DIRECT, LIFT_NEAREST, LIFT_NONE, LIFT_OFF_RAY, LiftConfig
 from limloc.stages import BuildConfig
@@ -121,3 +121,30 @@ def test_build_map_max_off_ray_flag(pristine, tmp_path):
     stats = json.loads((out / "stats.json").read_text())
     assert stats["config"]["lift"]["max_off_ray"] == 2.0
     assert set(stats["fates"]) == set(BY_KEY) and "off-ray" in stats["lift_reasons"]
+
+
+def test_occupancy_is_the_pixel_of_each_point():
+    """occupancy(u, v) marks pixel floor(x + 0.5) of every finite point inside the image (the
+    pixel convention of limloc.virtual_image.pixel_of), for the selected points only."""
+    from limloc.virtual_image import pixel_of
+
+    rng = np.random.default_rng(3)
+    uv = rng.uniform(-3, 43, (5000, 2))
+    # Pixel borders on both sides, non-finite and huge values.
+    edge = np.array([[-0.5, 0.0], [-0.5000001, 3.0], [39.4999999, 29.4999999], [39.5, 2.0], [2.0, 29.5],
+                     [np.nan, 1.0], [1.0, np.inf], [1e300, 1.0], [-1e300, -1e300], [0.4999999, -0.5]])
+    uv = np.vstack([uv, edge])
+    select = rng.random(len(uv)) < 0.7
+    select[-len(edge):] = True
+    want = np.zeros((SIZE[1], SIZE[0]), bool)
+    sel = uv[select]
+    ok = np.isfinite(sel).all(axis=1)
+    pix = pixel_of(sel[ok].clip(-10, 100))
+    inside = (pix[:, 0] >= 0) & (pix[:, 0] < SIZE[0]) & (pix[:, 1] >= 0) & (pix[:, 1] < SIZE[1])
+    want[pix[inside, 1], pix[inside, 0]] = True
+    got = occupancy(uv[:, 0], uv[:, 1], SIZE, select)
+    np.testing.assert_array_equal(got, want)
+    assert got[0, 0] and got[29, 39] and not got[:, 40:].any()
+    # keypoint_fates and near_points take the occupancy for the points themselves.
+    kp = rng.uniform(0, 39, (300, 2))
+    np.testing.assert_array_equal(near_points(kp, got, SIZE, 1.5), near_points(kp, uv[select], SIZE, 1.5))
