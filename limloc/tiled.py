@@ -243,6 +243,15 @@ class TiledCloud:
             self._checked_tiles.add(ti)
         return np.asarray(self.store.xyz(self.store.tiles[ti]))
 
+    def tile_copy(self, ti: int) -> np.ndarray:
+        """(n, 3) float64 copy of tile ti's points, checked on their first read (that check's own
+        copy is the one returned, so a first read copies the tile once)."""
+        if ti not in self._checked_tiles:
+            p = self.store.read_xyz(self.store.tiles[ti])
+            self._checked_tiles.add(ti)
+            return p
+        return np.array(self.store.xyz(self.store.tiles[ti]))
+
     def _block(self, ti: int, halo: float) -> tuple[np.ndarray, np.ndarray]:
         """(store rows (m,), points (m, 3)) of tile ti and of the points around it within halo."""
         st = self.store
@@ -385,7 +394,7 @@ class TiledCloud:
         from .visibility import LAZY_INDEX_MIN_POINTS
 
         t = self.store.tiles[ti]
-        xyz = np.array(self.tile_points(ti))  # checked once per process, however often re-read
+        xyz = self.tile_copy(ti)  # checked once per process, however often re-read
         if self.origin.any():
             xyz -= self.origin
         entry = _Tile(xyz, build_index(xyz) if t.count >= LAZY_INDEX_MIN_POINTS else None)
