@@ -377,19 +377,30 @@ def robust_planes(nbr: np.ndarray, valid: np.ndarray, p0: np.ndarray, spacing, i
     return normal, centre, count, curvature, spread
 
 
+# _drawn_near reads the keypoints' windows one by one while they cover less than this fraction
+# of the image (1 / share), else dilates the whole image.
+DRAWN_WINDOWS_SHARE = 16
+
+
 def _drawn_near(vimg: VirtualImage, kp: np.ndarray, z: np.ndarray, f_radius: np.ndarray, n_cloud: int) -> np.ndarray:
     """Sorted cloud indices drawn in the virtual image near the keypoints: within the largest pixel
     reach of their 3D radii (f_radius: (K,) focal * radius in metres) at their depths z (K,), so
     the k-d tree is built over the points a neighbourhood can use rather than the whole image."""
     h, w = vimg.index.shape
     reach = int(np.clip(np.ceil(np.max(f_radius / np.maximum(z, 1e-6))) + 1, 1, 32))
-    seed = np.zeros((h, w), bool)
     pix = pixel_of(kp)
     inside = (pix[:, 0] >= 0) & (pix[:, 0] < w) & (pix[:, 1] >= 0) & (pix[:, 1] < h)
+    side = 2 * reach + 1
+    if inside.sum() * side * side * DRAWN_WINDOWS_SHARE < h * w:
+        # A few keypoints (a grown neighbourhood's): their windows, not whole-image filters.
+        wins = [vimg.index[max(0, r - reach):r + reach + 1, max(0, c - reach):c + reach + 1].reshape(-1)
+                for c, r in pix[inside].tolist()]
+        ids = np.concatenate(wins) if wins else np.zeros(0, np.int64)
+        return np.unique(ids[ids >= 0])
+    seed = np.zeros((h, w), bool)
     seed[pix[inside, 1], pix[inside, 0]] = True
     # reach dilations by a 3 x 3 square = one by a (2 reach + 1) square, separable into two
     # running maxima whose cost does not grow with the reach.
-    side = 2 * reach + 1
     near = ndimage.maximum_filter1d(ndimage.maximum_filter1d(seed, side, axis=0, mode="constant"), side, axis=1,
                                     mode="constant")
     ids = vimg.index[near & (vimg.index >= 0)]

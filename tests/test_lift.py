@@ -374,3 +374,25 @@ def test_an_unrefined_point_off_the_ray_is_dropped():
     assert local[0].point_idx.tolist() == [0, 1, 2, -1]
     with pytest.raises(LimlocError, match="max_off_ray"):
         LiftConfig(max_off_ray=-1.0)
+
+
+def test_drawn_near_reads_windows_or_dilates_the_same_points(monkeypatch):
+    """The refinement's candidate points near a few keypoints (their windows read one by one) are
+    those of dilating the whole image, with keypoints at the borders and outside."""
+    from limloc import lift
+
+    rng = np.random.default_rng(5)
+    h, w = 60, 80
+    index = np.where(rng.random((h, w)) < 0.7, rng.integers(0, 500, (h, w)), -1)
+    vimg = VirtualImage(index, np.where(index >= 0, 2.0, 0.0).astype(np.float32))
+    kp = np.array([[0.0, 0.0], [79.4, 59.4], [40.2, 30.7], [-5.0, 10.0], [10.0, 58.6]])
+    z = np.full(len(kp), 2.0)
+    for f_radius in (3.0, 9.0, 40.0):
+        got = {}
+        for share in (0, 10**9):  # windows always / never
+            monkeypatch.setattr(lift, "DRAWN_WINDOWS_SHARE", share)
+            got[share] = lift._drawn_near(vimg, kp, z, np.full(len(kp), f_radius), 500)
+        np.testing.assert_array_equal(got[0], got[10**9])
+        assert got[0].dtype == np.int64 and np.all(np.diff(got[0]) > 0) and len(got[0]) > 10
+    none = lift._drawn_near(vimg, kp[3:4], z[:1], np.full(1, 3.0), 500)
+    assert len(none) == 0
