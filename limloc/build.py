@@ -245,13 +245,18 @@ def build_map(
             client.close()
 
 
+def measures_ground_truth(views) -> bool:
+    """Whether a build of these reference views measures ground truth: every one has a depth map."""
+    return all(v.depth_path is not None for v in views)
+
+
 def _build(dataset, views, out, config, progress, overwrite, workers, executor, client, checkpoint, resume,
            on_result, t0, extra_stats, tiled, lifted) -> dict:
     from tqdm import tqdm
 
     from .mapio import MapWriter
 
-    with_gt = all(v.depth_path is not None for v in views)
+    with_gt = measures_ground_truth(views)
     results: list[ImageResult] = []
     with MapWriter(out, overwrite) as writer:
         t_cloud = time.perf_counter()

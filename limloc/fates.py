@@ -103,23 +103,22 @@ def near_points(keypoints: np.ndarray, uv: np.ndarray, size: tuple[int, int], ra
 
     Args:
         keypoints: (N, 2) pixel coordinates (centres at integers), inside the image.
-        uv: (M, 2) pixel coordinates of points (centres at integers); outside ones are ignored;
-            or their (H, W) bool :func:`occupancy`.
+        uv: (M, 2) pixel coordinates of points (centres at integers); outside ones are ignored.
         size: (width, height).
     """
+    uv = np.asarray(uv, np.float64).reshape(-1, 2)
+    return near_occupied(keypoints, occupancy(uv[:, 0], uv[:, 1], size), radius)
+
+
+def near_occupied(keypoints: np.ndarray, occupied: np.ndarray, radius: float) -> np.ndarray:
+    """(N,) bool: some pixel of the (H, W) bool ``occupied`` (:func:`occupancy`) has its centre
+    within ``radius`` px of the keypoint ((N, 2) pixel coordinates, centres at integers)."""
     from .virtual_image import pixel_of
 
-    w, h = size
+    h, w = occupied.shape
     kp = np.asarray(keypoints, np.float64).reshape(-1, 2)
-    out = np.zeros(len(kp), bool)
-    uv = np.asarray(uv)
-    if uv.dtype == bool and uv.shape == (h, w):
-        occupied = uv
-    else:
-        uv = uv.astype(np.float64).reshape(-1, 2)
-        occupied = occupancy(uv[:, 0], uv[:, 1], size) if len(uv) else None
-    if not len(kp) or occupied is None:
-        return out
+    if not len(kp) or not occupied.any():
+        return np.zeros(len(kp), bool)
     base = pixel_of(kp)
     off = _square(radius)
     cols = base[:, None, 0] + off[None, :, 0]
@@ -130,7 +129,7 @@ def near_points(keypoints: np.ndarray, uv: np.ndarray, size: tuple[int, int], ra
 
 
 def keypoint_fates(keypoints: np.ndarray, point_idx: np.ndarray, reason: np.ndarray, refined: np.ndarray | None,
-                   removed_uv: np.ndarray, size: tuple[int, int], max_px: float) -> np.ndarray:
+                   removed: np.ndarray, size: tuple[int, int], max_px: float) -> np.ndarray:
     """(N,) uint8 fate id per keypoint (the order of the module docstring).
 
     Args:
@@ -138,8 +137,7 @@ def keypoint_fates(keypoints: np.ndarray, point_idx: np.ndarray, reason: np.ndar
         point_idx: (N,) int64 cloud index per keypoint, -1 not lifted (limloc.lift.Lift).
         reason: (N,) uint8 limloc.lift LIFT_* codes.
         refined: (N,) bool, the point was moved onto the surface (limloc.lift.Refinement); None: none was.
-        removed_uv: (M, 2) pixels of the frustum points the visibility step removed, or their
-            (H, W) bool :func:`occupancy`.
+        removed: (H, W) bool :func:`occupancy` of the frustum points the visibility step removed.
         size: (width, height). max_px: the lift's radius (LiftConfig.max_px).
     """
     from .lift import LIFT_AMBIGUOUS, LIFT_OFF_RAY
@@ -151,6 +149,9 @@ def keypoint_fates(keypoints: np.ndarray, point_idx: np.ndarray, reason: np.ndar
     if not (len(kp) == len(idx) == len(reason)) or (refined is not None and len(refined) != len(kp)):
         raise LimlocError(f"fates: {len(kp)} keypoints, {len(idx)} point indices, {len(reason)} reasons")
     w, h = size
+    if np.shape(removed) != (h, w) or np.asarray(removed).dtype != bool:
+        raise LimlocError(f"fates: removed points must be an ({h}, {w}) bool occupancy, got "
+                          f"{np.shape(removed)} {np.asarray(removed).dtype}")
     fates = np.full(len(kp), FATE_NO_POINT.id, np.uint8)
     finite = finite_rows(kp)
     pix = np.full((len(kp), 2), -1, np.int64)
@@ -159,7 +160,7 @@ def keypoint_fates(keypoints: np.ndarray, point_idx: np.ndarray, reason: np.ndar
     lifted = idx >= 0
     unlifted = inside & ~lifted & (reason != LIFT_AMBIGUOUS) & (reason != LIFT_OFF_RAY)
     rows = np.flatnonzero(unlifted)
-    fates[rows[near_points(kp[rows], removed_uv, size, max_px)]] = FATE_REMOVED.id
+    fates[rows[near_occupied(kp[rows], removed, max_px)]] = FATE_REMOVED.id
     fates[inside & ~lifted & (reason == LIFT_AMBIGUOUS)] = FATE_EDGE.id
     fates[inside & ~lifted & (reason == LIFT_OFF_RAY)] = FATE_OFF_RAY.id
     fates[inside & lifted] = FATE_LIFTED.id

@@ -235,22 +235,25 @@ class TiledCloud:
             self._box_arrays = (np.array([t.lo for t in st.tiles]), np.array([t.hi for t in st.tiles]))
         return self._box_arrays
 
+    def _first_read(self, ti: int) -> np.ndarray | None:
+        """Tile ti's checked copy (:meth:`limloc.tiles.TileStore.read_xyz`) on its first read in
+        this process, None after."""
+        if ti in self._checked_tiles:
+            return None
+        p = self.store.read_xyz(self.store.tiles[ti])
+        self._checked_tiles.add(ti)
+        return p
+
     def tile_points(self, ti: int) -> np.ndarray:
-        """Tile ti's points memory-mapped, checked (:meth:`limloc.tiles.TileStore.read_xyz`) on
-        their first read."""
-        if ti not in self._checked_tiles:
-            self.store.read_xyz(self.store.tiles[ti])
-            self._checked_tiles.add(ti)
+        """Tile ti's points memory-mapped, checked on their first read."""
+        self._first_read(ti)
         return np.asarray(self.store.xyz(self.store.tiles[ti]))
 
     def tile_copy(self, ti: int) -> np.ndarray:
         """(n, 3) float64 copy of tile ti's points, checked on their first read (that check's own
         copy is the one returned, so a first read copies the tile once)."""
-        if ti not in self._checked_tiles:
-            p = self.store.read_xyz(self.store.tiles[ti])
-            self._checked_tiles.add(ti)
-            return p
-        return np.array(self.store.xyz(self.store.tiles[ti]))
+        p = self._first_read(ti)
+        return p if p is not None else np.array(self.store.xyz(self.store.tiles[ti]))
 
     def _block(self, ti: int, halo: float) -> tuple[np.ndarray, np.ndarray]:
         """(store rows (m,), points (m, 3)) of tile ti and of the points around it within halo."""

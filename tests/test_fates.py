@@ -12,7 +12,8 @@ from limloc.dataset import load_dataset
 from limloc.errors import LimlocError
 from limloc.fates import (BY_KEY, FATE_EDGE, FATE_LIFTED, FATE_NO_POINT, FATE_OFF_RAY, FATE_OUTSIDE, FATE_REFINED,
                           FATE_REMOVED,
-                          FATES, LIFTED_IDS, fate_counts, keypoint_fates, legend_markdown, near_points, occupancy)
+                          FATES, LIFTED_IDS, fate_counts, keypoint_fates, legend_markdown, near_occupied, near_points,
+                          occupancy)
 from limloc.features import FeatureConfig
 from limloc.lift import LIFT_AMBIGUOUS, LIFT_DIRECT, LIFT_NEAREST, LIFT_NONE, LIFT_OFF_RAY, LiftConfig
 from limloc.stages import BuildConfig
@@ -38,7 +39,7 @@ def test_each_fate_from_its_cause():
     refined = np.array([True, False, False, False, False, True, False, False])
     # A removed point 1.5 px from keypoint 3 and one 4 px from keypoint 4; one beside keypoint 2 too
     # (an ambiguous keypoint stays depth-edge).
-    removed = np.array([[31.5, 5.0], [15.0, 21.0], [20.0, 21.0]])
+    removed = occupancy(np.array([31.5, 15.0, 20.0]), np.array([5.0, 21.0, 21.0]), SIZE)
     f = keypoint_fates(kp, idx, reason, refined, removed, SIZE, max_px=2.5)
     assert f.tolist() == [FATE_REFINED.id, FATE_LIFTED.id, FATE_EDGE.id, FATE_REMOVED.id, FATE_NO_POINT.id,
                           FATE_OUTSIDE.id, FATE_OUTSIDE.id, FATE_NO_POINT.id]
@@ -50,7 +51,7 @@ def test_each_fate_from_its_cause():
     assert keypoint_fates(kp, idx, reason, refined, removed, SIZE, max_px=4.0)[4] == FATE_REMOVED.id
     # Without refinement nothing is lifted-refined; without removed points nothing is removed.
     assert FATE_REFINED.id not in keypoint_fates(kp, idx, reason, None, removed, SIZE, 2.5)
-    assert FATE_REMOVED.id not in keypoint_fates(kp, idx, reason, refined, np.zeros((0, 2)), SIZE, 2.5)
+    assert FATE_REMOVED.id not in keypoint_fates(kp, idx, reason, refined, np.zeros((30, 40), bool), SIZE, 2.5)
 
 
 def test_near_points_measures_to_pixel_centres():
@@ -68,7 +69,7 @@ def test_counts_and_errors():
     with pytest.raises(LimlocError, match="unknown fate"):
         fate_counts(np.array([len(FATES)]))
     with pytest.raises(LimlocError, match="keypoints"):
-        keypoint_fates(np.zeros((2, 2)), np.zeros(3, np.int64), np.zeros(2, np.uint8), None, np.zeros((0, 2)),
+        keypoint_fates(np.zeros((2, 2)), np.zeros(3, np.int64), np.zeros(2, np.uint8), None, np.zeros((30, 40), bool),
                        SIZE, 1.0)
 
 
@@ -145,6 +146,6 @@ def test_occupancy_is_the_pixel_of_each_point():
     got = occupancy(uv[:, 0], uv[:, 1], SIZE, select)
     np.testing.assert_array_equal(got, want)
     assert got[0, 0] and got[29, 39] and not got[:, 40:].any()
-    # keypoint_fates and near_points take the occupancy for the points themselves.
+    # The occupancy stands for the points themselves.
     kp = rng.uniform(0, 39, (300, 2))
-    np.testing.assert_array_equal(near_points(kp, got, SIZE, 1.5), near_points(kp, uv[select], SIZE, 1.5))
+    np.testing.assert_array_equal(near_occupied(kp, got, 1.5), near_points(kp, uv[select], SIZE, 1.5))

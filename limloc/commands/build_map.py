@@ -165,6 +165,7 @@ def run(args) -> int:
             print(f"RIR kept {rir_report['kept_count']} of {rir_report['images']} reference images", file=sys.stderr)
         extra, lifted = {}, None
         if args.refine_poses:
+            from ..build import measures_ground_truth
             from ..pose_refine import refine_poses, refinement_report
             from ..stages import resolve_config
             from .refine_poses import refine_config_from_args
@@ -179,9 +180,8 @@ def run(args) -> int:
             ref = refine_poses(refs, xyz, resolved, refine_config_from_args(args, "refine-"), spacing=spacing,
                                progress=not args.quiet, log=log,
                                workers=args.workers if args.executor == "local" else 1,
-                               with_ground_truth=all(v.depth_path is not None for v in refs),
+                               with_ground_truth=measures_ground_truth(refs),
                                keep_results=on_result is None)
-            del spacing
             dataset = replace(dataset, references=tuple(replace(v, pose=ref.poses.get(v.name, v.pose))
                                                         for v in dataset.references))
             extra["pose_refinement"] = refinement_report(ref)
