@@ -369,9 +369,12 @@ def shell_compress(points_cam: np.ndarray, s_min: float, s_max: float) -> np.nda
 # (_certified_vertices) and runs Qhull on the neighbourhoods of the rest only.
 LOCAL_HULL_MIN_POINTS = 2048
 # Neighbourhood radius of the local hull, in units of the largest angle at which one flipped point
-# can rise above another's radial plane; and the angle (radians) past which the full hull is cheaper.
+# can rise above another's radial plane. A candidate on the edge of the input (the frustum's border)
+# may need its neighbourhood grown far past that; the full hull is cheaper only once the local one
+# holds more than LOCAL_HULL_MAX_SHARE of the points, or after LOCAL_HULL_MAX_ROUNDS growths.
 LOCAL_HULL_GROW = 3.0
-LOCAL_HULL_MAX_ANGLE = 0.05
+LOCAL_HULL_MAX_SHARE = 0.5
+LOCAL_HULL_MAX_ROUNDS = 16
 # More uncertified points than this fraction, or more neighbours within the angle than this on
 # average (over LOCAL_HULL_SAMPLE points): the local hulls would cover most of the input.
 LOCAL_HULL_MAX_FRACTION = 0.2
@@ -489,9 +492,11 @@ def _certified_vertices(flipped: np.ndarray, rho: np.ndarray, dirs: np.ndarray) 
     if len(cand) > LOCAL_HULL_MAX_FRACTION * n:
         return None
     reach = np.full(len(cand), max(LOCAL_HULL_GROW * theta, 1e-9))
-    while True:
+    for _ in range(LOCAL_HULL_MAX_ROUNDS):
         near = tree.query_ball_point(dirs[cand], _chord(reach), return_sorted=False)
         sub = np.unique(np.concatenate([cand, *(np.asarray(x, np.int64) for x in near)]))
+        if len(sub) > LOCAL_HULL_MAX_SHARE * n:
+            return None
         try:
             hull = ConvexHull(np.vstack([flipped[sub], np.zeros((1, 3))]))
         except (QhullError, ValueError):
@@ -515,9 +520,12 @@ def _certified_vertices(flipped: np.ndarray, rho: np.ndarray, dirs: np.ndarray) 
         if not open_.any():
             break
         grown = need[open_] * (1 + 1e-3)
-        if not np.isfinite(grown).all() or grown.max() > LOCAL_HULL_MAX_ANGLE:
+        if not np.isfinite(grown).all():
             return None
-        reach[open_] = grown
+        # Past pi the cap is the whole sphere (the chord's largest value).
+        reach[open_] = np.minimum(grown, np.pi)
+    else:
+        return None
     keep = ~flagged
     keep[cand[is_vertex]] = True
     return np.flatnonzero(keep).astype(np.int64)

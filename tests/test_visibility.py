@@ -381,11 +381,29 @@ def _occluded_directions(seed=7, step=0.004):
     depth = 3.0 + rng.normal(0, 0.003, len(a))
     fg = (np.abs(a) < 0.08) & (np.abs(b + 0.04) < 0.06)
     depth[fg] = 1.0 + 0.2 * a[fg]
-    p = shell_compress(np.stack([a, b, np.ones_like(a)], axis=1) * depth[:, None], 1.0, 2.0)
+    return _flipped_hull_input(np.stack([a, b, np.ones_like(a)], axis=1) * depth[:, None])
+
+
+def _flipped_hull_input(xyz):
+    """Shell-compressed and flipped as the fast path's hull input: (flipped, rho, dirs, points, radius)."""
+    p = shell_compress(xyz, 1.0, 2.0)
     radius = 2.0 * 10**4.25
     d = np.linalg.norm(p, axis=1)
     rho = 2.0 - d / radius
     return p * (rho / d)[:, None], rho, p / d[:, None], p, radius
+
+
+def _border_interleaved_directions(seed=6, step=0.004):
+    """A foreground band along the top edge of the directions, with background points left in its
+    outermost row: such a point is still a vertex (its facets run down to the origin) although a
+    neighbour rises above it, and only a local hull much wider than the rise angle shows it."""
+    rng = np.random.default_rng(seed)
+    g = np.arange(-0.2, 0.2, step)
+    a, b = (x.ravel() + rng.uniform(-0.5, 0.5, x.size) * step for x in np.meshgrid(g, g))
+    depth = 3.0 + rng.normal(0, 0.003, len(a))
+    fg = (b > 0.1) & ~((b > g[-1] - step / 2) & (rng.random(len(a)) < 0.3))
+    depth[fg] = 1.0 + rng.normal(0, 0.003, fg.sum())
+    return _flipped_hull_input(np.stack([a, b, np.ones_like(a)], axis=1) * depth[:, None])
 
 
 def test_katz_local_hulls_equal_the_full_hull(monkeypatch):
@@ -400,6 +418,25 @@ def test_katz_local_hulls_equal_the_full_hull(monkeypatch):
     fast = katz_hpr(p, radius)
     monkeypatch.setattr(visibility, "LOCAL_HULL_MIN_POINTS", 10**12)
     np.testing.assert_array_equal(fast, katz_hpr(p, radius))
+
+
+def test_katz_local_hulls_grow_past_the_frustum_border(monkeypatch):
+    """Background points on the border under a foreground band: their neighbourhoods grow to
+    about 0.1 rad (20 times the rise angle) and still give the full hull's vertices."""
+    from limloc import visibility
+
+    flipped, rho, dirs, p, radius = _border_interleaved_directions()
+    assert np.arccos(rho.min() / rho.max()) < 0.01
+    local = visibility._certified_vertices(flipped, rho, dirs)
+    assert local is not None
+    full = visibility._hull_vertices(np.vstack([flipped, np.zeros((1, 3))]))
+    np.testing.assert_array_equal(np.sort(local), np.sort(full[full < len(flipped)]))
+    # A neighbourhood over the share limit gives way to the full hull, same answer.
+    monkeypatch.setattr(visibility, "LOCAL_HULL_MAX_SHARE", 0.01)
+    assert visibility._certified_vertices(flipped, rho, dirs) is None
+    monkeypatch.setattr(visibility, "LOCAL_HULL_MAX_SHARE", 0.5)
+    monkeypatch.setattr(visibility, "LOCAL_HULL_MAX_ROUNDS", 1)
+    assert visibility._certified_vertices(flipped, rho, dirs) is None
 
 
 def test_katz_local_hulls_give_way_on_dense_input():
