@@ -283,7 +283,8 @@ def _zbuffer_linear(lin: np.ndarray, depth: np.ndarray, ids: np.ndarray, width: 
     """
     zbest = np.full(width * height, np.inf)
     np.minimum.at(zbest, lin, depth)
-    if d2 is not None and np.any(np.asarray(band) > 0):
+    band_free = d2 is None or not np.any(np.asarray(band) > 0)
+    if not band_free:
         win = depth <= zbest[lin] + band
         lin, depth, ids, d2 = lin[win], depth[win], ids[win], d2[win]
         dbest = np.full(width * height, np.inf)
@@ -295,10 +296,14 @@ def _zbuffer_linear(lin: np.ndarray, depth: np.ndarray, ids: np.ndarray, width: 
     np.minimum.at(best, lin[win], ids[win])
     empty = best == np.iinfo(np.int64).max
     best[empty] = -1
-    # The winner's own depth (with a band it need not be the pixel's nearest).
-    chosen = win & (ids == best[lin])
-    zout = np.zeros(width * height)
-    zout[lin[chosen]] = depth[chosen]
+    if band_free:
+        # The winner is at the pixel's nearest depth.
+        zout = np.where(empty, 0.0, zbest)
+    else:
+        # The winner's own depth (with a band it need not be the pixel's nearest).
+        chosen = win & (ids == best[lin])
+        zout = np.zeros(width * height)
+        zout[lin[chosen]] = depth[chosen]
     return best.reshape(height, width), zout.astype(np.float32).reshape(height, width)
 
 
@@ -493,11 +498,18 @@ def render_virtual_image(
     # they are neighbours of the border pixels in the surround test.
     pad = int(np.ceil(max_splat_px))
     ok &= camera.in_image(np.nan_to_num(uv, nan=-1e9), pad)
-    uv, z, ids = uv[ok] + pad, z[ok], point_idx[ok]
     W, H = w + 2 * pad, h + 2 * pad
     # Occlusion and hole filling work on the nearest point per pixel: a farther point in the same
-    # pixel has the same neighbours and is hidden whenever the nearest one is.
-    index, zpix = zbuffer_pixels(pixel_of(uv), z, ids, W, H)
+    # pixel has the same neighbours and is hidden whenever the nearest one is. Linear pixel
+    # indices straight from the columns: pixel_of(uv + pad) in float (integers, exact).
+    col = uv[ok, 0] + pad
+    row = uv[ok, 1] + pad
+    for c in (col, row):
+        c += 0.5
+        np.floor(c, out=c)
+    row *= W
+    row += col
+    index, zpix = _zbuffer_linear(row.astype(np.int64), z[ok], point_idx[ok], W, H)
     occ = index >= 0
     zimg = np.where(occ, zpix.astype(np.float64), np.inf)
     # Each pixel's point's own spacing sizes its disc and how much nearer a hiding disc must be.
