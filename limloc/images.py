@@ -30,6 +30,7 @@ from .errors import LimlocError
 PHOTO_MODES = ("1", "L", "P", "RGB", "RGBA", "LA", "PA")
 # Pillow modes of a 16-bit single-channel PNG (depth in millimetres).
 DEPTH_MODES = ("I;16", "I;16B", "I;16L", "I")
+SIXTEEN_BIT_DEPTH_MODES = ("I;16", "I;16B", "I;16L")
 EXIF_ORIENTATION_TAG = 0x0112
 ORIENTATIONS = {2: "mirrored", 3: "rotated 180°", 4: "mirrored vertically", 5: "transposed", 6: "rotated 90° clockwise",
                 7: "transversed", 8: "rotated 90° counter-clockwise"}
@@ -139,7 +140,11 @@ def read_depth_png(path: str | os.PathLike, expect_size: tuple[int, int] | None 
             im.load()
         except (OSError, SyntaxError, ValueError, EOFError) as e:
             raise LimlocError(f"{what}: depth data is corrupt or truncated ({e.__class__.__name__}: {e})") from e
-    d = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_ANYDEPTH)
+        # 16-bit samples as decoded by the check above (lossless: OpenCV's decode gives the same);
+        # other modes go through OpenCV, which refuses what is not 16 bits.
+        d = np.asarray(im).astype(np.uint16) if im.mode in SIXTEEN_BIT_DEPTH_MODES else None
+    if d is None:
+        d = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_ANYDEPTH)
     if d is None or d.dtype != np.uint16 or d.ndim != 2:
         raise LimlocError(f"{what}: unreadable depth map")
     if expect_size is not None and (d.shape[1], d.shape[0]) != tuple(expect_size):

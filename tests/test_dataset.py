@@ -207,3 +207,29 @@ def test_cli_subprocess_has_no_traceback(tmp_path):
     r = subprocess.run([sys.executable, "-m", "limloc.cli", "info", str(tmp_path / "nope")], capture_output=True, text=True)
     assert r.returncode == 2
     assert "Traceback" not in r.stderr and "dataset directory not found" in r.stderr
+
+
+def test_depth_maps_read_as_opencv_decodes_them(tmp_path):
+    """16-bit depth (PNG, big-endian TIFF) comes out as OpenCV decodes the file, all 16 bits; a 32-bit
+    integer image is refused as not 16 bits."""
+    import cv2
+    from PIL import Image
+
+    from limloc.images import read_depth_png
+
+    depth = np.random.default_rng(3).integers(0, 65536, (37, 53)).astype(np.uint16)
+    depth[0, :3] = (0, 255, 65535)
+    png = tmp_path / "d.png"
+    cv2.imwrite(str(png), depth)
+    tif = tmp_path / "d.tif"
+    Image.frombytes("I;16B", (53, 37), depth.astype(">u2").tobytes()).save(tif)
+    assert Image.open(tif).mode == "I;16B"
+    for path in (png, tif):
+        got = read_depth_png(path, expect_size=(53, 37))
+        assert got.dtype == np.uint16 and got.flags.c_contiguous
+        np.testing.assert_array_equal(got, cv2.imread(str(path), cv2.IMREAD_ANYDEPTH))
+        np.testing.assert_array_equal(got, depth)
+    wide = tmp_path / "d32.tif"
+    Image.fromarray(depth.astype(np.int32) + 70000).save(wide)
+    with pytest.raises(LimlocError, match="d32.tif: unreadable depth map"):
+        read_depth_png(wide)
