@@ -139,6 +139,20 @@ def pixel_of(uv: np.ndarray) -> np.ndarray:
     return np.floor(np.asarray(uv, dtype=np.float64) + 0.5).astype(np.int64)
 
 
+def pixel_index(u: np.ndarray, v: np.ndarray, width: int, shift: float = 0.0) -> np.ndarray:
+    """(K,) int64 linear index row * width + column of the pixels :func:`pixel_of` gives for
+    ``uv + shift``, from the (K,) float64 coordinate columns u, v: the same rounding, column by
+    column in float (integer values, exact below 2**53), without (K, 2) temporaries."""
+    col = np.add(u, shift, dtype=np.float64)
+    row = np.add(v, shift, dtype=np.float64)
+    for c in (col, row):
+        c += 0.5
+        np.floor(c, out=c)
+    row *= width
+    row += col
+    return row.astype(np.int64)
+
+
 def spacing_sample(n: int, sample: int = 20000, seed: int = 0) -> np.ndarray:
     """(S,) int64 ascending rows of a cloud of n points whose neighbour distances
     :func:`estimate_spacing` measures (all rows when n <= sample)."""
@@ -500,16 +514,8 @@ def render_virtual_image(
     ok &= camera.in_image(np.nan_to_num(uv, nan=-1e9), pad)
     W, H = w + 2 * pad, h + 2 * pad
     # Occlusion and hole filling work on the nearest point per pixel: a farther point in the same
-    # pixel has the same neighbours and is hidden whenever the nearest one is. Linear pixel
-    # indices straight from the columns: pixel_of(uv + pad) in float (integers, exact).
-    col = uv[ok, 0] + pad
-    row = uv[ok, 1] + pad
-    for c in (col, row):
-        c += 0.5
-        np.floor(c, out=c)
-    row *= W
-    row += col
-    index, zpix = _zbuffer_linear(row.astype(np.int64), z[ok], point_idx[ok], W, H)
+    # pixel has the same neighbours and is hidden whenever the nearest one is.
+    index, zpix = _zbuffer_linear(pixel_index(uv[ok, 0], uv[ok, 1], W, pad), z[ok], point_idx[ok], W, H)
     occ = index >= 0
     zimg = np.where(occ, zpix.astype(np.float64), np.inf)
     # Each pixel's point's own spacing sizes its disc and how much nearer a hiding disc must be.

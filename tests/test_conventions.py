@@ -128,3 +128,16 @@ def test_points_behind_camera_are_invalid():
 def test_camera_from_colmap_round_trip():
     for cam in CAMERAS:
         assert Camera.from_colmap(pycolmap.Camera(model=cam.model, width=cam.width, height=cam.height, params=list(cam.params))) == cam
+
+
+def test_pixel_index_is_the_linear_index_of_pixel_of():
+    """The splatted virtual image's linear pixel indices round as pixel_of does (centres at
+    integers, halves up), also on the padded canvas's shift and just outside the image."""
+    from limloc.virtual_image import pixel_index, pixel_of
+
+    rng = np.random.default_rng(5)
+    uv = np.concatenate([rng.uniform(-4.5, 12.5, (500, 2)),
+                         np.array([[-0.5, -0.5], [0.5, 1.5], [2.4999999999, 3.5000000001], [-3.5, 7.5]])])
+    for shift, width in ((0.0, 20), (4.0, 28)):
+        pix = pixel_of(uv + shift)
+        np.testing.assert_array_equal(pixel_index(uv[:, 0], uv[:, 1], width, shift), pix[:, 1] * width + pix[:, 0])
