@@ -36,8 +36,8 @@ from .fates import fate_counts, keypoint_fates, occupancy
 from .features import FeatureConfig, Features, extract_features
 from .lift import Lift, LiftConfig, Refinement, depth_edge_risk, drop_off_ray, lift_keypoints, refine_on_surface
 from .tiled import TiledCloud
-from .virtual_image import (VirtualImage, VirtualImageConfig, estimate_spacing, local_spacing, pixel_of,
-                            render_virtual_image)
+from .virtual_image import (VirtualImage, VirtualImageConfig, estimate_local_spacing, estimate_spacing, local_spacing,
+                            pixel_of, render_virtual_image)
 from .visibility import (CHUNK, FrustumPoints, Visibility, VisibilityConfig, visibility_and_frustum,
                          visibility_ground_truth, visibility_of_frustum)
 
@@ -101,6 +101,8 @@ def resolve_spacing(xyz: np.ndarray, config: VirtualImageConfig):
     """The spacing the stages use (virtual-image discs, refinement neighbourhoods): the config's
     spacing or :func:`limloc.virtual_image.estimate_spacing` of the (P, 3) cloud, as one float
     (``spacing_mode="cloud"``) or (P,) float64 per point (``"local"``, :func:`local_spacing`)."""
+    if config.spacing is None and config.spacing_mode == "local":
+        return estimate_local_spacing(xyz)[1]
     spacing = config.spacing if config.spacing is not None else estimate_spacing(xyz)
     return local_spacing(xyz, spacing) if config.spacing_mode == "local" else spacing
 
@@ -131,9 +133,12 @@ def resolve_config(config: BuildConfig, xyz: np.ndarray):
         ref, had, for_vi, value, spacing = _RESOLVED[0]
         if ref() is xyz and for_vi == vi and np.array_equal(had, sums):
             return replace(config, virtual_image=replace(vi, spacing=value)), spacing, estimated
-    value = estimate_spacing(xyz) if estimated else vi.spacing
+    if estimated and vi.spacing_mode == "local":
+        value, spacing = estimate_local_spacing(xyz)
+    else:
+        value = estimate_spacing(xyz) if estimated else vi.spacing
+        spacing = resolve_spacing(xyz, replace(vi, spacing=value))
     config = replace(config, virtual_image=replace(vi, spacing=value))
-    spacing = resolve_spacing(xyz, config.virtual_image)
     if np.ndim(spacing):
         spacing.flags.writeable = False  # shared by every build of this cloud
     _RESOLVED.clear()

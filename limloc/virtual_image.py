@@ -172,6 +172,17 @@ def estimate_spacing(xyz: np.ndarray, sample: int = 20000, seed: int = 0) -> flo
     """
     from scipy.spatial import cKDTree
 
+    xyz = _spacing_cloud(xyz)
+    if int(sample) < 1:
+        raise LimlocError(f"spacing sample must be >= 1, got {sample}")
+    rows = spacing_sample(len(xyz), sample, seed)
+    k = min(4, len(xyz))
+    dist, _ = cKDTree(xyz).query(xyz[rows], k=k)
+    return spacing_from_distances(dist)
+
+
+def _spacing_cloud(xyz) -> np.ndarray:
+    """The (N, 3) float64 cloud :func:`estimate_spacing` measures, checked (N >= 2, finite)."""
     xyz = np.asarray(xyz, dtype=np.float64)
     if xyz.ndim != 2 or xyz.shape[1] != 3:
         raise LimlocError(f"cloud: points must have shape (N, 3), got {xyz.shape}")
@@ -179,12 +190,23 @@ def estimate_spacing(xyz: np.ndarray, sample: int = 20000, seed: int = 0) -> flo
         raise LimlocError(f"cloud: spacing needs at least 2 points, got {len(xyz)}")
     if not np.isfinite(xyz).all():
         raise LimlocError("cloud: points contain NaN or infinite values")
-    if int(sample) < 1:
-        raise LimlocError(f"spacing sample must be >= 1, got {sample}")
-    rows = spacing_sample(len(xyz), sample, seed)
-    k = min(4, len(xyz))
-    dist, _ = cKDTree(xyz).query(xyz[rows], k=k)
-    return spacing_from_distances(dist)
+    return xyz
+
+
+def estimate_local_spacing(xyz: np.ndarray) -> tuple[float, np.ndarray]:
+    """(:func:`estimate_spacing` (P, 3) xyz, :func:`local_spacing` of xyz at that spacing): the same
+    two values, with the estimate's k-d tree built and searched while the per-point pass builds its
+    own (the builds release the GIL: the second core is otherwise idle then)."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    xyz = _spacing_cloud(xyz)
+    with ThreadPoolExecutor(1) as pool:
+        estimate = pool.submit(estimate_spacing, xyz)
+        try:
+            d, nn = _kth_neighbours(xyz, LOCAL_K)
+        finally:
+            spacing = estimate.result()
+    return spacing, _local_from_neighbours(d, nn, spacing, MAX_LOCAL_FACTOR, MIN_LOCAL_FACTOR)
 
 
 def spacing_from_distances(dist: np.ndarray) -> float:
@@ -219,13 +241,20 @@ def local_spacing(xyz: np.ndarray, spacing: float, k: int = LOCAL_K, max_factor:
         and f is clipped to max_factor and set to 1 below min_factor: on a cloud of even density
         every point keeps the cloud's spacing.
     """
-    from scipy.spatial import cKDTree
-
     xyz = np.asarray(xyz, dtype=np.float64)
     if xyz.ndim != 2 or xyz.shape[1] != 3 or len(xyz) < 2:
         raise LimlocError(f"cloud: local spacing needs (P, 3) points, P >= 2, got {xyz.shape}")
     if not np.isfinite(spacing) or spacing <= 0:
         raise LimlocError(f"local spacing: spacing must be finite and > 0, got {spacing}")
+    d, nn = _kth_neighbours(xyz, k, block)
+    return _local_from_neighbours(d, nn, spacing, max_factor, min_factor)
+
+
+def _kth_neighbours(xyz: np.ndarray, k: int, block: int = 1 << 20) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`local_spacing`'s search: (P,) float32 distance of each point to its k-th neighbour and
+    (P, k+1) the indices of itself and its k nearest (k at most P - 1); block: points per query."""
+    from scipy.spatial import cKDTree
+
     k = min(int(k), len(xyz) - 1)
     # Relative to the first point: far from the origin the tree's boxes keep their precision.
     rel = xyz - xyz[0]
@@ -235,9 +264,14 @@ def local_spacing(xyz: np.ndarray, spacing: float, k: int = LOCAL_K, max_factor:
     for s in range(0, len(xyz), int(block)):
         dist, idx = tree.query(rel[s:s + int(block)], k=k + 1, workers=-1)
         d[s:s + len(dist)], nn[s:s + len(dist)] = dist[:, -1], idx
+    return d, nn
+
+
+def _local_from_neighbours(d: np.ndarray, nn: np.ndarray, spacing: float, max_factor: float,
+                           min_factor: float) -> np.ndarray:
     typical = float(np.median(d))
     if not typical > 0:
-        return np.full(len(xyz), float(spacing))
+        return np.full(len(d), float(spacing))
     return spacing_from_neighbours(d[nn], typical, spacing, max_factor, min_factor)
 
 

@@ -7,8 +7,8 @@ import pytest
 
 from limloc.camera import Camera, Pose
 from limloc.errors import LimlocError
-from limloc.virtual_image import (MAX_LOCAL_FACTOR, VirtualImageConfig, estimate_spacing, local_spacing,
-                                  render_virtual_image, splat_radii)
+from limloc.virtual_image import (MAX_LOCAL_FACTOR, VirtualImageConfig, estimate_local_spacing, estimate_spacing,
+                                  local_spacing, render_virtual_image, splat_radii)
 
 # fx = fy = 100, principal point (50.5, 40.5) in COLMAP's convention = (50, 40) in ours.
 CAM = Camera("PINHOLE", 100, 80, (100.0, 100.0, 50.5, 40.5))
@@ -205,6 +205,23 @@ def test_local_spacing_follows_the_density():
     assert (local_spacing(stray, s) == s).all()
     with pytest.raises(LimlocError, match="spacing"):
         local_spacing(xyz, 0.0)
+
+
+def test_estimate_and_local_spacing_at_once_are_the_two_alone():
+    """The build's estimate and per-point spacing searched side by side: the same values as one
+    after the other, and the estimate's errors."""
+    rng = np.random.default_rng(11)
+    xyz = np.vstack([rng.uniform(0, 1, (30000, 3)) * [1, 1, 0.01], rng.uniform(0, 1, (3000, 3)) * 3 + [2, 0, 0]])
+    s, sp = estimate_local_spacing(xyz)
+    assert s == estimate_spacing(xyz)
+    np.testing.assert_array_equal(sp, local_spacing(xyz, s))
+    assert sp.max() > s  # the sparse part is raised
+    bad = xyz.copy()
+    bad[5, 1] = np.nan
+    with pytest.raises(LimlocError, match="NaN"):
+        estimate_local_spacing(bad)
+    with pytest.raises(LimlocError, match="coincide"):
+        estimate_local_spacing(np.zeros((5, 3)))
 
 
 @pytest.mark.parametrize("occlusion", ["surround", "nearest"])
