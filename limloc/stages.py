@@ -101,10 +101,15 @@ def resolve_spacing(xyz: np.ndarray, config: VirtualImageConfig):
     """The spacing the stages use (virtual-image discs, refinement neighbourhoods): the config's
     spacing or :func:`limloc.virtual_image.estimate_spacing` of the (P, 3) cloud, as one float
     (``spacing_mode="cloud"``) or (P,) float64 per point (``"local"``, :func:`local_spacing`)."""
+    return _spacings(xyz, config)[1]
+
+
+def _spacings(xyz: np.ndarray, config: VirtualImageConfig):
+    """(the cloud's spacing: the config's or estimated, the stages' spacing: that one or per point)."""
     if config.spacing is None and config.spacing_mode == "local":
-        return estimate_local_spacing(xyz)[1]
-    spacing = config.spacing if config.spacing is not None else estimate_spacing(xyz)
-    return local_spacing(xyz, spacing) if config.spacing_mode == "local" else spacing
+        return estimate_local_spacing(xyz)  # the two searches side by side, the same values
+    value = config.spacing if config.spacing is not None else estimate_spacing(xyz)
+    return value, (local_spacing(xyz, value) if config.spacing_mode == "local" else value)
 
 
 # The last cloud's resolved spacing: (weakref to the array, its coordinate sum, virtual-image
@@ -133,11 +138,7 @@ def resolve_config(config: BuildConfig, xyz: np.ndarray):
         ref, had, for_vi, value, spacing = _RESOLVED[0]
         if ref() is xyz and for_vi == vi and np.array_equal(had, sums):
             return replace(config, virtual_image=replace(vi, spacing=value)), spacing, estimated
-    if estimated and vi.spacing_mode == "local":
-        value, spacing = estimate_local_spacing(xyz)
-    else:
-        value = estimate_spacing(xyz) if estimated else vi.spacing
-        spacing = resolve_spacing(xyz, replace(vi, spacing=value))
+    value, spacing = _spacings(xyz, vi)
     config = replace(config, virtual_image=replace(vi, spacing=value))
     if np.ndim(spacing):
         spacing.flags.writeable = False  # shared by every build of this cloud

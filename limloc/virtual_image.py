@@ -200,12 +200,10 @@ def estimate_local_spacing(xyz: np.ndarray) -> tuple[float, np.ndarray]:
     from concurrent.futures import ThreadPoolExecutor
 
     xyz = _spacing_cloud(xyz)
-    with ThreadPoolExecutor(1) as pool:
+    with ThreadPoolExecutor(1) as pool:  # on an error here, the estimate is waited for, then it is raised
         estimate = pool.submit(estimate_spacing, xyz)
-        try:
-            d, nn = _kth_neighbours(xyz, LOCAL_K)
-        finally:
-            spacing = estimate.result()
+        d, nn = _kth_neighbours(xyz, LOCAL_K)
+        spacing = estimate.result()
     return spacing, _local_from_neighbours(d, nn, spacing, MAX_LOCAL_FACTOR, MIN_LOCAL_FACTOR)
 
 
