@@ -1,4 +1,4 @@
-"""Per-row tests and per-column bounds of (N, C) arrays, computed one column at a time.
+"""Per-row tests, medians and per-column bounds of (N, C) arrays, computed one column at a time.
 
 numpy reduces an (N, 3) array over its rows (``a.min(axis=0)``, ``(a >= lo).all(axis=1)``) several
 times slower than it reduces each strided column (70 ms against 8 ms for 2M points here): the
@@ -50,4 +50,23 @@ def finite_rows(a: np.ndarray) -> np.ndarray:
     out = np.ones(len(a), bool)
     for c in range(a.shape[1]):
         out &= np.isfinite(a[:, c])
+    return out
+
+
+def medians(a: np.ndarray) -> np.ndarray:
+    """(N,) np.median(a, axis=1) of an (N, C) array, the same values (NaN for a row that holds one).
+
+    For odd C the middle value is one selection of a single position: np.median partitions at two
+    (the middle and the last, where it looks for NaN), about three times slower on short rows
+    (1.9M rows of 9: 0.34 s against 0.11 s here); its NaN check is done column by column instead.
+    """
+    a = np.asarray(a)
+    if a.ndim != 2 or a.shape[1] % 2 == 0 or not np.issubdtype(a.dtype, np.floating):
+        return np.median(a, axis=1)
+    mid = a.shape[1] // 2
+    out = np.partition(a, mid, axis=1)[:, mid]
+    nan = np.isnan(a[:, 0])
+    for c in range(1, a.shape[1]):
+        nan |= np.isnan(a[:, c])
+    out[nan] = np.nan
     return out

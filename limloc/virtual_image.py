@@ -49,6 +49,7 @@ from scipy import ndimage
 
 from .camera import Camera, Pose, projected_valid
 from .errors import LimlocError
+from .rows import medians
 
 # Defaults chosen on the demo scene and 7-Scenes (module docstring).
 SPLAT_SCALE = 3.0
@@ -283,7 +284,7 @@ def spacing_from_neighbours(dn: np.ndarray, typical: float, spacing: float, max_
     Returns:
         (n,) float64 spacing per point.
     """
-    f = np.median(dn, axis=1) / typical
+    f = medians(dn) / typical
     f = np.where(f < min_factor, 1.0, np.minimum(f, max(1.0, float(max_factor))))
     # float64, and exactly the cloud's spacing where not raised: an even cloud builds as with one.
     return np.where(f == 1.0, float(spacing), spacing * f.astype(np.float64))

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from limloc.rows import bounds, box_rows, finite_rows, in_box
+from limloc.rows import bounds, box_rows, finite_rows, in_box, medians
 
 
 @pytest.mark.parametrize("cols", [2, 3])
@@ -27,3 +27,17 @@ def test_row_tests_and_bounds_equal_numpys(cols):
     assert np.array_equal(got_lo, clean.min(axis=0)) and np.array_equal(got_hi, clean.max(axis=0))
     assert np.array_equal(bounds(a)[0], a.min(axis=0), equal_nan=True)  # NaN where a column holds one
     assert box_rows(a[:0], lo, hi).shape == (0,)
+
+
+@pytest.mark.parametrize("cols", [1, 4, 9])
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_row_medians_equal_numpys(cols, dtype):
+    rng = np.random.default_rng(cols)
+    a = rng.uniform(0, 3, (5000, cols)).round(2).astype(dtype)  # repeated values too
+    a[rng.integers(0, len(a), 30), rng.integers(0, cols, 30)] = np.inf
+    a[rng.integers(0, len(a), 30), rng.integers(0, cols, 30)] = np.nan
+    got, want = medians(a), np.median(a, axis=1)
+    assert got.dtype == want.dtype and np.isnan(want).any()
+    assert np.array_equal(got, want, equal_nan=True)
+    ints = rng.integers(0, 9, (100, cols))  # other dtypes (and even rows) are numpy's own
+    assert np.array_equal(medians(ints), np.median(ints, axis=1))
