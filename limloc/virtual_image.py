@@ -171,11 +171,15 @@ def estimate_spacing(xyz: np.ndarray, sample: int = 20000, seed: int = 0) -> flo
     Returns:
         The median over the sample of each point's distance to its nearest distinct point.
     """
-    from scipy.spatial import cKDTree
-
-    xyz = _spacing_cloud(xyz)
     if int(sample) < 1:
         raise LimlocError(f"spacing sample must be >= 1, got {sample}")
+    return _estimate_checked(_spacing_cloud(xyz), sample, seed)
+
+
+def _estimate_checked(xyz: np.ndarray, sample: int = 20000, seed: int = 0) -> float:
+    """:func:`estimate_spacing` of a cloud :func:`_spacing_cloud` has checked."""
+    from scipy.spatial import cKDTree
+
     rows = spacing_sample(len(xyz), sample, seed)
     k = min(4, len(xyz))
     dist, _ = cKDTree(xyz).query(xyz[rows], k=k)
@@ -202,7 +206,7 @@ def estimate_local_spacing(xyz: np.ndarray) -> tuple[float, np.ndarray]:
 
     xyz = _spacing_cloud(xyz)
     with ThreadPoolExecutor(1) as pool:  # on an error here, the estimate is waited for, then it is raised
-        estimate = pool.submit(estimate_spacing, xyz)
+        estimate = pool.submit(_estimate_checked, xyz)  # checked once, above
         d, nn = _kth_neighbours(xyz, LOCAL_K)
         spacing = estimate.result()
     return spacing, _local_from_neighbours(d, nn, spacing, MAX_LOCAL_FACTOR, MIN_LOCAL_FACTOR)
