@@ -29,6 +29,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from limloc import stages as build  # noqa: E402  (the stage functions are timed where run_reference calls them)
 from limloc.stages import BuildConfig, resolve_spacing, run_reference  # noqa: E402
 from limloc.dataset import load_dataset  # noqa: E402
+from limloc.heap import keep_heap  # noqa: E402
 from limloc.visibility import compute_visibility  # noqa: E402
 from visibility_speed import Clock  # noqa: E402  (the sibling benchmark script)
 
@@ -64,6 +65,7 @@ def main(argv=None) -> int:
         print("error: --every must be >= 1", file=sys.stderr)
         return 2
 
+    keep_heap()  # as build_map sets it for the process that runs the images
     ds = load_dataset(args.dataset)
     xyz = ds.cloud.xyz
     config = BuildConfig()

@@ -36,6 +36,7 @@ from .executors import (EXECUTORS, ResultStore, build_key, check_run_options, ch
 from .fates import FATES
 from .features import Features
 from .geometry import local_origin, pose_in_local
+from .heap import keep_heap
 from .lift import REASONS
 from .stages import (GT_TOL, GT_TOL_LOOSE, BuildConfig, ImageResult, cloud_points, image_counters,
                      process_reference_image, ratio, resolve_config, resolve_spacing, run_reference, spacing_summary)
@@ -220,6 +221,7 @@ def build_map(
     """
     t0 = time.perf_counter()
     check_run_options(workers, executor, scheduler)
+    keep_heap()  # this process runs the images itself (workers=1) and prepares the cloud
     views = list(dataset.references) if names is None else [dataset.reference(n) for n in names]
     if not views:
         raise LimlocError(f"{dataset.root}: no reference images to build a map from")

@@ -23,7 +23,6 @@ the images' features when they are already extracted (pose refinement's re-lifts
 
 from __future__ import annotations
 
-import functools
 import hashlib
 import json
 import os
@@ -38,6 +37,7 @@ import numpy as np
 from .atomic import write_npz_atomic
 from .errors import LimlocError
 from .features import FeatureConfig, Features
+from .heap import keep_heap
 from .stages import BuildConfig, ImageResult, run_reference, stage_features
 from .tiled import TiledCloud
 
@@ -208,6 +208,7 @@ def _init_worker(cloud_npy: str, config: BuildConfig, with_gt: bool, spacing: fl
     import cv2
 
     cv2.setNumThreads(1)  # OpenCV's own thread pool, for the same reason as SINGLE_THREAD_ENV
+    keep_heap()
     if isinstance(spacing, str):  # per-point spacing, mapped like the cloud
         spacing = np.load(spacing, mmap_mode="r")
     # A tiled cloud comes as itself (a path and a frame): the worker reads its own tiles.
@@ -229,27 +230,6 @@ def _local_task(view, features: Features | None = None):
                                features=features), w["keep_stages"])
 
 
-# distributed's nanny starts workers with MALLOC_TRIM_THRESHOLD_=65536, which also freezes glibc's
-# mmap threshold at 128 KiB: every frustum-sized array is then a fresh mmap whose pages fault in
-# again (47M-point city, 2 workers: 2.26 s per image and 13 s of system time against 1.32 s and
-# 6 s). A worker restores glibc's own ceilings (arrays up to 32 MiB reuse the heap) once.
-MMAP_THRESHOLD = 32 << 20
-
-
-@functools.cache  # once per worker process
-def _reuse_heap() -> None:
-    if "MALLOC_TRIM_THRESHOLD_" not in os.environ:
-        return
-    import ctypes
-
-    try:
-        libc = ctypes.CDLL("libc.so.6")
-    except OSError:  # not glibc: nothing to restore
-        return
-    libc.mallopt(-3, MMAP_THRESHOLD)  # M_MMAP_THRESHOLD
-    libc.mallopt(-1, 2 * MMAP_THRESHOLD)  # M_TRIM_THRESHOLD, glibc's rule: twice the mmap threshold
-
-
 def _dask_task(view, xyz, config: BuildConfig, with_gt: bool, spacing: float | None, keep_stages: bool,
                features: Features | None = None):
     # xyz is the worker's copy of the broadcast cloud: the same object for every task on that
@@ -261,7 +241,7 @@ def _dask_task(view, xyz, config: BuildConfig, with_gt: bool, spacing: float | N
     # OpenCV's own pool spinning in one worker steals the core of the other, as in the local
     # workers (distributed's nanny already sets OMP/MKL/OPENBLAS_NUM_THREADS=1 for BLAS).
     cv2.setNumThreads(1)
-    _reuse_heap()
+    keep_heap()  # distributed's nanny leaves every frustum-sized array a fresh mapping
     packed = _pack(run_reference(view, xyz, config, with_gt, spacing, keep_shelled=False, features=features),
                    keep_stages)
     # Where it ran, and the tiles that worker has decoded so far (its cache misses).
