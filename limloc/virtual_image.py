@@ -182,7 +182,8 @@ def _estimate_checked(xyz: np.ndarray, sample: int = 20000, seed: int = 0) -> fl
 
     rows = spacing_sample(len(xyz), sample, seed)
     k = min(4, len(xyz))
-    dist, _ = cKDTree(xyz).query(xyz[rows], k=k)
+    # Unbalanced: builds in two thirds of the time; only the distances are used, which any tree finds.
+    dist, _ = cKDTree(xyz, balanced_tree=False).query(xyz[rows], k=k)
     return spacing_from_distances(dist)
 
 
@@ -261,7 +262,10 @@ def _kth_neighbours(xyz: np.ndarray, k: int, block: int = 1 << 20) -> tuple[np.n
     k = min(int(k), len(xyz) - 1)
     # Relative to the first point: far from the origin the tree's boxes keep their precision.
     rel = xyz - xyz[0]
-    tree = cKDTree(rel)
+    # Unbalanced, as the tile store's searches (limloc.tiled): faster to build and to search
+    # (7-Scenes, 1.9M points: 3.1 -> 2.5 s with the query), the same distances; among neighbours at
+    # equal distance it may keep others, whose k-th distances the medians then read.
+    tree = cKDTree(rel, balanced_tree=False)
     d = np.empty(len(xyz), np.float32)
     nn = np.empty((len(xyz), k + 1), np.int32 if len(xyz) < 2**31 else np.int64)
     for s in range(0, len(xyz), int(block)):
