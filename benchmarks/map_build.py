@@ -163,7 +163,9 @@ def main(argv=None) -> int:
             out = scratch / f"map-{feats}-{executor}-w{w}"
             load_before = os.getloadavg()[0]
             t, c = time.perf_counter(), cpu_seconds()
-            stats = run_build(ds, out, config, names, w, executor)
+            # A fresh read per build: the cloud's spacing and index are kept per cloud array, and
+            # a build after the first would otherwise skip their preparation.
+            stats = run_build(load_dataset(args.dataset), out, config, names, w, executor)
             wall, cpu = time.perf_counter() - t, cpu_seconds() - c
             sig = map_signature(out)
             first = firsts.setdefault(feats, sig)
