@@ -31,7 +31,7 @@ import numpy as np
 
 from .errors import LimlocError
 from .blockstats import file_blocks, median
-from .rows import bounds, box_rows, in_box
+from .rows import bounds, box_rows
 from .tiles import TileStore, open_store
 
 # A build reads a store this large by frustum unless told otherwise; a smaller one is read whole
@@ -255,13 +255,24 @@ class TiledCloud:
         p = self._first_read(ti)
         return p if p is not None else np.array(self.store.xyz(self.store.tiles[ti]))
 
-    def _block(self, ti: int, halo: float) -> tuple[np.ndarray, np.ndarray]:
-        """(store rows (m,), points (m, 3)) of tile ti and of the points around it within halo."""
+    def _block(self, ti: int, halo: float, queries: np.ndarray | None = None,
+               shift=0.0) -> tuple[np.ndarray, np.ndarray]:
+        """(store rows (m,), points (m, 3)) of tile ti and of the points around it within halo.
+
+        With queries ((n, 3) in ``points - shift``): only the points :func:`_near` them, tile by
+        tile (the rows, in the order, of that filter over the whole block), and none of the tiles
+        that no query reaches (a few sampled points rarely lie near their tile's border).
+        """
         st = self.store
         t = st.tiles[ti]
         lo, hi = t.lo - halo, t.hi + halo
         tlo, thi = self.tile_boxes()
         near = np.flatnonzero(~((thi < lo).any(axis=1) | (tlo > hi).any(axis=1)))
+        if queries is not None:
+            # _near keeps points within 2 halo of a query on every axis; 3 halo leaves a margin.
+            q = queries + shift
+            gap = np.maximum(tlo[near][:, None] - q[None], q[None] - thi[near][:, None]).max(axis=2)
+            near = near[(gap <= 3 * halo).any(axis=1) | (near == ti)]
         rows, pts = [], []
         for j in near.tolist():
             u = st.tiles[j]
@@ -273,6 +284,9 @@ class TiledCloud:
                 p = p[sel]
             else:
                 sel = np.arange(u.count)
+            if queries is not None:
+                at = np.flatnonzero(_near(p - shift, queries, halo))
+                sel, p = sel[at], p[at]
             rows.append(u.start + sel)
             pts.append(p)
         return np.concatenate(rows), np.concatenate(pts)
@@ -299,9 +313,9 @@ class TiledCloud:
             halo = min(halo, (HALO_SPACINGS_SAMPLE if sample else HALO_SPACINGS) * float(st.spacing))
         todo = np.arange(len(rows))
         while len(todo):
-            brows, bpts = self._block(ti, halo)
+            brows, bpts = self._block(ti, halo, q[todo] if sample else None, shift)
             bpts = bpts - shift
-            if sample or len(todo) * 16 < len(brows):
+            if not sample and len(todo) * 16 < len(brows):
                 sel = np.flatnonzero(_near(bpts, q[todo], halo))
                 brows, bpts = brows[sel], bpts[sel]
             kk = min(k, len(brows))
@@ -484,15 +498,25 @@ def _near(points: np.ndarray, queries: np.ndarray, h: float) -> np.ndarray:
     lo = bounds(queries)[0] - 2 * h
     cq = np.floor((queries - lo) / h).astype(np.int64)
     dims = cq.max(axis=0) + 3
-    cp = np.floor((points - lo) / h)
-    inside = in_box(cp, 0, dims - 1)  # cp holds whole numbers
     off = np.stack(np.meshgrid(*[np.arange(-1, 2)] * 3, indexing="ij"), axis=-1).reshape(-1, 3)
     qcells = np.unique(np.ravel_multi_index((cq[:, None, :] + off[None]).reshape(-1, 3).T, dims))
+    # Axis by axis first: a point in a cell next to a query's is next to one on each axis, which
+    # few of a tile's points are for a few sampled queries, so each axis reads fewer points.
+    rows, cells = np.arange(len(points)), []
+    for a in range(3):
+        x = points[rows, a] if a else points[:, a]
+        c = np.floor((x - lo[a]) / h)
+        ok = (c >= 0) & (c <= dims[a] - 1)  # whole numbers inside the grid
+        beside = np.zeros(int(dims[a]), bool)
+        beside[(cq[:, a, None] + np.arange(-1, 2)).ravel()] = True
+        ok[ok] = beside[c[ok].astype(np.int64)]
+        keep = np.flatnonzero(ok)
+        rows, cells = rows[keep], [k[keep] for k in cells] + [c[keep].astype(np.int64)]
     out = np.zeros(len(points), bool)
     # A lookup in the few sorted query cells, not a sort of every point's cell (np.isin).
-    pc = np.ravel_multi_index(cp[inside].astype(np.int64).T, dims)
+    pc = np.ravel_multi_index(cells, dims)
     at = np.searchsorted(qcells, pc).clip(max=len(qcells) - 1)
-    out[inside] = qcells[at] == pc
+    out[rows[qcells[at] == pc]] = True
     return out
 
 

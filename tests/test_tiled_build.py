@@ -115,6 +115,67 @@ def test_store_spacings_are_the_whole_clouds(tmp_path, shift):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["c.tiles", "sp.npy"]  # the d_k scratch is gone
 
 
+def test_near_keeps_the_points_in_cells_beside_a_querys():
+    """tiled._near against its definition: the grid of side h from the queries' low corner less
+    2 h; a point is kept when its cell is inside the grid and within one cell of a query's on
+    every axis (NaN points never)."""
+    from limloc.tiled import _near
+
+    rng = np.random.default_rng(5)
+    for trial in range(60):
+        m, n = int(rng.integers(0, 2000)), int(rng.integers(1, 25))
+        pts = rng.uniform(-5, 5, (m, 3)) * rng.uniform(0.2, 3)
+        if m:
+            pts[rng.integers(0, m, 3)] = np.nan
+        q = rng.uniform(-3, 3, (n, 3))
+        h = float(rng.uniform(0.05, 2.0))
+        lo = q.min(axis=0) - 2 * h
+        cq = np.floor((q - lo) / h)
+        dims = cq.max(axis=0) + 3
+        with np.errstate(invalid="ignore"):
+            cp = np.floor((pts - lo) / h)
+            inside = ((cp >= 0) & (cp <= dims - 1)).all(axis=1)
+            beside = (np.abs(cp[:, None, :] - cq[None]) <= 1).all(axis=2).any(axis=1)
+        np.testing.assert_array_equal(_near(pts, q, h), inside & beside, err_msg=f"trial {trial}")
+
+
+def test_a_sampled_block_is_the_whole_blocks_near_points(tmp_path):
+    """TiledCloud._block with queries: the rows, in their order, that _near keeps of the whole
+    block, with the neighbouring tiles no query reaches left unread."""
+    from scipy.spatial import cKDTree
+
+    from limloc.tiled import _near
+
+    xyz = _uneven_cloud()
+    write_chunks([("uneven", [(xyz, None)])], tmp_path / "c.tiles", tile_size=1.5)
+    cloud = TiledCloud(tmp_path / "c.tiles")
+    st = cloud.store
+    ti = max(range(len(st.tiles)), key=lambda i: st.tiles[i].count)
+    t = st.tiles[ti]
+    own = cloud.tile_points(ti)
+    centre = own[np.argmin(np.abs(own - (t.lo + t.hi) / 2).sum(axis=1))]
+    halo = 0.05
+    whole_rows, whole_pts = cloud._block(ti, halo)
+    theirs = whole_pts[(whole_rows < t.start) | (whole_rows >= t.start + t.count)]
+    assert len(theirs)
+    border = own[np.argmin(cKDTree(theirs).query(own)[0])]  # the own point nearest a neighbour's
+    for shift in (0.0, np.array([0.3, -0.2, 0.1])):
+        for queries in (centre[None], np.stack([centre, border])):
+            q = queries - shift
+            keep = np.flatnonzero(_near(whole_pts - shift, q, halo))
+            rows, pts = cloud._block(ti, halo, q, shift)
+            np.testing.assert_array_equal(rows, whole_rows[keep])
+            np.testing.assert_array_equal(pts, whole_pts[keep])
+    # The border query reads a neighbour's points; the centre one needs none of them, nor reads them.
+    fresh = TiledCloud(tmp_path / "c.tiles")
+    rows_centre, _ = fresh._block(ti, halo, centre[None])
+    assert fresh._checked_tiles == {ti}
+    rows_border, _ = cloud._block(ti, halo, np.stack([centre, border]))
+    inside = (rows_border >= t.start) & (rows_border < t.start + t.count)
+    assert ((rows_centre >= t.start) & (rows_centre < t.start + t.count)).all()
+    assert (~inside).any()
+
+
 def test_tiled_workers_and_dask_give_the_tiled_map(tiled_demo, whole_map, tmp_path, monkeypatch):
     distributed = pytest.importorskip("distributed")
     import dask
