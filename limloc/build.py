@@ -347,13 +347,13 @@ def _build(dataset, views, out, config, progress, overwrite, workers, executor, 
         stats["run"] = {"executor": executor, "workers": runner.workers if runner is not None else 0,
                         "reused": reused, "computed": len(views) - reused - sum(given),
                         "lifted_before": sum(given)}
-        if getattr(runner, "placed", None):  # a dask build: which worker ran which image
+        if getattr(runner, "placed", None):  # dask, or local workers on a tile store: which ran which image
             by_worker: dict[str, list[str]] = {}
             for j, address in sorted(runner.placed.items()):
                 by_worker.setdefault(address, []).append(views[todo[j]].name)
-            stats["run"]["dask_workers"] = by_worker
-            if runner.tile_reads:
-                stats["run"]["tile_reads"] = int(sum(runner.tile_reads.values()))
+            stats["run"]["dask_workers" if executor == "dask" else "local_workers"] = by_worker
+        if getattr(runner, "tile_reads", None):  # a tiled cloud on workers: the tiles they decoded
+            stats["run"]["tile_reads"] = int(sum(runner.tile_reads.values()))
         stats.update(extra_stats)
         if spacing_file:
             del spacing

@@ -12,7 +12,8 @@ None of it changes the map: :mod:`limloc.build` merges the results in reference 
   (a shared filesystem, or the dataset copied to the same path on every machine) with the same
   limloc version installed.
 * a tile store (limloc.tiled.TiledCloud) goes to local and dask workers as itself, a path and a
-  frame: each worker reads the tiles its images see, nothing is broadcast.
+  frame: each worker reads the tiles its images see, nothing is broadcast, and consecutive images
+  go to one worker in runs of AFFINITY_RUN (dask: placed tasks; local: one task per run).
 * checkpoints: each finished result is stored in ``OUT.partial/`` under a key of the config, the
   cloud, the image's camera, pose and file contents; a resumed build reuses the matching ones.
 
@@ -23,6 +24,7 @@ the images' features when they are already extracted (pose refinement's re-lifts
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import os
@@ -45,7 +47,7 @@ EXECUTORS = ("local", "dask")
 CHECKPOINT_SUFFIX = ".partial"
 # Results buffered ahead of the next one in reference order, per worker (bounds parent memory).
 WINDOW_PER_WORKER = 3
-# A dask build sends consecutive images (neighbours on a capture's trajectory, which read the same
+# A build on workers sends consecutive images (neighbours on a capture's trajectory, which read the same
 # tiles) to one worker in runs of this many, so that the worker's tile cache serves them.
 AFFINITY_RUN = 4
 DASK_CONNECT_TIMEOUT_S = 20
@@ -230,6 +232,24 @@ def _local_task(view, features: Features | None = None):
                                features=features), w["keep_stages"])
 
 
+def _local_run(views, features):
+    """:func:`_local_task` over consecutive images in one worker, whose tile cache serves them:
+    (the packed results, this worker's pid, the tiles it has decoded so far)."""
+    out = [_local_task(v, f) for v, f in zip(views, features)]
+    xyz = _WORKER["xyz"]
+    return out, os.getpid(), xyz.reads if isinstance(xyz, TiledCloud) else None
+
+
+def _settle(image, k: int, run) -> None:
+    """Complete one image's future from its run's (result k of the run's list)."""
+    if run.cancelled():
+        image.cancel()
+    elif run.exception() is not None:
+        image.set_exception(run.exception())
+    else:
+        image.set_result(run.result()[0][k])
+
+
 def _dask_task(view, xyz, config: BuildConfig, with_gt: bool, spacing: float | None, keep_stages: bool,
                features: Features | None = None):
     # xyz is the worker's copy of the broadcast cloud: the same object for every task on that
@@ -359,7 +379,10 @@ class _LocalPool:
         self.workers = workers
         self.npy = scratch / "cloud.npy"
         self.spacing_npy = self.index_dir = None
-        if isinstance(xyz, TiledCloud):
+        self.tiled = isinstance(xyz, TiledCloud)
+        self.tile_reads: dict[str, int] = {}  # worker -> tiles it decoded (a tiled cloud)
+        self.placed: dict[int, str] = {}  # image position -> the worker that ran it (a tiled cloud)
+        if self.tiled:
             cloud = xyz  # each worker reads the tiles its images see
         else:
             xyz = np.ascontiguousarray(xyz, np.float64)
@@ -390,12 +413,43 @@ class _LocalPool:
             raise
 
     def run(self, views, on_done, features=None):
-        from concurrent.futures import FIRST_COMPLETED, wait
+        from concurrent.futures import FIRST_COMPLETED, Future, wait
 
-        yield from _in_order(len(views), lambda i: self.pool.submit(_local_task, views[i],
-                                                                    None if features is None else features[i]),
-                             lambda fs: wait(fs, return_when=FIRST_COMPLETED).done,
-                             WINDOW_PER_WORKER * self.workers, on_done)
+        def feats(i):
+            return None if features is None else features[i]
+
+        def wait_first(fs):
+            return wait(fs, return_when=FIRST_COMPLETED).done
+
+        if not self.tiled:
+            yield from _in_order(len(views), lambda i: self.pool.submit(_local_task, views[i], feats(i)), wait_first,
+                                 WINDOW_PER_WORKER * self.workers, on_done)
+            return
+        # A tile store: runs of AFFINITY_RUN consecutive images (neighbours on the trajectory, which
+        # see the same tiles) go to one worker as one task, so that its tile cache serves them
+        # rather than every worker decoding every tile (as the dask runs do).
+        pending: dict = {}
+
+        def submit(i):
+            if i not in pending:
+                run = range(i, min(i + AFFINITY_RUN, len(views)))
+                task = self.pool.submit(_local_run, [views[j] for j in run], [feats(j) for j in run])
+                task.add_done_callback(functools.partial(self._ran, list(run)))
+                for k, j in enumerate(run):
+                    pending[j] = Future()
+                    task.add_done_callback(functools.partial(_settle, pending[j], k))
+            return pending.pop(i)
+
+        # Two runs per worker in flight: a worker that finishes its run takes the next at once.
+        yield from _in_order(len(views), submit, wait_first, 2 * AFFINITY_RUN * self.workers, on_done)
+
+    def _ran(self, images: list[int], run) -> None:
+        """Where a run of images ran (the worker's pid) and the tiles that worker has decoded."""
+        if not run.cancelled() and run.exception() is None:
+            _, pid, reads = run.result()
+            worker = f"pid {pid}"
+            self.placed.update(dict.fromkeys(images, worker))
+            self.tile_reads[worker] = max(reads, self.tile_reads.get(worker, 0))
 
     def close(self):
         try:

@@ -186,6 +186,11 @@ def test_tiled_workers_and_dask_give_the_tiled_map(tiled_demo, whole_map, tmp_pa
     stats = build_map(ds, tmp_path / "w2", CONFIG, progress=False, names=NAMES, workers=2, tiled=True)
     assert stats["run"]["workers"] == 2 and stats["cloud_access"] == "tiles"
     assert_same_map(ref, tmp_path / "w2")
+    # A run of consecutive images went to one worker as one task; the tiles the workers decoded.
+    ran = stats["run"]["local_workers"]
+    assert sorted(n for names in ran.values() for n in names) == sorted(NAMES)
+    assert any(names[:2] == NAMES[:2] for names in ran.values()), ran
+    assert stats["run"]["tile_reads"] >= 1
     # Without work stealing an idle worker does not take a queued image of the other's run: the
     # placement is then the submission's alone.
     with dask.config.set({"distributed.scheduler.work-stealing": False}), distributed.LocalCluster(
