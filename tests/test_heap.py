@@ -19,6 +19,7 @@ import ctypes, json, resource, sys
 from limloc.heap import keep_heap
 kept = keep_heap() if sys.argv[1] == "1" else None
 libc = ctypes.CDLL("libc.so.6")
+libc.prctl(41, 1, 0, 0, 0)  # PR_SET_THP_DISABLE: one fault per 4 KiB page, whatever the kernel's THP mode
 libc.malloc.restype, libc.malloc.argtypes = ctypes.c_void_p, (ctypes.c_size_t,)
 libc.free.argtypes = (ctypes.c_void_p,)
 BLOCK, BLOCKS = int(sys.argv[2]), int(sys.argv[3])
