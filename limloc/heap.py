@@ -22,8 +22,8 @@ import functools
 # glibc's own ceiling for its dynamic mmap threshold (DEFAULT_MMAP_THRESHOLD_MAX on 64 bits): larger
 # arrays (a city frustum's columns) stay separate mappings, handed back as soon as they are freed.
 MMAP_THRESHOLD = 32 << 20
-# Freed heap kept for reuse: as fast as 2 GiB on 7-Scenes; on the city the peak grew 0.3 GB at 1 GiB
-# and 0.16 GB at this.
+# Freed heap kept for reuse: as fast as 2 GiB on 7-Scenes; on the city (30 references) the peak grew
+# 0.3 GB at 1 GiB and 0.16 GB at this; a 200-reference build of the 289M city 1.70 -> 2.20 GB.
 TRIM_THRESHOLD = 256 << 20
 
 _M_TRIM_THRESHOLD = -1  # mallopt parameters (malloc.h)
