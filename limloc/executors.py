@@ -5,7 +5,8 @@ None of it changes the map: :mod:`limloc.build` merges the results in reference 
 
 * ``workers=N``: N local processes ('spawn'), each memory-mapping the cloud from a ``.npy`` written
   once into the map's temporary directory, so the cloud is not sent with every task, and the
-  cloud's spatial index, built once by this process while the workers start. Callers of build_map
+  cloud's spatial index, built once by this process while the workers start. Their results come
+  back as files in that directory, not through the pool's pipe. Callers of build_map
   with workers > 1 in a script need the usual ``if __name__ == "__main__":`` guard of multiprocessing.
 * ``executor="dask"``: the same work units on a dask.distributed cluster; the cloud is broadcast
   to the workers once, and the workers read the images and depth maps at the dataset's paths
@@ -206,7 +207,7 @@ SINGLE_THREAD_ENV = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS
 
 
 def _init_worker(cloud_npy: str, config: BuildConfig, with_gt: bool, spacing: float | str | None,
-                 keep_stages: bool, index_dir: str | None = None) -> None:
+                 keep_stages: bool, index_dir: str | None = None, results_dir: str | None = None) -> None:
     import cv2
 
     cv2.setNumThreads(1)  # OpenCV's own thread pool, for the same reason as SINGLE_THREAD_ENV
@@ -216,7 +217,7 @@ def _init_worker(cloud_npy: str, config: BuildConfig, with_gt: bool, spacing: fl
     # A tiled cloud comes as itself (a path and a frame): the worker reads its own tiles.
     xyz = np.load(cloud_npy, mmap_mode="r") if isinstance(cloud_npy, str) else cloud_npy
     _WORKER.update(xyz=xyz, config=config, with_gt=with_gt, spacing=spacing,
-                   keep_stages=keep_stages, index_dir=index_dir)
+                   keep_stages=keep_stages, index_dir=index_dir, results_dir=results_dir)
 
 
 def _local_task(view, features: Features | None = None):
@@ -233,21 +234,54 @@ def _local_task(view, features: Features | None = None):
 
 
 def _local_run(views, features):
-    """:func:`_local_task` over consecutive images in one worker, whose tile cache serves them:
-    (the packed results, this worker's pid, the tiles it has decoded so far)."""
+    """:func:`_local_task` over consecutive images in one worker (a tiled cloud's tile cache serves
+    them): (the file holding the packed results (:func:`send_by_file`), this worker's pid, the
+    tiles it has decoded so far)."""
     out = [_local_task(v, f) for v, f in zip(views, features)]
     xyz = _WORKER["xyz"]
-    return out, os.getpid(), xyz.reads if isinstance(xyz, TiledCloud) else None
+    return send_by_file(out, _WORKER["results_dir"]), os.getpid(), xyz.reads if isinstance(xyz, TiledCloud) else None
 
 
-def _settle(image, k: int, run) -> None:
-    """Complete one image's future from its run's (result k of the run's list)."""
+def send_by_file(obj, directory: str) -> str:
+    """Pickle obj into a new file in ``directory`` and return its path (:func:`receive_by_file`).
+
+    A local worker's results (megabytes of descriptors per image) travel this way rather than
+    through the pool's pipe: there, the receiving thread spent ~25 ms per image in 64 KiB pipe
+    reads (page frees and lock spinning; 3.0 CPU-s over the 113 7-Scenes images, 9.6 over a
+    200-image city), on the cores the workers need; by file, 0.8 CPU-s over the 7-Scenes images.
+    """
+    import pickle
+
+    path = os.path.join(directory, f"{os.getpid()}-{uuid.uuid4().hex}.pkl")
+    with open(path, "wb") as f:
+        pickle.dump(obj, f, protocol=pickle.HIGHEST_PROTOCOL)
+    return path
+
+
+def receive_by_file(path: str):
+    """The object :func:`send_by_file` wrote to ``path``; the file is removed."""
+    import pickle
+
+    with open(path, "rb") as f:
+        obj = pickle.load(f)
+    os.unlink(path)
+    return obj
+
+
+def _settle(images: list, run) -> None:
+    """Complete the images' futures from their run's (the run's results read back from its file)."""
     if run.cancelled():
-        image.cancel()
-    elif run.exception() is not None:
-        image.set_exception(run.exception())
-    else:
-        image.set_result(run.result()[0][k])
+        for image in images:
+            image.cancel()
+        return
+    try:
+        out = receive_by_file(run.result()[0])
+    except BaseException as e:  # the run's own failure, or its file unreadable
+        for image in images:
+            image.set_exception(e)
+        return
+    for image, result in zip(images, out):
+        image.set_result(result)
 
 
 def _dask_task(view, xyz, config: BuildConfig, with_gt: bool, spacing: float | None, keep_stages: bool,
@@ -382,6 +416,8 @@ class _LocalPool:
         self.tiled = isinstance(xyz, TiledCloud)
         self.tile_reads: dict[str, int] = {}  # worker -> tiles it decoded (a tiled cloud)
         self.placed: dict[int, str] = {}  # image position -> the worker that ran it (a tiled cloud)
+        self.results = scratch / "worker-results"  # the workers' results, each read back once
+        self.results.mkdir(exist_ok=True)
         if self.tiled:
             cloud = xyz  # each worker reads the tiles its images see
         else:
@@ -402,7 +438,7 @@ class _LocalPool:
             self.pool = ProcessPoolExecutor(
                 workers, mp_context=multiprocessing.get_context("spawn"), initializer=_init_worker,
                 initargs=(cloud, config, with_gt, spacing, keep_stages,
-                          None if self.index_dir is None else str(self.index_dir)))
+                          None if self.index_dir is None else str(self.index_dir), str(self.results)))
             # Start the workers now: their imports overlap the index build below.
             for _ in range(workers):
                 self.pool.submit(os.getpid)
@@ -421,27 +457,26 @@ class _LocalPool:
         def wait_first(fs):
             return wait(fs, return_when=FIRST_COMPLETED).done
 
-        if not self.tiled:
-            yield from _in_order(len(views), lambda i: self.pool.submit(_local_task, views[i], feats(i)), wait_first,
-                                 WINDOW_PER_WORKER * self.workers, on_done)
-            return
         # A tile store: runs of AFFINITY_RUN consecutive images (neighbours on the trajectory, which
         # see the same tiles) go to one worker as one task, so that its tile cache serves them
-        # rather than every worker decoding every tile (as the dask runs do).
+        # rather than every worker decoding every tile (as the dask runs do). In memory: one image.
+        length = AFFINITY_RUN if self.tiled else 1
         pending: dict = {}
 
         def submit(i):
             if i not in pending:
-                run = range(i, min(i + AFFINITY_RUN, len(views)))
+                run = range(i, min(i + length, len(views)))
                 task = self.pool.submit(_local_run, [views[j] for j in run], [feats(j) for j in run])
-                task.add_done_callback(functools.partial(self._ran, list(run)))
-                for k, j in enumerate(run):
+                if self.tiled:
+                    task.add_done_callback(functools.partial(self._ran, list(run)))
+                for j in run:
                     pending[j] = Future()
-                    task.add_done_callback(functools.partial(_settle, pending[j], k))
+                task.add_done_callback(functools.partial(_settle, [pending[j] for j in run]))
             return pending.pop(i)
 
-        # Two runs per worker in flight: a worker that finishes its run takes the next at once.
-        yield from _in_order(len(views), submit, wait_first, 2 * AFFINITY_RUN * self.workers, on_done)
+        # Tiled: two runs per worker in flight, so a worker that finishes its run takes the next at once.
+        window = 2 * AFFINITY_RUN * self.workers if self.tiled else WINDOW_PER_WORKER * self.workers
+        yield from _in_order(len(views), submit, wait_first, window, on_done)
 
     def _ran(self, images: list[int], run) -> None:
         """Where a run of images ran (the worker's pid) and the tiles that worker has decoded."""
@@ -463,6 +498,8 @@ class _LocalPool:
                 self.spacing_npy.unlink(missing_ok=True)
             if self.index_dir is not None:
                 shutil.rmtree(self.index_dir, ignore_errors=True)
+            if hasattr(self, "results"):  # results of runs cancelled or never read
+                shutil.rmtree(self.results, ignore_errors=True)
 
 
 def connect_dask(scheduler: str):

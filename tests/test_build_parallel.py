@@ -9,6 +9,7 @@ import os
 import subprocess
 import sys
 from collections import Counter
+from pathlib import Path
 
 import h5py
 import numpy as np
@@ -176,6 +177,46 @@ def test_workers_share_the_parents_index(demo, tmp_path, monkeypatch):
     for r, n in zip(got, NAMES[:2]):
         want = build.process_reference_image(demo.reference(n), demo.cloud.xyz, CONFIG, False, 0.0125)
         np.testing.assert_array_equal(r.point_idx, want.point_idx)
+
+
+def test_a_workers_results_come_back_by_file_and_the_file_goes(demo, tmp_path, monkeypatch):
+    """A local worker's run writes its packed results to one file in the results directory; reading
+    them back gives each image's result as the stage computes it, and removes the file."""
+    npy = tmp_path / "cloud.npy"
+    np.save(npy, demo.cloud.xyz)
+    results = tmp_path / "results"
+    results.mkdir()
+    monkeypatch.setattr(executors, "_WORKER", {})
+    executors._init_worker(str(npy), CONFIG, False, 0.0125, False, None, str(results))
+    views = [demo.reference(n) for n in NAMES[:2]]
+    path, pid, reads = executors._local_run(views, [None, None])
+    assert (pid, reads) == (os.getpid(), None)
+    assert [p.name for p in results.iterdir()] == [Path(path).name]
+    got = executors.receive_by_file(path)
+    assert not any(results.iterdir())
+    assert [stages for _, stages in got] == [None, None]
+    for (r, _), v in zip(got, views):
+        want = build.process_reference_image(v, demo.cloud.xyz, CONFIG, False, 0.0125)
+        assert r.name == v.name
+        np.testing.assert_array_equal(r.point_idx, want.point_idx)
+        np.testing.assert_array_equal(r.features.descriptors, want.features.descriptors)
+
+
+def test_local_workers_leave_no_result_files(demo, tmp_path):
+    """Every result file is read back and removed; the directory goes with the pool."""
+    from limloc.executors import make_runner
+
+    scratch = tmp_path / "scratch"
+    scratch.mkdir()
+    views = [demo.reference(n) for n in NAMES[:3]]
+    runner = make_runner(2, None, len(views), (demo.cloud.xyz, CONFIG, False, 0.0125, False), scratch)
+    try:
+        seen = [i for i, _ in runner.run(views, lambda i, out: None)]
+        assert seen == [0, 1, 2]
+        assert not any((scratch / "worker-results").iterdir())
+    finally:
+        runner.close()
+    assert not (scratch / "worker-results").exists()
 
 
 def test_bad_run_options(demo, tmp_path, capsys):
