@@ -32,6 +32,7 @@ import os
 import shutil
 import time
 import uuid
+import weakref
 from dataclasses import replace
 from pathlib import Path
 
@@ -284,10 +285,33 @@ def _settle(images: list, run) -> None:
         image.set_result(result)
 
 
+# A dask worker's aligned copies of the broadcast arrays: {id: (weak reference to the array, copy)}.
+_ALIGNED: dict[int, tuple[weakref.ref, np.ndarray]] = {}
+
+
+def aligned(arr):
+    """``arr`` itself when it is aligned (or not an array); else an aligned copy, made once and
+    kept while ``arr`` lives (the same copy for every task given that object).
+
+    dask deserializes a scattered array in place in its message frames, which can leave it
+    unaligned; numpy's gathers then copy such an array whole on each call (7-Scenes with two
+    dask workers: visibility 0.36 s per image against 0.11 s in local workers, the same map).
+    """
+    if not isinstance(arr, np.ndarray) or arr.flags.aligned:
+        return arr
+    hit = _ALIGNED.get(id(arr))
+    if hit is not None and hit[0]() is arr:
+        return hit[1]
+    copy = np.require(arr, requirements="A")
+    _ALIGNED[id(arr)] = (weakref.ref(arr, lambda _, k=id(arr): _ALIGNED.pop(k, None)), copy)
+    return copy
+
+
 def _dask_task(view, xyz, config: BuildConfig, with_gt: bool, spacing: float | None, keep_stages: bool,
                features: Features | None = None):
     # xyz is the worker's copy of the broadcast cloud: the same object for every task on that
-    # worker, so limloc.visibility's per-array index cache builds the index once per worker.
+    # worker (its aligned copy too), so limloc.visibility's per-array index cache builds the index
+    # once per worker.
     import cv2
     from distributed import get_worker
 
@@ -296,6 +320,7 @@ def _dask_task(view, xyz, config: BuildConfig, with_gt: bool, spacing: float | N
     # workers (distributed's nanny already sets OMP/MKL/OPENBLAS_NUM_THREADS=1 for BLAS).
     cv2.setNumThreads(1)
     keep_heap()  # distributed's nanny leaves every frustum-sized array a fresh mapping
+    xyz, spacing = aligned(xyz), aligned(spacing)
     packed = _pack(run_reference(view, xyz, config, with_gt, spacing, keep_shelled=False, features=features),
                    keep_stages)
     # Where it ran, and the tiles that worker has decoded so far (its cache misses).

@@ -219,6 +219,26 @@ def test_local_workers_leave_no_result_files(demo, tmp_path):
     assert not (scratch / "worker-results").exists()
 
 
+def test_an_unaligned_broadcast_array_gets_one_aligned_copy_while_it_lives(monkeypatch):
+    """dask can hand a task an unaligned array; the task works on one aligned copy per array object."""
+    import gc
+
+    monkeypatch.setattr(executors, "_ALIGNED", {})
+    raw = np.random.default_rng(0).random((1000, 3))
+    buf = bytearray(raw.nbytes + 1)
+    xyz = np.frombuffer(buf, np.float64, offset=1).reshape(-1, 3)  # data one byte past alignment
+    xyz[:] = raw
+    assert not xyz.flags.aligned
+    got = executors.aligned(xyz)
+    assert got.flags.aligned and got.flags.c_contiguous and got is not xyz
+    np.testing.assert_array_equal(got, raw)
+    assert executors.aligned(xyz) is got  # once per object, not per task
+    assert executors.aligned(raw) is raw and executors.aligned(0.0125) == 0.0125
+    del xyz, got
+    gc.collect()
+    assert executors._ALIGNED == {}  # the copy goes with its array
+
+
 def test_bad_run_options(demo, tmp_path, capsys):
     for kwargs, match in (({"workers": 0}, "workers"), ({"workers": 1.5}, "workers"),
                           ({"executor": "dask"}, "scheduler"), ({"executor": "spark"}, "executor"),
