@@ -491,9 +491,10 @@ def _refine_at(kp, p0, ray, vimg, xyz, camera, pose, spacing, radius, k, config)
     nbr = cam_pts[np.where(valid, nn, 0)]  # (K, k, 3)
     normal, centre, count, curvature, spread = robust_planes(nbr, valid, p0, spacing, config.refine_inlier_tol)
     cos = np.einsum("ij,ij->i", normal, ray)
+    # A ray along its plane (cos 0) meets it nowhere: t is inf or NaN there, and so is meet (not good).
     with np.errstate(divide="ignore", invalid="ignore"):
         t = np.einsum("ij,ij->i", normal, centre) / cos
-    meet = ray * t[:, None]
+        meet = ray * t[:, None]
     enough = count >= np.maximum(MIN_PLANE_POINTS, MIN_INLIER_FRACTION * valid.sum(axis=1))
     patch = spread >= config.refine_min_spread if config.refine_min_spread > 0 else np.ones(K, bool)
     # Most neighbours must be on the plane: a few points of clutter can line up by chance.
