@@ -208,6 +208,22 @@ def rigid_row(cols, R: np.ndarray, t: np.ndarray, k: int) -> np.ndarray:
     return r
 
 
+def matvec3(A: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """(3,) ``A @ v`` for a (3, 3) A, summed as :func:`rigid_row` sums: ``(a0 v0 + a1 v1) + a2 v2``.
+
+    Not ``@``: BLAS and numpy's own loops round differently with the arrays' memory layout (a
+    pose read from a file holds a strided view of its matrix, its copy in a build's worker a
+    contiguous array: ``-R.T @ t`` came out one ulp apart), and a pose's inverse feeds the refined
+    points, whose 1 nm rounding turned that ulp into a different map.
+    """
+    return np.array([(A[k, 0] * v[0] + A[k, 1] * v[1]) + A[k, 2] * v[2] for k in range(3)], np.float64)
+
+
+def matmul3(A: np.ndarray, B: np.ndarray) -> np.ndarray:
+    """(3, 3) ``A @ B`` in :func:`matvec3`'s arithmetic, column by column."""
+    return np.stack([matvec3(A, B[:, j]) for j in range(3)], axis=1)
+
+
 @dataclass(frozen=True)
 class Pose:
     """A rigid transform ``cam_from_world``: ``x_cam = R @ x_world + t``."""
@@ -249,15 +265,15 @@ class Pose:
         return self.inverse().matrix()
 
     def inverse(self) -> "Pose":
-        return Pose(self.R.T, -self.R.T @ self.t)
+        return Pose(self.R.T, -matvec3(self.R.T, self.t))
 
     def __matmul__(self, other: "Pose") -> "Pose":
-        return Pose(self.R @ other.R, self.R @ other.t + self.t)
+        return Pose(matmul3(self.R, other.R), matvec3(self.R, other.t) + self.t)
 
     @property
     def center(self) -> np.ndarray:
         """(3,) camera centre in world coordinates."""
-        return -self.R.T @ self.t
+        return -matvec3(self.R.T, self.t)
 
     @property
     def viewing_direction(self) -> np.ndarray:

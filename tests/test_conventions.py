@@ -73,6 +73,31 @@ def test_pose_inverse_and_composition():
     assert pose_error(a, a) == pytest.approx((0.0, 0.0), abs=1e-5)
 
 
+def test_pose_arithmetic_gives_the_same_bits_for_any_memory_layout():
+    """A pose's inverse, centre and compositions are summed in one fixed order, not by BLAS or
+    numpy's loops, which round differently with the arrays' layout: a pose read from a file holds
+    a strided view of its matrix, its copy in a build's worker a contiguous array, and ``-R.T @ t``
+    came out one ulp apart. The refined points round to 1 nm from the inverse, so an ulp there
+    changed a 100M-point city's map between the sequential build and its workers."""
+    from limloc.camera import matmul3, matvec3
+
+    rng = np.random.default_rng(3)
+    for _ in range(100):
+        R, t = Rotation.from_rotvec(rng.normal(size=3)).as_matrix(), rng.uniform(-200, 200, 3)
+        W = np.eye(4)
+        W[:3, :3], W[:3, 3] = R.T, -R.T @ t
+        strided = Pose(W[:3, :3].T, t)  # the rotation as parse_pose leaves it: a view, strides (8, 32)
+        assert strided.R.strides != (24, 8)
+        flat = Pose(np.ascontiguousarray(R), t.copy())
+        for a, b in ((strided.inverse().t, flat.inverse().t), (strided.center, flat.center),
+                     ((strided @ flat.inverse()).t, (flat @ flat.inverse()).t),
+                     ((strided @ flat).R, (flat @ flat).R)):
+            assert a.tobytes() == b.tobytes()
+    assert np.array_equal(matvec3(R, t), np.array([(R[k, 0] * t[0] + R[k, 1] * t[1]) + R[k, 2] * t[2] for k in range(3)]))
+    np.testing.assert_allclose(matmul3(R, R.T), np.eye(3), atol=1e-15)
+    np.testing.assert_allclose(Pose(R, t).inverse().t, -R.T @ t, rtol=0, atol=1e-12)
+
+
 @pytest.mark.parametrize("camera", CAMERAS, ids=lambda c: c.model)
 def test_project_unproject_round_trip(camera):
     rng = np.random.default_rng(0)
