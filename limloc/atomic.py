@@ -32,16 +32,27 @@ def atomic_directory(out: str | os.PathLike, overwrite: bool = False):
     out = Path(out)
     if out.exists() and not overwrite:
         raise LimlocError(f"{out}: output exists (pass --overwrite to replace it)")
+    if out.exists() and not out.is_dir():
+        raise LimlocError(f"{out}: exists and is not a directory, not replaced")
     tmp = out.with_name(f".{out.name}.partial")
+    # The parents this creates, removed again when the block fails (when still empty).
+    made = [d for d in tmp.parents if not d.exists()]
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir(parents=True)
+    done = False
     try:
         yield tmp
         if out.exists():
             shutil.rmtree(out)
         os.replace(tmp, out)
+        done = True
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
+        for d in made if not done else ():
+            try:
+                d.rmdir()
+            except OSError:
+                break
 
 
 @contextmanager

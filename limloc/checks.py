@@ -103,6 +103,12 @@ CHECKS: tuple[Check, ...] = (
     _c("tiles-tile-missing", "pointcloud.tiles", "a listed tile file missing", "tile file missing", READ_CLOUD),
     _c("tiles-tile-truncated", "pointcloud.tiles", "a tile file truncated", "truncated", READ_CLOUD),
     _c("tiles-outside", "pointcloud.tiles", "points moved out of their tile", "not the bounds", READ_TILE_POINTS),
+    _c("tiles-index-spacing", "pointcloud.tiles/index.json", "a spacing that is no positive number",
+       "spacing must be null or a finite number > 0", READ_CLOUD),
+    _c("tiles-index-count", "pointcloud.tiles/index.json", "a tile count that is no integer",
+       "count, start integers", READ_CLOUD),
+    _c("tiles-few-points", "pointcloud.tiles", "three points", "need at least 4", READ_TILE_POINTS),
+    _c("cloud-and-tiles", "pointcloud.ply", "beside a pointcloud.tiles store", "several clouds"),
 )
 
 

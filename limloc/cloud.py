@@ -48,7 +48,11 @@ def validate_xyz(xyz: np.ndarray, what: str = "cloud") -> np.ndarray:
     return xyz
 
 
-def load_cloud(path: str | os.PathLike, min_points: int = 4) -> Cloud:
+# The fewest points a dataset's cloud may hold, read whole or by tiles.
+MIN_CLOUD_POINTS = 4
+
+
+def load_cloud(path: str | os.PathLike, min_points: int = MIN_CLOUD_POINTS) -> Cloud:
     """The cloud of a file (ply/pcd/las/laz, or e57: its scans placed by their poses) or of a tile
     store directory (limloc.tiles), with its checks: LimlocError naming the file."""
     path = Path(path)
@@ -66,8 +70,7 @@ def load_cloud(path: str | os.PathLike, min_points: int = 4) -> Cloud:
         las, xyz = read_las(path)
         rgb = None
         if {"red", "green", "blue"} <= set(las.point_format.dimension_names):
-            c = np.stack([las.red, las.green, las.blue], axis=1).astype(np.float64)
-            rgb = (c / 256.0 if c.max() > 255 else c).clip(0, 255).astype(np.uint8)
+            rgb = las_rgb(las, las_sixteen_bit([las]))
     elif suffix == ".ply":
         xyz, rgb = read_ply(path)
     elif suffix == ".e57":
@@ -77,20 +80,32 @@ def load_cloud(path: str | os.PathLike, min_points: int = 4) -> Cloud:
         xyz = np.vstack([p for p, _ in scans])
         rgb = np.vstack([c for _, c in scans]) if all(c is not None for _, c in scans) else None
     elif suffix == ".pcd":
-        import open3d as o3d
-
-        pcd = o3d.io.read_point_cloud(str(path), format="pcd", remove_nan_points=False,
-                                      remove_infinite_points=False)
-        xyz = np.asarray(pcd.points)
-        if len(xyz) == 0 and path.stat().st_size > 0:
-            raise LimlocError(f"{path}: unreadable PCD file")
-        rgb = (np.asarray(pcd.colors) * 255).round().astype(np.uint8) if pcd.has_colors() else None
+        xyz, rgb, _ = read_pcd(path)
     else:
         raise LimlocError(f"{path}: unsupported cloud format {suffix!r} (use {', '.join(CLOUD_SUFFIXES)})")
     xyz = validate_xyz(xyz, str(path))
     if len(xyz) < min_points:
         raise LimlocError(f"{path}: cloud has {len(xyz)} points, need at least {min_points}")
     return Cloud(xyz, rgb)
+
+
+def las_sixteen_bit(records) -> bool:
+    """Whether a LAS file's colours are 16-bit, as the format says, from its points (``records``:
+    the whole file or its chunks, in any number): some writers store 8-bit values in the 16-bit
+    fields, which no header records; a file is 8-bit when no value exceeds 255. Decided for the
+    whole file, so that a dark part of a 16-bit file is not taken for 8-bit (stops at the first
+    chunk past 255)."""
+    for pts in records:
+        if len(pts) and max(int(np.max(pts.red)), int(np.max(pts.green)), int(np.max(pts.blue))) > 255:
+            return True
+    return False
+
+
+def las_rgb(pts, sixteen_bit: bool) -> np.ndarray:
+    """(n, 3) uint8 colours of LAS points (a record or a chunk of one), their 16-bit values
+    divided by 256 when the file's colours are 16-bit (:func:`las_sixteen_bit`)."""
+    c = np.stack([pts.red, pts.green, pts.blue], axis=1).astype(np.float64)
+    return (c / 256.0 if sixteen_bit else c).clip(0, 255).astype(np.uint8)
 
 
 def read_las(path: Path):
@@ -102,6 +117,43 @@ def read_las(path: Path):
     except Exception as e:
         raise LimlocError(f"{path}: unreadable LAS file ({e})") from e
     return las, np.stack([np.asarray(las.x), np.asarray(las.y), np.asarray(las.z)], axis=1)
+
+
+def read_pcd(path: Path, fields=()) -> tuple[np.ndarray, np.ndarray | None, dict[str, np.ndarray]]:
+    """((N, 3) float64 xyz, (N, 3) uint8 colours or None, {name: (N,) values} of those of ``fields``
+    the file has) of a PCD file (ascii, binary or binary_compressed); LimlocError when unreadable.
+
+    Open3D's tensor reader: its legacy reader returns zeros for binary float64 coordinates
+    (a survey's usual type far from the origin). NaN and infinite points are kept for the cloud's
+    checks to refuse. Open3D's own warnings are silenced: the error names the file instead.
+    """
+    import open3d as o3d
+
+    with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
+        pcd = o3d.t.io.read_point_cloud(str(path), remove_nan_points=False, remove_infinite_points=False)
+    if "positions" not in pcd.point:
+        if not _pcd_declares_no_points(path):
+            raise LimlocError(f"{path}: unreadable PCD file")
+        return np.zeros((0, 3)), None, {}
+    xyz = pcd.point.positions.numpy().astype(np.float64).reshape(-1, 3)
+    rgb = None
+    if "colors" in pcd.point:
+        c = pcd.point.colors.numpy().reshape(len(xyz), 3)
+        rgb = c if c.dtype == np.uint8 else (np.asarray(c, np.float64) * 255).round().clip(0, 255).astype(np.uint8)
+    cols = {n: pcd.point[n].numpy().ravel() for n in fields if n in pcd.point}
+    return xyz, rgb, cols
+
+
+def _pcd_declares_no_points(path: Path) -> bool:
+    """Whether a PCD header says POINTS 0 (a valid, empty file)."""
+    with open(path, "rb") as f:
+        for _ in range(32):
+            tok = f.readline().split()
+            if tok[:1] == [b"POINTS"]:
+                return tok[1:2] == [b"0"]
+            if tok[:1] == [b"DATA"]:
+                break
+    return False
 
 
 PLY_TYPES = {
@@ -262,13 +314,9 @@ def load_scan(path: str | os.PathLike) -> Scan:
         extra = set(las.point_format.extra_dimension_names)
         time = _time_field({n: np.asarray(las[n]) for n in POINT_TIME_FIELDS if n in extra}, path)
     elif suffix == ".pcd":
-        import open3d as o3d
-
-        pcd = o3d.t.io.read_point_cloud(str(path))
-        if "positions" not in pcd.point or len(pcd.point.positions) == 0:
-            raise LimlocError(f"{path}: unreadable or empty PCD file")
-        xyz = pcd.point.positions.numpy()
-        col = {n: pcd.point[n].numpy().ravel() for n in POINT_TIME_FIELDS if n in pcd.point}
+        xyz, _, col = read_pcd(path, POINT_TIME_FIELDS)
+        if not len(xyz):
+            raise LimlocError(f"{path}: PCD file holds no points")
         time = _time_field(col, path)
     else:
         raise LimlocError(f"{path}: unsupported point file format {suffix!r} (use {', '.join(SCAN_SUFFIXES)})")

@@ -217,14 +217,15 @@ def _load_split(root: Path, split: str, need_poses: bool, check_images: bool) ->
 
 
 def find_cloud(root: Path) -> Path:
-    for suffix in CLOUD_SUFFIXES:
-        p = root / f"pointcloud{suffix}"
-        if p.is_file():
-            return p
-    tiles = root / "pointcloud.tiles"
-    if tiles.is_dir():
-        return tiles
-    raise LimlocError(f"{root}: no pointcloud.ply (or .pcd/.las/.laz, or a pointcloud.tiles store) found")
+    """The dataset's one cloud: ``pointcloud`` with a cloud suffix, or the store ``pointcloud.tiles``."""
+    found = [root / f"pointcloud{suffix}" for suffix in CLOUD_SUFFIXES if (root / f"pointcloud{suffix}").is_file()]
+    if (root / "pointcloud.tiles").is_dir():
+        found.append(root / "pointcloud.tiles")
+    if len(found) > 1:  # which one a command read would be a guess (e.g. a store cut from the ply beside it)
+        raise LimlocError(f"{root}: several clouds ({', '.join(p.name for p in found)}): keep one")
+    if not found:
+        raise LimlocError(f"{root}: no pointcloud.ply (or .pcd/.las/.laz/.e57, or a pointcloud.tiles store) found")
+    return found[0]
 
 
 def load_dataset(root: str | os.PathLike, check_images: bool = True, load_points: bool = False) -> Dataset:

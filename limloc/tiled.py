@@ -111,7 +111,12 @@ class TiledCloud:
     @property
     def store(self) -> TileStore:
         if self._store is None:
-            self._store = open_store(self.root)
+            from .cloud import MIN_CLOUD_POINTS
+
+            store = open_store(self.root)
+            if len(store) < MIN_CLOUD_POINTS:  # as the whole read refuses it
+                raise LimlocError(f"{self.root}: cloud has {len(store)} points, need at least {MIN_CLOUD_POINTS}")
+            self._store = store
         return self._store
 
     def __len__(self) -> int:

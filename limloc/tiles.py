@@ -65,6 +65,16 @@ def tile_keys(xyz: np.ndarray, tile_size: float) -> np.ndarray:
     return np.floor(np.asarray(xyz, np.float64) / float(tile_size)).astype(np.int64)
 
 
+def _checked_keys(xyz: np.ndarray, tile_size: float, src: str) -> np.ndarray:
+    """:func:`tile_keys` of points being written; LimlocError when the tile size is too small for
+    them (their keys would leave int64's exact range)."""
+    q = np.abs(np.asarray(xyz, np.float64)).max(initial=0.0) / float(tile_size)
+    if not q < 2.0**53:
+        raise LimlocError(f"{src}: --tile-size {tile_size:g} m is too small for coordinates up to "
+                          f"{q * tile_size:g} m (tile keys past 2^53)")
+    return tile_keys(xyz, tile_size)
+
+
 def is_store(path: str | os.PathLike) -> bool:
     """Whether path is a tile store directory (it has an index.json)."""
     return Path(path).is_dir() and (Path(path) / INDEX).is_file()
@@ -129,6 +139,19 @@ def _index_error(path: Path, what: str) -> LimlocError:
     return LimlocError(f"{path}: {what}")
 
 
+def _is_number(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+
+def _is_numbers(v, n: int) -> bool:
+    return isinstance(v, list) and len(v) == n and all(_is_number(x) for x in v)
+
+
+def _is_ints(v, n: int) -> bool:
+    """n JSON integers (1.0 and "1" are not; numpy's integers, as written by this module, are)."""
+    return isinstance(v, list) and len(v) == n and all(isinstance(x, int) and not isinstance(x, bool) for x in v)
+
+
 def open_store(root: str | os.PathLike) -> TileStore:
     """Open a tile store: its index and every tile file's size are checked, nothing else is read.
 
@@ -156,17 +179,25 @@ def open_store(root: str | os.PathLike) -> TileStore:
             raise _index_error(path, f"{key!r} must be {what}, got {v!r}")
     if not (np.isfinite(index["tile_size"]) and index["tile_size"] > 0):
         raise _index_error(path, f"tile_size must be finite and > 0, got {index['tile_size']}")
+    sp = index.get("spacing")
+    if sp is not None and not (_is_number(sp) and np.isfinite(sp) and sp > 0):
+        raise _index_error(path, f"spacing must be null or a finite number > 0, got {sp!r}")
     tiles, start, prev = [], 0, None
     for i, e in enumerate(index["tiles"]):
         where = f"tiles[{i}]"
-        try:
-            key = tuple(int(k) for k in e["key"])
-            count, first = int(e["count"]), int(e["start"])
-            lo, hi = np.asarray(e["lo"], np.float64), np.asarray(e["hi"], np.float64)
-        except (KeyError, TypeError, ValueError) as err:
-            raise _index_error(path, f"{where} must have key [i, j, k], count, start, lo, hi ({err})") from err
-        if len(key) != 3 or lo.shape != (3,) or hi.shape != (3,) or count < 1:
-            raise _index_error(path, f"{where}: key and bounds must have 3 values and count must be >= 1")
+        if not isinstance(e, dict) or not all(k in e for k in ("key", "count", "start", "lo", "hi")):
+            raise _index_error(path, f"{where} must have key [i, j, k], count, start, lo, hi")
+        if not (_is_ints(e["key"], 3) and _is_ints([e["count"], e["start"]], 2)):
+            raise _index_error(path, f"{where}: key must be 3 integers and count, start integers, got "
+                                     f"key {e['key']!r}, count {e['count']!r}, start {e['start']!r}")
+        if not (_is_numbers(e["lo"], 3) and _is_numbers(e["hi"], 3)):
+            raise _index_error(path, f"{where}: lo and hi must be 3 numbers each, got {e['lo']!r}, {e['hi']!r}")
+        key, count, first = tuple(e["key"]), e["count"], e["start"]
+        lo, hi = np.asarray(e["lo"], np.float64), np.asarray(e["hi"], np.float64)
+        if count < 1:
+            raise _index_error(path, f"{where}: count must be >= 1, got {count}")
+        if not (np.isfinite(lo).all() and np.isfinite(hi).all() and (lo <= hi).all()):
+            raise _index_error(path, f"{where}: bounds must be finite with lo <= hi, got {e['lo']}, {e['hi']}")
         if prev is not None and key <= prev:
             raise _index_error(path, f"{where}: tiles must be listed once each in key order ({list(key)} after "
                                      f"{list(prev)})")
@@ -196,26 +227,31 @@ def open_store(root: str | os.PathLike) -> TileStore:
 def iter_points(path: Path, chunk: int = CHUNK_POINTS):
     """(xyz (n, 3) float64, rgb (n, 3) uint8 or None) chunks of a cloud file: LAS/LAZ in chunks,
     E57 scan by scan (placed by their poses), PLY/PCD whole; LimlocError naming the file."""
-    from .cloud import CLOUD_SUFFIXES, load_cloud, validate_xyz
+    from .cloud import las_rgb, las_sixteen_bit, load_cloud, validate_xyz
 
     path = Path(path)
     suffix = path.suffix.lower()
-    if not path.is_file():
-        raise LimlocError(f"{path}: point cloud file not found")
-    if suffix in (".las", ".laz"):
+    check_input(path)
+    if path.is_dir():  # a tile store, tile by tile (re-tiled at another size)
+        store = open_store(path)
+        for tile in store.tiles:
+            rgb = store.rgb(tile)
+            yield store.read_xyz(tile), None if rgb is None else np.array(rgb)
+    elif suffix in (".las", ".laz"):
         import laspy
 
         try:
             with laspy.open(str(path)) as f:
-                dims = set(f.header.point_format.dimension_names)
+                colours = {"red", "green", "blue"} <= set(f.header.point_format.dimension_names)
+            sixteen = False
+            if colours:  # the file's colour depth first, as a whole read decides it
+                with laspy.open(str(path)) as f:
+                    sixteen = las_sixteen_bit(f.chunk_iterator(int(chunk)))
+            with laspy.open(str(path)) as f:
                 for pts in f.chunk_iterator(int(chunk)):
                     xyz = validate_xyz(np.stack([np.asarray(pts.x), np.asarray(pts.y), np.asarray(pts.z)], axis=1),
                                        str(path))
-                    rgb = None
-                    if {"red", "green", "blue"} <= dims:
-                        c = np.stack([pts.red, pts.green, pts.blue], axis=1).astype(np.float64)
-                        rgb = (c / 256.0 if c.size and c.max() > 255 else c).clip(0, 255).astype(np.uint8)
-                    yield xyz, rgb
+                    yield xyz, las_rgb(pts, sixteen) if colours else None
         except LimlocError:
             raise
         except Exception as e:
@@ -225,11 +261,24 @@ def iter_points(path: Path, chunk: int = CHUNK_POINTS):
 
         for xyz, rgb in read_scans(path):
             yield validate_xyz(xyz, str(path)), rgb
-    elif suffix in CLOUD_SUFFIXES:
-        cloud = load_cloud(path, min_points=1)
+    else:  # an empty file is no points, as an empty LAS tile of a survey is
+        cloud = load_cloud(path, min_points=0)
         yield cloud.xyz, cloud.rgb
-    else:
-        raise LimlocError(f"{path}: unsupported cloud format {suffix!r} (use {', '.join(CLOUD_SUFFIXES)})")
+
+
+def check_input(path: Path) -> None:
+    """LimlocError unless ``path`` is a cloud file of a known format or a tile store: what
+    :func:`write_store` asks of every input before it reads any."""
+    from .cloud import CLOUD_SUFFIXES
+
+    if path.is_dir():
+        if not is_store(path):
+            raise LimlocError(f"{path}: a directory, neither a cloud file nor a tile store ({INDEX} missing)")
+    elif not path.is_file():
+        raise LimlocError(f"{path}: point cloud file not found")
+    elif path.suffix.lower() not in CLOUD_SUFFIXES:
+        raise LimlocError(f"{path}: unsupported cloud format {path.suffix.lower()!r} "
+                          f"(use {', '.join(CLOUD_SUFFIXES)}, or a tile store)")
 
 
 def _group_by_tile(keys: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -291,6 +340,8 @@ def write_store(inputs, out: str | os.PathLike, tile_size: float = TILE_SIZE, ov
     inputs = [Path(p) for p in inputs]
     if not inputs:
         raise LimlocError("tile: give at least one cloud file")
+    for p in inputs:  # a typo in the last of many inputs fails before the first is read
+        check_input(p)
     sources = ((os.fspath(p), iter_points(p)) for p in inputs)
     return write_chunks(sources, out, tile_size, overwrite, progress)
 
@@ -311,6 +362,10 @@ def write_chunks(sources, out: str | os.PathLike, tile_size: float = TILE_SIZE, 
 
     if not np.isfinite(tile_size) or tile_size <= 0:
         raise LimlocError(f"--tile-size must be finite and > 0, got {tile_size}")
+    out = Path(out)
+    if overwrite and out.is_dir() and not is_store(out) and any(out.iterdir()):
+        # --overwrite replaces a store, never a dataset or any other directory given by mistake.
+        raise LimlocError(f"{out}: not a tile store (no {INDEX}), not replaced")
     t0 = time.perf_counter()
     names = []
     with atomic_directory(out, overwrite) as tmp:
@@ -331,7 +386,7 @@ def write_chunks(sources, out: str | os.PathLike, tile_size: float = TILE_SIZE, 
                         colors = False
                     elif np.shape(rgb) != (len(xyz), 3):
                         raise LimlocError(f"{src}: colours must have shape ({len(xyz)}, 3), got {np.shape(rgb)}")
-                    order, first, gkeys = _group_by_tile(tile_keys(xyz, tile_size))
+                    order, first, gkeys = _group_by_tile(_checked_keys(xyz, tile_size, src))
                     # np.take gathers whole rows several times faster than xyz[order].
                     xyz = np.take(np.asarray(xyz, "<f8"), order, axis=0)
                     rgb = np.take(np.asarray(rgb, np.uint8), order, axis=0) if rgb is not None else None

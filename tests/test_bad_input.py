@@ -213,6 +213,12 @@ CORRUPT = {
     "tiles-tile-missing": lambda r: tiled(r, lambda s: first_tile(s).unlink()),
     "tiles-tile-truncated": lambda r: tiled(r, lambda s: truncate_file(first_tile(s), 0.7)),
     "tiles-outside": lambda r: tiled(r, move_a_point_out),
+    "tiles-index-spacing": lambda r: tiled(r, lambda s: edit_json(s / "index.json", lambda d: d.update(spacing="abc"))),
+    "tiles-index-count": lambda r: tiled(r, lambda s: edit_json(s / "index.json",
+                                                                lambda d: d["tiles"][0].update(count=d["tiles"][0]["count"] + 0.5))),
+    "tiles-few-points": lambda r: (write_ply(r / "pointcloud.ply", np.array([[3.0, 2.0, 1.0], [3.5, 2.0, 1.0],
+                                                                             [3.0, 2.5, 1.0]])), tiled(r)),
+    "cloud-and-tiles": lambda r: (tiled(r), write_ply(r / "pointcloud.ply", np.array([[3.0, 2.0, 1.0]] * 5))),
 }
 
 

@@ -201,3 +201,139 @@ def test_tile_files_append_in_order_past_the_open_file_cap(tmp_path):
     assert not files.files
     for j in range(5):
         assert (tmp_path / f"{j}.bin").read_bytes() == bytes(range(j, 12, 5))
+
+
+def _write_binary_pcd(path: Path, xyz: np.ndarray, rgb: np.ndarray | None = None) -> None:
+    """A binary PCD of float64 coordinates (and packed rgb): a survey's export far from the origin."""
+    fields = [("x", "<f8"), ("y", "<f8"), ("z", "<f8")] + ([("rgb", "<u4")] if rgb is not None else [])
+    rows = np.empty(len(xyz), fields)
+    rows["x"], rows["y"], rows["z"] = xyz.T
+    extra = ""
+    if rgb is not None:
+        c = rgb.astype(np.uint32)
+        rows["rgb"] = (c[:, 0] << 16) | (c[:, 1] << 8) | c[:, 2]
+        extra = " rgb"
+    n = len(xyz)
+    head = (f"# .PCD v0.7\nVERSION 0.7\nFIELDS x y z{extra}\nSIZE 8 8 8{' 4' if extra else ''}\n"
+            f"TYPE F F F{' F' if extra else ''}\nCOUNT 1 1 1{' 1' if extra else ''}\nWIDTH {n}\nHEIGHT 1\n"
+            f"VIEWPOINT 0 0 0 1 0 0 0\nPOINTS {n}\nDATA binary\n")
+    with open(path, "wb") as f:
+        f.write(head.encode())
+        rows.tofile(f)
+
+
+def test_a_binary_pcd_of_doubles_reads_its_coordinates_exactly(tmp_path, capfd):
+    rng = np.random.default_rng(4)
+    xyz = rng.uniform(0, 30, (500, 3)) + [512345.678, 4012345.123, 41.5]
+    rgb = rng.integers(0, 256, (500, 3), dtype=np.uint8)
+    _write_binary_pcd(tmp_path / "a.pcd", xyz, rgb)
+    _write_binary_pcd(tmp_path / "b.pcd", xyz)
+    a, b = load_cloud(tmp_path / "a.pcd"), load_cloud(tmp_path / "b.pcd")
+    assert np.array_equal(a.xyz, xyz) and np.array_equal(a.rgb, rgb)
+    assert np.array_equal(b.xyz, xyz) and b.rgb is None
+    assert main(["tile", str(tmp_path / "a.pcd"), str(tmp_path / "a.tiles"), "--quiet"]) == 0
+    got = load_cloud(tmp_path / "a.tiles")
+    gx, gc = _sorted(got.xyz, got.rgb)
+    wx, wc = _sorted(xyz, rgb)
+    assert np.array_equal(gx, wx) and np.array_equal(gc, wc)
+    # A damaged one is one line naming the file (Open3D's own warnings silenced).
+    (tmp_path / "bad.pcd").write_bytes((tmp_path / "b.pcd").read_bytes()[:400])
+    capfd.readouterr()
+    assert main(["tile", str(tmp_path / "bad.pcd"), str(tmp_path / "bad.tiles"), "--quiet"]) == 2
+    err = [ln for ln in capfd.readouterr().err.splitlines() if ln.strip()]
+    assert err == [f"error: {tmp_path / 'bad.pcd'}: unreadable PCD file"]
+
+
+def test_tile_overwrite_replaces_a_store_and_nothing_else(demo_dataset, tmp_path, capfd):
+    good = str(demo_dataset / "pointcloud.ply")
+    store = tmp_path / "s.tiles"
+    assert main(["tile", good, str(store), "--quiet", "--tile-size", "2"]) == 0
+    assert main(["tile", good, str(store), "--quiet", "--overwrite"]) == 0
+    assert json.loads((store / "index.json").read_text())["tile_size"] == 20.0
+    # A dataset given as the output by mistake: refused, every file kept.
+    ds = Path(shutil.copytree(demo_dataset, tmp_path / "ds"))
+    before = sorted(p.relative_to(ds) for p in ds.rglob("*"))
+    capfd.readouterr()
+    assert main(["tile", good, str(ds), "--quiet", "--overwrite"]) == 2
+    err = capfd.readouterr().err.strip().splitlines()
+    assert err == [f"error: {ds}: not a tile store (no index.json), not replaced"]
+    assert sorted(p.relative_to(ds) for p in ds.rglob("*")) == before
+    # A file in the way: refused before any work.
+    (tmp_path / "f.tiles").write_text("x")
+    assert main(["tile", good, str(tmp_path / "f.tiles"), "--quiet", "--overwrite"]) == 2
+    assert "is not a directory, not replaced" in capfd.readouterr().err
+    assert (tmp_path / "f.tiles").read_text() == "x"
+
+
+def test_tile_checks_every_input_before_reading_any(demo_dataset, tmp_path, capfd):
+    good = str(demo_dataset / "pointcloud.ply")
+    (tmp_path / "somedir").mkdir()
+    cases = {"nope.laz": "point cloud file not found", "somedir": "a directory, neither a cloud file nor a tile store",
+             "c.xyz": "unsupported cloud format"}
+    (tmp_path / "c.xyz").write_text("1 2 3\n")
+    for name, expect in cases.items():
+        out = tmp_path / "new" / "deep" / "x.tiles"
+        # Progress on: the first input's line would show if it were read before the last was checked.
+        rc = main(["tile", good, str(tmp_path / name), str(out)])
+        err = [ln for ln in capfd.readouterr().err.splitlines() if ln.strip()]
+        assert rc == 2 and len(err) == 1 and err[0].startswith(f"error: {tmp_path / name}: ") and expect in err[0], err
+        assert not (tmp_path / "new").exists()
+    # A failure while reading leaves no parent it created either.
+    (tmp_path / "g.ply").write_bytes(b"\x00 not a ply")
+    assert main(["tile", good, str(tmp_path / "g.ply"), str(tmp_path / "new" / "deep" / "x.tiles"), "--quiet"]) == 2
+    assert not (tmp_path / "new").exists()
+    # A tile size too small for the coordinates' keys.
+    assert main(["tile", good, str(tmp_path / "t.tiles"), "--quiet", "--tile-size", "1e-300"]) == 2
+    assert "is too small for coordinates" in capfd.readouterr().err
+    assert not (tmp_path / "t.tiles").exists()
+
+
+def test_a_store_retiles_at_another_size(demo_dataset, tmp_path):
+    good = str(demo_dataset / "pointcloud.ply")
+    assert main(["tile", good, str(tmp_path / "a.tiles"), "--quiet", "--tile-size", "0.5"]) == 0
+    assert main(["tile", str(tmp_path / "a.tiles"), str(tmp_path / "b.tiles"), "--quiet", "--tile-size", "2"]) == 0
+    assert main(["tile", good, str(tmp_path / "c.tiles"), "--quiet", "--tile-size", "2"]) == 0
+    b, c = open_store(tmp_path / "b.tiles"), open_store(tmp_path / "c.tiles")
+    assert [(t.key, t.count) for t in b.tiles] == [(t.key, t.count) for t in c.tiles]
+    bx, bc = _sorted(b.read_all().xyz, b.read_all().rgb)
+    cx, cc = _sorted(c.read_all().xyz, c.read_all().rgb)
+    assert np.array_equal(bx, cx) and np.array_equal(bc, cc)
+
+
+def test_tile_holds_its_output_lock(demo_dataset, tmp_path, capfd):
+    from limloc.atomic import output_lock
+
+    out = tmp_path / "s.tiles"
+    with output_lock(out):
+        assert main(["tile", str(demo_dataset / "pointcloud.ply"), str(out), "--quiet"]) == 2
+    assert "is being written by pid" in capfd.readouterr().err
+    assert not out.exists()
+
+
+def test_a_las_files_colour_depth_is_decided_for_the_whole_file(tmp_path):
+    """16-bit colours whose last chunk happens to be dark (every value <= 255) stay 16-bit there:
+    read in chunks (the store) as read whole (a dataset's pointcloud.las)."""
+    import laspy
+
+    from limloc.tiles import iter_points
+
+    rng = np.random.default_rng(5)
+    xyz = rng.uniform(0, 10, (3000, 3))
+    c16 = rng.integers(256, 65536, (3000, 3)).astype(np.uint16)
+    c16[2000:] = rng.integers(1, 256, (1000, 3))  # dark: 16-bit values below 256
+    header = laspy.LasHeader(point_format=7, version="1.4")
+    header.scales, header.offsets = [1e-4] * 3, [0.0] * 3
+    las = laspy.LasData(header)
+    las.x, las.y, las.z = xyz.T
+    las.red, las.green, las.blue = c16.T
+    las.write(str(tmp_path / "a.las"))
+    whole = load_cloud(tmp_path / "a.las").rgb
+    chunks = np.vstack([rgb for _, rgb in iter_points(tmp_path / "a.las", chunk=1000)])
+    assert np.array_equal(chunks, whole)
+    assert np.array_equal(whole, (c16 // 256).astype(np.uint8))
+    # 8-bit values in the 16-bit fields (some writers) are taken as they are, whole or by chunks.
+    las.red, las.green, las.blue = (c16 % 256).T
+    las.write(str(tmp_path / "b.las"))
+    chunks = np.vstack([rgb for _, rgb in iter_points(tmp_path / "b.las", chunk=1000)])
+    assert np.array_equal(chunks, (c16 % 256).astype(np.uint8))
+    assert np.array_equal(load_cloud(tmp_path / "b.las").rgb, chunks)

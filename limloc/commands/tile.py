@@ -19,16 +19,30 @@ def register(sub) -> None:
     p.add_argument("--tile-size", type=float, default=TILE_SIZE, help=f"tile edge in metres (default {TILE_SIZE:g})")
     p.add_argument("--overwrite", action="store_true", help="replace an existing store")
     p.add_argument("--quiet", action="store_true", help="no progress lines")
-    p.set_defaults(func=run)
+    p.set_defaults(func=run, writes=("out",))
 
 
 def run(args) -> int:
-    from ..tiles import write_store
+    from ..tiles import TILE_SIZE, write_store
 
     log = None if args.quiet else (lambda m: print(m, file=sys.stderr, flush=True))
     index = write_store(args.clouds, args.out, args.tile_size, overwrite=args.overwrite, progress=log)
     sp = f", spacing {100 * index['spacing']:.1f} cm" if index["spacing"] is not None else ""
-    print(f"{args.out}: {index['points']:,} points in {len(index['tiles'])} tiles of {index['tile_size']:g} m"
+    n, tiles = index["points"], len(index["tiles"])
+    print(f"{args.out}: {_count(n, 'point')} in {_count(tiles, 'tile')} of {index['tile_size']:g} m"
           f"{' with colours' if index['colors'] else ''}{sp}; {index['seconds']:.1f} s "
           f"({index['points_per_s'] / 1e6:.1f}M points/s)")
+    if log and tiles > 1 and n / tiles < FEW_POINTS_PER_TILE:
+        # Readers pay per tile (a file to open, a cell index to build): tiny tiles slow every build.
+        log(f"note: {n / tiles:,.0f} points per tile on average; a larger --tile-size reads faster "
+            f"(the default {TILE_SIZE:g} m)")
     return 0
+
+
+# Fewer points per tile than this on average gets a note: the demo scene cut into 0.1 m tiles
+# (28 points each) built 16x slower by tiles than at 0.7 m (2,700 each).
+FEW_POINTS_PER_TILE = 1000
+
+
+def _count(n: int, what: str) -> str:
+    return f"{n:,} {what}{'' if n == 1 else 's'}"
