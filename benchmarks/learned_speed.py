@@ -1,7 +1,7 @@
 """Learned features on a CPU: what each speed step of the query loop buys, and what it costs in recall.
 
     python benchmarks/learned_speed.py --eval OUT --data DATASET [--features aliked,disk,xfeat,sift]
-        [--queries 10] [--json benchmarks/results/learned_speed.json]
+        [--queries 10] [--variants LABEL,...] [--json benchmarks/results/learned_speed.json]
 
 OUT is a finished ``limloc evaluate DATASET OUT --methods limloc --features ...`` (its maps are
 reused: ``OUT/maps/limloc+<features>``). For the first N queries (by name) of DATASET, each
@@ -11,6 +11,7 @@ it was (one torch thread, float32, every retrieved reference matched) to today's
 - threads: torch's intra-op threads (``torch.set_num_threads``);
 - precision: the learned matchers' arithmetic (bfloat16 autocast where the CPU has it natively);
 - match_first: how many best-retrieved references are matched before the first pose;
+- nearest_refs: how many matched references nearest to the first pose give the second;
 - depth/width: LightGlue's early stopping and point pruning at limloc's defaults, at the
   checkpoints' reference settings, or off (their gain).
 
@@ -62,6 +63,10 @@ def variants(learned: bool, cpus: int) -> list[tuple[str, dict]]:
         ("today's, match_first 5", {**today, "match_first": 5}),
         ("today's, all 10 matched", {**today, "match_first": 0}),
         ("today's, depth/width off", {**today, "adaptive": "off"}),
+        # Fewer pairs once retrieval is confident: the first pose from the best reference alone (or two),
+        # the second from the two nearest to it instead of three.
+        ("today's, match_first 1, nearest_refs 2", {**today, "match_first": 1, "nearest_refs": 2}),
+        ("today's, match_first 2, nearest_refs 2", {**today, "match_first": 2, "nearest_refs": 2}),
     ]
 
 
@@ -77,7 +82,8 @@ def run_variant(lmap, fcfg, queries, images, settings: dict) -> dict:
         matcher = replace(matcher, depth_confidence=-1.0, width_confidence=-1.0)
     elif adaptive == "reference" and fcfg.name in GLUE_REFERENCE:
         matcher = replace(matcher, **GLUE_REFERENCE[fcfg.name])
-    loc = Localizer(lmap, LocalizeConfig(features=fcfg, matcher=matcher, match_first=settings["match_first"]))
+    loc = Localizer(lmap, LocalizeConfig(features=fcfg, matcher=matcher, match_first=settings["match_first"],
+                                         nearest_refs=settings.get("nearest_refs", LocalizeConfig.nearest_refs)))
     rows, est = [], {}
     for q in queries:
         res, _ = loc.localize_image(q.name, images[q.name], q.camera, q.pose)
@@ -88,7 +94,8 @@ def run_variant(lmap, fcfg, queries, images, settings: dict) -> dict:
     t, r = pose_errors(est, {q.name: q.pose for q in queries})
     rec = recall(t, r)
     med = {k: float(np.median([x[k] for x in rows])) for k in rows[0]}
-    return {**settings, "median": med, "localized": len(est), "recall_5cm_5deg": rec["5cm_5deg"],
+    return {**settings, "median": med, "localized": len(est), "recall_1cm_1deg": rec["1cm_1deg"],
+            "recall_5cm_5deg": rec["5cm_5deg"],
             "recall_10cm_10deg": rec["10cm_10deg"]}
 
 
@@ -149,6 +156,8 @@ def main(argv=None) -> int:
     p.add_argument("--features", default="aliked,disk,xfeat,sift")
     p.add_argument("--queries", type=int, default=10)
     p.add_argument("--json", default="benchmarks/results/learned_speed.json")
+    p.add_argument("--variants", default="", help="run only the variants whose label contains one of these "
+                   "comma-separated strings (default: all)")
     args = p.parse_args(argv)
 
     from limloc.learned import native_bfloat16
@@ -162,8 +171,8 @@ def main(argv=None) -> int:
               "loadavg_start": list(os.getloadavg()), "features": {}}
     lines = ["# Learned features: query loop speed steps", "",
              f"{len(queries)} queries of {ds.root.name}, {cpus} CPUs; medians per query (extraction included).", "",
-             "| features | variant | pairs | extract (s) | matching (s) | total (s) | localized | (5cm,5°) | (10cm,10°) |",
-             "|---|---|---|---|---|---|---|---|---|"]
+             "| features | variant | pairs | extract (s) | matching (s) | total (s) | localized | (1cm,1°) | (5cm,5°) | "
+             "(10cm,10°) |", "|---|---|---|---|---|---|---|---|---|---|"]
     for feats in [f.strip() for f in args.features.split(",") if f.strip()]:
         map_dir = Path(args.eval) / "maps" / f"limloc+{feats}"
         if not map_dir.is_dir():
@@ -172,13 +181,16 @@ def main(argv=None) -> int:
         fcfg = map_feature_config(map_dir)
         learned = any(feats in v for v in GLUE_FEATURES.values())
         runs = []
+        wanted = [w.strip() for w in args.variants.split(",") if w.strip()]
         for label, settings in variants(learned, cpus):
+            if wanted and not any(w in label for w in wanted):
+                continue
             r = run_variant(lmap, fcfg, queries, images, settings)
             r["label"] = label
             runs.append(r)
             m = r["median"]
             lines.append(f"| {feats} | {label} | {m['pairs']:.0f} | {m['extract']:.3f} | {m['matching']:.3f} | "
-                         f"{m['total']:.3f} | {r['localized']}/{len(queries)} | {r['recall_5cm_5deg']:.0f} | "
+                         f"{m['total']:.3f} | {r['localized']}/{len(queries)} | {r['recall_1cm_1deg']:.0f} | {r['recall_5cm_5deg']:.0f} | "
                          f"{r['recall_10cm_10deg']:.0f} |")
             print(lines[-1], flush=True)
         entry = {"map": str(map_dir), "runs": runs}
