@@ -159,6 +159,8 @@ def main(argv=None) -> int:
     p.add_argument("--variants", default="", help="run only the variants whose label contains one of these "
                    "comma-separated strings (default: all)")
     args = p.parse_args(argv)
+    if args.variants and args.json == p.get_default("json"):
+        p.error("--variants writes a partial run: give it its own --json")
 
     from limloc.learned import native_bfloat16
 

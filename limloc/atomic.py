@@ -30,10 +30,10 @@ def atomic_directory(out: str | os.PathLike, overwrite: bool = False):
     anything is created.
     """
     out = Path(out)
-    if out.exists() and not overwrite:
-        raise LimlocError(f"{out}: output exists (pass --overwrite to replace it)")
     if out.exists() and not out.is_dir():
         raise LimlocError(f"{out}: exists and is not a directory, not replaced")
+    if out.exists() and not overwrite:
+        raise LimlocError(f"{out}: output exists (pass --overwrite to replace it)")
     tmp = out.with_name(f".{out.name}.partial")
     # The parents this creates, removed again when the block fails (when still empty).
     made = [d for d in tmp.parents if not d.exists()]
@@ -42,7 +42,9 @@ def atomic_directory(out: str | os.PathLike, overwrite: bool = False):
     done = False
     try:
         yield tmp
-        if out.exists():
+        if out.is_symlink():  # a linked output (a refined dataset links its source's cloud): the link goes
+            out.unlink()
+        elif out.exists():
             shutil.rmtree(out)
         os.replace(tmp, out)
         done = True

@@ -216,12 +216,14 @@ def matvec3(A: np.ndarray, v: np.ndarray) -> np.ndarray:
     contiguous array: ``-R.T @ t`` came out one ulp apart), and a pose's inverse feeds the refined
     points, whose 1 nm rounding turned that ulp into a different map.
     """
-    return np.array([(A[k, 0] * v[0] + A[k, 1] * v[1]) + A[k, 2] * v[2] for k in range(3)], np.float64)
+    A, v = np.asarray(A, np.float64), np.asarray(v, np.float64)
+    return (A[:, 0] * v[0] + A[:, 1] * v[1]) + A[:, 2] * v[2]
 
 
 def matmul3(A: np.ndarray, B: np.ndarray) -> np.ndarray:
-    """(3, 3) ``A @ B`` in :func:`matvec3`'s arithmetic, column by column."""
-    return np.stack([matvec3(A, B[:, j]) for j in range(3)], axis=1)
+    """(3, 3) ``A @ B`` in :func:`matvec3`'s arithmetic, element by element."""
+    A, B = np.asarray(A, np.float64), np.asarray(B, np.float64)
+    return (A[:, 0, None] * B[0] + A[:, 1, None] * B[1]) + A[:, 2, None] * B[2]
 
 
 @dataclass(frozen=True)

@@ -48,6 +48,21 @@ def validate_xyz(xyz: np.ndarray, what: str = "cloud") -> np.ndarray:
     return xyz
 
 
+def check_cloud_input(path: Path) -> None:
+    """LimlocError unless ``path`` is a file of a known cloud format, or a tile store directory:
+    what every cloud reader asks first (``limloc tile`` of all its inputs before it reads one)."""
+    from .tiles import INDEX, is_store
+
+    if path.is_dir():
+        if not is_store(path):
+            raise LimlocError(f"{path}: a directory, neither a cloud file nor a tile store ({INDEX} missing)")
+    elif not path.is_file():
+        raise LimlocError(f"{path}: point cloud file not found")
+    elif path.suffix.lower() not in CLOUD_SUFFIXES:
+        raise LimlocError(f"{path}: unsupported cloud format {path.suffix.lower()!r} "
+                          f"(use {', '.join(CLOUD_SUFFIXES)}, or a tile store)")
+
+
 # The fewest points a dataset's cloud may hold, read whole or by tiles.
 MIN_CLOUD_POINTS = 4
 
@@ -63,8 +78,7 @@ def load_cloud(path: str | os.PathLike, min_points: int = MIN_CLOUD_POINTS) -> C
         if len(cloud) < min_points:
             raise LimlocError(f"{path}: cloud has {len(cloud)} points, need at least {min_points}")
         return cloud
-    if not path.is_file():
-        raise LimlocError(f"{path}: point cloud file not found")
+    check_cloud_input(path)
     suffix = path.suffix.lower()
     if suffix in (".las", ".laz"):
         las, xyz = read_las(path)
@@ -79,10 +93,8 @@ def load_cloud(path: str | os.PathLike, min_points: int = MIN_CLOUD_POINTS) -> C
         scans = list(read_scans(path))  # each scan placed by its pose
         xyz = np.vstack([p for p, _ in scans])
         rgb = np.vstack([c for _, c in scans]) if all(c is not None for _, c in scans) else None
-    elif suffix == ".pcd":
-        xyz, rgb, _ = read_pcd(path)
     else:
-        raise LimlocError(f"{path}: unsupported cloud format {suffix!r} (use {', '.join(CLOUD_SUFFIXES)})")
+        xyz, rgb, _ = read_pcd(path)
     xyz = validate_xyz(xyz, str(path))
     if len(xyz) < min_points:
         raise LimlocError(f"{path}: cloud has {len(xyz)} points, need at least {min_points}")
@@ -119,6 +131,29 @@ def read_las(path: Path):
     return las, np.stack([np.asarray(las.x), np.asarray(las.y), np.asarray(las.z)], axis=1)
 
 
+def iter_las(path: Path, chunk: int):
+    """(xyz (n, 3) float64, rgb (n, 3) uint8 or None) chunks of ``chunk`` points of a LAS/LAZ file,
+    its colour depth decided for the whole file first (:func:`las_sixteen_bit`, as
+    :func:`read_las`'s whole read decides it); LimlocError when unreadable."""
+    import laspy
+
+    try:
+        with laspy.open(str(path)) as f:
+            colours = {"red", "green", "blue"} <= set(f.header.point_format.dimension_names)
+        sixteen = False
+        if colours:  # stops at the first chunk past 255: one chunk read twice for a 16-bit file
+            with laspy.open(str(path)) as f:
+                sixteen = las_sixteen_bit(f.chunk_iterator(int(chunk)))
+        with laspy.open(str(path)) as f:
+            for pts in f.chunk_iterator(int(chunk)):
+                xyz = np.stack([np.asarray(pts.x), np.asarray(pts.y), np.asarray(pts.z)], axis=1)
+                yield validate_xyz(xyz, str(path)), las_rgb(pts, sixteen) if colours else None
+    except LimlocError:
+        raise
+    except Exception as e:
+        raise LimlocError(f"{path}: unreadable LAS file ({e})") from e
+
+
 def read_pcd(path: Path, fields=()) -> tuple[np.ndarray, np.ndarray | None, dict[str, np.ndarray]]:
     """((N, 3) float64 xyz, (N, 3) uint8 colours or None, {name: (N,) values} of those of ``fields``
     the file has) of a PCD file (ascii, binary or binary_compressed); LimlocError when unreadable.
@@ -129,10 +164,13 @@ def read_pcd(path: Path, fields=()) -> tuple[np.ndarray, np.ndarray | None, dict
     """
     import open3d as o3d
 
+    points, data = _pcd_header(path)
+    if data == "ascii":
+        _check_ascii_pcd(path, points)
     with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
         pcd = o3d.t.io.read_point_cloud(str(path), remove_nan_points=False, remove_infinite_points=False)
     if "positions" not in pcd.point:
-        if not _pcd_declares_no_points(path):
+        if points != 0:
             raise LimlocError(f"{path}: unreadable PCD file")
         return np.zeros((0, 3)), None, {}
     xyz = pcd.point.positions.numpy().astype(np.float64).reshape(-1, 3)
@@ -144,16 +182,39 @@ def read_pcd(path: Path, fields=()) -> tuple[np.ndarray, np.ndarray | None, dict
     return xyz, rgb, cols
 
 
-def _pcd_declares_no_points(path: Path) -> bool:
-    """Whether a PCD header says POINTS 0 (a valid, empty file)."""
+def _pcd_header(path: Path) -> tuple[int | None, str | None]:
+    """(POINTS, DATA) of a PCD header, None where the header does not say (not a PCD file)."""
+    points = data = None
     with open(path, "rb") as f:
         for _ in range(32):
             tok = f.readline().split()
-            if tok[:1] == [b"POINTS"]:
-                return tok[1:2] == [b"0"]
+            if tok[:1] == [b"POINTS"] and len(tok) == 2 and tok[1].isdigit():
+                points = int(tok[1])
             if tok[:1] == [b"DATA"]:
+                data = tok[1].decode("ascii", "replace").lower() if len(tok) > 1 else None
                 break
-    return False
+    return points, data
+
+
+def _check_ascii_pcd(path: Path, points: int | None) -> None:
+    """An ascii PCD's body holds its POINTS rows of numbers: Open3D fills the rows of a short
+    file with uninitialised memory and reads a word as 0."""
+    with open(path, "rb") as f:
+        for line in f:  # to the end of the header (its DATA line, which _pcd_header found)
+            if line.lstrip().upper().startswith(b"DATA"):
+                break
+        rows = [ln.split() for ln in f if ln.strip()]
+    if points is None or len(rows) != points:
+        raise LimlocError(f"{path}: truncated or malformed PCD file ({len(rows)} data rows, the header says "
+                          f"{points} points)")
+    width = len(rows[0]) if rows else 0
+    for i, r in enumerate(rows):
+        if len(r) != width:
+            raise LimlocError(f"{path}: malformed PCD file (data row {i + 1} has {len(r)} values, not {width})")
+    try:
+        np.asarray(rows, dtype=np.float64)
+    except ValueError as e:
+        raise LimlocError(f"{path}: malformed PCD file ({e})") from None
 
 
 PLY_TYPES = {

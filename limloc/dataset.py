@@ -216,11 +216,18 @@ def _load_split(root: Path, split: str, need_poses: bool, check_images: bool) ->
     return tuple(views)
 
 
-def find_cloud(root: Path) -> Path:
-    """The dataset's one cloud: ``pointcloud`` with a cloud suffix, or the store ``pointcloud.tiles``."""
+def dataset_clouds(root: Path) -> list[Path]:
+    """The clouds a dataset directory holds: ``pointcloud`` with a cloud suffix, the store
+    ``pointcloud.tiles`` (one is a dataset; :func:`find_cloud` refuses more)."""
     found = [root / f"pointcloud{suffix}" for suffix in CLOUD_SUFFIXES if (root / f"pointcloud{suffix}").is_file()]
     if (root / "pointcloud.tiles").is_dir():
         found.append(root / "pointcloud.tiles")
+    return found
+
+
+def find_cloud(root: Path) -> Path:
+    """The dataset's one cloud (:func:`dataset_clouds`)."""
+    found = dataset_clouds(root)
     if len(found) > 1:  # which one a command read would be a guess (e.g. a store cut from the ply beside it)
         raise LimlocError(f"{root}: several clouds ({', '.join(p.name for p in found)}): keep one")
     if not found:

@@ -140,7 +140,14 @@ def _index_error(path: Path, what: str) -> LimlocError:
 
 
 def _is_number(v) -> bool:
-    return isinstance(v, (int, float)) and not isinstance(v, bool)
+    """A JSON number that a float holds (a 400-digit integer is not)."""
+    if not isinstance(v, (int, float)) or isinstance(v, bool):
+        return False
+    try:
+        float(v)
+    except OverflowError:
+        return False
+    return True
 
 
 def _is_numbers(v, n: int) -> bool:
@@ -148,7 +155,7 @@ def _is_numbers(v, n: int) -> bool:
 
 
 def _is_ints(v, n: int) -> bool:
-    """n JSON integers (1.0 and "1" are not; numpy's integers, as written by this module, are)."""
+    """n JSON integers (1.0 and "1" are not)."""
     return isinstance(v, list) and len(v) == n and all(isinstance(x, int) and not isinstance(x, bool) for x in v)
 
 
@@ -177,7 +184,7 @@ def open_store(root: str | os.PathLike) -> TileStore:
         v = index.get(key)
         if not isinstance(v, kind) or (isinstance(v, bool) and kind is not bool):
             raise _index_error(path, f"{key!r} must be {what}, got {v!r}")
-    if not (np.isfinite(index["tile_size"]) and index["tile_size"] > 0):
+    if not (_is_number(index["tile_size"]) and np.isfinite(index["tile_size"]) and index["tile_size"] > 0):
         raise _index_error(path, f"tile_size must be finite and > 0, got {index['tile_size']}")
     sp = index.get("spacing")
     if sp is not None and not (_is_number(sp) and np.isfinite(sp) and sp > 0):
@@ -227,35 +234,18 @@ def open_store(root: str | os.PathLike) -> TileStore:
 def iter_points(path: Path, chunk: int = CHUNK_POINTS):
     """(xyz (n, 3) float64, rgb (n, 3) uint8 or None) chunks of a cloud file: LAS/LAZ in chunks,
     E57 scan by scan (placed by their poses), PLY/PCD whole; LimlocError naming the file."""
-    from .cloud import las_rgb, las_sixteen_bit, load_cloud, validate_xyz
+    from .cloud import check_cloud_input, iter_las, load_cloud, validate_xyz
 
     path = Path(path)
     suffix = path.suffix.lower()
-    check_input(path)
+    check_cloud_input(path)
     if path.is_dir():  # a tile store, tile by tile (re-tiled at another size)
         store = open_store(path)
         for tile in store.tiles:
             rgb = store.rgb(tile)
             yield store.read_xyz(tile), None if rgb is None else np.array(rgb)
     elif suffix in (".las", ".laz"):
-        import laspy
-
-        try:
-            with laspy.open(str(path)) as f:
-                colours = {"red", "green", "blue"} <= set(f.header.point_format.dimension_names)
-            sixteen = False
-            if colours:  # the file's colour depth first, as a whole read decides it
-                with laspy.open(str(path)) as f:
-                    sixteen = las_sixteen_bit(f.chunk_iterator(int(chunk)))
-            with laspy.open(str(path)) as f:
-                for pts in f.chunk_iterator(int(chunk)):
-                    xyz = validate_xyz(np.stack([np.asarray(pts.x), np.asarray(pts.y), np.asarray(pts.z)], axis=1),
-                                       str(path))
-                    yield xyz, las_rgb(pts, sixteen) if colours else None
-        except LimlocError:
-            raise
-        except Exception as e:
-            raise LimlocError(f"{path}: unreadable LAS file ({e})") from e
+        yield from iter_las(path, chunk)
     elif suffix == ".e57":
         from .importers.e57 import read_scans
 
@@ -264,21 +254,6 @@ def iter_points(path: Path, chunk: int = CHUNK_POINTS):
     else:  # an empty file is no points, as an empty LAS tile of a survey is
         cloud = load_cloud(path, min_points=0)
         yield cloud.xyz, cloud.rgb
-
-
-def check_input(path: Path) -> None:
-    """LimlocError unless ``path`` is a cloud file of a known format or a tile store: what
-    :func:`write_store` asks of every input before it reads any."""
-    from .cloud import CLOUD_SUFFIXES
-
-    if path.is_dir():
-        if not is_store(path):
-            raise LimlocError(f"{path}: a directory, neither a cloud file nor a tile store ({INDEX} missing)")
-    elif not path.is_file():
-        raise LimlocError(f"{path}: point cloud file not found")
-    elif path.suffix.lower() not in CLOUD_SUFFIXES:
-        raise LimlocError(f"{path}: unsupported cloud format {path.suffix.lower()!r} "
-                          f"(use {', '.join(CLOUD_SUFFIXES)}, or a tile store)")
 
 
 def _group_by_tile(keys: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -340,8 +315,10 @@ def write_store(inputs, out: str | os.PathLike, tile_size: float = TILE_SIZE, ov
     inputs = [Path(p) for p in inputs]
     if not inputs:
         raise LimlocError("tile: give at least one cloud file")
+    from .cloud import check_cloud_input
+
     for p in inputs:  # a typo in the last of many inputs fails before the first is read
-        check_input(p)
+        check_cloud_input(p)
     sources = ((os.fspath(p), iter_points(p)) for p in inputs)
     return write_chunks(sources, out, tile_size, overwrite, progress)
 

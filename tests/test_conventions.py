@@ -93,7 +93,9 @@ def test_pose_arithmetic_gives_the_same_bits_for_any_memory_layout():
                      ((strided @ flat.inverse()).t, (flat @ flat.inverse()).t),
                      ((strided @ flat).R, (flat @ flat).R)):
             assert a.tobytes() == b.tobytes()
-    assert np.array_equal(matvec3(R, t), np.array([(R[k, 0] * t[0] + R[k, 1] * t[1]) + R[k, 2] * t[2] for k in range(3)]))
+    # The one arithmetic of a rigid transform: a point moved by the pose as by its rows.
+    p = rng.uniform(-100, 100, 3)
+    assert (matvec3(R, p) + t).tobytes() == Pose(R, t).transform(p[None])[0].tobytes()
     np.testing.assert_allclose(matmul3(R, R.T), np.eye(3), atol=1e-15)
     np.testing.assert_allclose(Pose(R, t).inverse().t, -R.T @ t, rtol=0, atol=1e-12)
 

@@ -337,3 +337,55 @@ def test_a_las_files_colour_depth_is_decided_for_the_whole_file(tmp_path):
     chunks = np.vstack([rgb for _, rgb in iter_points(tmp_path / "b.las", chunk=1000)])
     assert np.array_equal(chunks, (c16 % 256).astype(np.uint8))
     assert np.array_equal(load_cloud(tmp_path / "b.las").rgb, chunks)
+
+
+def test_an_ascii_pcd_must_hold_the_points_its_header_says(tmp_path):
+    xyz = np.random.default_rng(6).uniform(0, 5, (10, 3))
+    head = ("# .PCD v0.7\nVERSION 0.7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nCOUNT 1 1 1\nWIDTH {n}\nHEIGHT 1\n"
+            "VIEWPOINT 0 0 0 1 0 0 0\nPOINTS {n}\nDATA ascii\n")
+    rows = [f"{a:.9f} {b:.9f} {c:.9f}\n" for a, b, c in xyz]
+    (tmp_path / "ok.pcd").write_text(head.format(n=10) + "".join(rows))
+    np.testing.assert_allclose(load_cloud(tmp_path / "ok.pcd").xyz, xyz, rtol=1e-6)  # SIZE 4: float32 values
+    (tmp_path / "empty.pcd").write_text(head.format(n=0))
+    assert len(load_cloud(tmp_path / "empty.pcd", min_points=0).xyz) == 0
+    # Open3D fills a short body with uninitialised memory and reads a word as 0: refused here.
+    cases = {"short": head.format(n=10) + "".join(rows[:6]), "header-only": head.format(n=4),
+             "word": head.format(n=10) + "".join(rows[:-1]) + "1.0 abc 2.0\n",
+             "ragged": head.format(n=10) + "".join(rows[:-1]) + "1.0 2.0\n"}
+    for name, text in cases.items():
+        (tmp_path / f"{name}.pcd").write_text(text)
+        with pytest.raises(LimlocError, match=f"{name}.pcd: (truncated or )?malformed PCD file"):
+            load_cloud(tmp_path / f"{name}.pcd")
+
+
+def test_tiling_a_datasets_cloud_says_to_remove_the_other(demo_dataset, tmp_path, capfd):
+    ds = Path(shutil.copytree(demo_dataset, tmp_path / "ds"))
+    capfd.readouterr()
+    assert main(["tile", str(ds / "pointcloud.ply"), str(ds / "pointcloud.tiles"), "--quiet"]) == 0
+    err = capfd.readouterr().err
+    assert f"note: {ds} also holds pointcloud.ply: remove it" in err
+    assert main(["info", str(ds)]) == 2
+    assert "several clouds (pointcloud.ply, pointcloud.tiles): keep one" in capfd.readouterr().err
+    (ds / "pointcloud.ply").unlink()
+    assert main(["info", str(ds)]) == 0
+    # A linked store (a refined dataset links its source's cloud) is replaced, its target kept.
+    (tmp_path / "link.tiles").symlink_to(ds / "pointcloud.tiles")
+    assert main(["tile", str(demo_dataset / "pointcloud.ply"), str(tmp_path / "link.tiles"), "--quiet",
+                 "--overwrite", "--tile-size", "3"]) == 0
+    assert not (tmp_path / "link.tiles").is_symlink() and open_store(tmp_path / "link.tiles").tile_size == 3.0
+    assert open_store(ds / "pointcloud.tiles").tile_size == 20.0
+
+
+def test_a_store_index_with_numbers_a_float_cannot_hold_is_refused(demo_dataset, tmp_path):
+    write_store([demo_dataset / "pointcloud.ply"], tmp_path / "s.tiles", tile_size=2.0)
+    edits = {"spacing": lambda d: d.update(spacing=10**400), "tile_size": lambda d: d.update(tile_size=10**400),
+             "lo": lambda d: d["tiles"][0]["lo"].__setitem__(0, 10**400),
+             "hi below lo": lambda d: d["tiles"][0].update(hi=[v - 1 for v in d["tiles"][0]["lo"]]),
+             "key": lambda d: d["tiles"][0].update(key=[0.5, 0, 0])}
+    for name, edit in edits.items():
+        s = Path(shutil.copytree(tmp_path / "s.tiles", tmp_path / f"{name}.tiles"))
+        index = json.loads((s / "index.json").read_text())
+        edit(index)
+        (s / "index.json").write_text(json.dumps(index))
+        with pytest.raises(LimlocError, match="index.json: "):
+            open_store(s)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import sys
+from pathlib import Path
 
 
 def register(sub) -> None:
@@ -12,7 +13,8 @@ def register(sub) -> None:
         "tile",
         help="cut clouds (ply/pcd/las/laz/e57, many at once) into a tile store",
         description="Cut the clouds into spatial tiles on disk with a small index (limloc.tiles). Written as "
-        "DATASET/pointcloud.tiles, the store is the dataset's cloud for every command.")
+        "DATASET/pointcloud.tiles (in place of DATASET's pointcloud.ply: a dataset holds one cloud), the store is "
+        "the dataset's cloud for every command.")
     p.add_argument("clouds", nargs="+", help="cloud files in one world frame (LAS/LAZ tiles as surveys ship them, "
                                              "ply, pcd, e57 with its scans' poses)")
     p.add_argument("out", help="the store directory (e.g. DATASET/pointcloud.tiles)")
@@ -23,6 +25,7 @@ def register(sub) -> None:
 
 
 def run(args) -> int:
+    from ..dataset import dataset_clouds
     from ..tiles import TILE_SIZE, write_store
 
     log = None if args.quiet else (lambda m: print(m, file=sys.stderr, flush=True))
@@ -32,6 +35,11 @@ def run(args) -> int:
     print(f"{args.out}: {_count(n, 'point')} in {_count(tiles, 'tile')} of {index['tile_size']:g} m"
           f"{' with colours' if index['colors'] else ''}{sp}; {index['seconds']:.1f} s "
           f"({index['points_per_s'] / 1e6:.1f}M points/s)")
+    out = Path(args.out)
+    others = [p.name for p in dataset_clouds(out.parent) if p != out] if out.name == "pointcloud.tiles" else []
+    if others:  # the store is to be the dataset's cloud: every command refuses a dataset with two
+        print(f"note: {out.parent} also holds {', '.join(others)}: remove it to make the store the dataset's cloud "
+              f"(a dataset with two clouds is refused)", file=sys.stderr)
     if log and tiles > 1 and n / tiles < FEW_POINTS_PER_TILE:
         # Readers pay per tile (a file to open, a cell index to build): tiny tiles slow every build.
         log(f"note: {n / tiles:,.0f} points per tile on average; a larger --tile-size reads faster "
