@@ -75,8 +75,7 @@ def load_cloud(path: str | os.PathLike, min_points: int = MIN_CLOUD_POINTS) -> C
         from .tiles import open_store
 
         cloud = open_store(path).read_all()
-        if len(cloud) < min_points:
-            raise LimlocError(f"{path}: cloud has {len(cloud)} points, need at least {min_points}")
+        require_points(path, len(cloud), min_points)
         return cloud
     check_cloud_input(path)
     suffix = path.suffix.lower()
@@ -96,9 +95,14 @@ def load_cloud(path: str | os.PathLike, min_points: int = MIN_CLOUD_POINTS) -> C
     else:
         xyz, rgb, _ = read_pcd(path)
     xyz = validate_xyz(xyz, str(path))
-    if len(xyz) < min_points:
-        raise LimlocError(f"{path}: cloud has {len(xyz)} points, need at least {min_points}")
+    require_points(path, len(xyz), min_points)
     return Cloud(xyz, rgb)
+
+
+def require_points(path, n: int, min_points: int = MIN_CLOUD_POINTS) -> None:
+    """LimlocError naming ``path`` when its cloud holds fewer than ``min_points`` (read whole or by tiles)."""
+    if n < min_points:
+        raise LimlocError(f"{path}: cloud has {n} points, need at least {min_points}")
 
 
 def las_sixteen_bit(records) -> bool:
@@ -140,10 +144,8 @@ def iter_las(path: Path, chunk: int):
     try:
         with laspy.open(str(path)) as f:
             colours = {"red", "green", "blue"} <= set(f.header.point_format.dimension_names)
-        sixteen = False
-        if colours:  # stops at the first chunk past 255: one chunk read twice for a 16-bit file
-            with laspy.open(str(path)) as f:
-                sixteen = las_sixteen_bit(f.chunk_iterator(int(chunk)))
+            # The depth pass stops at the first chunk past 255: one chunk read twice for a 16-bit file.
+            sixteen = colours and las_sixteen_bit(f.chunk_iterator(int(chunk)))
         with laspy.open(str(path)) as f:
             for pts in f.chunk_iterator(int(chunk)):
                 xyz = np.stack([np.asarray(pts.x), np.asarray(pts.y), np.asarray(pts.z)], axis=1)

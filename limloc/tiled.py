@@ -111,11 +111,10 @@ class TiledCloud:
     @property
     def store(self) -> TileStore:
         if self._store is None:
-            from .cloud import MIN_CLOUD_POINTS
+            from .cloud import require_points
 
             store = open_store(self.root)
-            if len(store) < MIN_CLOUD_POINTS:  # as the whole read refuses it
-                raise LimlocError(f"{self.root}: cloud has {len(store)} points, need at least {MIN_CLOUD_POINTS}")
+            require_points(self.root, len(store))  # as the whole read refuses it
             self._store = store
         return self._store
 

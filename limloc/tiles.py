@@ -68,7 +68,9 @@ def tile_keys(xyz: np.ndarray, tile_size: float) -> np.ndarray:
 def _checked_keys(xyz: np.ndarray, tile_size: float, src: str) -> np.ndarray:
     """:func:`tile_keys` of points being written; LimlocError when the tile size is too small for
     them (their keys would leave int64's exact range)."""
-    q = np.abs(np.asarray(xyz, np.float64)).max(initial=0.0) / float(tile_size)
+    xyz = np.asarray(xyz, np.float64)
+    # Over the flat array, without an |xyz| temporary: a cheap pass beside the keys' own.
+    q = max(-xyz.min(initial=0.0), xyz.max(initial=0.0)) / float(tile_size)
     if not q < 2.0**53:
         raise LimlocError(f"{src}: --tile-size {tile_size:g} m is too small for coordinates up to "
                           f"{q * tile_size:g} m (tile keys past 2^53)")
