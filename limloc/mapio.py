@@ -221,17 +221,26 @@ def build_reconstruction(
     points_xyz: np.ndarray,
     point_of_keypoint: Mapping[str, np.ndarray],
     point_colors: np.ndarray | None = None,
+    scratch: str | os.PathLike | None = None,
 ) -> pycolmap.Reconstruction:
     """The COLMAP model of a map (see :func:`write_reference_map`; keypoints: {name: (N, 2)}).
 
     Image ids are 1.. in the order of ``views``; camera ids 1.. in order of first use (one per
     distinct intrinsics); Point3D ids 1.. in increasing order of the point index, for the points
-    hit by at least one keypoint. points2D are the keypoints + 0.5, in their order.
+    hit by at least one keypoint, each track ordered by (image id, keypoint). points2D are the
+    keypoints + 0.5, in their order.
+
+    pycolmap adds a Point3D one call at a time (about 6 us each, 1 s for 150k points), so the
+    points go in through COLMAP's own binary reader instead: the model without points is written
+    to ``scratch`` (a temporary directory when None), its images' point ids and a points3D file
+    are filled in by array operations, and the model is read back; the same model, byte for byte,
+    as adding each point (tests/test_mapio.py).
     """
+    import tempfile
+
     xyz, colors, pok = _check_map_inputs(views, keypoints, points_xyz, point_of_keypoint, point_colors, "map")
     rec = pycolmap.Reconstruction()
     camera_ids: dict[Camera, int] = {}
-    obs_image, obs_kp, obs_point = [np.zeros(0, np.int64)], [np.zeros(0, np.int64)], [np.zeros(0, np.int64)]
     for image_id, v in enumerate(views, start=1):
         if v.camera not in camera_ids:
             cid = len(camera_ids) + 1
@@ -244,25 +253,87 @@ def build_reconstruction(
         kp = np.asarray(keypoints[v.name], np.float32).astype(np.float64).reshape(-1, 2) + COLMAP_PIXEL_OFFSET
         image = pycolmap.Image(name=v.name, keypoints=kp, camera_id=camera_ids[v.camera], image_id=image_id)
         rec.add_image_with_trivial_frame(image, v.pose.to_rigid3d())
-        idx = pok[v.name]
-        hit = np.flatnonzero(idx >= 0)
-        obs_image.append(np.full(len(hit), image_id, np.int64))
-        obs_kp.append(hit)
-        obs_point.append(idx[hit])
-    obs_image, obs_kp, obs_point = (np.concatenate(a) for a in (obs_image, obs_kp, obs_point))
-    # Group observations by point so each track is one contiguous slice.
-    order = np.lexsort((obs_kp, obs_image, obs_point))
-    pts, starts = np.unique(obs_point[order], return_index=True)
-    ends = np.r_[starts[1:], len(order)].astype(np.int64)
-    oi, ok = obs_image[order].tolist(), obs_kp[order].tolist()
-    no_color = np.zeros(3, np.uint8)
-    # pycolmap has no bulk insert; one call per Point3D (adding its track sets the images' ids).
-    for p, s, e in zip(pts.tolist(), starts.tolist(), ends.tolist()):
-        track = pycolmap.Track([pycolmap.TrackElement(oi[j], ok[j]) for j in range(s, e)])
-        rec.add_point3D(xyz[p], track, no_color if colors is None else colors[p])
+    used = np.unique(np.concatenate([np.zeros(0, np.int64)] + [i[i >= 0] for i in pok.values()]))
+    if not len(used):
+        return rec
+    with tempfile.TemporaryDirectory(prefix=".points-", dir=scratch) as tmp:
+        rec.write_binary(tmp)
+        ids = _fill_point_ids(Path(tmp) / "images.bin", [pok[v.name] for v in views], used)
+        _write_points3d_bin(Path(tmp) / "points3D.bin", ids, used, xyz, colors)
+        rec = pycolmap.Reconstruction()
+        rec.read_binary(tmp)
     # Each Point3D's mean reprojection error, as COLMAP's points3D files carry it.
     rec.update_point_3d_errors()
     return rec
+
+
+# One points2D record of images.bin (x, y, point3D_id) and a Point3D's record before its track.
+_POINT2D = np.dtype([("xy", "<f8", 2), ("point3D_id", "<u8")])
+_POINT3D = np.dtype([("id", "<u8"), ("xyz", "<f8", 3), ("rgb", "u1", 3), ("error", "<f8"), ("track", "<u8")])
+_TRACK_ELEMENT = np.dtype([("image_id", "<u4"), ("point2D_idx", "<u4")])
+_NO_POINT3D = np.iinfo(np.uint64).max  # COLMAP's invalid point3D_t
+POINTS3D_BLOCK = 1 << 16  # points3D records assembled at a time
+
+
+def _fill_point_ids(path: Path, point_of_keypoint: Sequence[np.ndarray], used: np.ndarray) -> list[np.ndarray]:
+    """Set the point3D_id of every points2D record of the images.bin at ``path`` (written by
+    pycolmap, images 1.. in order, no points yet): the id (1..) of its point in ``used`` (ascending
+    point indices), or none. Returns each image's (N,) int64 ids, 0 where none."""
+    buf = bytearray(path.read_bytes())
+    n = struct.unpack_from("<Q", buf, 0)[0]
+    if n != len(point_of_keypoint):
+        raise LimlocError(f"{path}: {n} images written, {len(point_of_keypoint)} expected")
+    pos, out = 8, []
+    for idx in point_of_keypoint:
+        pos = buf.index(b"\0", pos + 64) + 1  # id, pose, camera id, then the name
+        m = struct.unpack_from("<Q", buf, pos)[0]
+        pos += 8
+        if m != len(idx):
+            raise LimlocError(f"{path}: {m} points2D written, {len(idx)} expected")
+        rec = np.frombuffer(buf, _POINT2D, m, pos)  # a view: writes go into buf
+        ids = np.where(idx >= 0, np.searchsorted(used, idx) + 1, 0)
+        rec["point3D_id"] = np.where(ids > 0, ids.astype(np.uint64), _NO_POINT3D)
+        out.append(ids)
+        pos += _POINT2D.itemsize * m
+    path.write_bytes(buf)
+    return out
+
+
+def _write_points3d_bin(path: Path, ids: Sequence[np.ndarray], used: np.ndarray, xyz: np.ndarray,
+                        colors: np.ndarray | None) -> None:
+    """COLMAP's points3D.bin for the points ``used`` (ids 1.. in their order; ``ids``: each
+    image's :func:`_fill_point_ids`), each track the (image id, keypoint) pairs that hit it in
+    increasing order; errors 0 (the reader's caller computes them)."""
+    obs_image = np.concatenate([np.full(int((i > 0).sum()), j, np.int64) for j, i in enumerate(ids, start=1)])
+    obs_kp = np.concatenate([np.flatnonzero(i > 0) for i in ids])
+    obs_point = np.concatenate([i[i > 0] for i in ids]) - 1
+    # Grouped by point (a stable sort keeps each track in image, then keypoint order).
+    order = np.argsort(obs_point, kind="stable")
+    length = np.bincount(obs_point, minlength=len(used)).astype(np.int64)
+    before = np.cumsum(length) - length  # observations of the points before each point
+    with open(path, "wb") as f:
+        f.write(struct.pack("<Q", len(used)))
+        # In blocks of points: the byte positions of a block's records stay small arrays.
+        for a in range(0, len(used), POINTS3D_BLOCK):
+            b = min(a + POINTS3D_BLOCK, len(used))
+            head = np.zeros(b - a, _POINT3D)
+            head["id"] = np.arange(a + 1, b + 1, dtype=np.uint64)
+            head["xyz"] = xyz[used[a:b]]
+            if colors is not None:
+                head["rgb"] = colors[used[a:b]]
+            n = head["track"] = length[a:b]
+            o = slice(int(before[a]), int(before[a] + n.sum()))
+            elems = np.zeros(o.stop - o.start, _TRACK_ELEMENT)
+            elems["image_id"], elems["point2D_idx"] = obs_image[order[o]], obs_kp[order[o]]
+            # Record p of the block starts after the records and the tracks before it there.
+            starts = _POINT3D.itemsize * np.arange(b - a) + _TRACK_ELEMENT.itemsize * (before[a:b] - before[a])
+            buf = np.empty(_POINT3D.itemsize * (b - a) + _TRACK_ELEMENT.itemsize * len(elems), np.uint8)
+            buf[starts[:, None] + np.arange(_POINT3D.itemsize)] = head.view(np.uint8).reshape(b - a, -1)
+            # Element e of a track sits at its record's start + header + 8 e.
+            rank = np.arange(len(elems)) - np.repeat(before[a:b] - before[a], n)
+            at = np.repeat(starts, n) + _POINT3D.itemsize + _TRACK_ELEMENT.itemsize * rank
+            buf[at[:, None] + np.arange(_TRACK_ELEMENT.itemsize)] = elems.view(np.uint8).reshape(len(elems), -1)
+            f.write(buf)
 
 
 class MapWriter:
@@ -314,7 +385,7 @@ class MapWriter:
         extra = set(self.keypoints) - {v.name for v in views}
         if extra:
             raise LimlocError(f"{self.out}: features of {sorted(extra)[0]!r} have no view")
-        rec = build_reconstruction(views, self.keypoints, points_xyz, point_of_keypoint, point_colors)
+        rec = build_reconstruction(views, self.keypoints, points_xyz, point_of_keypoint, point_colors, self.tmp)
         self._h5.close()
         (self.tmp / SFM_DIR).mkdir()
         rec.write_binary(str(self.tmp / SFM_DIR))
@@ -541,10 +612,17 @@ def check_binary_model(sfm: Path) -> None:
         r.skip(24 * r.take("<Q")[0])
     r.done()
     r = _Reader(files["points3D"])
-    # One step per Point3D: the records have variable length (their tracks).
-    for _ in range(r.take("<Q")[0]):
-        r.skip(43)
-        r.skip(8 * r.take("<Q")[0])
+    # One step per Point3D: the records have variable length (their tracks). A bare loop: a map
+    # has many points (150k records in 0.1 s, not 0.8 s through take and skip).
+    count = r.take("<Q")[0]
+    buf, pos, end = r.buf, r.pos, len(r.buf)
+    length = struct.Struct("<Q").unpack_from
+    for _ in range(count):
+        if pos + 51 > end:
+            r.pos = pos
+            r.skip(51)  # raises: truncated at this record
+        pos += 51 + 8 * length(buf, pos + 43)[0]
+    r.skip(pos - r.pos)  # raises when the last track runs past the end
     r.done()
 
 

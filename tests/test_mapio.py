@@ -99,6 +99,68 @@ def test_round_trip(tmp_path):
     assert shared.track.length() == len(expected_hits[7]) >= 4
 
 
+def _point_by_point(views, feats, xyz, pok, colors):
+    """The model as pycolmap builds it one Point3D at a time: the reference the map's bulk
+    writer must equal."""
+    rec = pycolmap.Reconstruction()
+    cams = {}
+    for image_id, v in enumerate(views, start=1):
+        if v.camera not in cams:
+            cams[v.camera] = len(cams) + 1
+            rec.add_camera_with_trivial_rig(pycolmap.Camera(
+                model=v.camera.model, width=v.camera.width, height=v.camera.height,
+                params=list(v.camera.params), camera_id=cams[v.camera]))
+        kp = feats[v.name].keypoints.astype(np.float64).reshape(-1, 2) + 0.5
+        rec.add_image_with_trivial_frame(
+            pycolmap.Image(name=v.name, keypoints=kp, camera_id=cams[v.camera], image_id=image_id),
+            v.pose.to_rigid3d())
+    tracks: dict[int, list] = {}
+    for image_id, v in enumerate(views, start=1):
+        for k in np.flatnonzero(pok[v.name] >= 0):
+            tracks.setdefault(int(pok[v.name][k]), []).append(pycolmap.TrackElement(image_id, int(k)))
+    for p in sorted(tracks):
+        rec.add_point3D(xyz[p], pycolmap.Track(tracks[p]),
+                        colors[p] if colors is not None else np.zeros(3, np.uint8))
+    rec.update_point_3d_errors()
+    return rec
+
+
+@pytest.mark.parametrize("with_colors", [True, False])
+def test_the_model_is_the_one_pycolmap_builds_point_by_point(tmp_path, with_colors):
+    views, feats, xyz, pok, colors = make_map_inputs(n_points=3000, seed=4)
+    # Long tracks, points seen twice in one image, an image with no keypoints, one that hits none.
+    rng = np.random.default_rng(5)
+    for v in views[:2]:
+        pok[v.name] = np.where(rng.random(len(pok[v.name])) < 0.8, rng.integers(5, 40, len(pok[v.name])), -1)
+    views.append(View("empty.png", Path("e.png"), CAM_A, Pose(rotation(6), [0.0, 0.0, 1.0])))
+    feats["empty.png"] = Features(np.zeros((0, 2), np.float32), np.zeros((0, 16), np.float32),
+                                  np.zeros(0, np.float32), CAM_A.size)
+    pok["empty.png"] = np.zeros(0, np.int64)
+    views.append(View("blind.png", Path("f.png"), CAM_B, Pose(rotation(7), [0.0, 1.0, 0.0])))
+    feats["blind.png"] = feats["c.jpg"]
+    pok["blind.png"] = np.full(len(feats["c.jpg"]), -1)
+    colors = colors if with_colors else None
+    out = write_reference_map(tmp_path / "map", views, feats, xyz, pok, colors)
+    ref = tmp_path / "ref"
+    ref.mkdir()
+    expected = _point_by_point(views, feats, xyz, pok, colors)
+    assert expected.num_points3D() > 30 and max(p.track.length() for p in expected.points3D.values()) >= 5
+    assert any(p.error > 0 for p in expected.points3D.values())
+    expected.write_binary(str(ref))
+    for f in sorted(ref.iterdir()):
+        assert (out / "sfm" / f.name).read_bytes() == f.read_bytes(), f.name
+    assert not [p for p in out.rglob("*") if p.name.startswith(".points-")]
+
+
+def test_a_map_without_points_has_its_images(tmp_path):
+    views, feats, xyz, pok, _ = make_map_inputs()
+    pok = {k: np.full(len(v), -1) for k, v in pok.items()}
+    out = write_reference_map(tmp_path / "map", views, feats, xyz, pok)
+    rec = pycolmap.Reconstruction(str(out / "sfm"))
+    assert rec.num_points3D() == 0 and rec.num_images() == 3
+    assert [len(rec.images[i].points2D) for i in (1, 2, 3)] == [len(feats[v.name]) for v in views]
+
+
 def test_load_map(tmp_path):
     views, feats, xyz, pok, colors = make_map_inputs()
     write_reference_map(tmp_path / "map", views, feats, xyz, pok)
