@@ -38,6 +38,7 @@ from .features import Features
 from .geometry import local_origin, pose_in_local
 from .heap import keep_heap
 from .lift import REASONS
+from .rows import unique_rows
 from .stages import (GT_TOL, GT_TOL_LOOSE, BuildConfig, ImageResult, cloud_points, image_counters,
                      process_reference_image, ratio, resolve_config, resolve_spacing, run_reference, spacing_summary)
 from .tiled import TiledCloud, read_by_tiles, resolve_tiled
@@ -93,8 +94,7 @@ def merge_points(results: Sequence[ImageResult], cloud_xyz, tol: float = MERGE_T
         pts.append(p)
     allk = np.concatenate(keys) if keys else np.zeros((0, 4), np.int64)
     allp = np.concatenate(pts) if pts else np.zeros((0, 3))
-    uniq, inv = np.unique(allk, axis=0, return_inverse=True)
-    inv = inv.reshape(-1)
+    uniq, inv = unique_rows(allk)
     count = np.bincount(inv, minlength=len(uniq)).astype(np.float64)
     xyz = np.stack([np.bincount(inv, allp[:, a], minlength=len(uniq)) for a in range(3)], axis=1) / count[:, None]
     pok, start = {}, 0

@@ -70,3 +70,24 @@ def medians(a: np.ndarray) -> np.ndarray:
         nan |= np.isnan(a[:, c])
     out[nan] = np.nan
     return out
+
+
+def unique_rows(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(uniq (U, C), inverse (N,) int64) = np.unique(a, axis=0, return_inverse=True) of an (N, C)
+    integer array, the same rows in the same order.
+
+    np.unique sorts the rows as one structured field each, several times slower than a lexsort of
+    the columns (600k rows of 4: 1.7 s against 0.5 s here).
+    """
+    a = np.asarray(a)
+    if a.ndim != 2 or not np.issubdtype(a.dtype, np.integer):
+        raise ValueError(f"unique_rows: needs an (N, C) integer array, got {a.dtype} {a.shape}")
+    order = np.lexsort(a.T[::-1])  # column 0 first, as numpy compares the rows
+    s = a[order]
+    first = np.empty(len(a), bool)
+    if len(a):
+        first[0] = True
+        np.any(s[1:] != s[:-1], axis=1, out=first[1:])
+    inverse = np.empty(len(a), np.int64)
+    inverse[order] = np.cumsum(first) - 1
+    return s[first], inverse

@@ -41,3 +41,19 @@ def test_row_medians_equal_numpys(cols, dtype):
     assert np.array_equal(got, want, equal_nan=True)
     ints = rng.integers(0, 9, (100, cols))  # other dtypes (and even rows) are numpy's own
     assert np.array_equal(medians(ints), np.median(ints, axis=1))
+
+
+@pytest.mark.parametrize("n", [0, 1, 7, 5000])
+def test_unique_rows_equals_numpys_unique_along_rows(n):
+    from limloc.rows import unique_rows
+
+    rng = np.random.default_rng(n)
+    # A point index and three signed cell numbers, a third of the rows repeated.
+    a = np.column_stack([rng.integers(0, 50, n), rng.integers(-3, 3, (n, 3))]).astype(np.int64)
+    a[: n // 3] = a[n - n // 3:]
+    uniq, inv = np.unique(a, axis=0, return_inverse=True)
+    got_uniq, got_inv = unique_rows(a)
+    assert np.array_equal(got_uniq, uniq) and np.array_equal(got_inv, inv.reshape(-1))
+    assert got_uniq.shape == (len(uniq), 4) and got_inv.dtype == np.int64
+    if n > 100:
+        assert len(uniq) < n  # the repeats merged
