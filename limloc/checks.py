@@ -103,6 +103,7 @@ CHECKS: tuple[Check, ...] = (
     _c("tiles-tile-missing", "pointcloud.tiles", "a listed tile file missing", "tile file missing", READ_CLOUD),
     _c("tiles-tile-truncated", "pointcloud.tiles", "a tile file truncated", "truncated", READ_CLOUD),
     _c("tiles-outside", "pointcloud.tiles", "points moved out of their tile", "not the bounds", READ_TILE_POINTS),
+    _c("tiles-nan", "pointcloud.tiles", "a NaN point in a tile", "NaN or infinite", READ_TILE_POINTS),
     _c("tiles-index-spacing", "pointcloud.tiles/index.json", "a spacing that is no positive number",
        "spacing must be null or a finite number > 0", READ_CLOUD),
     _c("tiles-index-count", "pointcloud.tiles/index.json", "a tile count that is no integer",

@@ -48,6 +48,9 @@ HALO_SPACINGS_SAMPLE = 4
 # Threads of the passes over every tile before the first image (spacing estimate, per-point spacing).
 PREP_THREADS = 4
 HALO_FRACTION = 0.125
+# The most cells _near looks points up in (bytes of a bool grid); points per block of the lookup.
+NEAR_GRID_CELLS = 1 << 24
+NEAR_BLOCK = 1 << 15
 
 
 @dataclass(frozen=True)
@@ -249,15 +252,15 @@ class TiledCloud:
         return p
 
     def tile_points(self, ti: int) -> np.ndarray:
-        """Tile ti's points memory-mapped, checked on their first read."""
-        self._first_read(ti)
-        return np.asarray(self.store.xyz(self.store.tiles[ti]))
+        """Tile ti's points: on their first read the checked copy, after that memory-mapped."""
+        p = self._first_read(ti)
+        return p if p is not None else np.asarray(self.store.xyz(self.store.tiles[ti]))
 
     def tile_copy(self, ti: int) -> np.ndarray:
         """(n, 3) float64 copy of tile ti's points, checked on their first read (that check's own
         copy is the one returned, so a first read copies the tile once)."""
         p = self._first_read(ti)
-        return p if p is not None else np.array(self.store.xyz(self.store.tiles[ti]))
+        return p if p is not None else self.store.copy_xyz(self.store.tiles[ti])
 
     def _block(self, ti: int, halo: float, queries: np.ndarray | None = None,
                shift=0.0) -> tuple[np.ndarray, np.ndarray]:
@@ -289,7 +292,8 @@ class TiledCloud:
             else:
                 sel = np.arange(u.count)
             if queries is not None:
-                at = np.flatnonzero(_near(p - shift, queries, halo))
+                # (p - 0.0 is p: no copy of the tile for the spacing estimate's searches)
+                at = np.flatnonzero(_near(p if np.all(np.asarray(shift) == 0) else p - shift, queries, halo))
                 sel, p = sel[at], p[at]
             rows.append(u.start + sel)
             pts.append(p)
@@ -502,6 +506,9 @@ def _near(points: np.ndarray, queries: np.ndarray, h: float) -> np.ndarray:
     lo = bounds(queries)[0] - 2 * h
     cq = np.floor((queries - lo) / h).astype(np.int64)
     dims = cq.max(axis=0) + 3
+    grid = _near_grid(cq, dims)
+    if grid is not None:
+        return _in_grid(points, grid, lo, h, dims)
     off = np.stack(np.meshgrid(*[np.arange(-1, 2)] * 3, indexing="ij"), axis=-1).reshape(-1, 3)
     qcells = np.unique(np.ravel_multi_index((cq[:, None, :] + off[None]).reshape(-1, 3).T, dims))
     # Axis by axis first: a point in a cell next to a query's is next to one on each axis, which
@@ -521,6 +528,41 @@ def _near(points: np.ndarray, queries: np.ndarray, h: float) -> np.ndarray:
     pc = np.ravel_multi_index(cells, dims)
     at = np.searchsorted(qcells, pc).clip(max=len(qcells) - 1)
     out[rows[qcells[at] == pc]] = True
+    return out
+
+
+def _near_grid(cq: np.ndarray, dims: np.ndarray) -> np.ndarray | None:
+    """The cells :func:`_near` keeps as a flat bool grid of (dims + 2) cells (a cell of padding
+    on each side), None when that grid would be too big."""
+    size = dims + 2
+    if float(np.prod(size.astype(np.float64))) > NEAR_GRID_CELLS:
+        return None
+    # calloc's zeros: only the pages of marked cells and of the points' cells are ever touched.
+    grid = np.zeros(tuple(int(n) for n in size), bool)
+    for dx in (0, 1, 2):  # a query's cell is at c + 1 once padded; its neighbours at c .. c + 2
+        for dy in (0, 1, 2):
+            for dz in (0, 1, 2):
+                grid[cq[:, 0] + dx, cq[:, 1] + dy, cq[:, 2] + dz] = True
+    return grid.ravel()
+
+
+def _in_grid(points: np.ndarray, grid: np.ndarray, lo: np.ndarray, h: float, dims: np.ndarray) -> np.ndarray:
+    """(m,) bool: each point's cell (floor((p - lo) / h), as :func:`_near` computes it, bit for
+    bit) looked up in :func:`_near_grid`'s grid; cells outside clip onto the unmarked padding."""
+    size = (dims + 2).astype(np.float64)
+    out = np.empty(len(points), bool)
+    for s in range(0, len(points), NEAR_BLOCK):  # blocks whose temporaries stay in the cache
+        p = points[s:s + NEAR_BLOCK]
+        flat = None
+        for a in range(3):
+            c = p[:, a] - lo[a]
+            c /= h
+            np.floor(c, out=c)
+            np.fmax(c, -1, out=c)  # fmax: a NaN goes to -1 too, onto the padding
+            np.fmin(c, dims[a], out=c)
+            c += 1
+            flat = c if flat is None else flat * size[a] + c  # whole numbers: exact in float64
+        out[s:s + len(p)] = grid[flat.astype(np.intp)]
     return out
 
 

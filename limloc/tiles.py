@@ -107,14 +107,28 @@ class TileStore:
             return None
         return np.memmap(self.root / f"{tile.name}.rgb", dtype=np.uint8, mode="r", shape=(tile.count, 3))
 
-    def read_xyz(self, tile: Tile) -> np.ndarray:
-        """(n, 3) float64 copy of a tile's points; LimlocError naming the tile's file when they are
-        not finite or lie outside its cell or its recorded bounds (a store edited by hand)."""
-        p = np.array(self.xyz(tile))
+    def copy_xyz(self, tile: Tile) -> np.ndarray:
+        """(n, 3) float64 copy of a tile's points, read from its file (about twice as fast as
+        copying its memory map, whose every page faults in on first touch)."""
         f = self.root / f"{tile.name}.xyz"
-        if not np.isfinite(p).all():
-            raise LimlocError(f"{f}: points are NaN or infinite")
+        p = np.empty((tile.count, 3), "<f8")
+        with open(f, "rb") as fh:
+            got = fh.readinto(memoryview(p).cast("B"))
+        if got != p.nbytes:
+            raise LimlocError(f"{f}: tile file truncated ({got} of {p.nbytes} bytes)")
+        return p
+
+    def read_xyz(self, tile: Tile) -> np.ndarray:
+        """(n, 3) float64 copy of a tile's points (:meth:`copy_xyz`); LimlocError naming the
+        tile's file when they are not finite or lie outside its cell or its recorded bounds (a
+        store edited by hand)."""
+        p = self.copy_xyz(tile)
+        f = self.root / f"{tile.name}.xyz"
+        # The bounds say it all: min and max carry a NaN through, an infinity is one, and the
+        # recorded bounds are finite (open_store): one pass per column, no isfinite pass.
         lo, hi = bounds(p)
+        if not (np.isfinite(lo).all() and np.isfinite(hi).all()):
+            raise LimlocError(f"{f}: points are NaN or infinite")
         if not (np.array_equal(lo, tile.lo) and np.array_equal(hi, tile.hi)):
             raise LimlocError(f"{f}: points span {lo.tolist()}..{hi.tolist()}, "
                               f"not the bounds {tile.lo.tolist()}..{tile.hi.tolist()} of {INDEX}")

@@ -98,6 +98,13 @@ def move_a_point_out(store: Path) -> None:
     xyz.tofile(f)
 
 
+def nan_in_a_tile(store: Path) -> None:
+    f = first_tile(store)
+    xyz = np.fromfile(f, "<f8").reshape(-1, 3)
+    xyz[len(xyz) // 2, 1] = np.nan  # inside the row order: the tile's bounds alone see it
+    xyz.tofile(f)
+
+
 def replace_image(r: Path, img: np.ndarray, name: str = REF0) -> None:
     # PNG bytes under the .jpg name: both readers sniff the content, not the suffix.
     ok, buf = cv2.imencode(".png", img)
@@ -213,6 +220,7 @@ CORRUPT = {
     "tiles-tile-missing": lambda r: tiled(r, lambda s: first_tile(s).unlink()),
     "tiles-tile-truncated": lambda r: tiled(r, lambda s: truncate_file(first_tile(s), 0.7)),
     "tiles-outside": lambda r: tiled(r, move_a_point_out),
+    "tiles-nan": lambda r: tiled(r, nan_in_a_tile),
     "tiles-index-spacing": lambda r: tiled(r, lambda s: edit_json(s / "index.json", lambda d: d.update(spacing="abc"))),
     "tiles-index-count": lambda r: tiled(r, lambda s: edit_json(s / "index.json",
                                                                 lambda d: d["tiles"][0].update(count=d["tiles"][0]["count"] + 0.5))),

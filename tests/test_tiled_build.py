@@ -115,11 +115,17 @@ def test_store_spacings_are_the_whole_clouds(tmp_path, shift):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["c.tiles", "sp.npy"]  # the d_k scratch is gone
 
 
-def test_near_keeps_the_points_in_cells_beside_a_querys():
+@pytest.mark.parametrize("grid_cells", [None, 0])  # looked up in a grid of cells, or axis by axis
+def test_near_keeps_the_points_in_cells_beside_a_querys(monkeypatch, grid_cells):
     """tiled._near against its definition: the grid of side h from the queries' low corner less
     2 h; a point is kept when its cell is inside the grid and within one cell of a query's on
     every axis (NaN points never)."""
+    from limloc import tiled
     from limloc.tiled import _near
+
+    if grid_cells is not None:
+        monkeypatch.setattr(tiled, "NEAR_GRID_CELLS", grid_cells)
+    monkeypatch.setattr(tiled, "NEAR_BLOCK", 300)  # several blocks per call
 
     rng = np.random.default_rng(5)
     for trial in range(60):
