@@ -576,8 +576,23 @@ def _camera_num_params(model_id: int, path: Path) -> int:
         raise LimlocError(f"{path}: unknown camera model id {model_id}") from e
 
 
-def check_binary_model(sfm: Path) -> None:
-    """Walk the records of a binary COLMAP model and check that every file ends where it should.
+@dataclass(frozen=True)
+class ModelArrays:
+    """A binary model's points2D and points3D as arrays, read by :func:`check_binary_model`'s
+    walk (pycolmap hands them out one object at a time: 5 s for a 562k-point city map).
+
+    images: {image_id: (name, xy (N, 2) float64, point3D_id (N,) int64, -1 for none)};
+    point_ids: (P,) int64 ascending; point_xyz: (P, 3) float64 in that order.
+    """
+
+    images: dict[int, tuple[str, np.ndarray, np.ndarray]]
+    point_ids: np.ndarray
+    point_xyz: np.ndarray
+
+
+def check_binary_model(sfm: Path) -> ModelArrays:
+    """Walk the records of a binary COLMAP model and check that every file ends where it should;
+    returns its points2D and points3D as arrays.
 
     pycolmap reads past the end of truncated files without noticing (it can loop for ever or
     allocate without bound), so a truncated or padded file must be caught before it gets there.
@@ -606,10 +621,20 @@ def check_binary_model(sfm: Path) -> None:
             r.skip(16 * r.take("<I")[0])
         r.done()
     r = _Reader(files["images"])
+    images = {}
     for _ in range(r.take("<Q")[0]):
-        r.skip(4 + 56 + 4)
+        image_id = r.take("<I")[0]
+        r.skip(56 + 4)
+        start = r.pos
         r.name()
-        r.skip(24 * r.take("<Q")[0])
+        name = r.buf[start:r.pos - 1].decode("utf-8", "replace")
+        m = r.take("<Q")[0]
+        at = r.pos
+        r.skip(_POINT2D.itemsize * m)
+        rec = np.frombuffer(r.buf, _POINT2D, m, at)
+        pid = rec["point3D_id"]
+        images[image_id] = (name, rec["xy"].astype(np.float64),
+                            np.where(pid == _NO_POINT3D, -1, pid.astype(np.int64)))
     r.done()
     r = _Reader(files["points3D"])
     # One step per Point3D: the records have variable length (their tracks). A bare loop: a map
@@ -617,30 +642,41 @@ def check_binary_model(sfm: Path) -> None:
     count = r.take("<Q")[0]
     buf, pos, end = r.buf, r.pos, len(r.buf)
     length = struct.Struct("<Q").unpack_from
+    starts = []
     for _ in range(count):
         if pos + 51 > end:
             r.pos = pos
             r.skip(51)  # raises: truncated at this record
+        starts.append(pos)
         pos += 51 + 8 * length(buf, pos + 43)[0]
     r.skip(pos - r.pos)  # raises when the last track runs past the end
     r.done()
+    # Each record's id and xyz (its first 32 bytes), gathered through a sliding window of the file.
+    head = np.dtype([("id", "<u8"), ("xyz", "<f8", 3)])
+    raw = np.frombuffer(buf, np.uint8)
+    window = np.lib.stride_tricks.as_strided(raw, (max(len(raw) - head.itemsize + 1, 0), head.itemsize), (1, 1))
+    rows = np.ascontiguousarray(window[np.asarray(starts, np.int64)]).view(head).reshape(-1)
+    order = np.argsort(rows["id"], kind="stable")
+    return ModelArrays(images, rows["id"][order].astype(np.int64), rows["xyz"][order].astype(np.float64))
 
 
-def read_reconstruction(sfm: Path) -> pycolmap.Reconstruction:
+def read_reconstruction(sfm: Path) -> tuple[pycolmap.Reconstruction, ModelArrays | None]:
+    """The COLMAP model in ``sfm`` (binary or text) and, for a binary one, its :class:`ModelArrays`."""
     if not sfm.is_dir():
         raise LimlocError(f"{sfm}: COLMAP model directory not found")
     have = {p.name for p in sfm.iterdir()}
     if not ({"cameras.bin", "images.bin", "points3D.bin"} <= have or
             {"cameras.txt", "images.txt", "points3D.txt"} <= have):
         raise LimlocError(f"{sfm}: no COLMAP model (cameras, images, points3D .bin or .txt)")
+    arrays = None
     if {"cameras.bin", "images.bin", "points3D.bin"} <= have:
-        check_binary_model(sfm)
+        arrays = check_binary_model(sfm)
     rec = pycolmap.Reconstruction()
     try:
         rec.read(str(sfm))
     except Exception as e:  # pycolmap raises several types for truncated or invalid files
         raise LimlocError(f"{sfm}: unreadable COLMAP model ({e.__class__.__name__}: {e})") from e
-    return rec
+    return rec, arrays
 
 
 def check_map_version(map_dir: str | os.PathLike) -> None:
@@ -669,23 +705,26 @@ def load_map(map_dir: str | os.PathLike) -> ReferenceMap:
     if not root.is_dir():
         raise LimlocError(f"{root}: map directory not found")
     check_map_version(root)
-    rec = read_reconstruction(root / SFM_DIR)
+    rec, arrays = read_reconstruction(root / SFM_DIR)
     h5 = root / FEATURES_FILE
     image_of = {im.name: int(iid) for iid, im in rec.images.items()}
     names = sorted(image_of)
     kps = {n: f.keypoints for n, f in read_features_h5(h5, names, with_descriptors=False).items()}
-    invalid = pycolmap.INVALID_POINT3D_ID
     ids = {}
     for name in names:
-        pts2d = rec.image(image_of[name]).points2D
+        if arrays is not None:
+            _, xy, ids[name] = arrays.images[image_of[name]]
+        else:  # a text model: pycolmap's objects
+            pts2d = rec.image(image_of[name]).points2D
+            xy = np.array([p.xy for p in pts2d], dtype=np.float64).reshape(-1, 2)
+            pid = np.array([p.point3D_id for p in pts2d], dtype=np.uint64)
+            ids[name] = np.where(pid == _NO_POINT3D, -1, pid.astype(np.int64))
         kp = kps[name]
-        if len(pts2d) != len(kp):
+        if len(xy) != len(kp):
             raise LimlocError(
-                f"{root}: image {name!r} has {len(pts2d)} points2D in sfm/ but {len(kp)} keypoints in {FEATURES_FILE}"
+                f"{root}: image {name!r} has {len(xy)} points2D in sfm/ but {len(kp)} keypoints in {FEATURES_FILE}"
             )
-        xy = np.array([p.xy for p in pts2d], dtype=np.float64).reshape(-1, 2)
         if len(kp) and np.abs(xy - (kp.astype(np.float64) + COLMAP_PIXEL_OFFSET)).max() > XY_TOL:
             raise LimlocError(f"{root}: image {name!r}: points2D xy differ from {FEATURES_FILE} keypoints + 0.5")
-        pid = np.array([p.point3D_id for p in pts2d], dtype=np.uint64)
-        ids[name] = np.where(pid == invalid, -1, pid.astype(np.int64)).astype(np.int64)
-    return ReferenceMap(root, rec, names, LazyFeatures(h5, names), kps, ids, image_of)
+    points = None if arrays is None else (arrays.point_ids, arrays.point_xyz)
+    return ReferenceMap(root, rec, names, LazyFeatures(h5, names), kps, ids, image_of, points)

@@ -183,6 +183,29 @@ def test_load_map(tmp_path):
         m.points_xyz([10**6])
 
 
+@pytest.mark.parametrize("kind", ["binary", "text"])
+def test_a_maps_arrays_are_pycolmaps_objects(tmp_path, kind):
+    """load_map reads a binary model's points2D and points3D as arrays (a text model through
+    pycolmap's objects): the same ids, xy and xyz as pycolmap's objects give."""
+    views, feats, xyz, pok, colors = make_map_inputs(n_points=400, seed=2)
+    out = write_reference_map(tmp_path / "map", views, feats, xyz, pok, colors)
+    if kind == "text":
+        rec = pycolmap.Reconstruction(str(out / "sfm"))
+        for f in (out / "sfm").iterdir():
+            f.unlink()
+        rec.write_text(str(out / "sfm"))
+    m = load_map(out)
+    rec = m.reconstruction
+    for name in m.names:
+        im = rec.image(m._image_of[name])
+        want = np.array([p.point3D_id if p.has_point3D() else -1 for p in im.points2D], np.int64)
+        assert np.array_equal(m.point3d_ids(name), want) and m.point3d_ids(name).dtype == np.int64
+    ids = np.array(sorted(rec.points3D), np.int64)
+    assert len(ids) > 20
+    assert np.array_equal(m.points_xyz(ids), np.array([rec.points3D[int(i)].xyz for i in ids]))
+    assert np.array_equal(m.points_xyz(ids[::-1]), np.array([rec.points3D[int(i)].xyz for i in ids[::-1]]))
+
+
 def test_image_without_keypoints(tmp_path):
     views, feats, xyz, pok, _ = make_map_inputs()
     feats["c.jpg"] = Features(np.zeros((0, 2)), np.zeros((0, 16)), np.zeros(0), CAM_B.size)
