@@ -74,14 +74,16 @@ def medians(a: np.ndarray) -> np.ndarray:
 
 def unique_rows(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(uniq (U, C), inverse (N,) int64) = np.unique(a, axis=0, return_inverse=True) of an (N, C)
-    integer array, the same rows in the same order.
+    integer or finite float array: the same rows in the same order (of rows equal but for the sign
+    of a zero, either may stand for them, as in numpy's unstable sort).
 
     np.unique sorts the rows as one structured field each, several times slower than a lexsort of
-    the columns (600k rows of 4: 1.7 s against 0.5 s here).
+    the columns (600k rows of four integers: 1.7 s against 0.5 s here; of three floats 0.85 s
+    against 0.23 s).
     """
     a = np.asarray(a)
-    if a.ndim != 2 or not np.issubdtype(a.dtype, np.integer):
-        raise ValueError(f"unique_rows: needs an (N, C) integer array, got {a.dtype} {a.shape}")
+    if a.ndim != 2 or not (np.issubdtype(a.dtype, np.integer) or np.issubdtype(a.dtype, np.floating)):
+        raise ValueError(f"unique_rows: needs an (N, C) integer or float array, got {a.dtype} {a.shape}")
     order = np.lexsort(a.T[::-1])  # column 0 first, as numpy compares the rows
     s = a[order]
     first = np.empty(len(a), bool)

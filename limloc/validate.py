@@ -34,7 +34,7 @@ from .tiled import TiledCloud, read_by_tiles
 from .dataset import check_image_name, find_cloud, parse_camera, parse_pose, read_depth, read_json
 from .images import read_image
 from .errors import LimlocError
-from .rows import bounds
+from .rows import bounds, unique_rows
 
 # Messages listed per kind of check; the rest are counted.
 MAX_PER_CHECK = 20
@@ -252,7 +252,7 @@ def _duplicate_warning(c: _Collector, path: Path, n: int, distinct: int, stats: 
 
 
 def _check_cloud_shape(c: _Collector, path: Path, xyz: np.ndarray, stats: dict) -> bool:
-    uniq = np.unique(xyz, axis=0)
+    uniq = unique_rows(xyz)[0]
     _duplicate_warning(c, path, len(xyz), len(uniq), stats)
     rows = np.random.default_rng(0).choice(len(uniq), SAMPLE_POINTS, replace=False) if len(uniq) > SAMPLE_POINTS else slice(None)
     _shape_warnings(c, path, len(xyz), len(uniq), uniq[rows])
@@ -265,7 +265,7 @@ def _check_store_shape(c: _Collector, path: Path, cloud, stats: dict) -> bool:
     shape comes from a per-tile sample."""
     distinct = 0
     for ti in range(len(cloud.store.tiles)):
-        distinct += len(np.unique(cloud.tile_points(ti), axis=0))
+        distinct += len(unique_rows(cloud.tile_points(ti))[0])
     _duplicate_warning(c, path, len(cloud), distinct, stats)
     _shape_warnings(c, path, len(cloud), distinct, cloud.overview(SAMPLE_POINTS)[1])
     return True

@@ -57,3 +57,7 @@ def test_unique_rows_equals_numpys_unique_along_rows(n):
     assert got_uniq.shape == (len(uniq), 4) and got_inv.dtype == np.int64
     if n > 100:
         assert len(uniq) < n  # the repeats merged
+    f = a[:, 1:] * 0.25  # the same as finite floats (the columns numpy's structured compare reads)
+    uniq, inv = np.unique(f, axis=0, return_inverse=True)
+    got_uniq, got_inv = unique_rows(f)
+    assert np.array_equal(got_uniq, uniq) and np.array_equal(got_inv, inv.reshape(-1))
