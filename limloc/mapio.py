@@ -19,6 +19,7 @@ from __future__ import annotations
 import os
 import shutil
 import struct
+from array import array
 from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -284,7 +285,9 @@ def _fill_point_ids(path: Path, point_of_keypoint: Sequence[np.ndarray], used: n
     if n != len(point_of_keypoint):
         raise LimlocError(f"{path}: {n} images written, {len(point_of_keypoint)} expected")
     pos, out = 8, []
-    for idx in point_of_keypoint:
+    for image_id, idx in enumerate(point_of_keypoint, start=1):
+        if struct.unpack_from("<I", buf, pos)[0] != image_id:
+            raise LimlocError(f"{path}: image records not in id order (record {image_id})")
         pos = buf.index(b"\0", pos + 64) + 1  # id, pose, camera id, then the name
         m = struct.unpack_from("<Q", buf, pos)[0]
         pos += 8
@@ -642,7 +645,7 @@ def check_binary_model(sfm: Path) -> ModelArrays:
     count = r.take("<Q")[0]
     buf, pos, end = r.buf, r.pos, len(r.buf)
     length = struct.Struct("<Q").unpack_from
-    starts = []
+    starts = array("q")  # 8 bytes a record, not a Python int's 36
     for _ in range(count):
         if pos + 51 > end:
             r.pos = pos
@@ -655,7 +658,7 @@ def check_binary_model(sfm: Path) -> ModelArrays:
     head = np.dtype([("id", "<u8"), ("xyz", "<f8", 3)])
     raw = np.frombuffer(buf, np.uint8)
     window = np.lib.stride_tricks.as_strided(raw, (max(len(raw) - head.itemsize + 1, 0), head.itemsize), (1, 1))
-    rows = np.ascontiguousarray(window[np.asarray(starts, np.int64)]).view(head).reshape(-1)
+    rows = np.ascontiguousarray(window[np.frombuffer(starts, np.int64)]).view(head).reshape(-1)
     order = np.argsort(rows["id"], kind="stable")
     return ModelArrays(images, rows["id"][order].astype(np.int64), rows["xyz"][order].astype(np.float64))
 

@@ -510,7 +510,9 @@ def _near(points: np.ndarray, queries: np.ndarray, h: float) -> np.ndarray:
     if grid is not None:
         return _in_grid(points, grid, lo, h, dims)
     off = np.stack(np.meshgrid(*[np.arange(-1, 2)] * 3, indexing="ij"), axis=-1).reshape(-1, 3)
-    qcells = np.unique(np.ravel_multi_index((cq[:, None, :] + off[None]).reshape(-1, 3).T, dims))
+    around = (cq[:, None, :] + off[None]).reshape(-1, 3)
+    around = around[((around >= 0) & (around < dims)).all(axis=1)]  # (a cell of 0 when lo rounds far)
+    qcells = np.unique(np.ravel_multi_index(around.T, dims))
     # Axis by axis first: a point in a cell next to a query's is next to one on each axis, which
     # few of a tile's points are for a few sampled queries, so each axis reads fewer points.
     rows, cells = np.arange(len(points)), []
@@ -543,6 +545,9 @@ def _near_grid(cq: np.ndarray, dims: np.ndarray) -> np.ndarray | None:
         for dy in (0, 1, 2):
             for dz in (0, 1, 2):
                 grid[cq[:, 0] + dx, cq[:, 1] + dy, cq[:, 2] + dz] = True
+    # The padding stays unmarked (cells outside the grid, NaN), even for a query whose cell is 0
+    # (coordinates so large that lo = min - 2 h rounds by more than h).
+    grid[0], grid[-1], grid[:, 0], grid[:, -1], grid[:, :, 0], grid[:, :, -1] = (False,) * 6
     return grid.ravel()
 
 

@@ -112,6 +112,8 @@ class TileStore:
         copying its memory map, whose every page faults in on first touch)."""
         f = self.root / f"{tile.name}.xyz"
         p = np.empty((tile.count, 3), "<f8")
+        if not p.nbytes:
+            return p
         with open(f, "rb") as fh:
             got = fh.readinto(memoryview(p).cast("B"))
         if got != p.nbytes:

@@ -125,8 +125,12 @@ def _point_by_point(views, feats, xyz, pok, colors):
     return rec
 
 
-@pytest.mark.parametrize("with_colors", [True, False])
-def test_the_model_is_the_one_pycolmap_builds_point_by_point(tmp_path, with_colors):
+@pytest.mark.parametrize("with_colors, block", [(True, None), (False, None), (True, 7)])
+def test_the_model_is_the_one_pycolmap_builds_point_by_point(tmp_path, monkeypatch, with_colors, block):
+    from limloc import mapio
+
+    if block is not None:  # points3D assembled in many blocks
+        monkeypatch.setattr(mapio, "POINTS3D_BLOCK", block)
     views, feats, xyz, pok, colors = make_map_inputs(n_points=3000, seed=4)
     # Long tracks, points seen twice in one image, an image with no keypoints, one that hits none.
     rng = np.random.default_rng(5)

@@ -143,6 +143,10 @@ def test_near_keeps_the_points_in_cells_beside_a_querys(monkeypatch, grid_cells)
             inside = ((cp >= 0) & (cp <= dims - 1)).all(axis=1)
             beside = (np.abs(cp[:, None, :] - cq[None]) <= 1).all(axis=2).any(axis=1)
         np.testing.assert_array_equal(_near(pts, q, h), inside & beside, err_msg=f"trial {trial}")
+    # Far from the origin with a tiny h, a query's cell can round to 0: NaN and points below the
+    # grid are still never kept.
+    got = _near(np.array([[np.nan, 0.0, 0.0], [1e16 - 4, 0.0, 0.0], [1e16, 0.0, 0.0]]), np.array([[1e16, 0.0, 0.0]]), 0.5)
+    assert not got[0] and got[2]
 
 
 def test_a_sampled_block_is_the_whole_blocks_near_points(tmp_path):
