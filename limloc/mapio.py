@@ -276,6 +276,11 @@ _NO_POINT3D = np.iinfo(np.uint64).max  # COLMAP's invalid point3D_t
 POINTS3D_BLOCK = 1 << 16  # points3D records assembled at a time
 
 
+def _signed_ids(pid: np.ndarray) -> np.ndarray:
+    """(N,) int64 point3D ids of (N,) uint64 COLMAP ones, -1 for the invalid id."""
+    return np.where(pid == _NO_POINT3D, -1, pid.astype(np.int64))
+
+
 def _fill_point_ids(path: Path, point_of_keypoint: Sequence[np.ndarray], used: np.ndarray) -> list[np.ndarray]:
     """Set the point3D_id of every points2D record of the images.bin at ``path`` (written by
     pycolmap, images 1.. in order, no points yet): the id (1..) of its point in ``used`` (ascending
@@ -584,11 +589,11 @@ class ModelArrays:
     """A binary model's points2D and points3D as arrays, read by :func:`check_binary_model`'s
     walk (pycolmap hands them out one object at a time: 5 s for a 562k-point city map).
 
-    images: {image_id: (name, xy (N, 2) float64, point3D_id (N,) int64, -1 for none)};
+    images: {image_id: (xy (N, 2) float64, point3D_id (N,) int64, -1 for none)};
     point_ids: (P,) int64 ascending; point_xyz: (P, 3) float64 in that order.
     """
 
-    images: dict[int, tuple[str, np.ndarray, np.ndarray]]
+    images: dict[int, tuple[np.ndarray, np.ndarray]]
     point_ids: np.ndarray
     point_xyz: np.ndarray
 
@@ -628,16 +633,12 @@ def check_binary_model(sfm: Path) -> ModelArrays:
     for _ in range(r.take("<Q")[0]):
         image_id = r.take("<I")[0]
         r.skip(56 + 4)
-        start = r.pos
         r.name()
-        name = r.buf[start:r.pos - 1].decode("utf-8", "replace")
         m = r.take("<Q")[0]
         at = r.pos
         r.skip(_POINT2D.itemsize * m)
         rec = np.frombuffer(r.buf, _POINT2D, m, at)
-        pid = rec["point3D_id"]
-        images[image_id] = (name, rec["xy"].astype(np.float64),
-                            np.where(pid == _NO_POINT3D, -1, pid.astype(np.int64)))
+        images[image_id] = (rec["xy"].astype(np.float64), _signed_ids(rec["point3D_id"]))
     r.done()
     r = _Reader(files["points3D"])
     # One step per Point3D: the records have variable length (their tracks). A bare loop: a map
@@ -716,12 +717,11 @@ def load_map(map_dir: str | os.PathLike) -> ReferenceMap:
     ids = {}
     for name in names:
         if arrays is not None:
-            _, xy, ids[name] = arrays.images[image_of[name]]
+            xy, ids[name] = arrays.images[image_of[name]]
         else:  # a text model: pycolmap's objects
             pts2d = rec.image(image_of[name]).points2D
             xy = np.array([p.xy for p in pts2d], dtype=np.float64).reshape(-1, 2)
-            pid = np.array([p.point3D_id for p in pts2d], dtype=np.uint64)
-            ids[name] = np.where(pid == _NO_POINT3D, -1, pid.astype(np.int64))
+            ids[name] = _signed_ids(np.array([p.point3D_id for p in pts2d], dtype=np.uint64))
         kp = kps[name]
         if len(xy) != len(kp):
             raise LimlocError(
