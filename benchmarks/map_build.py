@@ -2,7 +2,7 @@
 
     python benchmarks/map_build.py --dataset out/cache/7scenes-redkitchen [--workers 1,2]
         [--features sift,aliked] [--max-keypoints 2048] [--every 1] [--executors local,dask]
-        [--far 60] [--spacing-mode cloud] [--json out/bench/map_build.json]
+        [--far 60] [--spacing-mode cloud] [--spacing-cache cold,warm] [--json out/bench/map_build.json]
 
 Builds the map of the dataset's reference images with the default BuildConfig, for each feature
 type of --features once per worker count (into a temporary directory next to the JSON file,
@@ -15,7 +15,9 @@ Stage medians come from each build's stats.json (per-image timings); with severa
 include the slow-down of sharing the cores. --executors dask runs each worker count > 1 also on a
 dask.distributed LocalCluster of that many single-threaded worker processes (a tile store goes to
 them as its path: each worker opens it). A tiled dataset's cloud is counted from its index, never
-read whole.
+read whole. --spacing-cache: cold builds start from an empty limloc.cache (the cloud's spacing
+computed), warm ones from a cache that holds the spacing (filled once, untimed, by a one-image build
+of the same configuration); every run records which it was.
 """
 
 from __future__ import annotations
@@ -37,6 +39,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from limloc.build import BuildConfig, build_map  # noqa: E402
+from limloc.cache import CACHE_ENV  # noqa: E402
 from limloc.features import FeatureConfig  # noqa: E402
 from limloc.dataset import load_dataset  # noqa: E402
 from limloc.mapio import load_map, read_features_h5  # noqa: E402
@@ -87,16 +90,19 @@ def map_signature(map_dir: Path) -> tuple:
 def markdown(report: dict) -> str:
     lines = ["# Map build", "", f"{report['images']} reference images, {report['cloud_points']:,} cloud points, "
              f"{report['cpus']} CPUs.", "",
-             "| features | keypoints | executor | workers | wall (s) | vs 1 worker | cloud preparation (s) | "
+             "| features | keypoints | executor | workers | spacing | wall (s) | vs 1 worker | cloud preparation (s) | "
              "per image (s) | features per image (s) | vs sift | same map | load |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
-    sift = {(r["executor"], r["workers"]): r["wall_s"] for r in report["runs"] if r["features"] == "sift"}
-    one = {r["features"]: r["wall_s"] for r in report["runs"] if r["workers"] == 1}
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    sift = {(r["executor"], r["workers"], r["spacing_cache"]): r["wall_s"] for r in report["runs"]
+            if r["features"] == "sift"}
+    one = {(r["features"], r["spacing_cache"]): r["wall_s"] for r in report["runs"] if r["workers"] == 1}
     for r in report["runs"]:
-        key = (r["executor"], r["workers"])
+        key = (r["executor"], r["workers"], r["spacing_cache"])
         ratio = f"{r['wall_s'] / sift[key]:.2f}x" if key in sift else "-"
-        vs1 = f"{r['wall_s'] / one[r['features']]:.2f}x" if r["features"] in one else "-"
-        lines.append(f"| {r['features']} | {r['max_keypoints']} | {r['executor']} | {r['workers']} | "
+        k1 = (r["features"], r["spacing_cache"])
+        vs1 = f"{r['wall_s'] / one[k1]:.2f}x" if k1 in one else "-"
+        spacing = "cached" if r["spacing_cached"] else "computed"
+        lines.append(f"| {r['features']} | {r['max_keypoints']} | {r['executor']} | {r['workers']} | {spacing} | "
                      f"{r['wall_s']:.1f} | {vs1} | {r['stage_sum_s'].get('cloud', 0.0):.1f} | {r['per_image_s']:.2f} | "
                      f"{r['stage_median_s']['features']:.3f} | {ratio} | {'yes' if r['same_map_as_first'] else 'NO'} | "
                      f"{r['loadavg_before']:.1f} |")
@@ -113,8 +119,15 @@ def main(argv=None) -> int:
     p.add_argument("--executors", default="local", help="comma-separated: local, dask (default local)")
     p.add_argument("--far", type=float, default=None, help="frustum depth in metres (default: unbounded)")
     p.add_argument("--spacing-mode", default=None, choices=("cloud", "local"), help="default: BuildConfig's")
+    p.add_argument("--spacing-cache", default="cold",
+                   help="comma-separated: cold (an empty limloc.cache per build), warm (one holding the "
+                        "cloud's spacing); default cold")
     p.add_argument("--json", default="out/bench/map_build.json", help="output JSON")
     args = p.parse_args(argv)
+    modes = [m.strip() for m in args.spacing_cache.split(",") if m.strip()]
+    if not modes or set(modes) - {"cold", "warm"}:
+        print(f"error: --spacing-cache takes cold and/or warm, got {args.spacing_cache!r}", file=sys.stderr)
+        return 2
     executors = [e.strip() for e in args.executors.split(",") if e.strip()]
     if not executors or set(executors) - {"local", "dask"}:
         print(f"error: --executors takes local and/or dask, got {args.executors!r}", file=sys.stderr)
@@ -149,9 +162,10 @@ def main(argv=None) -> int:
     }
     scratch = Path(tempfile.mkdtemp(prefix=".map_build.", dir=out_json.parent))
     try:
-        runs = [(f.strip(), w, e) for f in args.features.split(",") if f.strip() for w in counts for e in executors
-                if e == "local" or w > 1]
-        for feats, w, executor in runs:
+        runs = [(f.strip(), w, e, m) for f in args.features.split(",") if f.strip() for w in counts
+                for e in executors for m in modes if e == "local" or w > 1]
+        warm = scratch / "warm-cache"
+        for n_run, (feats, w, executor, mode) in enumerate(runs):
             fcfg = FeatureConfig(name=feats)
             if args.max_keypoints is not None:
                 fcfg = replace(fcfg, max_keypoints=args.max_keypoints)
@@ -160,7 +174,13 @@ def main(argv=None) -> int:
                 config = replace(config, visibility=replace(config.visibility, far=args.far))
             if args.spacing_mode is not None:
                 config = replace(config, virtual_image=replace(config.virtual_image, spacing_mode=args.spacing_mode))
-            out = scratch / f"map-{feats}-{executor}-w{w}"
+            out = scratch / f"map-{feats}-{executor}-w{w}-{mode}"
+            if mode == "cold":
+                os.environ[CACHE_ENV] = str(scratch / f"cold-cache-{n_run}")
+            else:
+                os.environ[CACHE_ENV] = str(warm)
+                build_map(load_dataset(args.dataset), out, config, progress=False, names=names[:1])
+                shutil.rmtree(out)
             load_before = os.getloadavg()[0]
             t, c = time.perf_counter(), cpu_seconds()
             # A fresh read per build: the cloud's spacing and index are kept per cloud array, and
@@ -174,6 +194,8 @@ def main(argv=None) -> int:
                 "max_keypoints": fcfg.max_keypoints,
                 "executor": executor,
                 "workers": w,
+                "spacing_cache": mode,
+                "spacing_cached": stats["run"]["spacing_cached"],
                 "wall_s": wall,
                 "cpu_s": cpu,
                 "per_image_s": wall / len(names),
@@ -187,19 +209,19 @@ def main(argv=None) -> int:
             }
             report["runs"].append(run)
             shutil.rmtree(out)
-            print(f"{feats} {executor} workers={w}: {wall:.1f} s wall, {cpu:.1f} s CPU", file=sys.stderr)
+            print(f"{feats} {executor} workers={w} {mode}: {wall:.1f} s wall, {cpu:.1f} s CPU", file=sys.stderr)
     finally:
         shutil.rmtree(scratch, ignore_errors=True)
     out_json.write_text(json.dumps(report, indent=1))
     Path(out_json.with_suffix(".md")).write_text(markdown(report))
 
     print(f"{report['images']} images, {n_points:,} cloud points, {os.cpu_count()} CPUs")
-    head = (f"{'features':>8} {'executor':>8} {'workers':>7} {'wall s':>8} {'CPU s':>7} {'load':>5} {'s/img':>6} "
+    head = (f"{'features':>8} {'executor':>8} {'workers':>7} {'spacing':>8} {'wall s':>8} {'CPU s':>7} {'load':>5} {'s/img':>6} "
             + " ".join(f"{s[:10]:>10}" for s in (*STAGES, "image")))
     print(head + "   same map")
     for r in report["runs"]:
         med = r["stage_median_s"]
-        print(f"{r['features']:>8} {r['executor']:>8} {r['workers']:>7} {r['wall_s']:>8.1f} {r['cpu_s']:>7.1f} {r['loadavg_before']:>5.1f} "
+        print(f"{r['features']:>8} {r['executor']:>8} {r['workers']:>7} {r['spacing_cache']:>8} {r['wall_s']:>8.1f} {r['cpu_s']:>7.1f} {r['loadavg_before']:>5.1f} "
               f"{r['per_image_s']:>6.2f} "
               + " ".join(f"{med[s]:>10.3f}" for s in (*STAGES, "image"))
               + f"   {'yes' if r['same_map_as_first'] else 'NO'}")

@@ -14,7 +14,8 @@ from the store read whole, on the same references: per-image median seconds with
 excluded (reported apart), the cloud's preparation before the first image, peak RSS of the
 process (its own high-water mark, VmHWM, and the peaks of its anonymous and file-backed parts: mapped
 files count in RSS), frustum
-points, and whether the two maps agree. --city reuses generated datasets (limloc.synthetic_city)
+points, and whether the two maps agree; whether the cloud's spacing came from limloc.cache
+(``$LIMLOC_CACHE_DIR``, inherited: run twice with one cache for a cold and a warm build). --city reuses generated datasets (limloc.synthetic_city)
 instead of generating; --trees builds with other checkouts of limloc too (before/after a change).
 """
 
@@ -100,6 +101,7 @@ def summary(stats: dict) -> dict:
         "features_s": float(np.median([im["timings"].get("features", 0.0) for im in ims])),
         "frustum_points": int(np.median([im["frustum_points"] for im in ims])),
         "cloud_s": stats["timings"].get("cloud"),
+        "spacing_cached": stats["run"].get("spacing_cached"),
         "wall_s": stats["wall_s"],
         "peak_rss_gb": stats["peak_rss_gb"],
         "peak_anon_gb": stats["peak_anon_gb"],
@@ -111,9 +113,9 @@ def summary(stats: dict) -> dict:
 
 
 def markdown(rows) -> str:
-    lines = ["| points | tiles | tree | access | per image (no features) | features | cloud preparation | "
+    lines = ["| points | tiles | tree | access | per image (no features) | features | cloud preparation | spacing | "
              "build wall | peak RSS | peak anon / file | frustum points (median) | points3D |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         for key in ("tiles", "memory"):
             if key not in r:
@@ -122,9 +124,15 @@ def markdown(rows) -> str:
             parts = (f"{s['peak_anon_gb']:.2f} / {s['peak_file_gb']:.2f} GB" if "peak_anon_gb" in s else "")
             lines.append(f"| {r['points']:,} | {r.get('tile_count', '')} | {r.get('tree', '')} | {key} | "
                          f"{s['per_image_s']:.3f} s | {s['features_s']:.3f} s | {s['cloud_s']:.1f} s | "
+                         f"{cached_word(s.get('spacing_cached'))} | "
                          f"{s['wall_s']:.1f} s | {s['peak_rss_gb']:.2f} GB | {parts} | {s['frustum_points']:,} | "
                          f"{s['points3D']:,} |")
     return "\n".join(lines) + "\n"
+
+
+def cached_word(cached) -> str:
+    """How a run got the cloud's spacing (limloc.cache); rows measured before the cache: blank."""
+    return "" if cached is None else "cached" if cached else "computed"
 
 
 def cpu_model() -> str:

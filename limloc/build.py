@@ -262,11 +262,12 @@ def _build(dataset, views, out, config, progress, overwrite, workers, executor, 
     results: list[ImageResult] = []
     with MapWriter(out, overwrite) as writer:
         t_cloud = time.perf_counter()
+        resolved: dict = {}  # whether the spacing came from limloc.cache
         if tiled:
             # Read by frustum: only the tiles a reference camera sees are in memory at a time.
             cloud = TiledCloud(dataset.cloud_path)
             origin = cloud.local_origin()
-            config, spacing, estimated = resolve_tiled(cloud, config, writer.tmp)
+            config, spacing, estimated = resolve_tiled(cloud, config, writer.tmp, resolved)
             xyz = cloud
             xyz_run = cloud.with_run_frame(origin, spacing)
             stage_spacing = None  # the tiled cloud carries it
@@ -278,7 +279,7 @@ def _build(dataset, views, out, config, progress, overwrite, workers, executor, 
             origin = local_origin(xyz)
             xyz_run = xyz - origin if origin.any() else xyz
             # Once per cloud; the stats record the spacing used.
-            config, spacing, estimated = resolve_config(config, xyz)
+            config, spacing, estimated = resolve_config(config, xyz, resolved)
             stage_spacing = spacing
         t_cloud = time.perf_counter() - t_cloud
         far = bool(origin.any())
@@ -346,7 +347,7 @@ def _build(dataset, views, out, config, progress, overwrite, workers, executor, 
         stats["local_origin"] = origin.tolist()
         stats["run"] = {"executor": executor, "workers": runner.workers if runner is not None else 0,
                         "reused": reused, "computed": len(views) - reused - sum(given),
-                        "lifted_before": sum(given)}
+                        "lifted_before": sum(given), "spacing_cached": resolved["spacing_cached"]}
         if getattr(runner, "placed", None):  # dask, or local workers on a tile store: which ran which image
             by_worker: dict[str, list[str]] = {}
             for j, address in sorted(runner.placed.items()):

@@ -39,6 +39,7 @@ from pathlib import Path
 import numpy as np
 
 from .atomic import write_npz_atomic
+from .cache import hash_array
 from .errors import LimlocError
 from .features import FeatureConfig, Features
 from .heap import keep_heap
@@ -83,12 +84,6 @@ def remove_empty_checkpoint(out_dir: str | os.PathLike) -> int:
     return kept
 
 
-def _hash_array(h, a: np.ndarray) -> None:
-    a = np.ascontiguousarray(a)
-    h.update(f"{a.dtype.str}{a.shape}".encode())
-    h.update(memoryview(a).cast("B"))
-
-
 def _hash_file(h, path: Path | None) -> None:
     if path is None:
         h.update(b"-")
@@ -110,7 +105,7 @@ def build_key(config: BuildConfig, xyz, with_ground_truth: bool) -> str:
     if isinstance(xyz, TiledCloud):
         h.update(f"tiles:{xyz.fingerprint()}".encode())
     else:
-        _hash_array(h, np.asarray(xyz, np.float64))
+        hash_array(h, np.asarray(xyz, np.float64))
     return h.hexdigest()
 
 
@@ -121,8 +116,8 @@ def image_key(key: str, view, with_ground_truth: bool) -> str:
     h = hashlib.sha256()
     h.update(json.dumps([key, view.name, cam.model, cam.width, cam.height,
                          [float(p) for p in cam.params]]).encode())
-    _hash_array(h, np.asarray(view.pose.R, np.float64))
-    _hash_array(h, np.asarray(view.pose.t, np.float64))
+    hash_array(h, np.asarray(view.pose.R, np.float64))
+    hash_array(h, np.asarray(view.pose.t, np.float64))
     _hash_file(h, Path(view.image_path))
     _hash_file(h, Path(view.depth_path) if with_ground_truth and view.depth_path is not None else None)
     return h.hexdigest()

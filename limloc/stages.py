@@ -104,24 +104,50 @@ def resolve_spacing(xyz: np.ndarray, config: VirtualImageConfig):
     return _spacings(xyz, config)[1]
 
 
-def _spacings(xyz: np.ndarray, config: VirtualImageConfig):
-    """(the cloud's spacing: the config's or estimated, the stages' spacing: that one or per point)."""
-    if config.spacing is None and config.spacing_mode == "local":
-        return estimate_local_spacing(xyz)  # the two searches side by side, the same values
-    value = config.spacing if config.spacing is not None else estimate_spacing(xyz)
-    return value, (local_spacing(xyz, value) if config.spacing_mode == "local" else value)
+def _spacings(xyz: np.ndarray, config: VirtualImageConfig, record: dict | None = None):
+    """(the cloud's spacing: the config's or estimated, the stages' spacing: that one or per point),
+    read from this machine's cache (:mod:`limloc.cache`) when computed before for the same points;
+    ``record["spacing_cached"]`` says which."""
+    from .cache import SPACING, SPACING_FILE, array_identity, cached_spacing, spacing_key, store
+
+    local = config.spacing_mode == "local"
+    hit = None
+    if config.spacing is not None and not local:
+        value = spacing = config.spacing
+    else:
+        key = spacing_key(array_identity(xyz), config.spacing, config.spacing_mode)
+        hit = cached_spacing(key, len(xyz), local)
+        if hit is not None:
+            value, path = hit
+            try:
+                spacing = np.load(path) if local else value
+            except (OSError, ValueError):  # removed (or replaced) by another process since: compute it
+                hit = None
+        if hit is None:
+            if config.spacing is None and local:
+                value, spacing = estimate_local_spacing(xyz)  # the two searches side by side, the same values
+            else:
+                value = config.spacing if config.spacing is not None else estimate_spacing(xyz)
+                spacing = local_spacing(xyz, value) if local else value
+            store(SPACING, key, {"spacing": float(value), "points": len(xyz), "mode": config.spacing_mode},
+                  (lambda entry: np.save(entry / SPACING_FILE, np.asarray(spacing, np.float64))) if local else None)
+    if record is not None:
+        record["spacing_cached"] = hit is not None
+    return value, spacing
 
 
 # The last cloud's resolved spacing: (weakref to the array, its coordinate sum, virtual-image
-# config, the estimate, the stages' spacing). A build after a refinement of the same cloud asks again.
+# config, the estimate, the stages' spacing, whether limloc.cache had it). A build after a
+# refinement of the same cloud asks again.
 _RESOLVED: list = []
 
 
-def resolve_config(config: BuildConfig, xyz: np.ndarray):
+def resolve_config(config: BuildConfig, xyz: np.ndarray, record: dict | None = None):
     """The config a build of this (P, 3) cloud runs with: the spacing estimated once and recorded.
 
     The result for the last cloud array is kept while that array object lives with the same
-    coordinate sum (a refinement and the build after it resolve it once).
+    coordinate sum (a refinement and the build after it resolve it once); across processes,
+    :mod:`limloc.cache` keeps it (``record["spacing_cached"]``: whether it came from there).
 
     Returns:
         (config with virtual_image.spacing set, the spacing the stages use
@@ -135,10 +161,13 @@ def resolve_config(config: BuildConfig, xyz: np.ndarray):
     vi = config.virtual_image
     sums = cloud_checksum(xyz) if isinstance(xyz, np.ndarray) else None
     if sums is not None and _RESOLVED:
-        ref, had, for_vi, value, spacing = _RESOLVED[0]
+        ref, had, for_vi, value, spacing, cached = _RESOLVED[0]
         if ref() is xyz and for_vi == vi and np.array_equal(had, sums):
+            if record is not None:
+                record["spacing_cached"] = cached
             return replace(config, virtual_image=replace(vi, spacing=value)), spacing, estimated
-    value, spacing = _spacings(xyz, vi)
+    record = {} if record is None else record
+    value, spacing = _spacings(xyz, vi, record)
     config = replace(config, virtual_image=replace(vi, spacing=value))
     if np.ndim(spacing):
         spacing.flags.writeable = False  # shared by every build of this cloud
@@ -146,7 +175,7 @@ def resolve_config(config: BuildConfig, xyz: np.ndarray):
     if sums is not None:
         # Forgotten with the array (the per-point spacing is as long as the cloud).
         ref = weakref.ref(xyz, lambda r: _RESOLVED.clear() if _RESOLVED and _RESOLVED[0][0] is r else None)
-        _RESOLVED.append((ref, sums, vi, value, spacing))
+        _RESOLVED.append((ref, sums, vi, value, spacing, record["spacing_cached"]))
     return config, spacing, estimated
 
 

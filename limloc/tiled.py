@@ -571,18 +571,48 @@ def _in_grid(points: np.ndarray, grid: np.ndarray, lo: np.ndarray, h: float, dim
     return out
 
 
-def resolve_tiled(cloud: TiledCloud, config, scratch: str | os.PathLike):
+def resolve_tiled(cloud: TiledCloud, config, scratch: str | os.PathLike, record: dict | None = None):
     """:func:`limloc.stages.resolve_config` for a tile store: (config with the spacing set, the
-    spacing the stages use (one float, or the path of the per-point spacing file written into
-    ``scratch``), whether it was estimated)."""
+    spacing the stages use (one float, or the path of the per-point spacing file placed in
+    ``scratch``), whether it was estimated). Both come from this machine's cache
+    (:mod:`limloc.cache`, keyed by the store's :meth:`TiledCloud.fingerprint`) when a run on the
+    same store computed them; ``record["spacing_cached"]`` says whether they did."""
     from dataclasses import replace
+
+    from .cache import SPACING, SPACING_FILE, cached_spacing, place_file, spacing_key, store
 
     vi = config.virtual_image
     estimated = vi.spacing is None
-    if estimated:
-        vi = replace(vi, spacing=cloud.estimate_spacing())
+    local = vi.spacing_mode == "local"
+    path = Path(scratch) / "tiled-spacing.npy"
+    hit = None
+    if estimated or local:
+        key = spacing_key(f"tiles {cloud.fingerprint()}", vi.spacing, vi.spacing_mode)
+        hit = cached_spacing(key, len(cloud), local)
+        if hit is not None:
+            value, cached = hit
+            try:
+                if local:
+                    place_file(cached, path)
+            except OSError:  # removed by another process since: compute it
+                hit = None
+        if hit is None:
+            value = cloud.estimate_spacing() if estimated else float(vi.spacing)
+            meta = {"spacing": float(value), "points": len(cloud), "mode": vi.spacing_mode}
+            # Into the entry, and the build's copy beside it: a link, no second pass.
+            entry = store(SPACING, key, meta, (lambda e: cloud.write_local_spacing(value, e / SPACING_FILE))
+                          if local else None)
+            if local:
+                try:
+                    if entry is None:
+                        raise FileNotFoundError
+                    place_file(entry / SPACING_FILE, path)
+                except OSError:  # not cached (off, not writable, or gone at once): computed in place
+                    cloud.write_local_spacing(value, path)
+        vi = replace(vi, spacing=value)
         config = replace(config, virtual_image=vi)
-    if vi.spacing_mode != "local":
+    if record is not None:
+        record["spacing_cached"] = hit is not None
+    if not local:
         return config, float(vi.spacing), estimated
-    path = cloud.write_local_spacing(vi.spacing, Path(scratch) / "tiled-spacing.npy")
-    return config, path, estimated
+    return config, os.fspath(path), estimated

@@ -28,6 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from limloc.build import read_map_stats
+from limloc.cache import cache_root
 from limloc.camera import Camera, Pose, pose_error
 from limloc.dataset import Dataset, View, file_stamp, load_dataset
 from limloc.errors import LimlocError
@@ -275,8 +276,8 @@ def reference_table_md(images: dict, order: list[str], rows: int = 12) -> str:
 
 
 def default_cache_dir() -> Path:
-    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
-    return Path(base) / "limloc" / "viewer"
+    """The viewer's maps: ``viewer/`` under limloc's cache root (:func:`limloc.cache.cache_root`)."""
+    return cache_root() / "viewer"
 
 
 def map_cache_key(ds: Dataset, config) -> str:

@@ -3,12 +3,29 @@ the bad-input tests with its map."""
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
 DEMO_SCENE = REPO / "assets" / "demo_scene"
+
+
+@pytest.fixture(scope="session", autouse=True)
+def limloc_cache(tmp_path_factory):
+    """The suite's limloc.cache: a fresh directory of this session's, never the user's own."""
+    from limloc.cache import CACHE_ENV, CACHE_MAX_ENV
+
+    saved = {k: os.environ.get(k) for k in (CACHE_ENV, CACHE_MAX_ENV)}
+    os.environ[CACHE_ENV] = str(tmp_path_factory.mktemp("limloc-cache"))
+    os.environ.pop(CACHE_MAX_ENV, None)
+    yield Path(os.environ[CACHE_ENV])
+    for k, v in saved.items():
+        if v is None:
+            os.environ.pop(k, None)
+        else:
+            os.environ[k] = v
 
 
 @pytest.fixture(scope="session")

@@ -38,6 +38,14 @@ def built(demo, tmp_path_factory):
     return out, stats
 
 
+def run_of(stats: dict) -> dict:
+    """A build's stats["run"] without whether its spacing came from limloc.cache (that depends on
+    which build of the session's cache measured the cloud first; tests/test_cache.py pins it)."""
+    run = dict(stats["run"])
+    assert isinstance(run.pop("spacing_cached"), bool)
+    return run
+
+
 def small_dataset(src: Path, dst: Path, names, with_depth: bool) -> Path:
     """A dataset of a few demo references (files linked, JSON filtered)."""
     ref = dst / "reference"
@@ -91,7 +99,7 @@ def test_stats_schema(built):
     assert e["median"] < 0.02 and e["frac_below_0.10"] > 0.95
     assert e["frac_below_0.01"] <= e["frac_below_0.03"] <= e["frac_below_0.10"]
     assert sum(stats["lift_reasons"].values()) == t["keypoints"]
-    assert stats["run"] == {"executor": "local", "workers": 1, "reused": 0, "computed": 3, "lifted_before": 0}
+    assert run_of(stats) == {"executor": "local", "workers": 1, "reused": 0, "computed": 3, "lifted_before": 0}
 
 
 @pytest.fixture(scope="module")

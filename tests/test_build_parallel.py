@@ -24,7 +24,7 @@ from limloc.errors import LimlocError
 from limloc.features import FeatureConfig
 from limloc.lift import LiftConfig
 
-from test_build import small_dataset
+from test_build import run_of, small_dataset
 from test_rerun_log import n_instances, read_rrd
 
 NAMES = ["ref_000.jpg", "ref_001.jpg", "ref_002.jpg"]
@@ -96,7 +96,7 @@ def test_local_workers_give_the_sequential_map(demo, sequential, tmp_path):
     stats = build_map(demo, out, CONFIG, progress=False, names=NAMES, workers=2,
                       on_result=lambda *a: calls.append(a))
     assert {k: os.environ.get(k) for k in executors.SINGLE_THREAD_ENV} == env  # the workers' settings only
-    assert stats["run"] == {"executor": "local", "workers": 2, "reused": 0, "computed": 3, "lifted_before": 0}
+    assert run_of(stats) == {"executor": "local", "workers": 2, "reused": 0, "computed": 3, "lifted_before": 0}
     assert_same_map(ref, out)
     # The scratch cloud file of the workers is not part of the map.
     assert sorted(p.name for p in out.iterdir()) == ["features.h5", "sfm", "stats.json"]

@@ -23,7 +23,7 @@ from limloc.features import FeatureConfig
 from limloc.lift import LiftConfig
 from limloc.mapio import load_map
 
-from test_build import small_dataset
+from test_build import run_of, small_dataset
 from test_build_parallel import assert_same_map
 
 NAMES = [f"ref_{i:03d}.jpg" for i in range(5)]
@@ -151,6 +151,6 @@ def test_resume_with_workers(small, uninterrupted, tmp_path):
     out = tmp_path / "map"
     interrupted_build(ds, out)
     stats = build_map(ds, out, CONFIG, progress=False, resume=True, workers=2)
-    assert stats["run"] == {"executor": "local", "workers": 2, "reused": 2, "computed": len(NAMES) - 2,
+    assert run_of(stats) == {"executor": "local", "workers": 2, "reused": 2, "computed": len(NAMES) - 2,
                             "lifted_before": 0}
     assert_same_map(uninterrupted, out)

@@ -1,0 +1,217 @@
+"""This machine's cache of a cloud's spacing (limloc.cache): computed once per cloud, read back by
+the next build the same to the bit, checked when read, bounded in size, and never a reason for a
+build to fail or to differ."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import types
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from limloc import cache
+from limloc.build import build_map
+from limloc.dataset import load_dataset
+from limloc.errors import LimlocError
+from limloc.stages import _spacings
+from limloc.tiled import TiledCloud, resolve_tiled
+from limloc.virtual_image import VirtualImageConfig, estimate_local_spacing, estimate_spacing, local_spacing
+
+from test_build_parallel import CONFIG, NAMES, assert_same_map
+from test_tiled_build import _tiled_copy
+
+LOCAL = VirtualImageConfig()
+ONE = VirtualImageConfig(spacing_mode="cloud")
+
+
+@pytest.fixture
+def own_cache(tmp_path, monkeypatch):
+    root = tmp_path / "cache"
+    monkeypatch.setenv(cache.CACHE_ENV, str(root))
+    monkeypatch.delenv(cache.CACHE_MAX_ENV, raising=False)
+    return root
+
+
+def cloud(n=4000, seed=0) -> np.ndarray:
+    """A dense plane beside a sparse one: per-point spacings that differ."""
+    rng = np.random.default_rng(seed)
+    dense = np.c_[rng.uniform(0, 1, (n, 2)), rng.normal(0, 1e-3, n)]
+    sparse = np.c_[rng.uniform(0, 4, (n // 8, 2)), 2 + rng.normal(0, 1e-3, n // 8)]
+    return np.concatenate([dense, sparse])
+
+
+def entries(root):
+    d = root / cache.SPACING
+    return sorted(p.name for p in d.iterdir() if not p.name.startswith(".")) if d.is_dir() else []
+
+
+def spacings(xyz, vi=LOCAL):
+    record = {}
+    value, spacing = _spacings(xyz, vi, record)
+    return value, spacing, record["spacing_cached"]
+
+
+def test_a_clouds_spacing_is_computed_once_and_read_back_to_the_bit(own_cache):
+    xyz = cloud()
+    value, spacing, cached = spacings(xyz)
+    assert not cached and len(entries(own_cache)) == 1
+    want_value, want = estimate_local_spacing(xyz)
+    assert value == want_value
+    np.testing.assert_array_equal(spacing, want)
+    assert np.ptp(want) > 0  # the planes' spacings differ: the test compares something
+    again_value, again, cached = spacings(xyz.copy())
+    assert cached and again_value == value and again.dtype == np.float64
+    np.testing.assert_array_equal(again, spacing)
+    # One spacing for the cloud, and a given spacing per point: entries of their own.
+    one, one_again, cached = spacings(xyz, ONE)
+    assert not cached and one == one_again == estimate_spacing(xyz)
+    assert spacings(xyz, ONE)[2]
+    given = VirtualImageConfig(spacing=0.05)
+    _, per_point, cached = spacings(xyz, given)
+    assert not cached
+    np.testing.assert_array_equal(per_point, local_spacing(xyz, 0.05))
+    assert spacings(xyz, given)[2] and len(entries(own_cache)) == 3
+    # A configured spacing used as it is has nothing to compute: no entry.
+    assert spacings(xyz, VirtualImageConfig(spacing=0.05, spacing_mode="cloud")) == (0.05, 0.05, False)
+    assert len(entries(own_cache)) == 3
+
+
+def test_other_points_are_another_entry(own_cache):
+    xyz = cloud()
+    spacings(xyz)
+    moved = xyz.copy()
+    moved[7, 0] = np.nextafter(moved[7, 0], 1.0)
+    assert not spacings(moved)[2]
+    shuffled = xyz[::-1].copy()  # the same points in another order: other per-point rows
+    _, spacing, cached = spacings(shuffled)
+    assert not cached
+    np.testing.assert_array_equal(spacing, estimate_local_spacing(shuffled)[1])
+    assert len(entries(own_cache)) == 3
+
+
+def test_a_change_of_the_code_is_another_key(tmp_path):
+    src = tmp_path / "module.py"
+    src.write_text("K = 8\n")
+    module = types.SimpleNamespace(__file__=str(src))
+    before = cache.code_stamp(module)
+    src.write_text("K = 9\n")
+    assert cache.code_stamp(module) != before
+
+
+@pytest.mark.parametrize("damage", ["flipped byte", "truncated", "file gone", "meta gone", "meta garbage", "shape"])
+def test_a_damaged_entry_is_computed_again(own_cache, damage):
+    xyz = cloud()
+    _, want, _ = spacings(xyz)
+    (key,) = entries(own_cache)
+    entry = own_cache / cache.SPACING / key
+    f = entry / cache.SPACING_FILE
+    if damage == "flipped byte":
+        b = bytearray(f.read_bytes())
+        b[-3] ^= 0x10
+        f.write_bytes(bytes(b))
+    elif damage == "truncated":
+        f.write_bytes(f.read_bytes()[:-8])
+    elif damage == "file gone":
+        f.unlink()
+    elif damage == "meta gone":
+        (entry / cache.META).unlink()
+    elif damage == "meta garbage":
+        (entry / cache.META).write_text("{not json")
+    else:  # a file of another length, with a digest that fits it
+        np.save(f, want[:-1])
+        meta = json.loads((entry / cache.META).read_text())
+        meta["files"][cache.SPACING_FILE] = cache.file_sha256(f)
+        (entry / cache.META).write_text(json.dumps(meta))
+    _, spacing, cached = spacings(xyz.copy())
+    assert not cached
+    np.testing.assert_array_equal(spacing, want)
+    assert spacings(xyz.copy())[2]  # stored again
+
+
+def test_the_cache_keeps_within_its_limit(own_cache, monkeypatch):
+    a, b = cloud(seed=1), cloud(seed=2)
+    spacings(a)
+    size = sum(p.stat().st_size for p in (own_cache / cache.SPACING).rglob("*") if p.is_file())
+    monkeypatch.setenv(cache.CACHE_MAX_ENV, str(1.5 * size / 1e9))
+    spacings(b)  # a is the least recently used: it goes
+    assert len(entries(own_cache)) == 1
+    assert spacings(b.copy())[2] and not spacings(a.copy())[2]
+    monkeypatch.setenv(cache.CACHE_MAX_ENV, "0")  # off: nothing read, nothing written
+    assert not spacings(a.copy())[2]
+    c = cloud(seed=3)
+    assert not spacings(c)[2] and not spacings(c)[2]
+
+
+def test_an_unwritable_cache_leaves_the_result_and_says_so(tmp_path, monkeypatch, capsys):
+    blocked = tmp_path / "a-file"
+    blocked.write_text("")
+    monkeypatch.setenv(cache.CACHE_ENV, str(blocked))
+    monkeypatch.setattr(cache, "_WARNED", [])
+    xyz = cloud()
+    value, spacing, cached = spacings(xyz)
+    assert not cached and value == estimate_local_spacing(xyz)[0]
+    err = capsys.readouterr().err
+    assert str(blocked) in err and "not used" in err and err.count("\n") == 1
+    spacings(xyz)
+    assert capsys.readouterr().err == ""  # said once
+
+
+def test_a_bad_cache_limit_is_a_one_line_error(demo_dataset, tmp_path, monkeypatch):
+    monkeypatch.setenv(cache.CACHE_MAX_ENV, "lots")
+    with pytest.raises(LimlocError, match="LIMLOC_CACHE_MAX_GB"):
+        cache.cache_limit()
+    out = tmp_path / "map"
+    run = subprocess.run([sys.executable, "-m", "limloc.cli", "build-map", str(demo_dataset), str(out), "--quiet"],
+                         capture_output=True, text=True)
+    assert run.returncode == 2
+    assert run.stderr.strip().splitlines() == ["error: LIMLOC_CACHE_MAX_GB must be a number of gigabytes >= 0, "
+                                               "got 'lots'"]
+    assert not out.exists()
+
+
+def test_a_build_from_the_cache_is_the_same_map(demo_dataset, own_cache, tmp_path):
+    ds = load_dataset(demo_dataset)
+    stats = [build_map(ds if i == 0 else load_dataset(demo_dataset), tmp_path / f"map{i}", CONFIG,
+                       progress=False, names=NAMES) for i in range(2)]
+    assert [s["run"]["spacing_cached"] for s in stats] == [False, True]
+    assert stats[0]["virtual_image"] == stats[1]["virtual_image"]
+    assert stats[0]["config"] == stats[1]["config"]
+    assert_same_map(tmp_path / "map0", tmp_path / "map1")
+
+
+def test_a_tiled_build_from_the_cache_is_the_same_map(demo_dataset, own_cache, tmp_path):
+    ds_dir = _tiled_copy(demo_dataset, tmp_path / "ds", tile_size=1.0)
+    stats = [build_map(load_dataset(ds_dir), tmp_path / f"map{i}", CONFIG, progress=False, names=NAMES,
+                       workers=1 + i, tiled=True) for i in range(2)]
+    assert [s["run"]["spacing_cached"] for s in stats] == [False, True]
+    assert stats[0]["virtual_image"] == stats[1]["virtual_image"]
+    assert_same_map(tmp_path / "map0", tmp_path / "map1")
+    # The build's copy of the per-point file goes with its scratch; the entry stays.
+    (key,) = entries(own_cache)
+    entry = own_cache / cache.SPACING / key / cache.SPACING_FILE
+    store = TiledCloud(ds_dir / "pointcloud.tiles")
+    scratch = tmp_path / "scratch"
+    scratch.mkdir()
+    record = {}
+    _, path, _ = resolve_tiled(store, CONFIG, scratch, record)
+    assert record["spacing_cached"]
+    np.testing.assert_array_equal(np.load(path), np.load(entry))
+    # Caching off: the same file, computed in the scratch, and no entry.
+    off = tmp_path / "off"
+    off.mkdir()
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv(cache.CACHE_MAX_ENV, "0")
+        record = {}
+        _, off_path, _ = resolve_tiled(store, CONFIG, off, record)
+    assert not record["spacing_cached"] and not Path(off_path).samefile(entry)
+    np.testing.assert_array_equal(np.load(off_path), np.load(entry))
+    # A tile file rewritten (even with the same points) is another store to the cache.
+    tile = next((ds_dir / "pointcloud.tiles").glob("*.xyz"))
+    tile.write_bytes(tile.read_bytes())
+    record = {}
+    resolve_tiled(TiledCloud(ds_dir / "pointcloud.tiles"), CONFIG, scratch, record)
+    assert not record["spacing_cached"]
