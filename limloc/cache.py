@@ -154,6 +154,43 @@ def _size(entry: Path) -> int:
     return sum(p.stat().st_size for p in entry.iterdir())
 
 
+def entries() -> list[dict]:
+    """Every entry under the cache root: kind, key, bytes, last_used (seconds since the epoch)
+    and its meta without the digests; the viewer's maps as one entry of kind ``viewer``."""
+    root = cache_root()
+    out = []
+    for kind in sorted(root.iterdir()) if root.is_dir() else ():
+        if not kind.is_dir():
+            continue
+        if kind.name == "viewer":
+            files = [p for p in kind.rglob("*") if p.is_file()]
+            if files:
+                out.append({"kind": "viewer", "key": "", "bytes": sum(p.stat().st_size for p in files),
+                            "last_used": max(p.stat().st_mtime for p in files), "meta": {}})
+            continue
+        for e in sorted(kind.iterdir()):
+            try:
+                if e.name.startswith("."):
+                    continue
+                meta = json.loads((e / META).read_text())
+                meta = {k: v for k, v in meta.items() if k != "files"} if isinstance(meta, dict) else {}
+                out.append({"kind": kind.name, "key": e.name, "bytes": _size(e),
+                            "last_used": (e / META).stat().st_mtime, "meta": meta})
+            except (OSError, ValueError):
+                continue
+    return out
+
+
+def clear() -> tuple[int, int]:
+    """Remove every entry (the viewer's maps too); returns (entries, bytes) removed."""
+    gone = entries()
+    root = cache_root()
+    for kind in root.iterdir() if root.is_dir() else ():
+        if kind.is_dir():
+            shutil.rmtree(kind, ignore_errors=True)
+    return len(gone), sum(e["bytes"] for e in gone)
+
+
 def evict(keep: str | None = None) -> None:
     """Remove the least recently used entries until the cache is within :func:`cache_limit`."""
     limit = cache_limit()

@@ -598,7 +598,7 @@ def resolve_tiled(cloud: TiledCloud, config, scratch: str | os.PathLike, record:
                 hit = None
         if hit is None:
             value = cloud.estimate_spacing() if estimated else float(vi.spacing)
-            meta = {"spacing": float(value), "points": len(cloud), "mode": vi.spacing_mode}
+            meta = {"spacing": float(value), "points": len(cloud), "mode": vi.spacing_mode, "store": str(cloud.root)}
             # Into the entry, and the build's copy beside it: a link, no second pass.
             entry = store(SPACING, key, meta, (lambda e: cloud.write_local_spacing(value, e / SPACING_FILE))
                           if local else None)

@@ -215,3 +215,22 @@ def test_a_tiled_build_from_the_cache_is_the_same_map(demo_dataset, own_cache, t
     record = {}
     resolve_tiled(TiledCloud(ds_dir / "pointcloud.tiles"), CONFIG, scratch, record)
     assert not record["spacing_cached"]
+
+
+def test_the_cache_command_lists_and_clears(own_cache, capsys):
+    from limloc.cli import main
+
+    xyz = cloud()
+    spacings(xyz)
+    spacings(xyz, ONE)
+    assert main(["cache", "--json"]) == 0
+    listing = json.loads(capsys.readouterr().out)
+    assert listing["root"] == str(own_cache) and len(listing["entries"]) == 2
+    assert {e["meta"]["mode"] for e in listing["entries"]} == {"local", "cloud"}
+    assert all(e["meta"]["points"] == len(xyz) and e["bytes"] > 0 for e in listing["entries"])
+    assert main(["cache"]) == 0
+    text = capsys.readouterr().out
+    assert str(own_cache) in text and f"{len(xyz):,} points" in text
+    assert main(["cache", "--clear"]) == 0
+    assert "removed 2 entries" in capsys.readouterr().out
+    assert entries(own_cache) == [] and not spacings(xyz)[2]
