@@ -114,11 +114,14 @@ def lookup(kind: str, key: str) -> tuple[Path, dict] | None:
         files = meta["files"]
         if not isinstance(files, dict) or not all(file_sha256(entry / f) == d for f, d in files.items()):
             raise ValueError("digest")
-        os.utime(entry / META)  # recently used
-        return entry, meta
     except (OSError, ValueError, KeyError, TypeError):  # incomplete or damaged: made again
         shutil.rmtree(entry, ignore_errors=True)
         return None
+    try:
+        os.utime(entry / META)  # recently used
+    except OSError:  # a cache shared read-only: used as it is
+        pass
+    return entry, meta
 
 
 def store(kind: str, key: str, meta: dict, write=None) -> Path | None:

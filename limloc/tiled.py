@@ -384,6 +384,7 @@ class TiledCloud:
         # (Each file is created and sized here; the map open_memmap returns is dropped at once.)
         open_memmap(dk_path, mode="w+", dtype=np.float32, shape=(n,))
         open_memmap(nn_path, mode="w+", dtype=np.int32 if n < 2**31 else np.int64, shape=(n, k + 1))
+        Path(path).unlink(missing_ok=True)  # a new file: never written through a link (limloc.cache's)
         open_memmap(path, mode="w+", dtype=np.float64, shape=(n,))
         try:
             searches = _threaded(lambda ti: self.knn(ti, np.arange(st.tiles[ti].count), k + 1, shift),

@@ -160,6 +160,20 @@ def test_an_unwritable_cache_leaves_the_result_and_says_so(tmp_path, monkeypatch
     assert capsys.readouterr().err == ""  # said once
 
 
+def test_a_cache_shared_read_only_is_read(own_cache, monkeypatch):
+    xyz = cloud()
+    value, spacing, _ = spacings(xyz)
+    (key,) = entries(own_cache)
+
+    def read_only(*args, **kwargs):  # what a read-only mount says (root ignores chmod)
+        raise PermissionError(30, "Read-only file system")
+
+    monkeypatch.setattr(cache.os, "utime", read_only)
+    again_value, again, cached = spacings(xyz)
+    assert cached and again_value == value and entries(own_cache) == [key]
+    np.testing.assert_array_equal(again, spacing)
+
+
 def test_a_bad_cache_limit_is_a_one_line_error(demo_dataset, tmp_path, monkeypatch):
     monkeypatch.setenv(cache.CACHE_MAX_ENV, "lots")
     with pytest.raises(LimlocError, match="LIMLOC_CACHE_MAX_GB"):
