@@ -13,7 +13,7 @@ it was (one torch thread, float32, every retrieved reference matched) to today's
 - match_first: how many best-retrieved references are matched before the first pose;
 - nearest_refs: how many matched references nearest to the first pose give the second;
 - depth/width: LightGlue's early stopping and point pruning at limloc's defaults, at the
-  checkpoints' reference settings, or off (their gain).
+  checkpoints' reference settings, or off (their gain); early stopping at a given depth confidence.
 
 Per variant: median matching and total seconds per query (extraction included, at the variant's
 threads), localized count and recall at (5 cm, 5 deg) and (10 cm, 10 deg) against the dataset's
@@ -67,6 +67,10 @@ def variants(learned: bool, cpus: int) -> list[tuple[str, dict]]:
         # the second from the two nearest to it instead of three.
         ("today's, match_first 1, nearest_refs 2", {**today, "match_first": 1, "nearest_refs": 2}),
         ("today's, match_first 2, nearest_refs 2", {**today, "match_first": 2, "nearest_refs": 2}),
+        # LightGlue's early stopping where the default has none (XFeat's LighterGlue): the same pairs,
+        # fewer layers on the easy ones.
+        ("today's, early stop at depth 0.95", {**today, "depth": 0.95}),
+        ("today's, early stop at depth 0.9", {**today, "depth": 0.9}),
     ]
 
 
@@ -82,6 +86,8 @@ def run_variant(lmap, fcfg, queries, images, settings: dict) -> dict:
         matcher = replace(matcher, depth_confidence=-1.0, width_confidence=-1.0)
     elif adaptive == "reference" and fcfg.name in GLUE_REFERENCE:
         matcher = replace(matcher, **GLUE_REFERENCE[fcfg.name])
+    if "depth" in settings:
+        matcher = replace(matcher, depth_confidence=settings["depth"])
     loc = Localizer(lmap, LocalizeConfig(features=fcfg, matcher=matcher, match_first=settings["match_first"],
                                          nearest_refs=settings.get("nearest_refs", LocalizeConfig.nearest_refs)))
     rows, est = [], {}

@@ -42,11 +42,7 @@ def atomic_directory(out: str | os.PathLike, overwrite: bool = False):
     done = False
     try:
         yield tmp
-        if out.is_symlink():  # a linked output (a refined dataset links its source's cloud): the link goes
-            out.unlink()
-        elif out.exists():
-            shutil.rmtree(out)
-        os.replace(tmp, out)
+        replace_directory(tmp, out)
         done = True
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
@@ -55,6 +51,28 @@ def atomic_directory(out: str | os.PathLike, overwrite: bool = False):
                 d.rmdir()
             except OSError:
                 break
+
+
+def replace_directory(new: Path, out: Path) -> None:
+    """Rename the complete directory ``new`` onto ``out``. An existing ``out`` is set aside first
+    (``.<name>.old``) and removed only once ``new`` is in place, or put back when the rename
+    fails: at every moment one whole ``out`` exists or can be recovered. A link at ``out`` (a refined
+    dataset links its source's cloud) is removed, never followed."""
+    if out.is_symlink():
+        out.unlink()
+    old = None
+    if out.exists():
+        old = out.with_name(f".{out.name}.old")
+        shutil.rmtree(old, ignore_errors=True)
+        os.replace(out, old)
+    try:
+        os.replace(new, out)
+    except BaseException:
+        if old is not None:
+            os.replace(old, out)
+        raise
+    if old is not None:
+        shutil.rmtree(old, ignore_errors=True)
 
 
 @contextmanager

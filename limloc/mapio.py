@@ -27,6 +27,7 @@ from pathlib import Path
 import numpy as np
 import pycolmap
 
+from .atomic import replace_directory
 from .camera import COLMAP_PIXEL_OFFSET, Camera, Pose
 from .errors import LimlocError
 from .features import Features
@@ -405,9 +406,7 @@ class MapWriter:
             p = self.tmp / rel
             p.parent.mkdir(parents=True, exist_ok=True)
             shutil.move(os.fspath(src), p)
-        if self.out.exists():
-            shutil.rmtree(self.out)
-        os.replace(self.tmp, self.out)
+        replace_directory(self.tmp, self.out)
         return self.out
 
     def abort(self) -> None:

@@ -17,7 +17,7 @@ from pathlib import Path
 
 import pytest
 
-from limloc.atomic import canonical_path, lock_path, output_lock
+from limloc.atomic import atomic_directory, canonical_path, lock_path, output_lock, replace_directory
 from limloc.cli import main
 from limloc.executors import checkpoint_dir
 from tests.test_bad_input import assert_fails_cleanly
@@ -40,6 +40,38 @@ def kill(proc: subprocess.Popen) -> None:
     proc.send_signal(signal.SIGKILL)
     proc.wait(timeout=30)
     assert proc.returncode == -signal.SIGKILL
+
+
+# ---------------------------------------------------------------------------- replacing an output
+
+
+def tree(d: Path) -> dict:
+    return {p.relative_to(d).as_posix(): p.read_text() for p in sorted(d.rglob("*")) if p.is_file()}
+
+
+def test_an_output_is_replaced_whole_and_kept_when_the_rename_fails(tmp_path):
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "a.txt").write_text("old")
+    with atomic_directory(out, overwrite=True) as tmp:
+        (tmp / "b.txt").write_text("new")
+    assert tree(out) == {"b.txt": "new"}
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["out"]  # no .out.old, no .out.partial left
+    # A replacement that cannot be renamed into place (here: gone) puts the old output back.
+    with pytest.raises(FileNotFoundError):
+        replace_directory(tmp_path / "missing", out)
+    assert tree(out) == {"b.txt": "new"} and sorted(p.name for p in tmp_path.iterdir()) == ["out"]
+    # A link at the output is replaced by the directory, its target left as it was.
+    target = tmp_path / "target"
+    target.mkdir()
+    (target / "c.txt").write_text("kept")
+    link = tmp_path / "linked"
+    link.symlink_to(target)
+    new = tmp_path / "new"
+    new.mkdir()
+    (new / "d.txt").write_text("d")
+    replace_directory(new, link)
+    assert not link.is_symlink() and tree(link) == {"d.txt": "d"} and tree(target) == {"c.txt": "kept"}
 
 
 # ---------------------------------------------------------------------------- the lock
