@@ -71,6 +71,8 @@ def variants(learned: bool, cpus: int) -> list[tuple[str, dict]]:
         # fewer layers on the easy ones.
         ("today's, early stop at depth 0.95", {**today, "depth": 0.95}),
         ("today's, early stop at depth 0.9", {**today, "depth": 0.9}),
+        ("today's, early stop at depth 0.95, match_first 1, nearest_refs 2",
+         {**today, "depth": 0.95, "match_first": 1, "nearest_refs": 2}),
     ]
 
 

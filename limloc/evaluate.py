@@ -32,7 +32,7 @@ from .baseline import BaselineConfig, build_baseline_map
 from .camera import Pose, pose_error
 from .errors import LimlocError
 from .features import EXTRACTORS, FeatureConfig, Features, extract_features, require_extractor
-from .matching import matcher_precision
+from .matching import GLUE_FEATURES, default_matcher, matcher_adaptive, matcher_precision
 from .localize import LocalizationMap, LocalizeConfig, Localizer, QueryResult, write_run
 from .executors import CHECKPOINT_SUFFIX, checkpoint_dir
 from .reduction import RIRConfig, reduce_views, thin_uniformly
@@ -485,6 +485,7 @@ def _evaluate(ds, queries, out: Path, state: Checkpoint, methods, names, config,
                 "features": fname,
                 "matcher": loc.config.matcher.name,
                 "match_precision": matcher_precision(loc.config.matcher),
+                "match_adaptive": matcher_adaptive(loc.config.matcher),
                 "match_first": loc.config.match_first,
                 **summarize(run),
                 "reference_images": analysis["reference_images"],
@@ -565,11 +566,16 @@ def read_method_run(run_dir: Path, done: dict) -> MethodRun:
 def feature_eval_config(config: EvalConfig, feature: str) -> EvalConfig:
     """config for one feature type: its extraction in every map, the baseline and the queries."""
     feats = replace(config.features, name=feature)
+    matcher = config.localize.matcher
+    if matcher.name == "auto" and default_matcher(feature) not in GLUE_FEATURES:
+        # LightGlue's early stopping and pruning in a run of several feature types are the learned ones'.
+        matcher = replace(matcher, depth_confidence=None, width_confidence=None)
     if config.baseline is None:  # the image-only map is matched like the queries
-        baseline = BaselineConfig(features=feats, matcher=config.localize.matcher)
+        baseline = BaselineConfig(features=feats, matcher=matcher)
     else:
         baseline = replace(config.baseline, features=feats)
-    return replace(config, features=feats, baseline=baseline, localize=replace(config.localize, features=feats))
+    return replace(config, features=feats, baseline=baseline,
+                   localize=replace(config.localize, features=feats, matcher=matcher))
 
 
 def degradation_study(lmap: LocalizationMap, queries, qfeats, extract_s, config: EvalConfig, log) -> dict:

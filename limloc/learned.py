@@ -443,6 +443,15 @@ def extract_learned(image: np.ndarray, name: str, max_keypoints: int, resize_max
 # ---------------------------------------------------------------------------- matching
 
 
+def glue_adaptive(features: str, depth_confidence: float | None = None,
+                  width_confidence: float | None = None) -> tuple[float, float]:
+    """(early stopping, point pruning) a LightGlue for ``features`` runs with: the given values,
+    None taking :data:`GLUE_DEFAULTS` (-1 is off)."""
+    dflt = GLUE_DEFAULTS[features]
+    return (float(dflt["depth_confidence"] if depth_confidence is None else depth_confidence),
+            float(dflt["width_confidence"] if width_confidence is None else width_confidence))
+
+
 def glue_match(kp0: np.ndarray, desc0: np.ndarray, size0: tuple[int, int], kp1: np.ndarray, desc1: np.ndarray,
                size1: tuple[int, int], features: str, filter_threshold: float = 0.1,
                depth_confidence: float | None = None, width_confidence: float | None = None,
@@ -471,10 +480,8 @@ def glue_match(kp0: np.ndarray, desc0: np.ndarray, size0: tuple[int, int], kp1: 
     if len(kp0) == 0 or len(kp1) == 0:
         return np.zeros((0, 2), np.int64), np.zeros(0, np.float32)
     torch = _torch()
-    dflt = GLUE_DEFAULTS[features]
-    model = glue_model(features, float(filter_threshold),
-                       float(dflt["depth_confidence"] if depth_confidence is None else depth_confidence),
-                       float(dflt["width_confidence"] if width_confidence is None else width_confidence),
+    depth, width = glue_adaptive(features, depth_confidence, width_confidence)
+    model = glue_model(features, float(filter_threshold), depth, width,
                        None if path is None else str(path), 0 if path is None else _mtime(path),
                        resolve_precision(precision, features, "match"))
 

@@ -106,7 +106,7 @@ def resolve_matcher(config: MatcherConfig, features) -> MatcherConfig:
             weights); None: unknown, SIFT-like.
     Raises:
         LimlocError: a learned matcher asked for features it has no checkpoint for, or for
-            superpoint without a checkpoint file.
+            superpoint without a checkpoint file; early stopping or pruning asked of nn.
     """
     feature_name = getattr(features, "name", features)
     name = default_matcher(feature_name) if config.name == "auto" else config.name
@@ -123,6 +123,10 @@ def resolve_matcher(config: MatcherConfig, features) -> MatcherConfig:
                 raise LimlocError("superpoint LightGlue weights are not shipped and never downloaded: "
                                   "pass --superpoint-lightglue-weights PATH (or --matcher nn)")
         return replace(config, name=name, features=feats, weights=weights)
+    given = [k for k in ("depth_confidence", "width_confidence") if getattr(config, k) is not None]
+    if given:  # LightGlue's settings for a matcher that has none: a mistake, not a no-op
+        raise LimlocError(f"{given[0]} is a setting of the learned matchers ({', '.join(GLUE_FEATURES)}), "
+                          f"not of {name} (the matcher of {feature_name or 'these'} features)")
     return replace(config, name=name, features=None, weights=None)
 
 
@@ -133,6 +137,17 @@ def matcher_precision(config: MatcherConfig) -> str | None:
     from .learned import resolve_precision
 
     return resolve_precision(config.precision, config.features, "match")
+
+
+def matcher_adaptive(config: MatcherConfig) -> dict | None:
+    """A resolved learned matcher's early stopping and point pruning (``depth_confidence``,
+    ``width_confidence``; -1 is off); None for nn."""
+    if config.name not in GLUE_FEATURES:
+        return None
+    from .learned import glue_adaptive
+
+    depth, width = glue_adaptive(config.features, config.depth_confidence, config.width_confidence)
+    return {"depth_confidence": depth, "width_confidence": width}
 
 
 @dataclass(frozen=True)

@@ -596,3 +596,16 @@ def test_localize_on_the_pristine_map(pristine, pristine_map, tmp_path, capfd):
     rc = main(["localize", str(pristine_map), str(pristine), str(tmp_path / "loc")])
     assert rc == 0, capfd.readouterr().err
     assert (tmp_path / "loc" / "results.txt").is_file()
+
+
+@pytest.mark.parametrize("flags, expect", [
+    (["--depth-confidence", "0.9"], "depth_confidence is a setting of the learned matchers"),
+    (["--width-confidence", "1.5"], "width_confidence must be -1 (off) or in (0, 1), got 1.5"),
+])
+@pytest.mark.parametrize("command", ["localize", "evaluate"])
+def test_lightglue_settings_for_sift_features(command, flags, expect, pristine, pristine_map, tmp_path, capfd):
+    """Early stopping or pruning asked of a run whose matcher is nearest neighbour: an error, not a no-op."""
+    out = tmp_path / "out"
+    argv = (["localize", str(pristine_map), str(pristine), str(out)] if command == "localize"
+            else ["evaluate", str(pristine), str(out), "--methods", "limloc", "--quiet"]) + flags
+    assert_fails_cleanly(argv, capfd, out, expect)

@@ -256,3 +256,21 @@ def test_rir_methods_on_demo(demo_dataset, tmp_path):
     assert r["map_seconds"] == pytest.approx(r["build_seconds"] + res["rir"]["seconds"], abs=2e-3)
     assert t["map_seconds"] == t["build_seconds"]
     assert f"+ RIR {r['map_seconds'] - r['build_seconds']:.1f})" in md
+
+
+def test_lightglue_settings_of_a_run_of_several_features_are_the_learned_ones():
+    from dataclasses import replace
+
+    from limloc.evaluate import EvalConfig, feature_eval_config
+    from limloc.localize import LocalizeConfig
+    from limloc.matching import MatcherConfig
+
+    config = EvalConfig(localize=LocalizeConfig(matcher=MatcherConfig(depth_confidence=0.95, width_confidence=-1.0)))
+    xfeat = feature_eval_config(config, "xfeat")
+    assert (xfeat.localize.matcher.depth_confidence, xfeat.localize.matcher.width_confidence) == (0.95, -1.0)
+    assert xfeat.baseline.matcher == xfeat.localize.matcher  # the image-only map is matched alike
+    sift = feature_eval_config(config, "sift")
+    assert sift.localize.matcher == sift.baseline.matcher == MatcherConfig()
+    # A matcher named outright keeps what it was given (nn with them is refused when resolved).
+    named = replace(config, localize=replace(config.localize, matcher=MatcherConfig(name="nn", depth_confidence=0.95)))
+    assert feature_eval_config(named, "sift").localize.matcher.depth_confidence == 0.95

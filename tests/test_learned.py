@@ -18,6 +18,7 @@ import numpy as np
 import pytest
 
 from limloc.errors import LimlocError
+from limloc import learned
 from limloc.learned import missing_packages
 from limloc.matching import MatcherConfig, default_matcher, resolve_matcher
 
@@ -481,7 +482,6 @@ def test_each_extractor_has_its_own_lightglue_checkpoint(name):
 
     import torch
 
-    from limloc import learned
     from limloc.features import FeatureConfig, extract_features
 
     fname, dim, width, layers = CHECKPOINTS[name]
@@ -552,6 +552,16 @@ def test_build_and_localize_with_aliked(aliked_map, tmp_path):
     log = json.loads((loc / "log.json").read_text())
     assert log["features"] == "aliked" and log["matcher"] == "lightglue"
     assert log["localized"] == 3
+    assert log["match_adaptive"] == learned.GLUE_DEFAULTS["aliked"]
+    # Every layer and every point (early stopping and pruning off): recorded, and other matches.
+    full = tmp_path / "full"
+    assert main(["localize", str(aliked_map), str(DEMO), str(full), "--max-queries", "3", "--top-k", "4",
+                 "--depth-confidence", "-1", "--width-confidence", "-1"]) == 0
+    log_full = json.loads((full / "log.json").read_text())
+    assert log_full["match_adaptive"] == {"depth_confidence": -1.0, "width_confidence": -1.0}
+    assert log_full["localized"] == 3
+    counts = [q["matches"] for q in log["per_query"]]
+    assert counts != [q["matches"] for q in log_full["per_query"]]
     poses = read_results(loc / "results.txt")
     gt = {q.name: q.pose for q in load_dataset(DEMO).queries}
     t, r = pose_errors(poses, {n: gt[n] for n in poses})

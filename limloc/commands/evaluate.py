@@ -43,21 +43,23 @@ def register(sub) -> None:
 def run(args) -> int:
     from dataclasses import replace
 
-    from ..evaluate import EvalConfig, format_markdown, parse_features, run_evaluation
+    from ..evaluate import EvalConfig, feature_eval_config, format_markdown, parse_features, run_evaluation
     from ..features import FeatureConfig, require_extractor
-    from ..matching import resolve_matcher
+    from ..matching import GLUE_FEATURES, default_matcher, resolve_matcher
 
     methods = [m.strip() for m in args.methods.split(",") if m.strip()]
     features = parse_features(args.features)
     template = FeatureConfig(max_keypoints=args.max_keypoints, **learned_from_args(args))
-    for f in features:  # a missing learned extra, weight file or an impossible matcher fails here, before any work
-        fcfg = replace(template, name=f)
-        require_extractor(fcfg)
-        resolve_matcher(query_config_from_args(args).matcher, fcfg)
     config = EvalConfig(max_queries=args.max_queries, reference_every=args.reference_every,
                         rir=rir_config_from_args(args, prefix="rir-"),
                         features=template,
                         localize=query_config_from_args(args))
+    for f in features:  # a missing learned extra, weight file or an impossible matcher fails here, before any work
+        fcfg = replace(template, name=f)
+        require_extractor(fcfg)
+        resolve_matcher(feature_eval_config(config, f).localize.matcher, fcfg)
+    if not any(default_matcher(f) in GLUE_FEATURES for f in features):  # LightGlue settings for none of them
+        resolve_matcher(config.localize.matcher, replace(template, name=features[0]))
     from ..rerun_log import recording
 
     with recording(args.rerun, args.rerun_serve) as log:

@@ -11,7 +11,7 @@ DEFAULTS = LocalizeConfig()
 
 def add_query_arguments(p) -> None:
     """The query loop's options, shared by localize and evaluate."""
-    from ..learned import PRECISIONS
+    from ..learned import GLUE_DEFAULTS, PRECISIONS
 
     p.add_argument("--top-k", type=int, default=DEFAULTS.top_k, help="references retrieved per query")
     p.add_argument("--nearest-refs", type=int, default=DEFAULTS.nearest_refs,
@@ -29,6 +29,15 @@ def add_query_arguments(p) -> None:
     p.add_argument("--match-precision", choices=PRECISIONS, default="auto",
                    help="arithmetic of the learned matchers (auto: LightGlue in bfloat16 where the CPU has it "
                         "natively; float32 elsewhere and for XFeat's LighterGlue)")
+    def per_checkpoint(key):
+        return ", ".join(f"{f} {'off' if d[key] == -1 else f'{d[key]:g}'}" for f, d in GLUE_DEFAULTS.items())
+
+    p.add_argument("--depth-confidence", type=float, default=None,
+                   help="LightGlue's early stopping: a pair ends at the layer where this share of its points is "
+                        f"confident (-1: every layer; default per checkpoint: {per_checkpoint('depth_confidence')})")
+    p.add_argument("--width-confidence", type=float, default=None,
+                   help="LightGlue's point pruning: points less matchable than 1 minus this leave the later "
+                        f"layers (-1: none; default per checkpoint: {per_checkpoint('width_confidence')})")
 
 
 def query_config_from_args(args, **kw) -> LocalizeConfig:
@@ -36,7 +45,9 @@ def query_config_from_args(args, **kw) -> LocalizeConfig:
 
     return LocalizeConfig(top_k=args.top_k, nearest_refs=args.nearest_refs, match_first=args.match_first,
                           ransac_max_error_px=args.ransac_px,
-                          matcher=MatcherConfig(name=args.matcher, precision=args.match_precision), **kw)
+                          matcher=MatcherConfig(name=args.matcher, precision=args.match_precision,
+                                                depth_confidence=args.depth_confidence,
+                                                width_confidence=args.width_confidence), **kw)
 
 
 def register(sub) -> None:
@@ -77,7 +88,7 @@ def _run(args, log) -> int:
     from ..localize import Localizer, export_hloc, localize_queries, map_feature_config, write_run
 
     from ..features import FeatureConfig, require_extractor
-    from ..matching import matcher_precision, resolve_matcher
+    from ..matching import matcher_adaptive, matcher_precision, resolve_matcher
 
     features = map_feature_config(args.map)
     if args.features is not None:
@@ -102,7 +113,8 @@ def _run(args, log) -> int:
     write_run(args.out, run_, {"map": str(args.map), "dataset": str(ds.root), "retrieval": args.retrieval,
                                "top_k": args.top_k, "nearest_refs": args.nearest_refs, "ransac_px": args.ransac_px,
                                "match_first": config.match_first, "features": config.features.name,
-                               "matcher": config.matcher.name, "match_precision": matcher_precision(config.matcher)})
+                               "matcher": config.matcher.name, "match_precision": matcher_precision(config.matcher),
+                               "match_adaptive": matcher_adaptive(config.matcher)})
     if args.export_hloc:
         export_hloc(args.export_hloc, args.map, lmap, qfeats, {q.name: q.camera for q in queries},
                     run_.results, config.matcher)
