@@ -10,8 +10,8 @@ Layout: ``<root>/<kind>/<key>/`` holds ``meta.json`` (what the entry is, its fil
 the entry's files; an entry appears by renaming a complete temporary directory, so a reader sees
 it whole or not at all. ``<root>`` is ``$LIMLOC_CACHE_DIR``, else ``$XDG_CACHE_HOME/limloc``,
 else ``~/.cache/limloc`` (the viewer keeps its maps in ``<root>/viewer``). Entries past
-``$LIMLOC_CACHE_MAX_GB`` (default 10) go, least recently used first; ``LIMLOC_CACHE_MAX_GB=0``
-turns caching off. An entry that fails its check is computed again and replaced; a cache that
+``$LIMLOC_CACHE_MAX_GB`` (default 10) go, least recently used first (an entry larger than that
+alone is not kept); ``LIMLOC_CACHE_MAX_GB=0`` turns caching off. An entry that fails its check is computed again and replaced; a cache that
 cannot be written leaves the result as computed, with one warning.
 """
 
@@ -93,9 +93,14 @@ def entry_key(parts: dict) -> str:
 
 
 def _warn(what: str, e: OSError) -> None:
-    if not _WARNED:
-        _WARNED.append(True)
-        print(f"limloc: cache {cache_root()} not used ({what}: {e.strerror or e})", file=sys.stderr)
+    _say_once("not writable", f"limloc: cache {cache_root()} not used ({what}: {e.strerror or e})")
+
+
+def _say_once(topic: str, line: str) -> None:
+    """One line on stderr per topic and process."""
+    if topic not in _WARNED:
+        _WARNED.append(topic)
+        print(line, file=sys.stderr)
 
 
 _WARNED: list = []
@@ -127,9 +132,11 @@ def lookup(kind: str, key: str) -> tuple[Path, dict] | None:
 def store(kind: str, key: str, meta: dict, write=None) -> Path | None:
     """Store the entry ``key``: ``write(directory)`` (if given) puts its files into a temporary
     directory, then ``meta`` plus each file's sha256 go beside them and the directory is renamed
-    into place whole. Returns the entry's directory, or None when caching is off or the cache
-    could not be written (said once on stderr; an OSError of ``write`` counts as that)."""
-    if cache_limit() == 0:
+    into place whole. Returns the entry's directory, or None when caching is off, the entry alone
+    is larger than the limit (it would push out every other entry and still not fit; said once)
+    or the cache could not be written (said once on stderr; an OSError of ``write`` counts as that)."""
+    limit = cache_limit()
+    if limit == 0:
         return None
     parent = cache_root() / kind
     tmp = parent / f".{key}.{os.getpid()}-{uuid.uuid4().hex[:8]}"
@@ -137,6 +144,11 @@ def store(kind: str, key: str, meta: dict, write=None) -> Path | None:
         tmp.mkdir(parents=True)
         if write is not None:
             write(tmp)
+        size = _size(tmp)
+        if size > limit:
+            _say_once("too large", f"limloc: cache {cache_root()}: a {kind} entry of {size / 1e9:.2f} GB is more than "
+                                   f"{CACHE_MAX_ENV}={limit / 1e9:g}, not kept")
+            return None
         files = {p.name: file_sha256(p) for p in sorted(tmp.iterdir())}
         (tmp / META).write_text(json.dumps({**meta, "files": files}))
         try:

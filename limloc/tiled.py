@@ -599,17 +599,11 @@ def resolve_tiled(cloud: TiledCloud, config, scratch: str | os.PathLike, record:
                 hit = None
         if hit is None:
             value = cloud.estimate_spacing() if estimated else float(vi.spacing)
-            meta = {"spacing": float(value), "points": len(cloud), "mode": vi.spacing_mode, "store": str(cloud.root)}
-            # Into the entry, and the build's copy beside it: a link, no second pass.
-            entry = store(SPACING, key, meta, (lambda e: cloud.write_local_spacing(value, e / SPACING_FILE))
-                          if local else None)
             if local:
-                try:
-                    if entry is None:
-                        raise FileNotFoundError
-                    place_file(entry / SPACING_FILE, path)
-                except OSError:  # not cached (off, not writable, or gone at once): computed in place
-                    cloud.write_local_spacing(value, path)
+                cloud.write_local_spacing(value, path)
+            meta = {"spacing": float(value), "points": len(cloud), "mode": vi.spacing_mode, "store": str(cloud.root)}
+            # The build's file into the entry: a link where the file systems allow, no second pass.
+            store(SPACING, key, meta, (lambda e: place_file(path, e / SPACING_FILE)) if local else None)
         vi = replace(vi, spacing=value)
         config = replace(config, virtual_image=vi)
     if record is not None:

@@ -146,6 +146,23 @@ def test_the_cache_keeps_within_its_limit(own_cache, monkeypatch):
     assert not spacings(c)[2] and not spacings(c)[2]
 
 
+def test_an_entry_larger_than_the_limit_is_not_kept_and_pushes_nothing_out(own_cache, monkeypatch, capsys):
+    a, big = cloud(n=400, seed=1), cloud(n=8000, seed=2)
+    spacings(a)
+    (kept,) = entries(own_cache)
+    size = sum(p.stat().st_size for p in (own_cache / cache.SPACING).rglob("*") if p.is_file())
+    monkeypatch.setenv(cache.CACHE_MAX_ENV, str(3 * size / 1e9))  # a's fits; big's per-point file does not
+    monkeypatch.setattr(cache, "_WARNED", [])
+    value, spacing, cached = spacings(big)
+    assert not cached and value == estimate_local_spacing(big)[0]
+    np.testing.assert_array_equal(spacing, local_spacing(big, value))
+    assert entries(own_cache) == [kept] and spacings(a.copy())[2]
+    err = capsys.readouterr().err
+    assert "more than LIMLOC_CACHE_MAX_GB" in err and err.count("\n") == 1
+    assert not spacings(big)[2] and capsys.readouterr().err == ""  # said once
+    assert not [p for p in (own_cache / cache.SPACING).iterdir() if p.name.startswith(".")]  # nothing left over
+
+
 def test_an_unwritable_cache_leaves_the_result_and_says_so(tmp_path, monkeypatch, capsys):
     blocked = tmp_path / "a-file"
     blocked.write_text("")
