@@ -30,6 +30,7 @@ def atomic_directory(out: str | os.PathLike, overwrite: bool = False):
     anything is created.
     """
     out = Path(out)
+    recover_set_aside(out)
     if out.exists() and not out.is_dir():
         raise LimlocError(f"{out}: exists and is not a directory, not replaced")
     if out.exists() and not overwrite:
@@ -53,27 +54,47 @@ def atomic_directory(out: str | os.PathLike, overwrite: bool = False):
                 break
 
 
+def set_aside_path(out: Path) -> Path:
+    """Where :func:`replace_directory` keeps the output it replaces until the new one is in place."""
+    return out.with_name(f".{out.name}.old")
+
+
+def recover_set_aside(out: str | os.PathLike) -> None:
+    """Finish a replacement that was killed between its two renames: with ``out`` missing, the
+    output set aside goes back in place; with ``out`` there (the new one landed), it is removed."""
+    out = Path(out)
+    old = set_aside_path(out)
+    if not old.exists() and not old.is_symlink():
+        return
+    if out.exists() or out.is_symlink():
+        shutil.rmtree(old, ignore_errors=True)
+    else:
+        os.replace(old, out)
+
+
 def replace_directory(new: Path, out: Path) -> None:
     """Rename the complete directory ``new`` onto ``out``. An existing ``out`` is set aside first
-    (``.<name>.old``) and removed only once ``new`` is in place, or put back when the rename
-    fails: at every moment one whole ``out`` exists or can be recovered. A link at ``out`` (a refined
-    dataset links its source's cloud) is removed, never followed."""
-    if out.is_symlink():
-        out.unlink()
+    (:func:`set_aside_path`) and removed only once ``new`` is in place, or put back when the rename
+    fails: at every moment one whole ``out`` exists or can be recovered (:func:`recover_set_aside`,
+    run by every writer before it starts). A link at ``out`` (a refined dataset links its source's
+    cloud) is replaced, never followed, and put back as it was when the rename fails."""
     old = None
-    if out.exists():
-        old = out.with_name(f".{out.name}.old")
+    if out.exists() or out.is_symlink():
+        old = set_aside_path(out)
         shutil.rmtree(old, ignore_errors=True)
-        os.replace(out, old)
+        os.replace(out, old)  # a link is renamed as the link
     try:
         os.replace(new, out)
     except BaseException:
         if old is not None:
             os.replace(old, out)
         raise
-    if old is not None:
+    if old is None:
+        return
+    if old.is_symlink():
+        old.unlink()
+    else:
         shutil.rmtree(old, ignore_errors=True)
-
 
 @contextmanager
 def _replaced(path: Path):

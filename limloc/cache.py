@@ -20,6 +20,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import re
 import shutil
 import sys
 import time
@@ -107,8 +108,9 @@ _WARNED: list = []
 
 
 def lookup(kind: str, key: str) -> tuple[Path, dict] | None:
-    """The entry's directory and meta, every file checked against its digest; None when absent
-    or failing the check (then removed, to be written again)."""
+    """The entry's directory and meta, every file checked against its digest; None when absent,
+    unreadable (kept: perhaps another user's, or being removed) or failing the check (then removed,
+    to be written again)."""
     if cache_limit() == 0:
         return None
     entry = cache_root() / kind / key
@@ -119,7 +121,12 @@ def lookup(kind: str, key: str) -> tuple[Path, dict] | None:
         files = meta["files"]
         if not isinstance(files, dict) or not all(file_sha256(entry / f) == d for f, d in files.items()):
             raise ValueError("digest")
-    except (OSError, ValueError, KeyError, TypeError):  # incomplete or damaged: made again
+    except FileNotFoundError:  # incomplete: made again
+        shutil.rmtree(entry, ignore_errors=True)
+        return None
+    except OSError:  # not readable here: left as it is
+        return None
+    except (ValueError, KeyError, TypeError):  # damaged: made again
         shutil.rmtree(entry, ignore_errors=True)
         return None
     try:
@@ -169,61 +176,76 @@ def _size(entry: Path) -> int:
     return sum(p.stat().st_size for p in entry.iterdir())
 
 
+# What the cache owns under its root, and nothing else is touched there (the root may be a folder
+# of the user's): the kinds' folders, entries named by their key, temporary ones by key and writer.
+VIEWER = "viewer"
+_ENTRY = re.compile(r"[0-9a-f]{32}")
+_TEMPORARY = re.compile(r"\.[0-9a-f]{32}\.\d+-[0-9a-f]{8}")
+
+
+def _owned(kind: str) -> tuple[list[Path], list[Path]]:
+    """(entries, temporary entries) in the folder of ``kind`` (a kind of :data:`KINDS`)."""
+    d = cache_root() / kind
+    try:
+        names = sorted(d.iterdir()) if d.is_dir() else []
+    except OSError:
+        return [], []
+    return ([e for e in names if _ENTRY.fullmatch(e.name) and e.is_dir()],
+            [e for e in names if _TEMPORARY.fullmatch(e.name) and e.is_dir()])
+
+
 def entries() -> list[dict]:
     """Every entry under the cache root: kind, key, bytes, last_used (seconds since the epoch)
     and its meta without the digests; the viewer's maps as one entry of kind ``viewer``."""
-    root = cache_root()
     out = []
-    for kind in sorted(root.iterdir()) if root.is_dir() else ():
-        if not kind.is_dir():
-            continue
-        if kind.name == "viewer":
-            files = [p for p in kind.rglob("*") if p.is_file()]
-            if files:
-                out.append({"kind": "viewer", "key": "", "bytes": sum(p.stat().st_size for p in files),
-                            "last_used": max(p.stat().st_mtime for p in files), "meta": {}})
-            continue
-        for e in sorted(kind.iterdir()):
+    viewer = cache_root() / VIEWER
+    files = [p for p in viewer.rglob("*") if p.is_file()] if viewer.is_dir() else []
+    if files:
+        out.append({"kind": VIEWER, "key": "", "bytes": sum(p.stat().st_size for p in files),
+                    "last_used": max(p.stat().st_mtime for p in files), "meta": {}})
+    for kind in KINDS:
+        for e in _owned(kind)[0]:
             try:
-                if e.name.startswith("."):
-                    continue
                 meta = json.loads((e / META).read_text())
                 meta = {k: v for k, v in meta.items() if k != "files"} if isinstance(meta, dict) else {}
-                out.append({"kind": kind.name, "key": e.name, "bytes": _size(e),
+                out.append({"kind": kind, "key": e.name, "bytes": _size(e),
                             "last_used": (e / META).stat().st_mtime, "meta": meta})
             except (OSError, ValueError):
                 continue
-    return out
+    return sorted(out, key=lambda e: (e["kind"], e["key"]))
 
 
 def clear() -> tuple[int, int]:
-    """Remove every entry (the viewer's maps too); returns (entries, bytes) removed."""
+    """Remove every entry (the viewer's maps too); returns (entries, bytes) removed. Only what
+    the cache owns goes: its kinds' entries and the viewer's folder."""
     gone = entries()
-    root = cache_root()
-    for kind in root.iterdir() if root.is_dir() else ():
-        if kind.is_dir():
-            shutil.rmtree(kind, ignore_errors=True)
+    for kind in KINDS:
+        for e in sum(_owned(kind), []):
+            shutil.rmtree(e, ignore_errors=True)
+    shutil.rmtree(cache_root() / VIEWER, ignore_errors=True)
     return len(gone), sum(e["bytes"] for e in gone)
 
 
 def evict(keep: str | None = None) -> None:
-    """Remove the least recently used entries until the cache is within :func:`cache_limit`."""
+    """Remove the least recently used entries until the cache is within :func:`cache_limit`
+    (the viewer's maps manage themselves)."""
     limit = cache_limit()
-    root = cache_root()
-    entries = []
-    for kind in root.iterdir() if root.is_dir() else ():
-        if not kind.is_dir() or kind.name == "viewer":  # the viewer's maps manage themselves
-            continue
-        for e in kind.iterdir():
+    found = []
+    for kind in KINDS:
+        done, temporary = _owned(kind)
+        for e in done:
             try:
-                if not e.name.startswith("."):
-                    entries.append(((e / META).stat().st_mtime, _size(e), e))
-                elif time.time() - e.stat().st_mtime > STALE_S:  # a writer that never finished
+                found.append(((e / META).stat().st_mtime, _size(e), e))
+            except OSError:
+                continue
+        for e in temporary:
+            try:
+                if time.time() - e.stat().st_mtime > STALE_S:  # a writer that never finished
                     shutil.rmtree(e, ignore_errors=True)
             except OSError:
                 continue
-    total = sum(s for _, s, _ in entries)
-    for _, size, e in sorted(entries, key=lambda x: x[0]):
+    total = sum(size for _, size, _ in found)
+    for _, size, e in sorted(found, key=lambda x: x[0]):
         if total <= limit:
             break
         if e.name == keep:
@@ -236,16 +258,17 @@ def evict(keep: str | None = None) -> None:
 
 SPACING = "spacing"
 SPACING_FILE = "spacing.npy"
+KINDS = (SPACING,)  # the kinds of entry, each a folder under the root
 
 
 def spacing_key(cloud: str, given: float | None, mode: str) -> str:
     """The entry of a cloud's spacing: ``cloud`` names its points (:func:`array_identity`, or a
     tile store's fingerprint), ``given`` the configured spacing (None: estimated), ``mode`` the
     spacing mode (``local`` adds the per-point spacing)."""
-    from . import blockstats, rows, tiled, virtual_image
+    from . import blockstats, rows, tiled, tiles, virtual_image
 
     return entry_key({"cloud": cloud, "given": None if given is None else float(given), "mode": mode,
-                      "code": code_stamp(virtual_image, tiled, rows, blockstats)})
+                      "code": code_stamp(virtual_image, tiled, tiles, rows, blockstats)})
 
 
 def array_identity(xyz: np.ndarray) -> str:

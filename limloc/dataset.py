@@ -277,7 +277,10 @@ class DatasetWriter:
     """Builds a dataset in a temporary sibling directory and renames it when complete."""
 
     def __init__(self, out: str | os.PathLike, overwrite: bool = False):
+        from .atomic import recover_set_aside
+
         self.out = Path(out)
+        recover_set_aside(self.out)
         if self.out.exists() and not overwrite:
             raise LimlocError(f"{self.out}: output exists (pass --overwrite to replace it)")
         self.tmp = self.out.with_name(f".{self.out.name}.partial")
@@ -316,9 +319,9 @@ class DatasetWriter:
             (d / "intrinsics.json").write_text(json.dumps(self.intr[split], indent=1))
             if self.extr[split]:
                 (d / "extrinsics.json").write_text(json.dumps(self.extr[split], indent=1))
-        if self.out.exists():
-            shutil.rmtree(self.out)
-        os.replace(self.tmp, self.out)
+        from .atomic import replace_directory
+
+        replace_directory(self.tmp, self.out)
         return self.out
 
     def abort(self) -> None:

@@ -20,19 +20,18 @@ from __future__ import annotations
 
 import json
 import os
-import shutil
 import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
 
-from .atomic import Checkpoint, run_key, write_json_atomic
+from .atomic import Checkpoint, recover_set_aside, replace_directory, run_key, write_json_atomic
 from .baseline import BaselineConfig, build_baseline_map
 from .camera import Pose, pose_error
 from .errors import LimlocError
 from .features import EXTRACTORS, FeatureConfig, Features, extract_features, require_extractor
-from .matching import GLUE_FEATURES, default_matcher, matcher_adaptive, matcher_precision
+from .matching import GLUE_FEATURES, default_matcher, matcher_adaptive, matcher_precision, resolve_matcher
 from .localize import LocalizationMap, LocalizeConfig, Localizer, QueryResult, write_run
 from .executors import CHECKPOINT_SUFFIX, checkpoint_dir
 from .reduction import RIRConfig, reduce_views, thin_uniformly
@@ -368,6 +367,7 @@ def run_evaluation(dataset_path: str | os.PathLike, out: str | os.PathLike, meth
     names = parse_features(features if features is not None else [config.features.name])
     for f in names:
         require_extractor(replace(config.features, name=f))
+    check_matcher_settings(config, names)
     if degrade is not None:
         config = replace(config, degrade=degrade)
     methods = list(methods)
@@ -384,6 +384,7 @@ def run_evaluation(dataset_path: str | os.PathLike, out: str | os.PathLike, meth
         ds = replace(ds, references=refs)
     queries = sorted(ds.queries, key=lambda q: q.name)[: config.max_queries]
     out = Path(out)
+    recover_set_aside(out)
     if out.exists() and not overwrite:
         raise LimlocError(f"{out}: output exists (pass --overwrite to replace it)")
     if resume and rerun is not None:
@@ -548,9 +549,7 @@ def evaluation_key(ds, queries, methods, features, config: EvalConfig) -> str:
 def publish(state: Checkpoint, out: Path) -> None:
     """The complete evaluation in ``state.root`` replaces ``out``."""
     state.finish()
-    if out.exists():
-        shutil.rmtree(out)
-    os.replace(state.root, out)
+    replace_directory(Path(state.root), out)
 
 
 def read_method_run(run_dir: Path, done: dict) -> MethodRun:
@@ -563,12 +562,24 @@ def read_method_run(run_dir: Path, done: dict) -> MethodRun:
                      np.asarray(done["seconds"], float))
 
 
+def check_matcher_settings(config: EvalConfig, features) -> None:
+    """Raise the one-line error of LightGlue settings (early stopping, pruning) that none of the
+    run's feature types would use (each type matched by its own matcher, ``auto``)."""
+    if not any(_learned_auto(config.localize.matcher, f) for f in features):
+        resolve_matcher(config.localize.matcher, replace(config.features, name=features[0]))
+
+
+def _learned_auto(matcher, feature: str) -> bool:
+    return matcher.name == "auto" and default_matcher(feature) in GLUE_FEATURES
+
+
 def feature_eval_config(config: EvalConfig, feature: str) -> EvalConfig:
     """config for one feature type: its extraction in every map, the baseline and the queries."""
     feats = replace(config.features, name=feature)
     matcher = config.localize.matcher
-    if matcher.name == "auto" and default_matcher(feature) not in GLUE_FEATURES:
-        # LightGlue's early stopping and pruning in a run of several feature types are the learned ones'.
+    if matcher.name == "auto" and not _learned_auto(matcher, feature):
+        # LightGlue's early stopping and pruning in a run of several feature types are the learned ones'
+        # (check_matcher_settings refuses them in a run without one).
         matcher = replace(matcher, depth_confidence=None, width_confidence=None)
     if config.baseline is None:  # the image-only map is matched like the queries
         baseline = BaselineConfig(features=feats, matcher=matcher)

@@ -27,7 +27,7 @@ from pathlib import Path
 import numpy as np
 import pycolmap
 
-from .atomic import replace_directory
+from .atomic import recover_set_aside, replace_directory
 from .camera import COLMAP_PIXEL_OFFSET, Camera, Pose
 from .errors import LimlocError
 from .features import Features
@@ -357,6 +357,7 @@ class MapWriter:
         import h5py
 
         self.out = Path(out_dir)
+        recover_set_aside(self.out)
         if self.out.exists() and not overwrite:
             raise LimlocError(f"{self.out}: output exists (pass --overwrite to replace it)")
         self.tmp = self.out.with_name(f".{self.out.name}.partial")

@@ -125,7 +125,8 @@ def resolve_matcher(config: MatcherConfig, features) -> MatcherConfig:
         return replace(config, name=name, features=feats, weights=weights)
     given = [k for k in ("depth_confidence", "width_confidence") if getattr(config, k) is not None]
     if given:  # LightGlue's settings for a matcher that has none: a mistake, not a no-op
-        raise LimlocError(f"{given[0]} is a setting of the learned matchers ({', '.join(GLUE_FEATURES)}), "
+        flag = "--" + given[0].replace("_", "-")
+        raise LimlocError(f"{given[0]} ({flag}) is a setting of the learned matchers ({', '.join(GLUE_FEATURES)}), "
                           f"not of {name} (the matcher of {feature_name or 'these'} features)")
     return replace(config, name=name, features=None, weights=None)
 

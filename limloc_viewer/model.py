@@ -337,12 +337,15 @@ class ViewerModel:
             self._open_map(self.map_dir)
             self.config = self.map_config
         else:
+            # As a build resolves it (limloc.cache keeps it across runs).
             if self.tiled:
-                config = replace(BuildConfig(), virtual_image=replace(
-                    BuildConfig().virtual_image, spacing=self._store.estimate_spacing()))
+                scratch = Path(self._scratch.name) / "0"
+                scratch.mkdir()
+                config, path, _ = resolve_tiled(self._store, BuildConfig(), scratch)
+                spacing = self.xyz.with_run_frame(self.origin, path)
             else:
                 config, spacing, _ = resolve_config(BuildConfig(), self.xyz)
-                self._spacings[(config.virtual_image.spacing, config.virtual_image.spacing_mode)] = spacing
+            self._spacings[(config.virtual_image.spacing, config.virtual_image.spacing_mode)] = spacing
             self.map_config = self.config = config
         # The map's QA as limloc qa wrote it (qa.json and its residual arrows), read once.
         self.qa: dict | None = None
@@ -453,7 +456,7 @@ class ViewerModel:
         key = (vi.spacing, vi.spacing_mode)
         if key not in self._spacings:
             if self.tiled:  # the store in the run frame carrying this spacing, as a tiled build's
-                scratch = Path(self._scratch.name) / str(len(self._spacings))
+                scratch = Path(self._scratch.name) / str(len(self._spacings) + 1)
                 scratch.mkdir()
                 _, spacing, _ = resolve_tiled(self._store, config, scratch)
                 self._spacings[key] = self.xyz.with_run_frame(self.origin, spacing)

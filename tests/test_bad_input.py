@@ -599,7 +599,7 @@ def test_localize_on_the_pristine_map(pristine, pristine_map, tmp_path, capfd):
 
 
 @pytest.mark.parametrize("flags, expect", [
-    (["--depth-confidence", "0.9"], "depth_confidence is a setting of the learned matchers"),
+    (["--depth-confidence", "0.9"], "depth_confidence (--depth-confidence) is a setting of the learned matchers"),
     (["--width-confidence", "1.5"], "width_confidence must be -1 (off) or in (0, 1), got 1.5"),
 ])
 @pytest.mark.parametrize("command", ["localize", "evaluate"])

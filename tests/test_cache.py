@@ -102,6 +102,58 @@ def test_a_change_of_the_code_is_another_key(tmp_path):
     assert cache.code_stamp(module) != before
 
 
+def test_the_spacing_key_follows_the_code_and_the_settings(own_cache, monkeypatch):
+    key = cache.spacing_key("points x", None, "local")
+    assert key == cache.spacing_key("points x", None, "local")
+    assert len({key, cache.spacing_key("points y", None, "local"), cache.spacing_key("points x", 0.05, "local"),
+                cache.spacing_key("points x", None, "cloud")}) == 4
+    # Every module that computes or decodes a spacing is in the key's code stamp.
+    from limloc import blockstats, rows, tiled, tiles, virtual_image
+
+    seen = []
+    monkeypatch.setattr(cache, "code_stamp", lambda *modules: seen.extend(modules) or "other code")
+    assert cache.spacing_key("points x", None, "local") != key
+    assert set(seen) == {blockstats, rows, tiled, tiles, virtual_image}
+
+
+def test_an_entry_stored_twice_keeps_the_first(own_cache):
+    def writer(text):
+        return lambda d: (d / "a.txt").write_text(text)
+
+    first = cache.store(cache.SPACING, "0" * 32, {"spacing": 0.01}, writer("first"))
+    second = cache.store(cache.SPACING, "0" * 32, {"spacing": 0.02}, writer("second"))  # lost the rename
+    assert first == second and (first / "a.txt").read_text() == "first"
+    entry, meta = cache.lookup(cache.SPACING, "0" * 32)
+    assert meta["spacing"] == 0.01 and entry == first
+    assert [p.name for p in (own_cache / cache.SPACING).iterdir()] == ["0" * 32]  # no temporary left
+
+
+def test_the_cache_touches_only_what_it_owns(own_cache, monkeypatch):
+    import os
+
+    # A cache root that is also a folder of the user's: their files look like nothing of the cache's.
+    for rel in ("proj/.git/config", "photos/album/meta.json", "spacing/notes/meta.json", "spacing/.hidden/x",
+                "viewer-not/a.txt"):
+        (own_cache / rel).parent.mkdir(parents=True, exist_ok=True)
+        (own_cache / rel).write_text("mine")
+    old = 1e9  # long before any entry: first in line if they counted
+    for d in ("proj/.git", "photos/album", "spacing/notes", "spacing/.hidden"):
+        os.utime(own_cache / d, (old, old))
+    os.utime(own_cache / "spacing/notes/meta.json", (old, old))
+    mine = sorted(p.relative_to(own_cache).as_posix() for p in own_cache.rglob("*") if p.is_file())
+    def left():
+        return sorted(p.relative_to(own_cache).as_posix() for p in own_cache.rglob("*") if p.is_file())
+
+    spacings(cloud(seed=1))
+    assert len(cache.entries()) == 1
+    with monkeypatch.context() as mp:
+        mp.setenv(cache.CACHE_MAX_ENV, "1e-12")  # everything over the limit
+        cache.evict()
+    assert cache.entries() == [] and left() == mine
+    spacings(cloud(seed=2))
+    assert cache.clear()[0] == 1 and cache.entries() == [] and left() == mine
+
+
 @pytest.mark.parametrize("damage", ["flipped byte", "truncated", "file gone", "meta gone", "meta garbage", "shape"])
 def test_a_damaged_entry_is_computed_again(own_cache, damage):
     xyz = cloud()
@@ -231,6 +283,14 @@ def test_a_tiled_build_from_the_cache_is_the_same_map(demo_dataset, own_cache, t
     _, path, _ = resolve_tiled(store, CONFIG, scratch, record)
     assert record["spacing_cached"]
     np.testing.assert_array_equal(np.load(path), np.load(entry))
+    # Writing the build's file again (other values) makes a new file: the entry is not written through.
+    want = np.load(entry)
+    store.write_local_spacing(2 * stats[0]["config"]["virtual_image"]["spacing"], path)
+    np.testing.assert_array_equal(np.load(entry), want)
+    assert not np.array_equal(np.load(path), want)
+    record = {}
+    resolve_tiled(store, CONFIG, scratch, record)
+    assert record["spacing_cached"]
     # Caching off: the same file, computed in the scratch, and no entry.
     off = tmp_path / "off"
     off.mkdir()

@@ -258,10 +258,10 @@ def test_rir_methods_on_demo(demo_dataset, tmp_path):
     assert f"+ RIR {r['map_seconds'] - r['build_seconds']:.1f})" in md
 
 
-def test_lightglue_settings_of_a_run_of_several_features_are_the_learned_ones():
+def test_lightglue_settings_of_a_run_of_several_features_are_the_learned_ones(demo_dataset):
     from dataclasses import replace
 
-    from limloc.evaluate import EvalConfig, feature_eval_config
+    from limloc.evaluate import EvalConfig, check_matcher_settings, feature_eval_config, run_evaluation
     from limloc.localize import LocalizeConfig
     from limloc.matching import MatcherConfig
 
@@ -274,3 +274,9 @@ def test_lightglue_settings_of_a_run_of_several_features_are_the_learned_ones():
     # A matcher named outright keeps what it was given (nn with them is refused when resolved).
     named = replace(config, localize=replace(config.localize, matcher=MatcherConfig(name="nn", depth_confidence=0.95)))
     assert feature_eval_config(named, "sift").localize.matcher.depth_confidence == 0.95
+    # A run of SIFT alone has no use for them: refused before any work, through the API as on the CLI.
+    check_matcher_settings(config, ["sift", "xfeat"])
+    with pytest.raises(LimlocError, match=r"depth_confidence \(--depth-confidence\) is a setting"):
+        check_matcher_settings(config, ["sift"])
+    with pytest.raises(LimlocError, match="is a setting of the learned matchers"):
+        run_evaluation(demo_dataset, Path("/nonexistent/never-written"), ["limloc"], config, features=["sift"])

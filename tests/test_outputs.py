@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -17,7 +18,9 @@ from pathlib import Path
 
 import pytest
 
-from limloc.atomic import atomic_directory, canonical_path, lock_path, output_lock, replace_directory
+from limloc.atomic import (
+    atomic_directory, canonical_path, lock_path, output_lock, replace_directory, set_aside_path,
+)
 from limloc.cli import main
 from limloc.executors import checkpoint_dir
 from tests.test_bad_input import assert_fails_cleanly
@@ -46,7 +49,7 @@ def kill(proc: subprocess.Popen) -> None:
 
 
 def tree(d: Path) -> dict:
-    return {p.relative_to(d).as_posix(): p.read_text() for p in sorted(d.rglob("*")) if p.is_file()}
+    return {p.relative_to(d).as_posix(): p.read_bytes() for p in sorted(d.rglob("*")) if p.is_file()}
 
 
 def test_an_output_is_replaced_whole_and_kept_when_the_rename_fails(tmp_path):
@@ -55,12 +58,12 @@ def test_an_output_is_replaced_whole_and_kept_when_the_rename_fails(tmp_path):
     (out / "a.txt").write_text("old")
     with atomic_directory(out, overwrite=True) as tmp:
         (tmp / "b.txt").write_text("new")
-    assert tree(out) == {"b.txt": "new"}
+    assert tree(out) == {"b.txt": b"new"}
     assert sorted(p.name for p in tmp_path.iterdir()) == ["out"]  # no .out.old, no .out.partial left
     # A replacement that cannot be renamed into place (here: gone) puts the old output back.
     with pytest.raises(FileNotFoundError):
         replace_directory(tmp_path / "missing", out)
-    assert tree(out) == {"b.txt": "new"} and sorted(p.name for p in tmp_path.iterdir()) == ["out"]
+    assert tree(out) == {"b.txt": b"new"} and sorted(p.name for p in tmp_path.iterdir()) == ["out"]
     # A link at the output is replaced by the directory, its target left as it was.
     target = tmp_path / "target"
     target.mkdir()
@@ -70,8 +73,27 @@ def test_an_output_is_replaced_whole_and_kept_when_the_rename_fails(tmp_path):
     new = tmp_path / "new"
     new.mkdir()
     (new / "d.txt").write_text("d")
+    with pytest.raises(FileNotFoundError):  # a failed rename puts the link back as it was
+        replace_directory(tmp_path / "missing", link)
+    assert link.is_symlink() and link.resolve() == target.resolve()
     replace_directory(new, link)
-    assert not link.is_symlink() and tree(link) == {"d.txt": "d"} and tree(target) == {"c.txt": "kept"}
+    assert not link.is_symlink() and tree(link) == {"d.txt": b"d"} and tree(target) == {"c.txt": b"kept"}
+
+
+def test_a_replacement_killed_between_its_renames_is_recovered(pristine, pristine_map, tmp_path, capfd):
+    # Killed after setting the old output aside, before the new one landed: the old one comes back,
+    # and a second writer without --overwrite is refused as with any existing output.
+    out = tmp_path / "map"
+    shutil.copytree(pristine_map, set_aside_path(out))
+    before = tree(set_aside_path(out))
+    assert main(["build-map", str(pristine), str(out), "--quiet"]) == 2
+    assert "output exists" in capfd.readouterr().err
+    assert tree(out) == before and not set_aside_path(out).exists()
+    # Killed after the new one landed, before the old one was removed: the leftover goes.
+    shutil.copytree(out, set_aside_path(out))
+    with atomic_directory(tmp_path / "map", overwrite=True) as tmp:
+        (tmp / "x.txt").write_text("x")
+    assert tree(out) == {"x.txt": b"x"} and not set_aside_path(out).exists()
 
 
 # ---------------------------------------------------------------------------- the lock

@@ -43,9 +43,11 @@ def register(sub) -> None:
 def run(args) -> int:
     from dataclasses import replace
 
-    from ..evaluate import EvalConfig, feature_eval_config, format_markdown, parse_features, run_evaluation
+    from ..evaluate import (
+        EvalConfig, check_matcher_settings, feature_eval_config, format_markdown, parse_features, run_evaluation,
+    )
     from ..features import FeatureConfig, require_extractor
-    from ..matching import GLUE_FEATURES, default_matcher, resolve_matcher
+    from ..matching import resolve_matcher
 
     methods = [m.strip() for m in args.methods.split(",") if m.strip()]
     features = parse_features(args.features)
@@ -58,8 +60,7 @@ def run(args) -> int:
         fcfg = replace(template, name=f)
         require_extractor(fcfg)
         resolve_matcher(feature_eval_config(config, f).localize.matcher, fcfg)
-    if not any(default_matcher(f) in GLUE_FEATURES for f in features):  # LightGlue settings for none of them
-        resolve_matcher(config.localize.matcher, replace(template, name=features[0]))
+    check_matcher_settings(config, features)
     from ..rerun_log import recording
 
     with recording(args.rerun, args.rerun_serve) as log:
