@@ -101,10 +101,10 @@ def resolve_spacing(xyz: np.ndarray, config: VirtualImageConfig):
     """The spacing the stages use (virtual-image discs, refinement neighbourhoods): the config's
     spacing or :func:`limloc.virtual_image.estimate_spacing` of the (P, 3) cloud, as one float
     (``spacing_mode="cloud"``) or (P,) float64 per point (``"local"``, :func:`local_spacing`)."""
-    return _spacings(xyz, config)[1]
+    return resolve_spacings(xyz, config)[1]
 
 
-def _spacings(xyz: np.ndarray, config: VirtualImageConfig, record: dict | None = None):
+def resolve_spacings(xyz: np.ndarray, config: VirtualImageConfig, record: dict | None = None):
     """(the cloud's spacing: the config's or estimated, the stages' spacing: that one or per point),
     read from this machine's cache (:mod:`limloc.cache`) when computed before for the same points;
     ``record["spacing_cached"]`` says which."""
@@ -167,7 +167,7 @@ def resolve_config(config: BuildConfig, xyz: np.ndarray, record: dict | None = N
                 record["spacing_cached"] = cached
             return replace(config, virtual_image=replace(vi, spacing=value)), spacing, estimated
     record = {} if record is None else record
-    value, spacing = _spacings(xyz, vi, record)
+    value, spacing = resolve_spacings(xyz, vi, record)
     config = replace(config, virtual_image=replace(vi, spacing=value))
     if np.ndim(spacing):
         spacing.flags.writeable = False  # shared by every build of this cloud

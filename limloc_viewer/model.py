@@ -38,7 +38,7 @@ from limloc.features import Features, extract_features
 from limloc.geometry import local_origin, pose_in_local, pose_in_world
 from limloc.lift import REASONS
 from limloc.reduction import PairMetrics, RIRConfig, Selection, compute_pair_metrics, select
-from limloc.stages import (BuildConfig, ReferenceStages, cloud_points, image_counters, resolve_config, resolve_spacing,
+from limloc.stages import (BuildConfig, ReferenceStages, cloud_points, image_counters, resolve_config, resolve_spacings,
                            run_reference)
 from limloc.tiled import TiledCloud, read_by_tiles, resolve_tiled
 from limloc.virtual_image import pixel_of
@@ -455,14 +455,28 @@ class ViewerModel:
         vi = config.virtual_image
         key = (vi.spacing, vi.spacing_mode)
         if key not in self._spacings:
-            if self.tiled:  # the store in the run frame carrying this spacing, as a tiled build's
-                scratch = Path(self._scratch.name) / str(len(self._spacings) + 1)
-                scratch.mkdir()
-                _, spacing, _ = resolve_tiled(self._store, config, scratch)
-                self._spacings[key] = self.xyz.with_run_frame(self.origin, spacing)
-            else:
-                self._spacings[key] = resolve_spacing(self.xyz, vi)
+            # The map's own estimate is asked as the build asked it, so the build's entry in
+            # limloc.cache answers (a spacing given outright is another entry).
+            asked = [replace(vi, spacing=None), vi] if self._map_estimate(vi) else [vi]
+            for ask in asked:
+                if self.tiled:  # the store in the run frame carrying this spacing, as a tiled build's
+                    scratch = Path(self._scratch.name) / str(len(self._spacings) + 1)
+                    scratch.mkdir(exist_ok=True)
+                    got, spacing, _ = resolve_tiled(self._store, replace(config, virtual_image=ask), scratch)
+                    value = got.virtual_image.spacing
+                    spacing = self.xyz.with_run_frame(self.origin, spacing)
+                else:
+                    value, spacing = resolve_spacings(self.xyz, ask)
+                if value == vi.spacing:
+                    break
+            self._spacings[key] = spacing
         return self._spacings[key]
+
+    def _map_estimate(self, vi) -> bool:
+        """Whether ``vi``'s spacing is the one the map's build estimated (its stats.json)."""
+        built = (self.map_stats or {}).get("virtual_image") or {}
+        return (vi.spacing is not None and built.get("spacing_estimated") is True
+                and built.get("spacing") == vi.spacing and built.get("spacing_mode") == vi.spacing_mode)
 
     def _compute_stages(self, name: str, config: BuildConfig, preview: bool, key: tuple) -> ReferenceStages:
         v = self.refs[name]

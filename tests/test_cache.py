@@ -17,7 +17,7 @@ from limloc import cache
 from limloc.build import build_map
 from limloc.dataset import load_dataset
 from limloc.errors import LimlocError
-from limloc.stages import _spacings
+from limloc.stages import resolve_spacings
 from limloc.tiled import TiledCloud, resolve_tiled
 from limloc.virtual_image import VirtualImageConfig, estimate_local_spacing, estimate_spacing, local_spacing
 
@@ -51,7 +51,7 @@ def entries(root):
 
 def spacings(xyz, vi=LOCAL):
     record = {}
-    value, spacing = _spacings(xyz, vi, record)
+    value, spacing = resolve_spacings(xyz, vi, record)
     return value, spacing, record["spacing_cached"]
 
 

@@ -146,3 +146,26 @@ def test_the_app_draws_the_overview_and_the_frustum_read(tiled, tmp_path, free_p
         assert m.dataset._cloud == []
     finally:
         a.stop()
+
+
+@pytest.mark.parametrize("access", ["tiles", "memory"])
+def test_the_viewer_takes_the_builds_spacing_from_the_cache(tiled, access, tmp_path, monkeypatch):
+    """The map's estimated spacing is resolved as its build resolved it: the build's limloc.cache
+    entry answers, no second entry (a second per-point pass) appears."""
+    from limloc import cache
+
+    ds, _, _, names = tiled
+    monkeypatch.setenv(cache.CACHE_ENV, str(tmp_path / "cache"))
+    out = tmp_path / "map"
+    stats = build_map(load_dataset(ds), out, CONFIG, progress=False, names=names[:1], tiled=access == "tiles")
+    (built,) = cache.entries()
+    assert not stats["run"]["spacing_cached"] and stats["virtual_image"]["spacing_estimated"]
+    m = model_mod.ViewerModel(ds, out, max_points=BUDGET, cache_dir=tmp_path / "viewer", cloud_access=access)
+    spacing = m.spacing(m.map_config)
+    assert [e["key"] for e in cache.entries() if e["kind"] == cache.SPACING] == [built["key"]]
+    per_point = np.load(tmp_path / "cache" / cache.SPACING / built["key"] / cache.SPACING_FILE)
+    if access == "tiles":
+        assert isinstance(spacing, TiledCloud)
+        np.testing.assert_array_equal(spacing.spacing_at(np.arange(len(per_point))), per_point)
+    else:
+        np.testing.assert_array_equal(spacing, per_point)
