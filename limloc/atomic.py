@@ -21,6 +21,16 @@ WRITE_ERRNOS = frozenset({errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.EACCES,
 LOCK_DIR_ENV = "LIMLOC_LOCK_DIR"
 
 
+def check_output(out: str | os.PathLike, overwrite: bool) -> Path:
+    """``out`` as a Path, refused (one line) when it exists and ``overwrite`` is not given; a
+    replacement of it killed half-way is finished first (:func:`recover_set_aside`)."""
+    out = Path(out)
+    recover_set_aside(out)
+    if (out.exists() or out.is_symlink()) and not overwrite:
+        raise LimlocError(f"{out}: output exists (pass --overwrite to replace it)")
+    return out
+
+
 @contextmanager
 def atomic_directory(out: str | os.PathLike, overwrite: bool = False):
     """Yield a fresh, empty temporary sibling directory of ``out`` (``.<name>.partial``) to write into.
@@ -33,8 +43,7 @@ def atomic_directory(out: str | os.PathLike, overwrite: bool = False):
     recover_set_aside(out)
     if out.exists() and not out.is_dir():
         raise LimlocError(f"{out}: exists and is not a directory, not replaced")
-    if out.exists() and not overwrite:
-        raise LimlocError(f"{out}: output exists (pass --overwrite to replace it)")
+    check_output(out, overwrite)
     tmp = out.with_name(f".{out.name}.partial")
     # The parents this creates, removed again when the block fails (when still empty).
     made = [d for d in tmp.parents if not d.exists()]

@@ -25,6 +25,7 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 from .camera import Camera, Pose
+from .atomic import check_output
 from .errors import LimlocError
 from .features import FeatureConfig, Features, extract_features
 from .geometry import epipolar_errors_px
@@ -423,9 +424,7 @@ def build_baseline_map(dataset, out: str | os.PathLike, config: BaselineConfig =
     if len(views) < 2:
         raise LimlocError(f"{dataset.root}: image-only triangulation needs at least two reference images, "
                           f"got {len(views)}")
-    out = Path(out)
-    if out.exists() and not overwrite:
-        raise LimlocError(f"{out}: output exists (pass --overwrite to replace it)")
+    out = check_output(out, overwrite)
     feats = dict(features or {})
     it = [v for v in views if v.name not in feats]
     if progress:

@@ -29,7 +29,7 @@ from typing import Sequence
 
 import numpy as np
 
-from .atomic import write_json_atomic
+from .atomic import check_output, write_json_atomic
 from .errors import LimlocError
 from .executors import (EXECUTORS, ResultStore, build_key, check_run_options, checkpoint_dir, connect_dask,
                         image_key, make_runner, remove_empty_checkpoint)
@@ -225,9 +225,7 @@ def build_map(
     views = list(dataset.references) if names is None else [dataset.reference(n) for n in names]
     if not views:
         raise LimlocError(f"{dataset.root}: no reference images to build a map from")
-    out = Path(out_dir)
-    if out.exists() and not overwrite:
-        raise LimlocError(f"{out}: output exists (pass --overwrite to replace it)")
+    out = check_output(out_dir, overwrite)
     tiled = read_by_tiles(dataset.cloud_path, {None: "auto", True: "tiles", False: "memory"}[tiled])
     # Connect before loading anything: an unreachable scheduler fails at once.
     client = connect_dask(scheduler) if executor == "dask" else None

@@ -277,12 +277,9 @@ class DatasetWriter:
     """Builds a dataset in a temporary sibling directory and renames it when complete."""
 
     def __init__(self, out: str | os.PathLike, overwrite: bool = False):
-        from .atomic import recover_set_aside
+        from .atomic import check_output
 
-        self.out = Path(out)
-        recover_set_aside(self.out)
-        if self.out.exists() and not overwrite:
-            raise LimlocError(f"{self.out}: output exists (pass --overwrite to replace it)")
+        self.out = check_output(out, overwrite)
         self.tmp = self.out.with_name(f".{self.out.name}.partial")
         shutil.rmtree(self.tmp, ignore_errors=True)
         self.tmp.mkdir(parents=True)

@@ -26,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .atomic import Checkpoint, recover_set_aside, replace_directory, run_key, write_json_atomic
+from .atomic import Checkpoint, check_output, replace_directory, run_key, write_json_atomic
 from .baseline import BaselineConfig, build_baseline_map
 from .camera import Pose, pose_error
 from .errors import LimlocError
@@ -383,10 +383,7 @@ def run_evaluation(dataset_path: str | os.PathLike, out: str | os.PathLike, meth
         refs = tuple(sorted(ds.references, key=lambda v: v.name)[:: config.reference_every])
         ds = replace(ds, references=refs)
     queries = sorted(ds.queries, key=lambda q: q.name)[: config.max_queries]
-    out = Path(out)
-    recover_set_aside(out)
-    if out.exists() and not overwrite:
-        raise LimlocError(f"{out}: output exists (pass --overwrite to replace it)")
+    out = check_output(out, overwrite)
     if resume and rerun is not None:
         raise LimlocError("a resumed evaluation cannot record its finished steps for rerun: drop --rerun or --resume")
     log = (lambda msg: print(msg, flush=True)) if progress else (lambda msg: None)

@@ -27,7 +27,7 @@ from pathlib import Path
 import numpy as np
 import pycolmap
 
-from .atomic import recover_set_aside, replace_directory
+from .atomic import check_output, replace_directory
 from .camera import COLMAP_PIXEL_OFFSET, Camera, Pose
 from .errors import LimlocError
 from .features import Features
@@ -356,10 +356,7 @@ class MapWriter:
     def __init__(self, out_dir: str | os.PathLike, overwrite: bool = False):
         import h5py
 
-        self.out = Path(out_dir)
-        recover_set_aside(self.out)
-        if self.out.exists() and not overwrite:
-            raise LimlocError(f"{self.out}: output exists (pass --overwrite to replace it)")
+        self.out = check_output(out_dir, overwrite)
         self.tmp = self.out.with_name(f".{self.out.name}.partial")
         shutil.rmtree(self.tmp, ignore_errors=True)
         self.tmp.mkdir(parents=True)

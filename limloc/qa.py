@@ -34,6 +34,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .atomic import check_output
 from .errors import LimlocError
 from .matching import MatcherConfig, match_features, resolve_matcher
 
@@ -222,9 +223,7 @@ def run_qa(map_dir: str | os.PathLike, dataset_path: str | os.PathLike, out: str
     from .evaluate import load_localization_map
 
     t0 = time.perf_counter()
-    out = Path(out)
-    if out.exists() and not overwrite:
-        raise LimlocError(f"{out}: output exists (pass --overwrite to replace it)")
+    out = check_output(out, overwrite)
     ds = load_dataset(dataset_path)
     lmap = load_localization_map(map_dir, ds)
     built = read_map_stats(map_dir)[0]["images"]

@@ -41,6 +41,7 @@ from pathlib import Path
 import numpy as np
 
 from .camera import COLMAP_PIXEL_OFFSET, Camera, Pose, pose_error
+from .atomic import check_output
 from .errors import LimlocError
 from .fates import FATES
 
@@ -100,8 +101,7 @@ def check_output_path(path: str | os.PathLike, overwrite: bool = True) -> tuple[
         raise LimlocError(f"{path}: rerun recording must end in .rrd")
     if path.is_dir():
         raise LimlocError(f"{path}: rerun recording path is a directory")
-    if path.exists() and not overwrite:
-        raise LimlocError(f"{path}: output exists (pass --overwrite to replace it)")
+    check_output(path, overwrite)
     parent = path.parent if str(path.parent) else Path(".")
     if not parent.is_dir():
         raise LimlocError(f"{path}: directory {parent} does not exist")

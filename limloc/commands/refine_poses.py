@@ -59,6 +59,7 @@ def run(args) -> int:
     from dataclasses import replace
     from pathlib import Path
 
+    from ..atomic import check_output
     from ..build import BuildConfig
     from ..dataset import load_dataset, write_with_reference_poses
     from ..features import require_extractor
@@ -70,10 +71,7 @@ def run(args) -> int:
         build = replace(build, features=replace(build.features, name=args.features))
     require_extractor(build.features)
     out = Path(args.out)
-    if out.exists() and not args.overwrite:
-        from ..errors import LimlocError
-
-        raise LimlocError(f"{out}: output exists (pass --overwrite to replace it)")
+    check_output(out, args.overwrite)
     ds = load_dataset(args.dataset)
     log = None if args.quiet else (lambda m: print(m, file=sys.stderr, flush=True))
     if args.workers < 1:
