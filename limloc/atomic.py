@@ -76,9 +76,17 @@ def recover_set_aside(out: str | os.PathLike) -> None:
     if not old.exists() and not old.is_symlink():
         return
     if out.exists() or out.is_symlink():
-        shutil.rmtree(old, ignore_errors=True)
+        _remove(old)
     else:
         os.replace(old, out)
+
+
+def _remove(path: Path) -> None:
+    """Remove a directory tree, or a file or link (never what a link points to)."""
+    if path.is_symlink() or (path.exists() and not path.is_dir()):
+        path.unlink(missing_ok=True)
+    else:
+        shutil.rmtree(path, ignore_errors=True)
 
 
 def replace_directory(new: Path, out: Path) -> None:
@@ -90,7 +98,7 @@ def replace_directory(new: Path, out: Path) -> None:
     old = None
     if out.exists() or out.is_symlink():
         old = set_aside_path(out)
-        shutil.rmtree(old, ignore_errors=True)
+        _remove(old)
         os.replace(out, old)  # a link is renamed as the link
     try:
         os.replace(new, out)
@@ -98,12 +106,9 @@ def replace_directory(new: Path, out: Path) -> None:
         if old is not None:
             os.replace(old, out)
         raise
-    if old is None:
-        return
-    if old.is_symlink():
-        old.unlink()
-    else:
-        shutil.rmtree(old, ignore_errors=True)
+    if old is not None:
+        _remove(old)
+
 
 @contextmanager
 def _replaced(path: Path):

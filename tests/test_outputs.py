@@ -94,6 +94,14 @@ def test_a_replacement_killed_between_its_renames_is_recovered(pristine, pristin
     with atomic_directory(tmp_path / "map", overwrite=True) as tmp:
         (tmp / "x.txt").write_text("x")
     assert tree(out) == {"x.txt": b"x"} and not set_aside_path(out).exists()
+    # A link set aside (a refined dataset's cloud) and left over goes as the link, its target kept.
+    target = tmp_path / "target"
+    target.mkdir()
+    (target / "t.txt").write_text("t")
+    set_aside_path(out).symlink_to(target)
+    with atomic_directory(out, overwrite=True) as tmp:
+        (tmp / "y.txt").write_text("y")
+    assert tree(out) == {"y.txt": b"y"} and not set_aside_path(out).is_symlink() and tree(target) == {"t.txt": b"t"}
 
 
 # ---------------------------------------------------------------------------- the lock
