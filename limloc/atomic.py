@@ -21,11 +21,14 @@ WRITE_ERRNOS = frozenset({errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.EACCES,
 LOCK_DIR_ENV = "LIMLOC_LOCK_DIR"
 
 
-def check_output(out: str | os.PathLike, overwrite: bool) -> Path:
-    """``out`` as a Path, refused (one line) when it exists and ``overwrite`` is not given; a
-    replacement of it killed half-way is finished first (:func:`recover_set_aside`)."""
+def check_output(out: str | os.PathLike, overwrite: bool, directory: bool = False) -> Path:
+    """``out`` as a Path, refused (one line) when it exists and ``overwrite`` is not given, or,
+    for a ``directory`` output, when it is something else; a replacement of it killed half-way is
+    finished first (:func:`recover_set_aside`)."""
     out = Path(out)
     recover_set_aside(out)
+    if directory and out.exists() and not out.is_dir():
+        raise LimlocError(f"{out}: exists and is not a directory, not replaced")
     if (out.exists() or out.is_symlink()) and not overwrite:
         raise LimlocError(f"{out}: output exists (pass --overwrite to replace it)")
     return out
@@ -39,11 +42,7 @@ def atomic_directory(out: str | os.PathLike, overwrite: bool = False):
     existing ``out`` untouched. An existing ``out`` without ``overwrite`` is refused before
     anything is created.
     """
-    out = Path(out)
-    recover_set_aside(out)
-    if out.exists() and not out.is_dir():
-        raise LimlocError(f"{out}: exists and is not a directory, not replaced")
-    check_output(out, overwrite)
+    out = check_output(out, overwrite, directory=True)
     tmp = out.with_name(f".{out.name}.partial")
     # The parents this creates, removed again when the block fails (when still empty).
     made = [d for d in tmp.parents if not d.exists()]

@@ -24,8 +24,8 @@ import time
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
-from .camera import Camera, Pose
 from .atomic import check_output
+from .camera import Camera, Pose
 from .errors import LimlocError
 from .features import FeatureConfig, Features, extract_features
 from .geometry import epipolar_errors_px

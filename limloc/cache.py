@@ -70,11 +70,16 @@ def hash_array(h, a: np.ndarray) -> None:
     h.update(memoryview(a).cast("B"))
 
 
-def file_sha256(path: str | os.PathLike) -> str:
-    h = hashlib.sha256()
+def hash_file(h, path: str | os.PathLike) -> None:
+    """Feed the bytes of the file at ``path`` to the hashlib object ``h``, a block at a time."""
     with open(path, "rb") as f:
         while block := f.read(HASH_BLOCK):
             h.update(block)
+
+
+def file_sha256(path: str | os.PathLike) -> str:
+    h = hashlib.sha256()
+    hash_file(h, path)
     return h.hexdigest()
 
 

@@ -25,6 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .atomic import atomic_directory, check_output, replace_directory
 from .camera import Camera, Pose
 from .cloud import CLOUD_SUFFIXES, Cloud, load_cloud
 from .errors import LimlocError
@@ -277,8 +278,6 @@ class DatasetWriter:
     """Builds a dataset in a temporary sibling directory and renames it when complete."""
 
     def __init__(self, out: str | os.PathLike, overwrite: bool = False):
-        from .atomic import check_output
-
         self.out = check_output(out, overwrite)
         self.tmp = self.out.with_name(f".{self.out.name}.partial")
         shutil.rmtree(self.tmp, ignore_errors=True)
@@ -316,8 +315,6 @@ class DatasetWriter:
             (d / "intrinsics.json").write_text(json.dumps(self.intr[split], indent=1))
             if self.extr[split]:
                 (d / "extrinsics.json").write_text(json.dumps(self.extr[split], indent=1))
-        from .atomic import replace_directory
-
         replace_directory(self.tmp, self.out)
         return self.out
 
@@ -348,7 +345,6 @@ def write_with_reference_poses(src: str | os.PathLike, out: str | os.PathLike, p
     unknown = sorted(set(poses) - set(extr))
     if unknown:
         raise LimlocError(f"{path}: no reference named {unknown[0]!r}")
-    from .atomic import atomic_directory
 
     with atomic_directory(out, overwrite) as tmp:
         shutil.copytree(src, tmp, ignore=shutil.ignore_patterns("images", "depth", "pointcloud.*"), dirs_exist_ok=True)

@@ -562,19 +562,16 @@ def read_method_run(run_dir: Path, done: dict) -> MethodRun:
 def check_matcher_settings(config: EvalConfig, features) -> None:
     """Raise the one-line error of LightGlue settings (early stopping, pruning) that none of the
     run's feature types would use (each type matched by its own matcher, ``auto``)."""
-    if not any(_learned_auto(config.localize.matcher, f) for f in features):
-        resolve_matcher(config.localize.matcher, replace(config.features, name=features[0]))
-
-
-def _learned_auto(matcher, feature: str) -> bool:
-    return matcher.name == "auto" and default_matcher(feature) in GLUE_FEATURES
+    matcher = config.localize.matcher
+    if not (matcher.name == "auto" and any(default_matcher(f) in GLUE_FEATURES for f in features)):
+        resolve_matcher(matcher, replace(config.features, name=features[0]))
 
 
 def feature_eval_config(config: EvalConfig, feature: str) -> EvalConfig:
     """config for one feature type: its extraction in every map, the baseline and the queries."""
     feats = replace(config.features, name=feature)
     matcher = config.localize.matcher
-    if matcher.name == "auto" and not _learned_auto(matcher, feature):
+    if matcher.name == "auto" and default_matcher(feature) not in GLUE_FEATURES:
         # LightGlue's early stopping and pruning in a run of several feature types are the learned ones'
         # (check_matcher_settings refuses them in a run without one).
         matcher = replace(matcher, depth_confidence=None, width_confidence=None)

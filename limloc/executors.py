@@ -39,7 +39,7 @@ from pathlib import Path
 import numpy as np
 
 from .atomic import write_npz_atomic
-from .cache import hash_array
+from .cache import hash_array, hash_file
 from .errors import LimlocError
 from .features import FeatureConfig, Features
 from .heap import keep_heap
@@ -87,10 +87,8 @@ def remove_empty_checkpoint(out_dir: str | os.PathLike) -> int:
 def _hash_file(h, path: Path | None) -> None:
     if path is None:
         h.update(b"-")
-        return
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
+    else:
+        hash_file(h, path)
 
 
 def build_key(config: BuildConfig, xyz, with_ground_truth: bool) -> str:

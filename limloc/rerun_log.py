@@ -40,8 +40,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .camera import COLMAP_PIXEL_OFFSET, Camera, Pose, pose_error
 from .atomic import check_output
+from .camera import COLMAP_PIXEL_OFFSET, Camera, Pose, pose_error
 from .errors import LimlocError
 from .fates import FATES
 

@@ -29,6 +29,7 @@ def add_query_arguments(p) -> None:
     p.add_argument("--match-precision", choices=PRECISIONS, default="auto",
                    help="arithmetic of the learned matchers (auto: LightGlue in bfloat16 where the CPU has it "
                         "natively; float32 elsewhere and for XFeat's LighterGlue)")
+
     def per_checkpoint(key):
         return ", ".join(f"{f} {'off' if d[key] == -1 else f'{d[key]:g}'}" for f, d in GLUE_DEFAULTS.items())
 

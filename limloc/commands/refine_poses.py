@@ -57,7 +57,6 @@ def register(sub) -> None:
 
 def run(args) -> int:
     from dataclasses import replace
-    from pathlib import Path
 
     from ..atomic import check_output
     from ..build import BuildConfig
@@ -70,8 +69,7 @@ def run(args) -> int:
     if args.features:
         build = replace(build, features=replace(build.features, name=args.features))
     require_extractor(build.features)
-    out = Path(args.out)
-    check_output(out, args.overwrite)
+    out = check_output(args.out, args.overwrite)
     ds = load_dataset(args.dataset)
     log = None if args.quiet else (lambda m: print(m, file=sys.stderr, flush=True))
     if args.workers < 1:
