@@ -76,12 +76,17 @@ def merge_points(results: Sequence[ImageResult], cloud_xyz, tol: float = MERGE_T
     physical point seen twice, e.g. one corner in two images); the Point3D is their mean. The
     cells are counted from ``origin`` (the build's local origin), so a shifted frame merges alike.
 
+    The points are numbered in the order of their first keypoint (results in order, then
+    keypoints), not by cloud index: the map of a cloud does not depend on the order of its points
+    (a tile store holds them tile by tile).
+
     Returns:
         (points_xyz (P, 3) float64, source (P,) int64 cloud index each came from,
         {name: (N,) int64 index into points_xyz or -1}).
     """
     if all(r.xyz is None for r in results):
         used, pok = compact_points({r.name: r.point_idx for r in results})
+        used, pok = _by_first_use(used, pok, results)
         return cloud_points(cloud_xyz, used), used, pok
     if not tol > 0:
         raise LimlocError(f"merge tolerance must be > 0, got {tol}")
@@ -103,7 +108,19 @@ def merge_points(results: Sequence[ImageResult], cloud_xyz, tol: float = MERGE_T
         c[r.point_idx >= 0] = inv[start:start + len(k)]
         pok[r.name] = c
         start += len(k)
-    return xyz, uniq[:, 0].astype(np.int64), pok
+    order, pok = _by_first_use(np.arange(len(uniq)), pok, results)
+    return xyz[order], uniq[order, 0].astype(np.int64), pok
+
+
+def _by_first_use(values: np.ndarray, pok: dict[str, np.ndarray], results) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+    """(values, pok) renumbered so that the points come in the order of their first keypoint
+    (results in order, then keypoints): (values in that order, {name: (N,) new index or -1})."""
+    seen = np.concatenate([np.zeros(0, np.int64)] + [pok[r.name][pok[r.name] >= 0] for r in results])
+    uniq, first = np.unique(seen, return_index=True)
+    order = uniq[np.argsort(first)]  # old index of each new one
+    new = np.empty(len(values), np.int64)
+    new[order] = np.arange(len(order))
+    return values[order], {name: np.where(c >= 0, new[np.maximum(c, 0)], -1) for name, c in pok.items()}
 
 
 def summarize(results: Sequence[ImageResult], points3d: int, seconds: float, config: BuildConfig) -> dict:

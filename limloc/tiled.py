@@ -342,43 +342,64 @@ class TiledCloud:
             halo *= 2
         return dist, nn
 
-    def estimate_spacing(self, sample: int = 20000, seed: int = 0) -> float:
-        """:func:`limloc.virtual_image.estimate_spacing` of the store's points (the same sample,
-        the same neighbours, the same value)."""
-        from .virtual_image import spacing_from_distances, spacing_sample
+    def estimate_spacing(self, scratch: str | os.PathLike | None = None) -> float:
+        """:func:`limloc.virtual_image.estimate_spacing` of the store's points (every point's
+        nearest distinct neighbour searched from the cloud's lowest corner, the same value), the
+        distances waiting in a file in ``scratch`` (a temporary directory when None) for the
+        median."""
+        import tempfile
+
+        from numpy.lib.format import open_memmap
+
+        from .virtual_image import nearest_distinct
 
         n = len(self)
         if n < 2:
             raise LimlocError(f"{self.root}: spacing needs at least 2 points, got {n}")
-        rows = spacing_sample(n, sample, seed)
+        shift = self.bounds()[0]
         k = min(4, n)
-        dist = np.empty((len(rows), k))
-        parts = list(self._rows(rows))
-        # Tile by tile, in threads: the searches release the GIL, each fills its own rows.
-        for (ti, pos, r), d in zip(parts, _threaded(lambda part: self.knn(part[0], part[2], k, 0.0)[0], parts)):
-            dist[pos] = d
-        return spacing_from_distances(dist)
+        with tempfile.TemporaryDirectory(prefix=".spacing-", dir=scratch) as tmp:
+            near_path = Path(tmp) / "near.npy"
+            open_memmap(near_path, mode="w+", dtype=np.float64, shape=(n,))
+            searches = _threaded(lambda ti: nearest_distinct(self.knn(ti, np.arange(self.store.tiles[ti].count), k,
+                                                                      shift)[0]), range(len(self.store.tiles)))
+            for t, near in zip(self.store.tiles, searches):
+                with _mapped(near_path, "r+") as out:
+                    out[t.start:t.start + t.count] = near
+            return self._spacing_from_nearest(near_path)
 
-    def write_local_spacing(self, spacing: float, path: str | os.PathLike) -> str:
+    def _spacing_from_nearest(self, near_path) -> float:
+        """:func:`limloc.virtual_image.spacing_from_nearest` of the (P,) distances in a .npy file,
+        tile by tile (limloc.blockstats: two counting passes)."""
+        blocks = file_blocks(near_path, self.tile_slices())
+        finite = sum(int(np.isfinite(b).sum()) for b in blocks())
+        if not finite:
+            raise LimlocError(f"{self.root}: all points coincide with their neighbours; no spacing")
+        return median(lambda: (b[np.isfinite(b)] for b in blocks()), finite)
+
+    def write_local_spacing(self, spacing: float | None, path: str | os.PathLike) -> float:
         """:func:`limloc.virtual_image.local_spacing` of the store's points, written as a (P,)
         float64 .npy at ``path`` tile by tile (two passes: each point's d_k and neighbours, then
         the median over its neighbours; the neighbours wait in a scratch file beside ``path``,
-        4 bytes a neighbour). Returns the path."""
+        4 bytes a neighbour). spacing None: the store's :meth:`estimate_spacing`, taken from the
+        first pass's neighbours (as :func:`limloc.virtual_image.estimate_local_spacing`).
+        Returns the spacing."""
         from numpy.lib.format import open_memmap
 
-        from .virtual_image import LOCAL_K, spacing_from_neighbours
+        from .virtual_image import LOCAL_K, nearest_distinct, nearest_settled, spacing_from_neighbours
 
         st = self.store
         n = len(st)
         if n < 2:
             raise LimlocError(f"{self.root}: local spacing needs at least 2 points, got {n}")
-        if not np.isfinite(spacing) or spacing <= 0:
+        if spacing is not None and (not np.isfinite(spacing) or spacing <= 0):
             raise LimlocError(f"local spacing: spacing must be finite and > 0, got {spacing}")
         k = min(LOCAL_K, n - 1)
-        shift = np.asarray(st.xyz(st.tiles[0])[0], np.float64)  # local_spacing's: the cloud's first point
+        shift = self.bounds()[0]  # local_spacing's: the cloud's lowest corner
         # Scratch beside the output: each point's d_k, and its neighbours (one search per point).
         dk_path = Path(path).with_name(Path(path).stem + "-dk.npy")
         nn_path = Path(path).with_name(Path(path).stem + "-nn.npy")
+        near_path = Path(path).with_name(Path(path).stem + "-near.npy")
         # Every file is mapped per tile and unmapped after it (_mapped): memory stays one tile's
         # (a map held over the whole pass keeps every page it wrote resident: 5 GB at 100M points).
         # (Each file is created and sized here; the map open_memmap returns is dropped at once.)
@@ -386,13 +407,22 @@ class TiledCloud:
         open_memmap(nn_path, mode="w+", dtype=np.int32 if n < 2**31 else np.int64, shape=(n, k + 1))
         Path(path).unlink(missing_ok=True)  # a new file: never written through a link (limloc.cache's)
         open_memmap(path, mode="w+", dtype=np.float64, shape=(n,))
+        if spacing is None:
+            open_memmap(near_path, mode="w+", dtype=np.float64, shape=(n,))
         try:
-            searches = _threaded(lambda ti: self.knn(ti, np.arange(st.tiles[ti].count), k + 1, shift),
+            # Ties at the k-th distance settled as local_spacing's (the same neighbours).
+            searches = _threaded(lambda ti: nearest_settled(lambda r, m: self.knn(ti, r, m, shift),
+                                                            np.arange(st.tiles[ti].count), k + 1, n, self.points),
                                  range(len(st.tiles)))
             for t, (d, j) in zip(st.tiles, searches):
                 with _mapped(dk_path, "r+") as dk, _mapped(nn_path, "r+") as nn:
                     dk[t.start:t.start + t.count] = d[:, -1]
                     nn[t.start:t.start + t.count] = j
+                if spacing is None:
+                    with _mapped(near_path, "r+") as near:
+                        near[t.start:t.start + t.count] = nearest_distinct(d)
+            if spacing is None:
+                spacing = self._spacing_from_nearest(near_path)
             # The median over every point, two counting passes over the tiles (limloc.blockstats).
             typical = median(file_blocks(dk_path, self.tile_slices()), n)
             for t in st.tiles:
@@ -405,9 +435,9 @@ class TiledCloud:
                 with _mapped(path, "r+") as out:
                     out[rows] = value
         finally:
-            dk_path.unlink(missing_ok=True)
-            nn_path.unlink(missing_ok=True)
-        return os.fspath(path)
+            for scratch in (dk_path, nn_path, near_path):
+                scratch.unlink(missing_ok=True)
+        return float(spacing)
 
     # ------------------------------------------------------------------ frustum reads
 
@@ -598,9 +628,10 @@ def resolve_tiled(cloud: TiledCloud, config, scratch: str | os.PathLike, record:
             except OSError:  # removed by another process since: compute it
                 hit = None
         if hit is None:
-            value = cloud.estimate_spacing() if estimated else float(vi.spacing)
-            if local:
-                cloud.write_local_spacing(value, path)
+            if local:  # the estimate from the per-point pass's own search
+                value = cloud.write_local_spacing(None if estimated else float(vi.spacing), path)
+            else:
+                value = cloud.estimate_spacing(scratch) if estimated else float(vi.spacing)
             meta = {"spacing": float(value), "points": len(cloud), "mode": vi.spacing_mode, "store": str(cloud.root)}
             # The build's file into the entry: a link where the file systems allow, no second pass.
             store(SPACING, key, meta, (lambda e: place_file(path, e / SPACING_FILE)) if local else None)

@@ -154,37 +154,56 @@ def pixel_index(u: np.ndarray, v: np.ndarray, width: int, shift: float = 0.0) ->
     return row.astype(np.int64)
 
 
-def spacing_sample(n: int, sample: int = 20000, seed: int = 0) -> np.ndarray:
-    """(S,) int64 ascending rows of a cloud of n points whose neighbour distances
-    :func:`estimate_spacing` measures (all rows when n <= sample)."""
-    if n <= sample:
-        return np.arange(n, dtype=np.int64)
-    return np.sort(np.random.default_rng(seed).choice(n, int(sample), replace=False)).astype(np.int64)
+# splitmix64's finaliser constants: a cheap, well-mixed 64-bit hash of a point's coordinates.
+_MIX = (np.uint64(0xBF58476D1CE4E5B9), np.uint64(0x94D049BB133111EB), np.uint64(0x9E3779B97F4A7C15))
 
 
-def estimate_spacing(xyz: np.ndarray, sample: int = 20000, seed: int = 0) -> float:
-    """Median nearest-neighbour distance of the cloud, in metres, over a deterministic sample.
+def point_hash(xyz: np.ndarray, seed: int = 0) -> np.ndarray:
+    """(K,) uint64 hash of each of the (K, 3) points' float64 coordinates (-0.0 as 0.0): a value
+    of the point itself, the same wherever it sits in a cloud or a tile."""
+    xyz = np.asarray(xyz, np.float64).reshape(-1, 3)
+    h = np.full(len(xyz), ((int(seed) + 1) * int(_MIX[2])) % 2**64, np.uint64)  # Python ints: no scalar overflow
+    for c in range(3):
+        h ^= (xyz[:, c] + 0.0).view(np.uint64)  # + 0.0 folds -0.0 into 0.0
+        for shift, mul in ((30, _MIX[0]), (27, _MIX[1])):
+            h ^= h >> np.uint64(shift)
+            h *= mul
+        h ^= h >> np.uint64(31)
+    return h
+
+
+def estimate_spacing(xyz: np.ndarray) -> float:
+    """Median nearest-neighbour distance of the cloud, in metres, over every point.
+
+    Every point rather than a sample: a sample drawn by row follows the cloud's order (a tile
+    store holds the points tile by tile), one drawn by coordinates their frame (a capture moved
+    into a projected frame); the distances, measured from the cloud's lowest corner, follow
+    neither.
 
     Args:
-        xyz: (N, 3) points, N >= 2. sample: points whose neighbour distance is measured
-            (all when N <= sample). seed: picks the sample.
+        xyz: (N, 3) points, N >= 2.
     Returns:
-        The median over the sample of each point's distance to its nearest distinct point.
+        The median over the points of each one's distance to its nearest distinct point among its
+        3 nearest (exact duplicates say nothing about the spacing).
     """
-    if int(sample) < 1:
-        raise LimlocError(f"spacing sample must be >= 1, got {sample}")
-    return _estimate_checked(_spacing_cloud(xyz), sample, seed)
+    return _estimate_checked(_spacing_cloud(xyz))
 
 
-def _estimate_checked(xyz: np.ndarray, sample: int = 20000, seed: int = 0) -> float:
+# Points per k-d tree query of the estimate (bounds the neighbour lists' memory).
+ESTIMATE_BLOCK = 1 << 20
+
+
+def _estimate_checked(xyz: np.ndarray) -> float:
     """:func:`estimate_spacing` of a cloud :func:`_spacing_cloud` has checked."""
     from scipy.spatial import cKDTree
 
-    rows = spacing_sample(len(xyz), sample, seed)
     k = min(4, len(xyz))
+    rel = xyz - _corner(xyz)
     # Unbalanced: builds in two thirds of the time; only the distances are used, which any tree finds.
-    dist, _ = cKDTree(xyz, balanced_tree=False).query(xyz[rows], k=k)
-    return spacing_from_distances(dist)
+    tree = cKDTree(rel, balanced_tree=False)
+    near = np.concatenate([nearest_distinct(tree.query(rel[s:s + ESTIMATE_BLOCK], k=k, workers=-1)[0])
+                           for s in range(0, len(rel), ESTIMATE_BLOCK)])
+    return spacing_from_nearest(near)
 
 
 def _spacing_cloud(xyz) -> np.ndarray:
@@ -201,27 +220,27 @@ def _spacing_cloud(xyz) -> np.ndarray:
 
 def estimate_local_spacing(xyz: np.ndarray) -> tuple[float, np.ndarray]:
     """(:func:`estimate_spacing` (P, 3) xyz, :func:`local_spacing` of xyz at that spacing): the same
-    two values, with the estimate's k-d tree built and searched while the per-point pass builds its
-    own (the builds release the GIL: the second core is otherwise idle then)."""
-    from concurrent.futures import ThreadPoolExecutor
-
+    two values from one neighbour search (the per-point pass's lists hold the estimate's)."""
     xyz = _spacing_cloud(xyz)
-    with ThreadPoolExecutor(1) as pool:  # on an error here, the estimate is waited for, then it is raised
-        estimate = pool.submit(_estimate_checked, xyz)  # checked once, above
-        d, nn = _kth_neighbours(xyz, LOCAL_K)
-        spacing = estimate.result()
+    d, nn, near = _kth_neighbours(xyz, LOCAL_K, with_nearest=True)
+    spacing = spacing_from_nearest(near)
     return spacing, _local_from_neighbours(d, nn, spacing, MAX_LOCAL_FACTOR, MIN_LOCAL_FACTOR)
 
 
-def spacing_from_distances(dist: np.ndarray) -> float:
-    """:func:`estimate_spacing`'s result from the (S, k) distances of its sampled points to their
-    k nearest (column 0: the point itself)."""
-    # Skip exact duplicates, which say nothing about the spacing.
-    d = np.where(dist[:, 1:] > 0, dist[:, 1:], np.inf).min(axis=1)
-    d = d[np.isfinite(d)]
-    if not len(d):
-        raise LimlocError("cloud: all sampled points coincide with their neighbours; no spacing")
-    return float(np.median(d))
+def nearest_distinct(dist: np.ndarray) -> np.ndarray:
+    """(r,) float64 distance of each point to its nearest distinct point among its 3 nearest
+    (inf where they coincide with it), from (r, k) ascending neighbour distances (column 0: the
+    point itself)."""
+    d = np.asarray(dist, np.float64)[:, 1:4]
+    return np.where(d > 0, d, np.inf).min(axis=1, initial=np.inf)
+
+
+def spacing_from_nearest(near: np.ndarray) -> float:
+    """:func:`estimate_spacing`'s result from every point's :func:`nearest_distinct` distance."""
+    near = near[np.isfinite(near)]
+    if not len(near):
+        raise LimlocError("cloud: all points coincide with their neighbours; no spacing")
+    return float(np.median(near))
 
 
 def local_spacing(xyz: np.ndarray, spacing: float, k: int = LOCAL_K, max_factor: float = MAX_LOCAL_FACTOR,
@@ -254,24 +273,79 @@ def local_spacing(xyz: np.ndarray, spacing: float, k: int = LOCAL_K, max_factor:
     return _local_from_neighbours(d, nn, spacing, max_factor, min_factor)
 
 
-def _kth_neighbours(xyz: np.ndarray, k: int, block: int = 1 << 20) -> tuple[np.ndarray, np.ndarray]:
+def _corner(xyz: np.ndarray) -> np.ndarray:
+    """(3,) float64 lowest corner of the (P, 3) points' bounding box."""
+    from .rows import bounds
+
+    return bounds(xyz)[0]
+
+
+def _kth_neighbours(xyz: np.ndarray, k: int, block: int = 1 << 20, with_nearest: bool = False):
     """:func:`local_spacing`'s search: (P,) float32 distance of each point to its k-th neighbour and
-    (P, k+1) the indices of itself and its k nearest (k at most P - 1); block: points per query."""
+    (P, k+1) the indices of itself and its k nearest (k at most P - 1; ties settled by
+    :func:`nearest_settled`), and with_nearest (P,) float64 :func:`nearest_distinct`; block: points
+    per query."""
     from scipy.spatial import cKDTree
 
     k = min(int(k), len(xyz) - 1)
-    # Relative to the first point: far from the origin the tree's boxes keep their precision.
-    rel = xyz - xyz[0]
+    # Relative to the cloud's lowest corner (whatever its order, and a tile store's from its
+    # index): far from the origin the tree's boxes keep their precision.
+    rel = xyz - _corner(xyz)
     # Unbalanced, as the tile store's searches (limloc.tiled): faster to build and to search
-    # (7-Scenes, 1.9M points: 3.1 -> 2.5 s with the query), the same distances; among neighbours at
-    # equal distance it may keep others, whose k-th distances the medians then read.
+    # (7-Scenes, 1.9M points: 3.1 -> 2.5 s with the query), the same distances.
     tree = cKDTree(rel, balanced_tree=False)
+
+    def search(rows, m):
+        dist, idx = tree.query(rel[rows], k=m, workers=-1)
+        return dist.reshape(len(rows), m), idx.reshape(len(rows), m)
+
     d = np.empty(len(xyz), np.float32)
+    near = np.empty(len(xyz)) if with_nearest else None
     nn = np.empty((len(xyz), k + 1), np.int32 if len(xyz) < 2**31 else np.int64)
     for s in range(0, len(xyz), int(block)):
-        dist, idx = tree.query(rel[s:s + int(block)], k=k + 1, workers=-1)
-        d[s:s + len(dist)], nn[s:s + len(dist)] = dist[:, -1], idx
-    return d, nn
+        rows = np.arange(s, min(len(xyz), s + int(block)))
+        dist, idx = nearest_settled(search, rows, k + 1, len(xyz), lambda j: xyz[j])
+        d[rows], nn[rows] = dist[:, -1], idx
+        if with_nearest:
+            near[rows] = nearest_distinct(dist)
+    return (d, nn, near) if with_nearest else (d, nn)
+
+
+def nearest_settled(search, rows: np.ndarray, k: int, n: int, coords) -> tuple[np.ndarray, np.ndarray]:
+    """The k nearest points of each query, the same set whatever the cloud's order.
+
+    Where points beyond the k-th lie at its very distance (a grid's neighbours), which of them a
+    k-d tree keeps depends on the order of the points; here the tied ones of smallest
+    :func:`point_hash` are kept, found by searching further for those queries only.
+
+    Args:
+        search: (rows (r,), m) -> (dist (r, m) float64 ascending, idx (r, m) int: point ids, n
+            or -1 past the cloud's end at distance inf), a k-d tree's query of the rows' points.
+        rows: (r,) the query rows. k: neighbours wanted (k < n). n: the cloud's points.
+        coords: (ids (q,) int) -> (q, 3) float64 the points' coordinates (hashed).
+    Returns:
+        dist (r, k) float64 ascending, idx (r, k) int64.
+    """
+    m = min(k + 1, n)
+    dist, idx = search(rows, m)
+    out_d, out_i = dist[:, :k].copy(), idx[:, :k].astype(np.int64)
+    if m == k:
+        return out_d, out_i
+    todo = np.flatnonzero((dist[:, k] == dist[:, k - 1]) & np.isfinite(dist[:, k]))  # inf: no more points
+    while len(todo):
+        m = min(2 * m + 8, n)
+        d, j = search(rows[todo], m)
+        more = (d[:, -1] == d[:, k - 1]) & (m < n)  # the tie may go on past m: search further
+        done = ~more
+        d, j = d[done], j[done].astype(np.int64)
+        real = (j >= 0) & (j < n)
+        h = np.zeros(j.shape, np.uint64)
+        h[real] = point_hash(coords(j[real]))
+        pick = np.lexsort((h, d), axis=-1)[:, :k]  # by distance, the tied by hash
+        out_d[todo[done]] = np.take_along_axis(d, pick, axis=1)
+        out_i[todo[done]] = np.take_along_axis(j, pick, axis=1)
+        todo = todo[more]
+    return out_d, out_i
 
 
 def _local_from_neighbours(d: np.ndarray, nn: np.ndarray, spacing: float, max_factor: float,

@@ -287,8 +287,11 @@ def test_merge_points():
     assert pok["a"][0] == pok["b"][0] and pok["a"][1] != pok["b"][1] and pok["a"][2] == -1
     np.testing.assert_allclose(xyz[pok["a"][0]], [0.01015, 0, 2])
     np.testing.assert_allclose(xyz[pok["b"][1]], [1.01, 0, 2])
-    # Unrefined results: Point3Ds are the cloud points, as compact_points gives them.
-    xyz, src, pok = merge_points([res("a", [2, -1, 0], None), res("b", [2], None)], cloud)
-    np.testing.assert_array_equal(src, [0, 2])
-    np.testing.assert_array_equal(xyz, cloud[[0, 2]])
-    assert pok["a"].tolist() == [1, -1, 0] and pok["b"].tolist() == [1]
+    # Numbered by first keypoint (a's, then b's), not by cloud index.
+    assert pok["a"][:2].tolist() == [0, 1] and pok["b"].tolist() == [0, 2] and src.tolist() == [0, 1, 1]
+    # Unrefined results: Point3Ds are the cloud points, as compact_points gives them, in the
+    # order of their first keypoint.
+    xyz, src, pok = merge_points([res("a", [2, -1, 0], None), res("b", [1, 2], None)], cloud)
+    np.testing.assert_array_equal(src, [2, 0, 1])
+    np.testing.assert_array_equal(xyz, cloud[[2, 0, 1]])
+    assert pok["a"].tolist() == [0, -1, 1] and pok["b"].tolist() == [2, 0]

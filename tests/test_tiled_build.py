@@ -61,6 +61,21 @@ def test_a_tiled_build_is_the_map_of_the_whole_store(tiled_demo, whole_map, tmp_
     assert sorted(p.name for p in out.iterdir()) == ["features.h5", "sfm", "stats.json"]
 
 
+def test_the_ply_and_its_tile_store_build_one_map(demo_dataset, tiled_demo, whole_map, tmp_path):
+    """The store holds the ply's points tile by tile, in another order: the spacing sample, ties
+    between equidistant neighbours and the points' numbering follow the points, not their order,
+    so the ply's map is the store's, byte for byte (by frustum and read whole)."""
+    ref, ref_stats = whole_map
+    store = TiledCloud(tiled_demo / "pointcloud.tiles")
+    ply = load_dataset(demo_dataset)
+    assert not np.array_equal(store.points(np.arange(len(store))), ply.cloud.xyz)  # another order
+    stats = build_map(ply, tmp_path / "map", CONFIG, progress=False, names=NAMES)
+    assert stats["virtual_image"] == ref_stats["virtual_image"]
+    assert_same_map(ref, tmp_path / "map")
+    for name in ("points3D.bin", "images.bin"):
+        assert (ref / "sfm" / name).read_bytes() == (tmp_path / "map" / "sfm" / name).read_bytes()
+
+
 def test_a_frustum_reads_only_the_tiles_it_meets(tiled_demo):
     """Each reference reads a part of the store, and its frustum points are those of the whole
     cloud's cull; the cache holds no more than its bound (beyond the one tile being read)."""
@@ -104,10 +119,13 @@ def test_store_spacings_are_the_whole_clouds(tmp_path, shift):
     whole = store.read_all().xyz
     cloud = TiledCloud(tmp_path / "c.tiles")
     assert cloud.estimate_spacing() == estimate_spacing(whole)
-    assert cloud.estimate_spacing(sample=500, seed=7) == estimate_spacing(whole, sample=500, seed=7)
+    # From the per-point pass's own search, as in memory.
+    assert cloud.write_local_spacing(None, tmp_path / "est.npy") == estimate_spacing(whole)
+    (tmp_path / "est.npy").unlink()
     np.testing.assert_array_equal(cloud.local_origin(), local_origin(whole))
     s = estimate_spacing(whole)
-    path = cloud.write_local_spacing(s, tmp_path / "sp.npy")
+    path = tmp_path / "sp.npy"
+    assert cloud.write_local_spacing(s, path) == s
     got = np.load(path)
     want = local_spacing(whole, s)
     np.testing.assert_array_equal(got, want)

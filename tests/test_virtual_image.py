@@ -168,13 +168,75 @@ def test_estimate_spacing():
     x, y = np.meshgrid(g, g)
     plane = np.column_stack([x.ravel(), y.ravel(), np.zeros(x.size)])
     assert estimate_spacing(plane) == pytest.approx(0.02)
-    assert estimate_spacing(plane, sample=50, seed=3) == pytest.approx(0.02)
     # Duplicates say nothing about the spacing.
     assert estimate_spacing(np.vstack([plane, plane])) == pytest.approx(0.02)
     with pytest.raises(LimlocError, match="at least 2"):
         estimate_spacing(plane[:1])
     with pytest.raises(LimlocError, match="coincide"):
         estimate_spacing(np.zeros((5, 3)))
+
+
+def _grids_with_ties() -> np.ndarray:
+    """Two regular grids (many neighbours at equal distances) and a random scatter."""
+    g = np.stack(np.meshgrid(np.arange(60), np.arange(60), [0.0]), -1).reshape(-1, 3) * 0.01
+    g2 = np.stack(np.meshgrid(np.arange(30), np.arange(30), [0.0]), -1).reshape(-1, 3) * 0.03 + [0.7, 0, 0]
+    return np.vstack([g, g2, np.random.default_rng(0).random((2000, 3))])
+
+
+def test_the_spacings_do_not_depend_on_the_points_order_or_frame():
+    """Every point's nearest distance, and ties among equidistant neighbours settled by the points'
+    values: a shuffled cloud has the same estimate and each point the same spacing; a cloud moved
+    2,000 km the same up to the rounding of its coordinates."""
+    xyz = _grids_with_ties()
+    s, sp = estimate_local_spacing(xyz)
+    assert s == estimate_spacing(xyz)
+    rng = np.random.default_rng(1)
+    for _ in range(5):
+        p = rng.permutation(len(xyz))
+        s2, sp2 = estimate_local_spacing(xyz[p])
+        assert s2 == s and estimate_spacing(xyz[p]) == s
+        np.testing.assert_array_equal(sp2, sp[p])
+    far = np.random.default_rng(2).uniform(0, 1, (5000, 3)) * [4, 4, 0.5]
+    sf, spf = estimate_local_spacing(far + [2.0e6, -3.0e5, 40.0])
+    s0, sp0 = estimate_local_spacing(far)
+    assert sf == pytest.approx(s0, rel=1e-7)
+    np.testing.assert_allclose(spf, sp0, rtol=1e-6)
+
+
+def test_nearest_settled_keeps_the_tied_neighbours_of_smallest_hash():
+    """On a grid the 5 nearest of a point are itself and 4 of its 8 ring neighbours at distance
+    1 and sqrt 2: its 4 edge neighbours, then none of the diagonal ones; with 6, the diagonal
+    neighbour of smallest hash, whichever the tree would have found."""
+    from scipy.spatial import cKDTree
+
+    from limloc.virtual_image import nearest_settled, point_hash
+
+    g = np.stack(np.meshgrid(np.arange(9.0), np.arange(9.0), [0.0]), -1).reshape(-1, 3)
+    tree = cKDTree(g)
+
+    def search(rows, m):
+        d, i = tree.query(g[rows], k=m)
+        return d.reshape(len(rows), m), i.reshape(len(rows), m)
+
+    centre = np.array([40])  # (4, 4)
+    d, i = nearest_settled(search, centre, 6, len(g), lambda j: g[j])
+    assert d.shape == (1, 6) and (np.diff(d[0]) >= 0).all()
+    ring = np.array([31, 49, 39, 41])  # the edge neighbours
+    diag = np.array([30, 32, 48, 50])
+    assert set(i[0, :5]) == {40, *ring}
+    assert i[0, 5] == diag[np.argmin(point_hash(g[diag]))]
+    # Every order of the grid gives the same neighbours (as points).
+    for seed in range(3):
+        p = np.random.default_rng(seed).permutation(len(g))
+        t = cKDTree(g[p])
+        pos = np.flatnonzero(p == 40)
+
+        def search_p(rows, m):
+            dd, ii = t.query(g[p][rows], k=m)
+            return dd.reshape(len(rows), m), ii.reshape(len(rows), m)
+
+        _, ip = nearest_settled(search_p, pos, 6, len(g), lambda j: g[p][j])
+        assert set(p[ip[0]].tolist()) == set(i[0].tolist())
 
 
 def test_local_spacing_follows_the_density():
