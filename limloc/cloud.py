@@ -135,18 +135,33 @@ def read_las(path: Path):
     return las, np.stack([np.asarray(las.x), np.asarray(las.y), np.asarray(las.z)], axis=1)
 
 
-def iter_las(path: Path, chunk: int):
-    """(xyz (n, 3) float64, rgb (n, 3) uint8 or None) chunks of ``chunk`` points of a LAS/LAZ file,
-    its colour depth decided for the whole file first (:func:`las_sixteen_bit`, as
-    :func:`read_las`'s whole read decides it); LimlocError when unreadable."""
+def las_file_sixteen_bit(path: Path, chunk: int) -> bool:
+    """:func:`las_sixteen_bit` of a LAS/LAZ file read in chunks (False without colours); stops at
+    the first chunk past 255. LimlocError when unreadable."""
     import laspy
 
     try:
         with laspy.open(str(path)) as f:
-            colours = {"red", "green", "blue"} <= set(f.header.point_format.dimension_names)
-            # The depth pass stops at the first chunk past 255: one chunk read twice for a 16-bit file.
-            sixteen = colours and las_sixteen_bit(f.chunk_iterator(int(chunk)))
+            if not {"red", "green", "blue"} <= set(f.header.point_format.dimension_names):
+                return False
+            return las_sixteen_bit(f.chunk_iterator(int(chunk)))
+    except Exception as e:
+        raise LimlocError(f"{path}: unreadable LAS file ({e})") from e
+
+
+def iter_las(path: Path, chunk: int, sixteen_bit: bool | None = None):
+    """(xyz (n, 3) float64, rgb (n, 3) uint8 or None) chunks of ``chunk`` points of a LAS/LAZ file,
+    its colour depth decided for the whole file first (:func:`las_sixteen_bit`, as
+    :func:`read_las`'s whole read decides it) unless ``sixteen_bit`` gives it (a survey's, decided
+    over all its files); LimlocError when unreadable."""
+    import laspy
+
+    # The depth pass stops at the first chunk past 255: one chunk read twice for a 16-bit file.
+    sixteen = las_file_sixteen_bit(path, chunk) if sixteen_bit is None else bool(sixteen_bit)
+    try:
         with laspy.open(str(path)) as f:
+            colours = {"red", "green", "blue"} <= set(f.header.point_format.dimension_names)
+            sixteen = colours and sixteen
             for pts in f.chunk_iterator(int(chunk)):
                 xyz = np.stack([np.asarray(pts.x), np.asarray(pts.y), np.asarray(pts.z)], axis=1)
                 yield validate_xyz(xyz, str(path)), las_rgb(pts, sixteen) if colours else None

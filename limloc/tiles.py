@@ -249,9 +249,10 @@ def open_store(root: str | os.PathLike) -> TileStore:
 # ---------------------------------------------------------------------------- writing
 
 
-def iter_points(path: Path, chunk: int = CHUNK_POINTS):
-    """(xyz (n, 3) float64, rgb (n, 3) uint8 or None) chunks of a cloud file: LAS/LAZ in chunks,
-    E57 scan by scan (placed by their poses), PLY/PCD whole; LimlocError naming the file."""
+def iter_points(path: Path, chunk: int = CHUNK_POINTS, las_sixteen_bit: bool | None = None):
+    """(xyz (n, 3) float64, rgb (n, 3) uint8 or None) chunks of a cloud file: LAS/LAZ in chunks
+    (colour depth ``las_sixteen_bit``, None: decided for the file), E57 scan by scan (placed by
+    their poses), PLY/PCD whole; LimlocError naming the file."""
     from .cloud import check_cloud_input, iter_las, load_cloud, validate_xyz
 
     path = Path(path)
@@ -263,7 +264,7 @@ def iter_points(path: Path, chunk: int = CHUNK_POINTS):
             rgb = store.rgb(tile)
             yield store.read_xyz(tile), None if rgb is None else np.array(rgb)
     elif suffix in (".las", ".laz"):
-        yield from iter_las(path, chunk)
+        yield from iter_las(path, chunk, las_sixteen_bit)
     elif suffix == ".e57":
         from .importers.e57 import read_scans
 
@@ -326,6 +327,19 @@ class _Appenders:
         self.files.clear()
 
 
+def survey_sixteen_bit(inputs, chunk: int = CHUNK_POINTS) -> bool | None:
+    """The colour depth of the LAS/LAZ files among ``inputs``, decided for them together: a survey's
+    tiles come from one writer, and a dark tile of a 16-bit survey (no value past 255) is not an
+    8-bit file. True once one file has a value past 255 (the files after it are not read); None
+    with fewer than two LAS files (each decides for itself)."""
+    from .cloud import las_file_sixteen_bit
+
+    las = [Path(p) for p in inputs if Path(p).suffix.lower() in (".las", ".laz") and not Path(p).is_dir()]
+    if len(las) < 2:
+        return None
+    return any(las_file_sixteen_bit(p, chunk) for p in las)
+
+
 def write_store(inputs, out: str | os.PathLike, tile_size: float = TILE_SIZE, overwrite: bool = False,
                 progress=None) -> dict:
     """Cut the clouds of ``inputs`` (files, read with :func:`iter_points`) into a tile store at ``out``
@@ -337,7 +351,8 @@ def write_store(inputs, out: str | os.PathLike, tile_size: float = TILE_SIZE, ov
 
     for p in inputs:  # a typo in the last of many inputs fails before the first is read
         check_cloud_input(p)
-    sources = ((os.fspath(p), iter_points(p)) for p in inputs)
+    sixteen = survey_sixteen_bit(inputs)
+    sources = ((os.fspath(p), iter_points(p, las_sixteen_bit=sixteen)) for p in inputs)
     return write_chunks(sources, out, tile_size, overwrite, progress)
 
 

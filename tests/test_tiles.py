@@ -339,6 +339,44 @@ def test_a_las_files_colour_depth_is_decided_for_the_whole_file(tmp_path):
     assert np.array_equal(load_cloud(tmp_path / "b.las").rgb, chunks)
 
 
+def test_a_surveys_colour_depth_is_decided_over_its_files(tmp_path):
+    """A 16-bit survey cut into LAS tiles, one of them dark (every value <= 255, e.g. a night
+    street): tiled together, the dark one is 16-bit too (its colours near black), not taken for an
+    8-bit file; an 8-bit survey (8-bit values in the 16-bit fields) stays as it is."""
+    import laspy
+
+    rng = np.random.default_rng(8)
+
+    def write(path, xyz, c):
+        header = laspy.LasHeader(point_format=7, version="1.4")
+        header.scales, header.offsets = [1e-4] * 3, [0.0] * 3
+        las = laspy.LasData(header)
+        las.x, las.y, las.z = xyz.T
+        las.red, las.green, las.blue = c.T
+        las.write(str(path))
+
+    bright = rng.integers(256, 65536, (500, 3)).astype(np.uint16)
+    dark = rng.integers(0, 256, (400, 3)).astype(np.uint16)
+    xa, xb = rng.uniform(0, 4, (500, 3)), rng.uniform(0, 4, (400, 3)) + [10.0, 0, 0]
+    write(tmp_path / "a.las", xa, bright)
+    write(tmp_path / "b.las", xb, dark)
+    write_store([tmp_path / "a.las", tmp_path / "b.las"], tmp_path / "s.tiles", 20.0)
+    whole = open_store(tmp_path / "s.tiles").read_all()
+    far = whole.xyz[:, 0] >= 10.0
+    got = whole.rgb[far][np.lexsort(whole.xyz[far].T)]
+    want = (dark // 256).astype(np.uint8)[np.lexsort(load_cloud(tmp_path / "b.las").xyz.T)]
+    np.testing.assert_array_equal(got, want)
+    assert got.max() == 0  # 16-bit values below 256 are near black
+    # Alone, the dark file decides for itself: 8-bit values.
+    alone = write_store([tmp_path / "b.las"], tmp_path / "b.tiles", 20.0)
+    assert alone["points"] == 400 and open_store(tmp_path / "b.tiles").read_all().rgb.max() > 200
+    # An 8-bit survey: every file's values as they are.
+    write(tmp_path / "c.las", xa, bright % 256)
+    write_store([tmp_path / "c.las", tmp_path / "b.las"], tmp_path / "c.tiles", 20.0)
+    eight = open_store(tmp_path / "c.tiles").read_all()
+    assert eight.rgb[eight.xyz[:, 0] >= 10.0].max() == dark.max()
+
+
 def test_an_ascii_pcd_must_hold_the_points_its_header_says(tmp_path):
     xyz = np.random.default_rng(6).uniform(0, 5, (10, 3))
     head = ("# .PCD v0.7\nVERSION 0.7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nCOUNT 1 1 1\nWIDTH {n}\nHEIGHT 1\n"
