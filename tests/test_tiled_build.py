@@ -76,6 +76,25 @@ def test_the_ply_and_its_tile_store_build_one_map(demo_dataset, tiled_demo, whol
         assert (ref / "sfm" / name).read_bytes() == (tmp_path / "map" / "sfm" / name).read_bytes()
 
 
+def test_a_shuffled_cloud_with_duplicates_builds_the_same_map(demo_dataset, tmp_path):
+    """Points repeated exactly (overlapping scans) and the whole cloud in another order: the same
+    map byte for byte, the same spacing."""
+    from limloc.cloud import load_cloud, save_cloud
+
+    c = load_cloud(demo_dataset / "pointcloud.ply")
+    rng = np.random.default_rng(0)
+    d = rng.choice(len(c.xyz), len(c.xyz) // 10, replace=False)
+    xyz, rgb = np.vstack([c.xyz, c.xyz[d]]), np.vstack([c.rgb, c.rgb[d]])
+    stats = []
+    for key, order in (("a", np.arange(len(xyz))), ("b", rng.permutation(len(xyz)))):
+        ds = tmp_path / f"ds_{key}"
+        shutil.copytree(demo_dataset, ds, ignore=shutil.ignore_patterns("pointcloud.*"), symlinks=True)
+        save_cloud(ds / "pointcloud.ply", xyz[order], rgb[order])
+        stats.append(build_map(load_dataset(ds), tmp_path / f"map_{key}", CONFIG, progress=False, names=NAMES))
+    assert stats[0]["virtual_image"] == stats[1]["virtual_image"]
+    assert_same_map(tmp_path / "map_a", tmp_path / "map_b")
+
+
 def test_a_frustum_reads_only_the_tiles_it_meets(tiled_demo):
     """Each reference reads a part of the store, and its frustum points are those of the whole
     cloud's cull; the cache holds no more than its bound (beyond the one tile being read)."""
