@@ -342,40 +342,32 @@ class TiledCloud:
             halo *= 2
         return dist, nn
 
-    def estimate_spacing(self, scratch: str | os.PathLike | None = None) -> float:
-        """:func:`limloc.virtual_image.estimate_spacing` of the store's points (every point's
-        nearest distinct neighbour searched from the cloud's lowest corner, the same value), the
-        distances waiting in a file in ``scratch`` (a temporary directory when None) for the
-        median."""
-        import tempfile
+    def estimate_spacing(self, sample: int = 20000, seed: int = 0) -> float:
+        """:func:`limloc.virtual_image.estimate_spacing` of the store's points (the same sample,
+        the same neighbours, the same value)."""
+        from .virtual_image import nearest_distinct, spacing_from_nearest
 
-        from numpy.lib.format import open_memmap
-
-        from .virtual_image import nearest_distinct
-
-        n = len(self)
-        if n < 2:
-            raise LimlocError(f"{self.root}: spacing needs at least 2 points, got {n}")
+        if len(self) < 2:
+            raise LimlocError(f"{self.root}: spacing needs at least 2 points, got {len(self)}")
         shift = self.bounds()[0]
-        k = min(4, n)
-        with tempfile.TemporaryDirectory(prefix=".spacing-", dir=scratch) as tmp:
-            near_path = Path(tmp) / "near.npy"
-            open_memmap(near_path, mode="w+", dtype=np.float64, shape=(n,))
-            searches = _threaded(lambda ti: nearest_distinct(self.knn(ti, np.arange(self.store.tiles[ti].count), k,
-                                                                      shift)[0]), range(len(self.store.tiles)))
-            for t, near in zip(self.store.tiles, searches):
-                with _mapped(near_path, "r+") as out:
-                    out[t.start:t.start + t.count] = near
-            return self._spacing_from_nearest(near_path)
+        k = min(4, len(self))
+        parts = self._sample_parts(sample, seed)
+        # Tile by tile, in threads: the searches release the GIL; the median takes them in any order.
+        return spacing_from_nearest(np.concatenate(list(_threaded(
+            lambda part: nearest_distinct(self.knn(part[0], part[1], k, shift)[0]), parts))))
 
-    def _spacing_from_nearest(self, near_path) -> float:
-        """:func:`limloc.virtual_image.spacing_from_nearest` of the (P,) distances in a .npy file,
-        tile by tile (limloc.blockstats: two counting passes)."""
-        blocks = file_blocks(near_path, self.tile_slices())
-        finite = sum(int(np.isfinite(b).sum()) for b in blocks())
-        if not finite:
-            raise LimlocError(f"{self.root}: all points coincide with their neighbours; no spacing")
-        return median(lambda: (b[np.isfinite(b)] for b in blocks()), finite)
+    def _sample_parts(self, sample: int = 20000, seed: int = 0) -> list[tuple[int, np.ndarray]]:
+        """[(tile, its rows in the estimate's sample)] for the tiles that have some
+        (:func:`limloc.virtual_image.spacing_sample`, each tile's share of the whole cloud's)."""
+        from .virtual_image import spacing_sample
+
+        n, corner = len(self), self.bounds()[0]
+        tiles = range(len(self.store.tiles))
+        parts = list(zip(tiles, _threaded(lambda ti: spacing_sample(self.tile_points(ti), corner, n, sample, seed),
+                                          tiles)))
+        if not sum(len(r) for _, r in parts):  # as sample_rows: every point when the cells draw none
+            parts = [(ti, np.arange(t.count, dtype=np.int64)) for ti, t in enumerate(self.store.tiles)]
+        return [(ti, r) for ti, r in parts if len(r)]
 
     def write_local_spacing(self, spacing: float | None, path: str | os.PathLike) -> float:
         """:func:`limloc.virtual_image.local_spacing` of the store's points, written as a (P,)
@@ -386,7 +378,8 @@ class TiledCloud:
         Returns the spacing."""
         from numpy.lib.format import open_memmap
 
-        from .virtual_image import LOCAL_K, nearest_distinct, nearest_settled, spacing_from_neighbours
+        from .virtual_image import (LOCAL_K, nearest_distinct, nearest_settled, spacing_from_nearest,
+                                    spacing_from_neighbours)
 
         st = self.store
         n = len(st)
@@ -399,7 +392,6 @@ class TiledCloud:
         # Scratch beside the output: each point's d_k, and its neighbours (one search per point).
         dk_path = Path(path).with_name(Path(path).stem + "-dk.npy")
         nn_path = Path(path).with_name(Path(path).stem + "-nn.npy")
-        near_path = Path(path).with_name(Path(path).stem + "-near.npy")
         # Every file is mapped per tile and unmapped after it (_mapped): memory stays one tile's
         # (a map held over the whole pass keeps every page it wrote resident: 5 GB at 100M points).
         # (Each file is created and sized here; the map open_memmap returns is dropped at once.)
@@ -407,22 +399,21 @@ class TiledCloud:
         open_memmap(nn_path, mode="w+", dtype=np.int32 if n < 2**31 else np.int64, shape=(n, k + 1))
         Path(path).unlink(missing_ok=True)  # a new file: never written through a link (limloc.cache's)
         open_memmap(path, mode="w+", dtype=np.float64, shape=(n,))
-        if spacing is None:
-            open_memmap(near_path, mode="w+", dtype=np.float64, shape=(n,))
+        sampled = dict(self._sample_parts()) if spacing is None else {}
+        near = []
         try:
             # Ties at the k-th distance settled as local_spacing's (the same neighbours).
             searches = _threaded(lambda ti: nearest_settled(lambda r, m: self.knn(ti, r, m, shift),
                                                             np.arange(st.tiles[ti].count), k + 1, n, self.points),
                                  range(len(st.tiles)))
-            for t, (d, j) in zip(st.tiles, searches):
+            for ti, (t, (d, j)) in enumerate(zip(st.tiles, searches)):
                 with _mapped(dk_path, "r+") as dk, _mapped(nn_path, "r+") as nn:
                     dk[t.start:t.start + t.count] = d[:, -1]
                     nn[t.start:t.start + t.count] = j
-                if spacing is None:
-                    with _mapped(near_path, "r+") as near:
-                        near[t.start:t.start + t.count] = nearest_distinct(d)
+                if ti in sampled:
+                    near.append(nearest_distinct(d[sampled[ti]]))
             if spacing is None:
-                spacing = self._spacing_from_nearest(near_path)
+                spacing = spacing_from_nearest(np.concatenate(near))
             # The median over every point, two counting passes over the tiles (limloc.blockstats).
             typical = median(file_blocks(dk_path, self.tile_slices()), n)
             for t in st.tiles:
@@ -435,7 +426,7 @@ class TiledCloud:
                 with _mapped(path, "r+") as out:
                     out[rows] = value
         finally:
-            for scratch in (dk_path, nn_path, near_path):
+            for scratch in (dk_path, nn_path):
                 scratch.unlink(missing_ok=True)
         return float(spacing)
 
@@ -631,7 +622,7 @@ def resolve_tiled(cloud: TiledCloud, config, scratch: str | os.PathLike, record:
             if local:  # the estimate from the per-point pass's own search
                 value = cloud.write_local_spacing(None if estimated else float(vi.spacing), path)
             else:
-                value = cloud.estimate_spacing(scratch) if estimated else float(vi.spacing)
+                value = cloud.estimate_spacing() if estimated else float(vi.spacing)
             meta = {"spacing": float(value), "points": len(cloud), "mode": vi.spacing_mode, "store": str(cloud.root)}
             # The build's file into the entry: a link where the file systems allow, no second pass.
             store(SPACING, key, meta, (lambda e: place_file(path, e / SPACING_FILE)) if local else None)

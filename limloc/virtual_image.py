@@ -158,13 +158,10 @@ def pixel_index(u: np.ndarray, v: np.ndarray, width: int, shift: float = 0.0) ->
 _MIX = (np.uint64(0xBF58476D1CE4E5B9), np.uint64(0x94D049BB133111EB), np.uint64(0x9E3779B97F4A7C15))
 
 
-def point_hash(xyz: np.ndarray, seed: int = 0) -> np.ndarray:
-    """(K,) uint64 hash of each of the (K, 3) points' float64 coordinates (-0.0 as 0.0): a value
-    of the point itself, the same wherever it sits in a cloud or a tile."""
-    xyz = np.asarray(xyz, np.float64).reshape(-1, 3)
-    h = np.full(len(xyz), ((int(seed) + 1) * int(_MIX[2])) % 2**64, np.uint64)  # Python ints: no scalar overflow
-    for c in range(3):
-        h ^= (xyz[:, c] + 0.0).view(np.uint64)  # + 0.0 folds -0.0 into 0.0
+def _mix(h: np.ndarray, columns) -> np.ndarray:
+    """h (K,) uint64 mixed with each (K,) uint64 column in turn (splitmix64's finaliser), in place."""
+    for col in columns:
+        h ^= col
         for shift, mul in ((30, _MIX[0]), (27, _MIX[1])):
             h ^= h >> np.uint64(shift)
             h *= mul
@@ -172,38 +169,85 @@ def point_hash(xyz: np.ndarray, seed: int = 0) -> np.ndarray:
     return h
 
 
-def estimate_spacing(xyz: np.ndarray) -> float:
-    """Median nearest-neighbour distance of the cloud, in metres, over every point.
+def _seeded(n: int, seed: int) -> np.ndarray:
+    return np.full(n, ((int(seed) + 1) * int(_MIX[2])) % 2**64, np.uint64)  # Python ints: no scalar overflow
 
-    Every point rather than a sample: a sample drawn by row follows the cloud's order (a tile
-    store holds the points tile by tile), one drawn by coordinates their frame (a capture moved
-    into a projected frame); the distances, measured from the cloud's lowest corner, follow
-    neither.
+
+def point_hash(xyz: np.ndarray, seed: int = 0) -> np.ndarray:
+    """(K,) uint64 hash of each of the (K, 3) points' float64 coordinates (-0.0 as 0.0): a value
+    of the point itself, the same wherever it sits in a cloud or a tile."""
+    xyz = np.asarray(xyz, np.float64).reshape(-1, 3)
+    return _mix(_seeded(len(xyz), seed), ((xyz[:, c] + 0.0).view(np.uint64) for c in range(3)))  # + 0.0: -0.0 as 0.0
+
+
+# The spacing sample takes whole cells of this size (metres), counted from the cloud's lowest
+# corner: a point moves to another cell only when the cloud is moved so far that rounding shifts
+# it across a cell's face (at 2,000 km from the origin, coordinates round to 0.2 nm). The faces
+# sit SAMPLE_CELL_PHASE of a cell off the corner's grid, away from surfaces at round distances
+# from it (a floor at the corner, walls whole centimetres apart).
+SAMPLE_CELL_M = 0.01
+SAMPLE_CELL_PHASE = 0.3819660112501051  # 2 - golden ratio: far from every simple fraction
+
+
+def spacing_sample(xyz: np.ndarray, corner: np.ndarray, total: int, sample: int = 20000, seed: int = 0,
+                   chunk: int = 1 << 20) -> np.ndarray:
+    """(S,) int64 ascending rows of the (K, 3) points xyz whose neighbour distances
+    :func:`estimate_spacing` measures: those in the cells (SAMPLE_CELL_M, from ``corner``, the
+    whole cloud's lowest one) whose hash falls in the lowest sample / total of its range, about
+    ``sample`` of a cloud of ``total`` points (all when total <= sample). Chosen by where the
+    points are, not by their rows: the same points whatever the cloud's order, and a tile store's
+    tiles (xyz a tile, total the store's size) sample together what the whole cloud samples.
+    """
+    n = len(xyz)
+    if total <= sample:
+        return np.arange(n, dtype=np.int64)
+    limit = np.uint64(min(int(sample / total * 2.0**64), 2**64 - 1))
+    corner = np.asarray(corner, np.float64).reshape(3)
+    rows = []
+    for s in range(0, n, chunk):
+        cell = np.floor((np.asarray(xyz[s:s + chunk], np.float64) - corner) / SAMPLE_CELL_M + SAMPLE_CELL_PHASE)
+        cell = cell.astype(np.int64)
+        h = _mix(_seeded(len(cell), seed), (cell[:, c].view(np.uint64) for c in range(3)))
+        rows.append(np.flatnonzero(h < limit) + s)
+    return np.concatenate(rows or [np.zeros(0, np.int64)]).astype(np.int64)
+
+
+def estimate_spacing(xyz: np.ndarray, sample: int = 20000, seed: int = 0) -> float:
+    """Median nearest-neighbour distance of the cloud, in metres, over a deterministic sample.
+
+    The sample (:func:`spacing_sample`) is chosen by where the points are, and the distances are
+    measured from the cloud's lowest corner: the estimate does not depend on the cloud's order
+    (a tile store holds the points tile by tile), nor on its frame beyond rounding (a capture
+    moved into a projected frame).
 
     Args:
-        xyz: (N, 3) points, N >= 2.
+        xyz: (N, 3) points, N >= 2. sample: about how many points are measured (all when
+            N <= sample). seed: picks the sample.
     Returns:
-        The median over the points of each one's distance to its nearest distinct point among its
-        3 nearest (exact duplicates say nothing about the spacing).
+        The median over the sample of each point's distance to its nearest distinct point among
+        its 3 nearest (exact duplicates say nothing about the spacing).
     """
-    return _estimate_checked(_spacing_cloud(xyz))
+    if int(sample) < 1:
+        raise LimlocError(f"spacing sample must be >= 1, got {sample}")
+    xyz = _spacing_cloud(xyz)
+    return _estimate_checked(xyz, sample_rows(xyz, sample, seed))
 
 
-# Points per k-d tree query of the estimate (bounds the neighbour lists' memory).
-ESTIMATE_BLOCK = 1 << 20
+def sample_rows(xyz: np.ndarray, sample: int = 20000, seed: int = 0) -> np.ndarray:
+    """:func:`spacing_sample` of a whole (N, 3) cloud; every point when the cells draw none."""
+    rows = spacing_sample(xyz, _corner(xyz), len(xyz), sample, seed)
+    return rows if len(rows) else np.arange(len(xyz), dtype=np.int64)
 
 
-def _estimate_checked(xyz: np.ndarray) -> float:
-    """:func:`estimate_spacing` of a cloud :func:`_spacing_cloud` has checked."""
+def _estimate_checked(xyz: np.ndarray, rows: np.ndarray) -> float:
+    """:func:`estimate_spacing` of a cloud :func:`_spacing_cloud` has checked, over its rows ``rows``."""
     from scipy.spatial import cKDTree
 
     k = min(4, len(xyz))
     rel = xyz - _corner(xyz)
     # Unbalanced: builds in two thirds of the time; only the distances are used, which any tree finds.
-    tree = cKDTree(rel, balanced_tree=False)
-    near = np.concatenate([nearest_distinct(tree.query(rel[s:s + ESTIMATE_BLOCK], k=k, workers=-1)[0])
-                           for s in range(0, len(rel), ESTIMATE_BLOCK)])
-    return spacing_from_nearest(near)
+    dist, _ = cKDTree(rel, balanced_tree=False).query(rel[rows], k=k, workers=-1)
+    return spacing_from_nearest(nearest_distinct(dist.reshape(len(rows), k)))
 
 
 def _spacing_cloud(xyz) -> np.ndarray:
@@ -223,7 +267,7 @@ def estimate_local_spacing(xyz: np.ndarray) -> tuple[float, np.ndarray]:
     two values from one neighbour search (the per-point pass's lists hold the estimate's)."""
     xyz = _spacing_cloud(xyz)
     d, nn, near = _kth_neighbours(xyz, LOCAL_K, with_nearest=True)
-    spacing = spacing_from_nearest(near)
+    spacing = spacing_from_nearest(near[sample_rows(xyz)])
     return spacing, _local_from_neighbours(d, nn, spacing, MAX_LOCAL_FACTOR, MIN_LOCAL_FACTOR)
 
 
@@ -236,10 +280,10 @@ def nearest_distinct(dist: np.ndarray) -> np.ndarray:
 
 
 def spacing_from_nearest(near: np.ndarray) -> float:
-    """:func:`estimate_spacing`'s result from every point's :func:`nearest_distinct` distance."""
+    """:func:`estimate_spacing`'s result from its sampled points' :func:`nearest_distinct` distances."""
     near = near[np.isfinite(near)]
     if not len(near):
-        raise LimlocError("cloud: all points coincide with their neighbours; no spacing")
+        raise LimlocError("cloud: all sampled points coincide with their neighbours; no spacing")
     return float(np.median(near))
 
 
@@ -328,7 +372,8 @@ def nearest_settled(search, rows: np.ndarray, k: int, n: int, coords) -> tuple[n
     """
     m = min(k + 1, n)
     dist, idx = search(rows, m)
-    out_d, out_i = dist[:, :k].copy(), idx[:, :k].astype(np.int64)
+    # Views of the search's own arrays: the few settled rows are written into them.
+    out_d, out_i = dist[:, :k], np.asarray(idx, np.int64)[:, :k]
     if m == k:
         return out_d, out_i
     todo = np.flatnonzero((dist[:, k] == dist[:, k - 1]) & np.isfinite(dist[:, k]))  # inf: no more points

@@ -138,6 +138,7 @@ def test_store_spacings_are_the_whole_clouds(tmp_path, shift):
     whole = store.read_all().xyz
     cloud = TiledCloud(tmp_path / "c.tiles")
     assert cloud.estimate_spacing() == estimate_spacing(whole)
+    assert cloud.estimate_spacing(sample=500, seed=7) == estimate_spacing(whole, sample=500, seed=7)
     # From the per-point pass's own search, as in memory.
     assert cloud.write_local_spacing(None, tmp_path / "est.npy") == estimate_spacing(whole)
     (tmp_path / "est.npy").unlink()

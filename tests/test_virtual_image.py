@@ -8,7 +8,7 @@ import pytest
 from limloc.camera import Camera, Pose
 from limloc.errors import LimlocError
 from limloc.virtual_image import (MAX_LOCAL_FACTOR, VirtualImageConfig, estimate_local_spacing, estimate_spacing,
-                                  local_spacing, render_virtual_image, splat_radii)
+                                  local_spacing, render_virtual_image, spacing_sample, splat_radii)
 
 # fx = fy = 100, principal point (50.5, 40.5) in COLMAP's convention = (50, 40) in ours.
 CAM = Camera("PINHOLE", 100, 80, (100.0, 100.0, 50.5, 40.5))
@@ -168,6 +168,7 @@ def test_estimate_spacing():
     x, y = np.meshgrid(g, g)
     plane = np.column_stack([x.ravel(), y.ravel(), np.zeros(x.size)])
     assert estimate_spacing(plane) == pytest.approx(0.02)
+    assert estimate_spacing(plane, sample=50, seed=3) == pytest.approx(0.02)
     # Duplicates say nothing about the spacing.
     assert estimate_spacing(np.vstack([plane, plane])) == pytest.approx(0.02)
     with pytest.raises(LimlocError, match="at least 2"):
@@ -184,18 +185,30 @@ def _grids_with_ties() -> np.ndarray:
 
 
 def test_the_spacings_do_not_depend_on_the_points_order_or_frame():
-    """Every point's nearest distance, and ties among equidistant neighbours settled by the points'
-    values: a shuffled cloud has the same estimate and each point the same spacing; a cloud moved
-    2,000 km the same up to the rounding of its coordinates."""
+    """The sample chosen by where the points are, and ties among equidistant neighbours settled by
+    the points' values: a shuffled cloud has the same estimate and each point the same spacing; a
+    cloud moved 2,000 km the same up to the rounding of its coordinates."""
     xyz = _grids_with_ties()
     s, sp = estimate_local_spacing(xyz)
     assert s == estimate_spacing(xyz)
+    small = estimate_spacing(xyz, sample=300, seed=4)  # a sample smaller than the cloud
     rng = np.random.default_rng(1)
     for _ in range(5):
         p = rng.permutation(len(xyz))
         s2, sp2 = estimate_local_spacing(xyz[p])
-        assert s2 == s and estimate_spacing(xyz[p]) == s
+        assert s2 == s and estimate_spacing(xyz[p]) == s and estimate_spacing(xyz[p], sample=300, seed=4) == small
         np.testing.assert_array_equal(sp2, sp[p])
+    # The sample: the same points whatever their order, about the size asked, another per seed;
+    # parts of the cloud (a store's tiles) sampled with its corner and size sample what it does.
+    corner = xyz.min(axis=0)
+    rows = spacing_sample(xyz, corner, len(xyz), 300, 4)
+    assert 100 < len(rows) < 600 and (np.diff(rows) > 0).all()
+    np.testing.assert_array_equal(np.sort(p[spacing_sample(xyz[p], corner, len(xyz), 300, 4)]), rows)
+    assert not np.array_equal(spacing_sample(xyz, corner, len(xyz), 300, 5), rows)
+    parts = np.array_split(np.arange(len(xyz)), 7)
+    np.testing.assert_array_equal(
+        np.concatenate([part[spacing_sample(xyz[part], corner, len(xyz), 300, 4)] for part in parts]), rows)
+    np.testing.assert_array_equal(spacing_sample(xyz, corner, len(xyz), len(xyz)), np.arange(len(xyz)))
     far = np.random.default_rng(2).uniform(0, 1, (5000, 3)) * [4, 4, 0.5]
     sf, spf = estimate_local_spacing(far + [2.0e6, -3.0e5, 40.0])
     s0, sp0 = estimate_local_spacing(far)
