@@ -399,9 +399,9 @@ class TiledCloud:
         open_memmap(nn_path, mode="w+", dtype=np.int32 if n < 2**31 else np.int64, shape=(n, k + 1))
         Path(path).unlink(missing_ok=True)  # a new file: never written through a link (limloc.cache's)
         open_memmap(path, mode="w+", dtype=np.float64, shape=(n,))
-        sampled = dict(self._sample_parts()) if spacing is None else {}
-        near = []
         try:
+            sampled = dict(self._sample_parts()) if spacing is None else {}
+            near = []
             # Ties at the k-th distance settled as local_spacing's (the same neighbours).
             searches = _threaded(lambda ti: nearest_settled(lambda r, m: self.knn(ti, r, m, shift),
                                                             np.arange(st.tiles[ti].count), k + 1, n, self.points),
