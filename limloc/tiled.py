@@ -379,7 +379,7 @@ class TiledCloud:
         from numpy.lib.format import open_memmap
 
         from .virtual_image import (LOCAL_K, nearest_distinct, nearest_settled, spacing_from_nearest,
-                                    spacing_from_neighbours)
+                                    spacing_from_neighbours, spacing_sample)
 
         st = self.store
         n = len(st)
@@ -399,21 +399,24 @@ class TiledCloud:
         open_memmap(nn_path, mode="w+", dtype=np.int32 if n < 2**31 else np.int64, shape=(n, k + 1))
         Path(path).unlink(missing_ok=True)  # a new file: never written through a link (limloc.cache's)
         open_memmap(path, mode="w+", dtype=np.float64, shape=(n,))
+        def search(ti):
+            # Ties at the k-th distance settled as local_spacing's (the same neighbours); the
+            # tile's share of the estimate's sample while its points are at hand.
+            found = nearest_settled(lambda r, m: self.knn(ti, r, m, shift), np.arange(st.tiles[ti].count), k + 1, n,
+                                    self.points)
+            return found, spacing_sample(self.tile_points(ti), shift, n) if spacing is None else None
+
         try:
-            sampled = dict(self._sample_parts()) if spacing is None else {}
             near = []
-            # Ties at the k-th distance settled as local_spacing's (the same neighbours).
-            searches = _threaded(lambda ti: nearest_settled(lambda r, m: self.knn(ti, r, m, shift),
-                                                            np.arange(st.tiles[ti].count), k + 1, n, self.points),
-                                 range(len(st.tiles)))
-            for ti, (t, (d, j)) in enumerate(zip(st.tiles, searches)):
+            for t, ((d, j), sampled) in zip(st.tiles, _threaded(search, range(len(st.tiles)))):
                 with _mapped(dk_path, "r+") as dk, _mapped(nn_path, "r+") as nn:
                     dk[t.start:t.start + t.count] = d[:, -1]
                     nn[t.start:t.start + t.count] = j
-                if ti in sampled:
-                    near.append(nearest_distinct(d[sampled[ti]]))
+                if sampled is not None and len(sampled):
+                    near.append(nearest_distinct(d[sampled]))
             if spacing is None:
-                spacing = spacing_from_nearest(np.concatenate(near))
+                # The cells drew no point (a cloud in a few of them): the estimate over every point.
+                spacing = spacing_from_nearest(np.concatenate(near)) if near else self.estimate_spacing()
             # The median over every point, two counting passes over the tiles (limloc.blockstats).
             typical = median(file_blocks(dk_path, self.tile_slices()), n)
             for t in st.tiles:

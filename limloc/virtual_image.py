@@ -266,8 +266,8 @@ def estimate_local_spacing(xyz: np.ndarray) -> tuple[float, np.ndarray]:
     """(:func:`estimate_spacing` (P, 3) xyz, :func:`local_spacing` of xyz at that spacing): the same
     two values from one neighbour search (the per-point pass's lists hold the estimate's)."""
     xyz = _spacing_cloud(xyz)
-    d, nn, near = _kth_neighbours(xyz, LOCAL_K, with_nearest=True)
-    spacing = spacing_from_nearest(near[sample_rows(xyz)])
+    d, nn, near = _kth_neighbours(xyz, LOCAL_K, nearest_rows=sample_rows(xyz))
+    spacing = spacing_from_nearest(near)
     return spacing, _local_from_neighbours(d, nn, spacing, MAX_LOCAL_FACTOR, MIN_LOCAL_FACTOR)
 
 
@@ -324,11 +324,11 @@ def _corner(xyz: np.ndarray) -> np.ndarray:
     return bounds(xyz)[0]
 
 
-def _kth_neighbours(xyz: np.ndarray, k: int, block: int = 1 << 20, with_nearest: bool = False):
+def _kth_neighbours(xyz: np.ndarray, k: int, block: int = 1 << 20, nearest_rows: np.ndarray | None = None):
     """:func:`local_spacing`'s search: (P,) float32 distance of each point to its k-th neighbour and
     (P, k+1) the indices of itself and its k nearest (k at most P - 1; ties settled by
-    :func:`nearest_settled`), and with_nearest (P,) float64 :func:`nearest_distinct`; block: points
-    per query."""
+    :func:`nearest_settled`), and with nearest_rows ((S,) ascending rows) their (S,) float64
+    :func:`nearest_distinct`; block: points per query."""
     from scipy.spatial import cKDTree
 
     k = min(int(k), len(xyz) - 1)
@@ -344,15 +344,18 @@ def _kth_neighbours(xyz: np.ndarray, k: int, block: int = 1 << 20, with_nearest:
         return dist.reshape(len(rows), m), idx.reshape(len(rows), m)
 
     d = np.empty(len(xyz), np.float32)
-    near = np.empty(len(xyz)) if with_nearest else None
+    near = []
     nn = np.empty((len(xyz), k + 1), np.int32 if len(xyz) < 2**31 else np.int64)
     for s in range(0, len(xyz), int(block)):
         rows = np.arange(s, min(len(xyz), s + int(block)))
         dist, idx = nearest_settled(search, rows, k + 1, len(xyz), lambda j: xyz[j])
         d[rows], nn[rows] = dist[:, -1], idx
-        if with_nearest:
-            near[rows] = nearest_distinct(dist)
-    return (d, nn, near) if with_nearest else (d, nn)
+        if nearest_rows is not None:
+            lo, hi = np.searchsorted(nearest_rows, [rows[0], rows[-1] + 1])
+            near.append(nearest_distinct(dist[nearest_rows[lo:hi] - s]))
+    if nearest_rows is None:
+        return d, nn
+    return d, nn, np.concatenate(near or [np.zeros(0)])
 
 
 def nearest_settled(search, rows: np.ndarray, k: int, n: int, coords) -> tuple[np.ndarray, np.ndarray]:
