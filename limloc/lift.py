@@ -27,9 +27,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from scipy import ndimage
-
 from .errors import LimlocError
+from .rows import nanmedians
 from .virtual_image import VirtualImage, pixel_of, spacing_at
 
 LIFT_DIRECT = 0
@@ -228,7 +227,11 @@ def lift_keypoints(keypoints: np.ndarray, vimg: VirtualImage, config: LiftConfig
             # foreground bleed or leaked background points).
             with np.errstate(all="ignore"), warnings.catch_warnings():
                 warnings.simplefilter("ignore", RuntimeWarning)
-                zmed = np.nanmedian(np.where(is_edge[:, None], nd, np.nan), axis=1)
+                # Only the edge rows' medians are used (the others are NaN).
+                zmed = np.full(n, np.nan)
+                edge_rows = np.flatnonzero(is_edge)
+                if edge_rows.size:
+                    zmed[edge_rows] = nanmedians(nd[edge_rows])
                 tolm = np.maximum(config.edge_abs_tol, config.edge_rel_tol * zmed)
                 on_med = np.abs(nd - zmed[:, None]) <= tolm[:, None]
             med_d = np.where(on_med, dist, np.inf)
@@ -377,33 +380,46 @@ def robust_planes(nbr: np.ndarray, valid: np.ndarray, p0: np.ndarray, spacing, i
     return normal, centre, count, curvature, spread
 
 
-# _drawn_near reads the keypoints' windows one by one while they cover less than this fraction
-# of the image (1 / share), else dilates the whole image.
-DRAWN_WINDOWS_SHARE = 16
+# _drawn_near marks the windows' points in a cloud-sized mask when they are more than this
+# fraction of the cloud (1 / share), else takes them with np.unique.
+DRAWN_MASK_SHARE = 16
+# Largest window half-size of _drawn_near in pixels.
+MAX_DRAWN_REACH = 32
 
 
-def _drawn_near(vimg: VirtualImage, kp: np.ndarray, z: np.ndarray, f_radius: np.ndarray, n_cloud: int) -> np.ndarray:
-    """Sorted cloud indices drawn in the virtual image near the keypoints: within the largest pixel
-    reach of their 3D radii (f_radius: (K,) focal * radius in metres) at their depths z (K,), so
-    the k-d tree is built over the points a neighbourhood can use rather than the whole image."""
+def _drawn_near(vimg: VirtualImage, camera, p0: np.ndarray, radius: np.ndarray, n_cloud: int) -> np.ndarray:
+    """(D,) sorted int64 cloud indices drawn in the virtual image near the chosen points, a superset
+    of the drawn points within ``radius`` (K,) metres of each of p0 (K, 3, camera frame).
+
+    A drawn point holds the pixel it projects to ("surround" occlusion: a kept point wins its own
+    pixel), and a point within r of p0 (depth >= z - r) projects within f r (1 + |x / z|) / (z - r)
+    pixels of p0 along x (likewise y): each point's window reaches that far (+1 for the pixel
+    rounding, at most MAX_DRAWN_REACH), so the k-d tree is built over the points the
+    neighbourhoods can use and each neighbourhood is the one the whole image gives, whatever the
+    other keypoints (a pinhole bound: a distorted camera's holds near the image centre)."""
     h, w = vimg.index.shape
-    reach = int(np.clip(np.ceil(np.max(f_radius / np.maximum(z, 1e-6))) + 1, 1, 32))
-    pix = pixel_of(kp)
-    inside = (pix[:, 0] >= 0) & (pix[:, 0] < w) & (pix[:, 1] >= 0) & (pix[:, 1] < h)
-    side = 2 * reach + 1
-    if inside.sum() * side * side * DRAWN_WINDOWS_SHARE < h * w:
-        # A few keypoints (a grown neighbourhood's): their windows, not whole-image filters.
-        wins = [vimg.index[max(0, r - reach):r + reach + 1, max(0, c - reach):c + reach + 1].reshape(-1)
-                for c, r in pix[inside].tolist()]
-        ids = np.concatenate(wins) if wins else np.zeros(0, np.int64)
-        return np.unique(ids[ids >= 0])
-    seed = np.zeros((h, w), bool)
-    seed[pix[inside, 1], pix[inside, 0]] = True
-    # reach dilations by a 3 x 3 square = one by a (2 reach + 1) square, separable into two
-    # running maxima whose cost does not grow with the reach.
-    near = ndimage.maximum_filter1d(ndimage.maximum_filter1d(seed, side, axis=0, mode="constant"), side, axis=1,
-                                    mode="constant")
-    ids = vimg.index[near & (vimg.index >= 0)]
+    uv, front = camera.project(p0)
+    f = float(np.max(camera.focal_lengths))
+    z = p0[:, 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        tilt = 1.0 + np.maximum(np.abs(p0[:, 0]), np.abs(p0[:, 1])) / z
+        px = f * radius * tilt / np.maximum(z - radius, 1e-6)
+    use = front & np.isfinite(px)
+    reach = np.clip(np.ceil(px[use]) + 1, 1, MAX_DRAWN_REACH).astype(np.int64)
+    pix = pixel_of(uv[use])
+    parts = []
+    # One gather per window size: a (k, side, side) block of the index image (clipped at the
+    # borders: a window partly outside reads border pixels, a superset).
+    for r in np.unique(reach).tolist():
+        p = pix[reach == r]
+        g = np.arange(-r, r + 1)
+        cols = np.clip(p[:, 0, None] + g, 0, w - 1)
+        rows = np.clip(p[:, 1, None] + g, 0, h - 1)
+        ids = vimg.index[rows[:, :, None], cols[:, None, :]].reshape(-1)
+        parts.append(ids[ids >= 0])
+    ids = np.concatenate(parts) if parts else np.zeros(0, np.int64)
+    if len(ids) * DRAWN_MASK_SHARE < n_cloud:
+        return np.unique(ids).astype(np.int64)
     mark = np.zeros(n_cloud, bool)  # cheaper than np.unique on many repeats (splatted pixels)
     mark[ids] = True
     return np.flatnonzero(mark)
@@ -477,7 +493,7 @@ def _refine_at(kp, p0, ray, vimg, xyz, camera, pose, spacing, radius, k, config)
 
     K = len(kp)
     none = np.zeros(K, bool)
-    drawn = _drawn_near(vimg, kp, p0[:, 2], float(np.max(camera.focal_lengths)) * radius, len(xyz))
+    drawn = _drawn_near(vimg, camera, p0, radius, len(xyz))
     if len(drawn) < MIN_PLANE_POINTS:
         return none, np.full((K, 3), np.nan), ~none
     cam_pts = pose.transform(np.take(xyz, drawn, axis=0))

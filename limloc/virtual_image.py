@@ -469,10 +469,15 @@ def _zbuffer_linear(lin: np.ndarray, depth: np.ndarray, ids: np.ndarray, width: 
         win = d2 == dbest[lin]
     else:
         win = depth == zbest[lin]
-    best = np.full(width * height, np.iinfo(np.int64).max)
-    np.minimum.at(best, lin[win], ids[win])
-    empty = best == np.iinfo(np.int64).max
-    best[empty] = -1
+    lw, iw = lin[win], ids[win]
+    best = np.full(width * height, -1, np.int64)
+    # One winner per pixel by assignment; pixels with several (equal depths) then take the
+    # smallest id (cheaper than a minimum over every winner: ties are rare).
+    best[lw] = iw
+    tie = iw < best[lw]
+    if tie.any():
+        np.minimum.at(best, lw[tie], iw[tie])
+    empty = best < 0
     if band_free:
         # The winner is at the pixel's nearest depth.
         zout = np.where(empty, 0.0, zbest)
@@ -523,20 +528,20 @@ def surrounded(depth: np.ndarray, radius: np.ndarray, band) -> np.ndarray:
     """Pixels whose point nearer discs cover from all sides.
 
     Args:
-        depth: (H, W) float64 camera z of each pixel's nearest point, inf where empty.
+        depth: (H, W) float64 or float32 camera z of each pixel's nearest point, inf where empty.
         radius: (H, W) float64 disc radius in pixels of that point (0 where empty).
         band: metres a disc must be nearer by to count: one, or (H, W) per pixel.
     Returns:
         (H, W) bool: in each of the four quadrants around the pixel, a pixel whose point is nearer
-        by more than band has a disc that reaches this pixel's centre. Nearer points of one plane
-        lie in a half-plane of directions, which leaves a quadrant free, so a surface never hides
-        itself and a point just outside a silhouette keeps its free side; a point seen through a
-        gap between the points of a nearer surface has that surface all around.
+        by more than band has a disc that reaches this pixel's centre (depth - band in float64).
+        Nearer points of one plane lie in a half-plane of directions, which leaves a quadrant
+        free, so a surface never hides itself and a point just outside a silhouette keeps its
+        free side; a point seen through a gap between the points of a nearer surface has that
+        surface all around.
     """
     h, w = depth.shape
     reach = int(np.floor(radius.max())) if radius.size else 0
-    covered = np.zeros((4, h, w), bool)
-    limit = depth - band
+    limit = _limit_in(depth.dtype, depth.astype(np.float64) - band)
     r2 = radius**2
     # Offsets up to the reach of nearly all discs: whole-image shifts. Beyond it only the few
     # large discs (near points, sparse points) can cover: only their pixels are visited
@@ -544,9 +549,12 @@ def surrounded(depth: np.ndarray, radius: np.ndarray, band) -> np.ndarray:
     drawn = radius[radius > 0]
     common = int(np.floor(np.percentile(drawn, COMMON_REACH_PERCENTILE))) if drawn.size else 0
     # A loop over pixel offsets (a, b) to the covering pixel, not over points; the offsets of one
-    # distance share the image of the depths whose discs reach that far.
+    # distance share the image of the depths whose discs reach that far. A pixel is covered in a
+    # quadrant when the nearest depth reaching it from there is below its limit: one running
+    # minimum per quadrant, compared once.
     offsets = sorted(((a * a + b * b, b, a) for b in range(-reach, reach + 1) for a in range(-reach, reach + 1)
                       if 0 < a * a + b * b <= reach * reach))
+    nearest = np.full((4, h, w), np.inf, depth.dtype)
     reaching, reaching_d2 = None, None
     far = []
     for d2, b, a in offsets:
@@ -558,10 +566,25 @@ def surrounded(depth: np.ndarray, radius: np.ndarray, band) -> np.ndarray:
             reaching, reaching_d2 = np.where(r2 >= d2, depth, np.inf), d2
         xs = (slice(max(0, -b), h - max(0, b)), slice(max(0, -a), w - max(0, a)))
         ys = (slice(max(0, b), h + min(0, b)), slice(max(0, a), w + min(0, a)))
-        covered[q][xs] |= reaching[ys] < limit[xs]
+        target = nearest[q][xs]
+        np.minimum(target, reaching[ys], out=target)
+    covered = nearest < limit
     if far:
         _cover_far(covered, depth, limit, r2, np.flatnonzero(radius.ravel() > common), np.array(far, np.int64))
     return covered.all(axis=0)
+
+
+def _limit_in(dtype, limit: np.ndarray) -> np.ndarray:
+    """The float64 limits as ``dtype`` values that compare with ``dtype`` depths as the float64 did:
+    for float32 depths each limit rounded up to float32 (a float32 d is below a limit exactly when
+    it is below the smallest float32 not under it), halving the surround test's memory traffic."""
+    if dtype == np.float64:
+        return limit
+    with np.errstate(over="ignore"):
+        out = limit.astype(dtype)
+    low = out < limit
+    out[low] = np.nextafter(out[low], dtype.type(np.inf))
+    return out
 
 
 # Most (pixel, offset) pairs of the large discs tested in one step (bounds the temporaries).
@@ -680,7 +703,8 @@ def render_virtual_image(
     # pixel has the same neighbours and is hidden whenever the nearest one is.
     index, zpix = _zbuffer_linear(pixel_index(uv[ok, 0], uv[ok, 1], W, pad), z[ok], point_idx[ok], W, H)
     occ = index >= 0
-    zimg = np.where(occ, zpix.astype(np.float64), np.inf)
+    # float32 depths (the z-buffer's): the surround test reads half the bytes.
+    zimg = np.where(occ, zpix, np.float32(np.inf))
     # Each pixel's point's own spacing sizes its disc and how much nearer a hiding disc must be.
     sp = spacing_at(spacing, np.where(occ, index, 0))
     rimg = np.where(occ, splat_radii(np.where(occ, zimg, 1.0), focal, sp, splat_scale, max_splat_px), 0.0)
@@ -688,11 +712,15 @@ def render_virtual_image(
     if not keep.any():
         return VirtualImage(np.full((h, w), -1, np.int64), np.zeros((h, w), np.float32))
     # Each pixel takes the kept point projecting closest (pixel centres), if its disc reaches.
-    dist, (rr, cc) = ndimage.distance_transform_edt(~keep, return_indices=True)
+    rr, cc = ndimage.distance_transform_edt(~keep, return_distances=False, return_indices=True)
     # Only the image's own pixels are looked up (the padding was context), by linear index.
     crop = (slice(pad, pad + h), slice(pad, pad + w))
-    near = rr[crop] * W + cc[crop]
-    fill = dist[crop] <= np.take(rimg, near)
+    rr, cc = rr[crop], cc[crop]
+    near = rr * W + cc
+    # The distance as the transform computes it (an exact integer square, then its root).
+    gy, gx = np.ogrid[pad:pad + h, pad:pad + w]
+    dist = np.sqrt(((rr - gy) ** 2 + (cc - gx) ** 2).astype(np.float64))
+    fill = dist <= np.take(rimg, near)
     index = np.where(fill, np.take(index, near), -1)
     depth = np.where(fill, np.take(zpix, near), 0).astype(np.float32)
     return VirtualImage(index, depth)

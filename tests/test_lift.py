@@ -376,23 +376,66 @@ def test_an_unrefined_point_off_the_ray_is_dropped():
         LiftConfig(max_off_ray=-1.0)
 
 
-def test_drawn_near_reads_windows_or_dilates_the_same_points(monkeypatch):
-    """The refinement's candidate points near a few keypoints (their windows read one by one) are
-    those of dilating the whole image, with keypoints at the borders and outside."""
+def _two_depth_scene(seed=0):
+    """A wall at 3 m with a box of jittered points at 1.2-1.6 m in front of it, off the image centre,
+    seen by a 160x120 camera (f = 150) turned a little (world = camera frame but for the pose), its
+    splatted virtual image, the pose and the spacing."""
+    rng = np.random.default_rng(seed)
+    cam = Camera("PINHOLE", 160, 120, (150.0, 150.0, 80.0, 60.0))
+    step = 0.01
+    g = np.arange(-2.0, 2.0, step)
+    X, Y = (a.ravel() for a in np.meshgrid(g, g[: len(g) * 3 // 4]))
+    wall = np.stack([X, Y, np.full(X.size, 3.0)], axis=1)
+    box = rng.uniform([-0.9, -0.3, 1.2], [-0.4, 0.3, 1.6], (20000, 3))
+    xyz = np.vstack([wall, box]) + rng.uniform(-0.2, 0.2, (len(wall) + len(box), 3)) * step
+    pose = Pose(_yaw(0.15), np.array([0.1, -0.05, 0.2]))
+    vimg = render_virtual_image(xyz, np.arange(len(xyz)), cam, pose, spacing=step)
+    return xyz, cam, pose, vimg, step
+
+
+def _yaw(angle):
+    c, s = np.cos(angle), np.sin(angle)
+    return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
+
+
+def test_drawn_near_holds_every_drawn_point_within_the_radius():
+    """The refinement's candidates around each chosen point: every point the virtual image draws
+    within the radius of it (brute force over the whole image), near and far, at the image's
+    borders and off its centre; far fewer than all drawn points."""
     from limloc import lift
 
-    rng = np.random.default_rng(5)
-    h, w = 60, 80
-    index = np.where(rng.random((h, w)) < 0.7, rng.integers(0, 500, (h, w)), -1)
-    vimg = VirtualImage(index, np.where(index >= 0, 2.0, 0.0).astype(np.float32))
-    kp = np.array([[0.0, 0.0], [79.4, 59.4], [40.2, 30.7], [-5.0, 10.0], [10.0, 58.6]])
-    z = np.full(len(kp), 2.0)
-    for f_radius in (3.0, 9.0, 40.0):
-        got = {}
-        for share in (0, 10**9):  # windows always / never
-            monkeypatch.setattr(lift, "DRAWN_WINDOWS_SHARE", share)
-            got[share] = lift._drawn_near(vimg, kp, z, np.full(len(kp), f_radius), 500)
-        np.testing.assert_array_equal(got[0], got[10**9])
-        assert got[0].dtype == np.int64 and np.all(np.diff(got[0]) > 0) and len(got[0]) > 10
-    none = lift._drawn_near(vimg, kp[3:4], z[:1], np.full(1, 3.0), 500)
-    assert len(none) == 0
+    xyz, cam, pose, vimg, step = _two_depth_scene()
+    drawn = np.unique(vimg.index[vimg.index >= 0])
+    cam_pts = pose.transform(xyz[drawn])
+    rng = np.random.default_rng(1)
+    chosen = rng.choice(len(drawn), 40, replace=False)
+    chosen = np.r_[chosen, np.argmin(cam_pts[:, 0]), np.argmax(cam_pts[:, 1]), np.argmin(cam_pts[:, 2])]
+    p0 = cam_pts[chosen]
+    radius = rng.uniform(1, 8, len(p0)) * step
+    got = lift._drawn_near(vimg, cam, p0, radius, len(xyz))
+    assert got.dtype == np.int64 and np.all(np.diff(got) > 0)
+    for i in range(len(p0)):
+        within = drawn[np.linalg.norm(cam_pts - p0[i], axis=1) <= radius[i]]
+        assert len(within) >= 1 and np.isin(within, got).all(), i
+    assert len(got) < 0.8 * len(drawn)
+    assert len(lift._drawn_near(vimg, cam, p0[:0], radius[:0], len(xyz))) == 0
+
+
+def test_the_refinement_near_the_keypoints_is_the_one_over_every_drawn_point(monkeypatch):
+    """The k-d tree over the windows' points finds the neighbourhoods the whole virtual image gives
+    (nearest-pixel lifts whose point is pixels from the keypoint, grown neighbourhoods, two depths)."""
+    from limloc import lift
+    from limloc.lift import refine_on_surface
+
+    xyz, cam, pose, vimg, step = _two_depth_scene(2)
+    kp = np.random.default_rng(3).uniform([2, 2], [158, 118], (120, 2)).astype(np.float32)
+    lifted = lift_keypoints(kp, vimg, LiftConfig(max_px=4.0, edge_mode="off"))
+    assert (lifted.reason == LIFT_NEAREST).sum() >= 1 and (lifted.point_idx >= 0).mean() > 0.8
+    cfg = LiftConfig(refine_grow=2)
+    near = refine_on_surface(kp, lifted.point_idx, vimg, xyz, cam, pose, step, cfg)
+    assert near.refined.mean() > 0.5  # the wall (the box is a cloud of points, no plane)
+    every = np.unique(vimg.index[vimg.index >= 0])
+    monkeypatch.setattr(lift, "_drawn_near", lambda *args: every)
+    whole = refine_on_surface(kp, lifted.point_idx, vimg, xyz, cam, pose, step, cfg)
+    np.testing.assert_array_equal(near.xyz, whole.xyz)
+    np.testing.assert_array_equal(near.refined, whole.refined)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from limloc.rows import bounds, box_rows, finite_rows, in_box, medians
+from limloc.rows import bounds, box_rows, finite_rows, in_box, medians, nanmedians
 
 
 @pytest.mark.parametrize("cols", [2, 3])
@@ -41,6 +41,27 @@ def test_row_medians_equal_numpys(cols, dtype):
     assert np.array_equal(got, want, equal_nan=True)
     ints = rng.integers(0, 9, (100, cols))  # other dtypes (and even rows) are numpy's own
     assert np.array_equal(medians(ints), np.median(ints, axis=1))
+
+
+@pytest.mark.parametrize("cols", [1, 2, 5, 8, 37])
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_row_nanmedians_equal_numpys(cols, dtype):
+    rng = np.random.default_rng(10 + cols)
+    a = rng.uniform(0, 3, (3000, cols)).round(2).astype(dtype)  # repeated values too
+    # Rows with every count of NaN, all-NaN rows and infinities among them.
+    a[rng.random(a.shape) < rng.random((len(a), 1))] = np.nan
+    a[:20] = np.nan
+    a[rng.integers(0, len(a), 30), rng.integers(0, cols, 30)] = -np.inf
+    a[rng.integers(0, len(a), 30), rng.integers(0, cols, 30)] = np.inf
+    a[20] = np.finfo(dtype).max  # numpy's mean of the middle pair overflows: so does this
+    with pytest.warns(RuntimeWarning):
+        want = np.nanmedian(a, axis=1)
+    got = nanmedians(a)
+    assert got.dtype == want.dtype and np.isnan(want).any() and np.isfinite(want).sum() > len(a) // 4
+    assert np.array_equal(got, want, equal_nan=True)
+    assert nanmedians(a[:0]).shape == (0,) and np.isnan(nanmedians(np.zeros((3, 0)))).all()
+    with pytest.raises(ValueError):
+        nanmedians(np.zeros((3, 2), np.int64))
 
 
 @pytest.mark.parametrize("n", [0, 1, 7, 5000])

@@ -50,6 +50,27 @@ def test_equal_depth_tie_is_deterministic():
     assert a.index[30, 30] == b.index[30, 30] == 0
 
 
+def test_zbuffer_pixels_keeps_the_smallest_id_at_the_nearest_depth():
+    """Many points a pixel, depths tied often, ids in any order: each pixel's nearest depth and the
+    smallest id there (brute force)."""
+    from limloc.virtual_image import zbuffer_pixels
+
+    rng = np.random.default_rng(2)
+    w, h, n = 9, 7, 2000
+    pix = np.stack([rng.integers(0, w, n), rng.integers(0, h, n)], axis=1)
+    depth = rng.choice([1.0, 1.5, 2.0], n)
+    ids = rng.permutation(10 * n)[:n]
+    index, zbuf = zbuffer_pixels(pix, depth, ids, w, h)
+    for v in range(h):
+        for u in range(w):
+            here = (pix[:, 0] == u) & (pix[:, 1] == v)
+            if not here.any():
+                assert index[v, u] == -1 and zbuf[v, u] == 0
+                continue
+            z = depth[here].min()
+            assert zbuf[v, u] == z and index[v, u] == ids[here & (depth == z)].min()
+
+
 def test_only_listed_points_are_drawn_and_outside_ones_dropped():
     xyz = np.stack([_at_pixel(10, 10), _at_pixel(20, 20), _at_pixel(-3, 10), [0.0, 0.0, -1.0]])
     vimg = render_virtual_image(xyz, np.array([1, 2, 3]), CAM, Pose.identity())
@@ -343,6 +364,32 @@ def test_large_discs_pixel_by_pixel_equal_whole_image_shifts(monkeypatch):
     monkeypatch.setattr(vi, "COMMON_REACH_PERCENTILE", 100.0)  # every offset as a whole-image shift
     np.testing.assert_array_equal(split, vi.surrounded(depth, radius, band))
     assert split.any() and not split.all()
+
+
+def test_the_surround_test_on_float32_depths_is_the_float64_one():
+    """float32 depths (the z-buffer's) are compared in float32 against limits rounded up: the same
+    pixels as in float64, with depths and limits that tie, nearly tie and differ by one float32 step."""
+    import limloc.virtual_image as vi
+
+    rng = np.random.default_rng(8)
+    base = rng.choice(np.float32([1.0, 1.5, 2.0, 2.25]), (60, 80))
+    # Depths one float32 step either side of a few values; bands that land limits on float32
+    # values, between them, and exactly on other pixels' depths.
+    step = rng.integers(-1, 2, (60, 80))
+    toward = np.select([step > 0, step < 0], [np.float32(np.inf), np.float32(-np.inf)], base)
+    depth32 = np.where(rng.random((60, 80)) < 0.85, np.nextafter(base, toward), np.float32(np.inf))
+    assert depth32.dtype == np.float32 and (depth32 != base).any() and (depth32 == base).any()
+    radius = np.where(np.isfinite(depth32), rng.uniform(0.5, 6, (60, 80)), 0.0)
+    band = rng.choice([0.0, 0.25, 0.5, 1e-8, 2.0**-24, 0.1], (60, 80))
+    got = vi.surrounded(depth32, radius, band)
+    want = vi.surrounded(depth32.astype(np.float64), radius, band)
+    np.testing.assert_array_equal(got, want)
+    assert got.any() and not got.all()
+    # Limits rounded up to float32 stay above every float32 below the float64 limit.
+    limit = np.array([1.0 + 1e-12, 1.0 - 1e-12, 1.0, 3.5e38, np.inf, -1e-45])
+    up = vi._limit_in(np.dtype(np.float32), limit)
+    assert up.dtype == np.float32 and np.all(up >= limit)
+    assert np.all(np.nextafter(up, np.float32(-np.inf)) < limit)
 
 
 def test_splat_config_validation():
