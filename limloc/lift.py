@@ -381,8 +381,9 @@ def robust_planes(nbr: np.ndarray, valid: np.ndarray, p0: np.ndarray, spacing, i
 
 
 # _drawn_near marks the windows' points in a cloud-sized mask when they are more than this
-# fraction of the cloud (1 / share), else takes them with np.unique.
-DRAWN_MASK_SHARE = 16
+# fraction of the cloud (1 / share), else takes them with np.unique (measured on 1.9M points:
+# 10k ids 1.0 ms by np.unique, 0.45 ms by the mask; 3k ids 0.25 / 0.34 ms).
+DRAWN_MASK_SHARE = 256
 # Largest window half-size of _drawn_near in pixels.
 MAX_DRAWN_REACH = 32
 
