@@ -19,10 +19,14 @@ import math
 from dataclasses import dataclass, field
 from functools import cached_property
 
+from typing import TYPE_CHECKING
+
 import numpy as np
-import pycolmap
 
 from .errors import LimlocError
+
+if TYPE_CHECKING:  # imported where used: a build's worker processes never need it
+    import pycolmap
 
 # Our pixel centre u maps to COLMAP's u + 0.5.
 COLMAP_PIXEL_OFFSET = 0.5
@@ -99,6 +103,8 @@ class Camera:
 
     @cached_property
     def colmap(self) -> pycolmap.Camera:
+        import pycolmap
+
         return pycolmap.Camera(
             model=self.model, width=self.width, height=self.height, params=list(self.params)
         )
@@ -169,7 +175,8 @@ class Camera:
         return np.concatenate([xy, np.ones((len(xy), 1))], axis=1)
 
     def in_image(self, uv: np.ndarray, margin: float = 0.0) -> np.ndarray:
-        """(N,) bool: pixel coordinates (centres at integers) inside the image (+margin px)."""
+        """(N,) bool: pixel coordinates (centres at integers) inside the image (+margin px); False
+        for NaN or infinite ones (every comparison with NaN is False)."""
         u, v = uv[:, 0], uv[:, 1]
         return (
             (u >= -0.5 - margin)
@@ -297,6 +304,8 @@ class Pose:
         return out
 
     def to_rigid3d(self) -> pycolmap.Rigid3d:
+        import pycolmap
+
         return pycolmap.Rigid3d(self.matrix()[:3, :])
 
     @staticmethod
@@ -313,6 +322,8 @@ class Pose:
         """From a (4,) quaternion (w, x, y, z), normalised here, and a (3,) translation."""
         w, x, y, z = (float(v) for v in q_wxyz)
         q = np.array([x, y, z, w])
+        import pycolmap
+
         R = pycolmap.Rotation3d(q / np.linalg.norm(q)).matrix()
         return Pose(np.asarray(R), np.asarray(t, np.float64))
 

@@ -168,7 +168,7 @@ def frustum_overlap(lmap: LocalizationMap, ref: str, query_camera, query_pose: P
     if not len(rows):
         return 0.0
     uv, ok = query_camera.project(query_pose.transform(lmap.xyz[rows]))
-    ok &= query_camera.in_image(np.nan_to_num(uv, nan=-1e9))
+    ok &= query_camera.in_image(uv)
     return float(ok.mean())
 
 

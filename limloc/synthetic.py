@@ -513,7 +513,7 @@ def true_visible_mask(scene: Scene, xyz: np.ndarray, camera: Camera, pose: Pose,
     """
     xyz = np.asarray(xyz, dtype=np.float64).reshape(-1, 3)
     uv, ok = camera.project(pose.transform(xyz))
-    ok &= camera.in_image(np.nan_to_num(uv, nan=-1e9), margin_px)
+    ok &= camera.in_image(uv, margin_px)
     vis = np.zeros(len(xyz), bool)
     if ok.any():
         d = xyz[ok] - pose.center

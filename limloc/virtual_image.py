@@ -681,12 +681,12 @@ def render_virtual_image(
                               f"got {z.shape} and {uv.shape}")
         ok = projected_valid(z, uv)
     if spacing is None:
-        ok &= camera.in_image(np.nan_to_num(uv, nan=-1e9))
+        ok &= camera.in_image(uv)
         index, depth = zbuffer_pixels(pixel_of(uv[ok]), z[ok], point_idx[ok], w, h)
         return VirtualImage(index, depth)
     focal = float(np.mean(camera.focal_lengths))
     if occlusion == "nearest":
-        ok &= camera.in_image(np.nan_to_num(uv, nan=-1e9))
+        ok &= camera.in_image(uv)
         uv, z, ids = uv[ok], z[ok], point_idx[ok]
         sp = spacing_at(spacing, ids)
         radius = splat_radii(z, focal, sp, splat_scale, max_splat_px)
@@ -697,11 +697,15 @@ def render_virtual_image(
     # Points just outside the image (e.g. the visibility's frustum margin) go on a padded canvas:
     # they are neighbours of the border pixels in the surround test.
     pad = int(np.ceil(max_splat_px))
-    ok &= camera.in_image(np.nan_to_num(uv, nan=-1e9), pad)
+    ok &= camera.in_image(uv, pad)
     W, H = w + 2 * pad, h + 2 * pad
     # Occlusion and hole filling work on the nearest point per pixel: a farther point in the same
     # pixel has the same neighbours and is hidden whenever the nearest one is.
-    index, zpix = _zbuffer_linear(pixel_index(uv[ok, 0], uv[ok, 1], W, pad), z[ok], point_idx[ok], W, H)
+    if ok.all():  # the frustum's points usually: no masked copies
+        u, v, z, ids = uv[:, 0], uv[:, 1], z, point_idx
+    else:
+        u, v, z, ids = uv[ok, 0], uv[ok, 1], z[ok], point_idx[ok]
+    index, zpix = _zbuffer_linear(pixel_index(u, v, W, pad), z, ids, W, H)
     occ = index >= 0
     # float32 depths (the z-buffer's): the surround test reads half the bytes.
     zimg = np.where(occ, zpix, np.float32(np.inf))

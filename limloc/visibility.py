@@ -273,7 +273,7 @@ def _project_chunk(c, rows, camera, pose, margin_px, near, far):
         cols = (c[:, 0], c[:, 1], c[:, 2])
         x, y = row(0), row(1)
         uv, ok = camera.project(np.stack([x, y, z], axis=1))
-        ok &= camera.in_image(np.nan_to_num(uv, nan=-1e9), margin_px)
+        ok &= camera.in_image(uv, margin_px)
         sel = np.flatnonzero(ok)
         return rows[sel], x[sel], y[sel], z[sel], uv[sel, 0], uv[sel, 1]
     # Pinhole: project every candidate (most pass) and select once, with Camera.project's formula

@@ -136,6 +136,11 @@ def test_pixel_centres_at_integer_coordinates():
     # in_image: pixel boundaries are at half-integers.
     inside = cam.in_image(np.array([[-0.49, 0.0], [-0.51, 0.0], [639.49, 479.49], [639.51, 0.0]]))
     assert inside.tolist() == [True, False, True, False]
+    # NaN and infinite coordinates (a point behind the camera, a failed projection) are outside,
+    # with any margin: callers pass uv as it is.
+    odd = np.array([[np.nan, 10.0], [10.0, np.nan], [np.inf, 10.0], [-np.inf, 10.0], [10.0, np.inf]])
+    with np.errstate(all="raise"):
+        assert not cam.in_image(odd).any() and not cam.in_image(odd, 1e9).any()
 
 
 def test_pinhole_fast_path_agrees_with_pycolmap():
