@@ -393,8 +393,9 @@ def _drawn_near(vimg: VirtualImage, camera, p0: np.ndarray, radius: np.ndarray, 
     of the drawn points within ``radius`` (K,) metres of each of p0 (K, 3, camera frame).
 
     A drawn point holds the pixel it projects to ("surround" occlusion: a kept point wins its own
-    pixel), and a point within r of p0 (depth >= z - r) projects within f r (1 + |x / z|) / (z - r)
-    pixels of p0 along x (likewise y): each point's window reaches that far (+1 for the pixel
+    pixel), and a point within r of p0 (depth >= z - r) projects within f r sqrt(1 + (x / z)^2) /
+    (z - r) pixels of p0 along x (likewise y: the offset a - (x / z) c of a neighbour at (a, b, c)
+    from p0 is at most r sqrt(1 + (x / z)^2)): each point's window reaches that far (+1 for the pixel
     rounding, at most MAX_DRAWN_REACH), so the k-d tree is built over the points the
     neighbourhoods can use and each neighbourhood is the one the whole image gives, whatever the
     other keypoints (a pinhole bound: a distorted camera's holds near the image centre)."""
@@ -403,7 +404,7 @@ def _drawn_near(vimg: VirtualImage, camera, p0: np.ndarray, radius: np.ndarray, 
     f = float(np.max(camera.focal_lengths))
     z = p0[:, 2]
     with np.errstate(divide="ignore", invalid="ignore"):
-        tilt = 1.0 + np.maximum(np.abs(p0[:, 0]), np.abs(p0[:, 1])) / z
+        tilt = np.sqrt(1.0 + (np.maximum(np.abs(p0[:, 0]), np.abs(p0[:, 1])) / z) ** 2)
         px = f * radius * tilt / np.maximum(z - radius, 1e-6)
     use = front & np.isfinite(px)
     reach = np.clip(np.ceil(px[use]) + 1, 1, MAX_DRAWN_REACH).astype(np.int64)
