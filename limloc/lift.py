@@ -365,7 +365,10 @@ def robust_planes(nbr: np.ndarray, valid: np.ndarray, p0: np.ndarray, spacing, i
     i, j = i[i > 0], j[i > 0]  # index 0 is the chosen point itself
     if not len(i):
         return normal, centre, count, curvature, spread
-    cand = np.cross(nbr[:, i] - p0[:, None], nbr[:, j] - p0[:, None])  # (K, C, 3)
+    a, b = nbr[:, i] - p0[:, None], nbr[:, j] - p0[:, None]
+    # a x b as np.cross computes it (a1 b2 - a2 b1, ...), without its generic axis handling.
+    cand = np.stack([a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1], a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2],
+                     a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]], axis=-1)  # (K, C, 3)
     norm = np.linalg.norm(cand, axis=2)
     usable = valid[:, i] & valid[:, j] & (norm > 1e-12)
     cand = cand / np.where(norm > 0, norm, 1)[..., None]

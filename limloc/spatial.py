@@ -90,6 +90,22 @@ def auto_cell_size(lo: np.ndarray, hi: np.ndarray, n: int) -> float:
     return float(np.cbrt(np.prod(ext) / cells))
 
 
+def _stable_key_order(key: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """((N,) int64 np.argsort(key, kind="stable"), key in that order) for (N,) int64 keys >= 0:
+    one sort of key | row bits (a value sort, faster than the stable argsort) where they fit."""
+    n = len(key)
+    ibits = max(1, (n - 1).bit_length())
+    if n == 0 or int(key.max()).bit_length() + ibits > 63:
+        order = np.argsort(key, kind="stable").astype(np.int64)
+        return order, key[order]
+    packed = key << ibits
+    packed |= np.arange(n, dtype=np.int64)
+    packed.sort()
+    ks = packed >> ibits
+    packed &= (1 << ibits) - 1
+    return packed, ks
+
+
 def build_index(xyz: np.ndarray, cell_size: float | None = None) -> CloudIndex:
     """Group the cloud's points by cell.
 
@@ -113,10 +129,20 @@ def build_index(xyz: np.ndarray, cell_size: float | None = None) -> CloudIndex:
     dims = np.floor((hi - lo) / cell_size).astype(np.int64) + 1
     if float(np.prod(dims.astype(np.float64))) >= 2.0**62:
         raise LimlocError(f"cloud index: cell_size {cell_size} is too small for the cloud's extent")
-    ijk = np.minimum(np.floor((xyz - lo) / cell_size).astype(np.int64), dims - 1)
-    key = (ijk[:, 0] * dims[1] + ijk[:, 1]) * dims[2] + ijk[:, 2]
-    order = np.argsort(key, kind="stable").astype(np.int64)
-    ks = key[order]
+    # Column by column (no (N, 3) temporaries): min(floor((x - lo) / cell), dims - 1), row-major.
+    key = None
+    for c in range(3):
+        a = xyz[:, c] - lo[c]
+        a /= cell_size
+        np.floor(a, out=a)
+        k = a.astype(np.int64)
+        np.minimum(k, dims[c] - 1, out=k)
+        if key is None:
+            key = k
+        else:
+            key *= dims[c]
+            key += k
+    order, ks = _stable_key_order(key)
     first = np.flatnonzero(np.r_[True, ks[1:] != ks[:-1]])
     starts = np.r_[first, n].astype(np.int64)
     pts = np.take(xyz, order, axis=0)  # whole rows: several times faster than xyz[order]

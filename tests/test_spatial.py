@@ -167,3 +167,18 @@ def test_remembered_index_is_used_without_a_build(monkeypatch, cloud):
     np.testing.assert_array_equal(got.visible_idx, compute_visibility(xyz, PINHOLE, pose, index=index).visible_idx)
     with pytest.raises(LimlocError, match="another cloud"):
         visibility.remember_index(xyz[:-1], index)
+
+
+def test_stable_key_order_is_the_stable_argsort():
+    """The packed value sort of the index's cell keys orders as a stable argsort (rows ascending
+    within a key), and keys too large to pack go through the argsort itself."""
+    from limloc.spatial import _stable_key_order
+
+    rng = np.random.default_rng(4)
+    for high in (1, 7, 10**6, 2**40, 2**61):
+        key = rng.integers(0, high, 5000).astype(np.int64)
+        order, ks = _stable_key_order(key)
+        want = np.argsort(key, kind="stable")
+        assert order.dtype == np.int64 and np.array_equal(order, want) and np.array_equal(ks, key[want])
+    order, ks = _stable_key_order(np.zeros(0, np.int64))
+    assert order.shape == ks.shape == (0,)
