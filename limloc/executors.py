@@ -492,9 +492,18 @@ class _LocalPool:
                 task.add_done_callback(functools.partial(_settle, [pending[j] for j in run]))
             return pending.pop(i)
 
+        finished = [0]
+
+        def done(i, out):
+            on_done(i, out)
+            finished[0] += 1
+            if finished[0] == len(views):
+                # Nothing more to run: the workers exit while the caller writes the map.
+                self.pool.shutdown(wait=False)
+
         # Tiled: two runs per worker in flight, so a worker that finishes its run takes the next at once.
         window = 2 * AFFINITY_RUN * self.workers if self.tiled else WINDOW_PER_WORKER * self.workers
-        yield from _in_order(len(views), submit, wait_first, window, on_done)
+        yield from _in_order(len(views), submit, wait_first, window, done)
 
     def _ran(self, images: list[int], run) -> None:
         """Where a run of images ran (the worker's pid) and the tiles that worker has decoded."""
