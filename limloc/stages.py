@@ -570,18 +570,27 @@ def frustum_counts(
     h, w = depth.shape
     flat = depth.ravel()
     counts = np.zeros((len(tols), 3), np.int64)
-    # In cache-sized steps (the cull's): these are a few passes over every frustum point.
+    # In cache-sized steps (the cull's): these are a few passes over every frustum point. Every
+    # point reads a pixel (clipped to the image), and those outside or without depth are masked:
+    # no compacted copies.
     for s in range(0, len(frustum.z), CHUNK):
-        cu = np.floor(frustum.u[s:s + CHUNK] + 0.5)
-        cv = np.floor(frustum.v[s:s + CHUNK] + 0.5)
-        inside = np.flatnonzero((cu >= 0) & (cu < w) & (cv >= 0) & (cv < h))
-        ref = np.take(flat, (np.take(cv, inside) * w + np.take(cu, inside)).astype(np.int64)).astype(np.float64)
-        ok = np.flatnonzero((ref > 0) & np.isfinite(ref))
-        inside, ref = np.take(inside, ok) + s, np.take(ref, ok)
-        p = np.take(predicted, inside)
-        err = np.abs(np.take(frustum.z, inside) - ref)
+        cu = frustum.u[s:s + CHUNK] + 0.5
+        np.floor(cu, out=cu)
+        cv = frustum.v[s:s + CHUNK] + 0.5
+        np.floor(cv, out=cv)
+        ok = (cu >= 0) & (cu < w) & (cv >= 0) & (cv < h)
+        np.clip(cu, 0, w - 1, out=cu)
+        np.clip(cv, 0, h - 1, out=cv)
+        cv *= w
+        cv += cu
+        ref = np.take(flat, cv.astype(np.int64)).astype(np.float64)
+        ok &= ref > 0
+        ok &= np.isfinite(ref)
+        p = predicted[s:s + CHUNK] & ok
+        err = np.abs(frustum.z[s:s + CHUNK] - ref)
         for i, (abs_tol, rel_tol) in enumerate(tols):
             t = err <= np.maximum(abs_tol, rel_tol * ref)
+            t &= ok
             tp = int(np.count_nonzero(p & t))
             counts[i] += (tp, int(np.count_nonzero(p)) - tp, int(np.count_nonzero(t)) - tp)
     return [tuple(int(c) for c in row) for row in counts]
