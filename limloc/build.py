@@ -350,6 +350,8 @@ def _build(dataset, views, out, config, progress, overwrite, workers, executor, 
                 # Keep the result without its descriptors: they are in the h5 file now.
                 results.append(_slim(r))
                 bar.update()
+            if runner is not None:
+                runner.close(wait=False)  # every result is in: no need to wait for the workers to exit
         points, used, pok = merge_points(results, xyz, origin=origin)
         spacing_file = spacing if tiled and isinstance(spacing, str) else None  # the build's, not the map's
         colors = cloud.colors(used) if tiled else (cloud.rgb[used] if cloud.rgb is not None else None)

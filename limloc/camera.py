@@ -18,7 +18,6 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 from functools import cached_property
-
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -320,10 +319,10 @@ class Pose:
     @staticmethod
     def from_qvec_wxyz(q_wxyz, t) -> "Pose":
         """From a (4,) quaternion (w, x, y, z), normalised here, and a (3,) translation."""
-        w, x, y, z = (float(v) for v in q_wxyz)
-        q = np.array([x, y, z, w])
         import pycolmap
 
+        w, x, y, z = (float(v) for v in q_wxyz)
+        q = np.array([x, y, z, w])
         R = pycolmap.Rotation3d(q / np.linalg.norm(q)).matrix()
         return Pose(np.asarray(R), np.asarray(t, np.float64))
 

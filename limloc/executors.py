@@ -413,7 +413,7 @@ class _Sequential:
                 on_done(i, out)
                 yield i, out
 
-    def close(self):
+    def close(self, wait: bool = True):
         pass
 
 
@@ -492,18 +492,9 @@ class _LocalPool:
                 task.add_done_callback(functools.partial(_settle, [pending[j] for j in run]))
             return pending.pop(i)
 
-        finished = [0]
-
-        def done(i, out):
-            on_done(i, out)
-            finished[0] += 1
-            if finished[0] == len(views):
-                # Nothing more to run: the workers exit while the caller writes the map.
-                self.pool.shutdown(wait=False)
-
         # Tiled: two runs per worker in flight, so a worker that finishes its run takes the next at once.
         window = 2 * AFFINITY_RUN * self.workers if self.tiled else WINDOW_PER_WORKER * self.workers
-        yield from _in_order(len(views), submit, wait_first, window, done)
+        yield from _in_order(len(views), submit, wait_first, window, on_done)
 
     def _ran(self, images: list[int], run) -> None:
         """Where a run of images ran (the worker's pid) and the tiles that worker has decoded."""
@@ -513,10 +504,15 @@ class _LocalPool:
             self.placed.update(dict.fromkeys(images, worker))
             self.tile_reads[worker] = max(reads, self.tile_reads.get(worker, 0))
 
-    def close(self):
+    def close(self, wait: bool = True):
+        """Stop the workers and remove their files; again, nothing. wait=False (every result is in):
+        the workers wind down on their own while the caller goes on (the join took 0.14 s)."""
+        if getattr(self, "closed", False):
+            return
+        self.closed = True
         try:
             if hasattr(self, "pool"):
-                self.pool.shutdown(wait=True, cancel_futures=True)
+                self.pool.shutdown(wait=wait, cancel_futures=True)
         finally:
             for k in self.env:
                 os.environ.pop(k, None)
@@ -587,6 +583,9 @@ class _DaskPool:
                                 window, done):
             yield i, out[0]
 
-    def close(self):
+    def close(self, wait: bool = True):
         # The client belongs to build_map, which closes it.
+        if getattr(self, "closed", False):
+            return
+        self.closed = True
         self.client.cancel([f for f in self.futures if not f.done()] + [self.cloud])
