@@ -22,7 +22,6 @@ and tolerances.
 
 from __future__ import annotations
 
-import warnings
 from dataclasses import dataclass
 
 import numpy as np
@@ -225,13 +224,12 @@ def lift_keypoints(keypoints: np.ndarray, vimg: VirtualImage, config: LiftConfig
         elif config.edge_mode == "median":
             # The closest pixel on the neighbourhood's median surface (robust to a minority of
             # foreground bleed or leaked background points).
-            with np.errstate(all="ignore"), warnings.catch_warnings():
-                warnings.simplefilter("ignore", RuntimeWarning)
-                # Only the edge rows' medians are used (the others are NaN).
-                zmed = np.full(n, np.nan)
-                edge_rows = np.flatnonzero(is_edge)
-                if edge_rows.size:
-                    zmed[edge_rows] = nanmedians(nd[edge_rows])
+            # Only the edge rows' medians are used (the others are NaN).
+            zmed = np.full(n, np.nan)
+            edge_rows = np.flatnonzero(is_edge)
+            if edge_rows.size:
+                zmed[edge_rows] = nanmedians(nd[edge_rows])
+            with np.errstate(all="ignore"):
                 tolm = np.maximum(config.edge_abs_tol, config.edge_rel_tol * zmed)
                 on_med = np.abs(nd - zmed[:, None]) <= tolm[:, None]
             med_d = np.where(on_med, dist, np.inf)
