@@ -209,7 +209,7 @@ def spacing_sample(xyz: np.ndarray, corner: np.ndarray, total: int, sample: int 
         cell = cell.astype(np.int64)
         h = _mix(_seeded(len(cell), seed), (cell[:, c].view(np.uint64) for c in range(3)))
         rows.append(np.flatnonzero(h < limit) + s)
-    return np.concatenate(rows or [np.zeros(0, np.int64)]).astype(np.int64)
+    return np.concatenate(rows or [np.zeros(0, np.int64)]).astype(np.int64, copy=False)
 
 
 def estimate_spacing(xyz: np.ndarray, sample: int = 20000, seed: int = 0) -> float:
