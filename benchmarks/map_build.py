@@ -10,7 +10,8 @@ removed afterwards), checks that every build of a feature type gives the same ma
 prints a table and writes JSON and Markdown (with each build's time against SIFT's at the same
 worker count). Wall times are on this
 machine and shared CPUs change them: the load average is recorded with them, and the CPU seconds
-of this process and its worker processes (user + system, from getrusage) next to the wall time.
+of the whole machine during the build (/proc/stat; the build's own processes on an idle machine)
+next to the wall time. Every build with local workers starts its own fork server.
 Stage medians come from each build's stats.json (per-image timings); with several workers they
 include the slow-down of sharing the cores. --executors dask runs each worker count > 1 also on a
 dask.distributed LocalCluster of that many single-threaded worker processes (a tile store goes to
@@ -74,9 +75,25 @@ def stage_medians(stats: dict) -> dict[str, float]:
 
 
 def cpu_seconds() -> float:
-    """User + system CPU seconds of this process and its finished children."""
-    own, kids = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
-    return own.ru_utime + own.ru_stime + kids.ru_utime + kids.ru_stime
+    """CPU seconds of every process on the machine (/proc/stat: user, nice, system, irq, softirq),
+    where it has one: the local workers are forked by limloc.executors' fork server, not by this
+    process, so its children's rusage does not hold them; else this process and its finished
+    children (user + system)."""
+    try:
+        with open("/proc/stat") as f:
+            ticks = [int(x) for x in f.readline().split()[1:8]]
+        return (sum(ticks[:3]) + sum(ticks[5:7])) / os.sysconf("SC_CLK_TCK")
+    except (OSError, ValueError, IndexError):
+        own, kids = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+        return own.ru_utime + own.ru_stime + kids.ru_utime + kids.ru_stime
+
+
+def fresh_fork_server() -> None:
+    """Stop the local workers' fork server if one runs, so that the next build with workers starts
+    its own (and pays for its imports) as a command-line build does."""
+    import multiprocessing.forkserver as fs
+
+    fs._forkserver._stop()  # the stdlib's own stop (used by its tests); the server restarts on demand
 
 
 def map_signature(map_dir: Path) -> tuple:
@@ -181,6 +198,7 @@ def main(argv=None) -> int:
                 os.environ[CACHE_ENV] = str(warm)
                 build_map(load_dataset(args.dataset), out, config, progress=False, names=names[:1])
                 shutil.rmtree(out)
+            fresh_fork_server()
             load_before = os.getloadavg()[0]
             t, c = time.perf_counter(), cpu_seconds()
             # A fresh read per build: the cloud's spacing and index are kept per cloud array, and

@@ -32,7 +32,7 @@ import numpy as np
 from .atomic import check_output, write_json_atomic
 from .errors import LimlocError
 from .executors import (EXECUTORS, ResultStore, build_key, check_run_options, checkpoint_dir, connect_dask,
-                        image_key, make_runner, remove_empty_checkpoint)
+                        image_key, make_runner, remove_empty_checkpoint, start_workers)
 from .fates import FATES
 from .features import Features
 from .geometry import local_origin, pose_in_local
@@ -238,6 +238,7 @@ def build_map(
     """
     t0 = time.perf_counter()
     check_run_options(workers, executor, scheduler)
+    start_workers(workers, executor)  # their imports overlap the cloud's loading below
     keep_heap()  # this process runs the images itself (workers=1) and prepares the cloud
     views = list(dataset.references) if names is None else [dataset.reference(n) for n in names]
     if not views:

@@ -3,7 +3,8 @@ cluster, and keeping finished results in a checkpoint so an interrupted build ca
 
 None of it changes the map: :mod:`limloc.build` merges the results in reference order.
 
-* ``workers=N``: N local processes ('spawn'), each memory-mapping the cloud from a ``.npy`` written
+* ``workers=N``: N local processes (forked by a 'forkserver' that imported the stages once, started
+  when the build starts; 'spawn' where there is none), each memory-mapping the cloud from a ``.npy`` written
   once into the map's temporary directory, so the cloud is not sent with every task, and the
   cloud's spatial index, built once by this process while the workers start. Their results come
   back as files in that directory, not through the pool's pipe. Callers of build_map
@@ -195,9 +196,51 @@ def _pack(stages, keep_stages: bool):
 _WORKER: dict = {}
 
 
-# Set for the spawned workers (unless the user set them): N processes already fill the cores, and
+# Set for the local workers (unless the user set them): N processes already fill the cores, and
 # idle BLAS threads spinning in one worker steal the core of the other (measured: 2x per image).
 SINGLE_THREAD_ENV = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
+
+
+# What a local worker imports before its first task (numpy, scipy, OpenCV and the stages: 0.7-1.1 s
+# here): imported once by the fork server, whose forked workers start with them in place, instead
+# of by each spawned worker while the others compete for the same cores.
+WORKER_MODULES = ("cv2", "limloc.executors", "limloc.stages")
+
+
+def worker_context():
+    """The multiprocessing context of the local workers: 'forkserver' (a single-threaded server
+    process that has imported WORKER_MODULES, started with SINGLE_THREAD_ENV), else 'spawn'.
+
+    The server is one per process, lives as long as this process and keeps the environment it
+    started with: its workers see SINGLE_THREAD_ENV as set then, whatever the environment is when
+    a pool starts later."""
+    import multiprocessing
+
+    if "forkserver" not in multiprocessing.get_all_start_methods():
+        return multiprocessing.get_context("spawn")
+    ctx = multiprocessing.get_context("forkserver")
+    ctx.set_forkserver_preload(list(WORKER_MODULES))
+    return ctx
+
+
+def start_workers(workers: int, executor: str = "local") -> None:
+    """Start the local workers' fork server now (workers > 1, local executor) with SINGLE_THREAD_ENV,
+    so that its imports run while this process loads the cloud; a no-op otherwise, where there is
+    no fork server, or when it is running. This process's environment is left as it was."""
+    if workers <= 1 or executor != "local":
+        return
+    ctx = worker_context()
+    if ctx.get_start_method() != "forkserver":
+        return
+    from multiprocessing import forkserver
+
+    unset = [k for k in SINGLE_THREAD_ENV if k not in os.environ]
+    os.environ.update({k: "1" for k in unset})
+    try:
+        forkserver.ensure_running()
+    finally:
+        for k in unset:
+            os.environ.pop(k, None)
 
 
 def _init_worker(cloud_npy: str, config: BuildConfig, with_gt: bool, spacing: float | str | None,
@@ -418,11 +461,11 @@ class _Sequential:
 
 
 class _LocalPool:
-    """Worker processes on this machine ('spawn': no inherited thread pools or locks) that map the
-    cloud from a .npy file instead of receiving it with every task."""
+    """Worker processes on this machine (:func:`worker_context`: forked from a server process that
+    has no thread pools or locks of this one) that map the cloud from a .npy file instead of
+    receiving it with every task."""
 
     def __init__(self, workers, xyz, config, with_gt, spacing, keep_stages, scratch: Path):
-        import multiprocessing
         from concurrent.futures import ProcessPoolExecutor
 
         from .spatial import build_index, save_index
@@ -449,19 +492,27 @@ class _LocalPool:
             # One spatial index for all workers, memory-mapped like the cloud (as compute_visibility
             # would build it lazily in each).
             self.index_dir = scratch / "cloud-index" if len(xyz) >= LAZY_INDEX_MIN_POINTS else None
-        # Workers are spawned on submit and inherit the environment then: keep it until close.
+        # Spawned workers (no fork server) start on submit and inherit the environment then: keep it
+        # until close; a fork server not running yet starts with it.
         self.env = {k: os.environ.get(k) for k in SINGLE_THREAD_ENV if k not in os.environ}
         os.environ.update({k: "1" for k in self.env})
         try:
+            start_workers(workers)
+            ctx = worker_context()
             self.pool = ProcessPoolExecutor(
-                workers, mp_context=multiprocessing.get_context("spawn"), initializer=_init_worker,
+                workers, mp_context=ctx, initializer=_init_worker,
                 initargs=(cloud, config, with_gt, spacing, keep_stages,
                           None if self.index_dir is None else str(self.index_dir), str(self.results)))
-            # Start the workers now: their imports overlap the index build below.
-            for _ in range(workers):
+            # Spawned workers import everything themselves: start them first, their imports overlap
+            # the index build. A fork server forks only once its own imports are done (a start waits
+            # for them): build the index while it finishes, then start the workers.
+            spawned = ctx.get_start_method() == "spawn"
+            for _ in range(workers if spawned else 0):
                 self.pool.submit(os.getpid)
             if self.index_dir is not None:
                 save_index(build_index(xyz), self.index_dir)
+            for _ in range(0 if spawned else workers):
+                self.pool.submit(os.getpid)
         except BaseException:
             self.close()
             raise

@@ -190,13 +190,14 @@ def spacing_summary(config: VirtualImageConfig, spacing, estimated: bool, blocks
            "spacing_mode": config.spacing_mode}
     if isinstance(spacing, (str, os.PathLike)):  # a tiled build's per-point file, read tile by tile
         blocks, n = file_blocks(spacing, blocks_of), blocks_of[-1].stop if blocks_of else 0
+        # By blocks (limloc.blockstats): np.percentile's values without every point's spacing in memory.
+        q = percentiles(blocks, n, [50, 90, 99])
     elif np.ndim(spacing):
         sp = np.asarray(spacing, np.float64)
         blocks, n = array_blocks(sp), len(sp)
+        q = np.percentile(sp, [50, 90, 99]) if n else percentiles(blocks, n, [50, 90, 99])  # in memory already
     else:
         return out
-    # By blocks (limloc.blockstats): np.percentile's values without a copy of every point's spacing.
-    q = percentiles(blocks, n, [50, 90, 99])
     top, raised = -np.inf, 0
     for b in blocks():
         top = max(top, float(b.max()))

@@ -295,6 +295,37 @@ def test_cli_bad_rerun_path_fails_before_any_work(demo_dataset, tmp_path, capsys
     assert sorted(p.name for p in tmp_path.iterdir()) == ["ds"]
 
 
+FORK_SERVER_PROBE = """
+import os, sys, threading
+from concurrent.futures import ProcessPoolExecutor
+from multiprocessing import forkserver
+from limloc import executors
+for k in executors.SINGLE_THREAD_ENV:
+    os.environ.pop(k, None)
+executors.start_workers(2)
+assert not any(k in os.environ for k in executors.SINGLE_THREAD_ENV), "parent environment changed"
+with ProcessPoolExecutor(2, mp_context=executors.worker_context()) as pool:
+    env = [pool.submit(os.getenv, k).result() for k in executors.SINGLE_THREAD_ENV]
+    threads = pool.submit(threading.active_count).result()
+    server = f"/proc/{forkserver._forkserver._forkserver_pid}"
+    with open(f"{server}/maps") as f:
+        maps = f.read()
+    with open(f"{server}/status") as f:
+        server_threads = next(line.split()[1] for line in f if line.startswith("Threads:"))
+print(env, threads, server_threads, "_qhull" in maps, "cv2" in maps)
+"""
+
+
+@pytest.mark.skipif(not Path("/proc/self/maps").exists(), reason="reads the fork server's /proc maps")
+def test_local_workers_fork_from_a_server_that_imported_the_stages():
+    """The workers come from a fork server started with SINGLE_THREAD_ENV (the parent's environment
+    untouched) that has loaded scipy's Qhull and OpenCV before forking, on one thread: each worker
+    starts with them imported and runs one thread."""
+    proc = subprocess.run([sys.executable, "-c", FORK_SERVER_PROBE], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.split() == ["['1',", "'1',", "'1']", "1", "1", "True", "True"]
+
+
 def test_no_dask_import_unless_asked():
     code = ("import sys, limloc.build, limloc.cli\n"
             "limloc.cli.build_parser()\n"

@@ -62,7 +62,7 @@ def test_config_of_an_older_map_reads_as_it_was_built():
     assert BuildConfig.from_dict({}) == BuildConfig()
 
 
-def test_per_point_spacing_is_resolved_once_and_recorded(demo):
+def test_per_point_spacing_is_resolved_once_and_recorded(demo, tmp_path):
     from limloc.stages import resolve_config, spacing_summary
 
     config, spacing, estimated = resolve_config(CONFIG, demo.cloud.xyz)
@@ -74,6 +74,16 @@ def test_per_point_spacing_is_resolved_once_and_recorded(demo):
     assert q["median_m"] <= q["p90_m"] <= q["p99_m"] <= q["max_m"]
     # The demo's cloud is of even density (surface borders aside): no point is raised.
     assert summary["local_spacing"]["raised"] == 0.0 and (spacing == config.virtual_image.spacing).all()
+    # A tiled build's per-point file, read block by block, gives the same figures to the bit.
+    raised = spacing.copy()
+    raised[::7] *= np.linspace(1.0, 3.0, len(raised[::7]))
+    path = tmp_path / "spacing.npy"
+    np.save(path, raised)
+    n = len(raised)
+    from_file = spacing_summary(config.virtual_image, str(path), estimated, [slice(0, n // 3), slice(n // 3, n)])
+    in_memory = spacing_summary(config.virtual_image, raised, estimated)
+    assert from_file == in_memory and in_memory["local_spacing"]["raised"] > 0
+    assert in_memory["local_spacing"]["p90_m"] == np.percentile(raised, 90)
     from limloc.virtual_image import VirtualImageConfig
 
     one = BuildConfig(virtual_image=VirtualImageConfig(spacing_mode="cloud"))
