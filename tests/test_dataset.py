@@ -162,6 +162,28 @@ def test_bad_clouds(tmp_path, points, message):
         load_cloud(path)
 
 
+def test_ply_colours_read_back_as_written(tmp_path):
+    """uint8 colours come back as they are; float ones in [0, 1] are scaled, rounded and clipped."""
+    from limloc.cloud import read_ply
+
+    rng = np.random.default_rng(1)
+    xyz = rng.normal(size=(64, 3))
+    rgb = rng.integers(0, 256, (64, 3)).astype(np.uint8)
+    save_cloud(tmp_path / "c.ply", xyz, rgb)
+    got_xyz, got_rgb = read_ply(tmp_path / "c.ply")
+    np.testing.assert_array_equal(got_xyz, xyz)
+    assert got_rgb.dtype == np.uint8 and got_rgb.flags.c_contiguous
+    np.testing.assert_array_equal(got_rgb, rgb)
+    floats = rng.random((64, 3))
+    header = ("ply\nformat binary_little_endian 1.0\nelement vertex 64\nproperty double x\nproperty double y\n"
+              "property double z\nproperty float red\nproperty float green\nproperty float blue\nend_header\n")
+    rows = np.empty(64, [("xyz", "<f8", 3), ("rgb", "<f4", 3)])
+    rows["xyz"], rows["rgb"] = xyz, floats
+    (tmp_path / "f.ply").write_bytes(header.encode() + rows.tobytes())
+    _, got = read_ply(tmp_path / "f.ply")
+    np.testing.assert_array_equal(got, np.round((floats.astype(np.float32) * 255.0).astype(np.float64)).astype(np.uint8))
+
+
 def test_cloud_formats(tmp_path):
     xyz = np.random.default_rng(0).normal(size=(50, 3))
     save_cloud(tmp_path / "a.ply", xyz)
