@@ -364,10 +364,7 @@ def run_evaluation(dataset_path: str | os.PathLike, out: str | os.PathLike, meth
     """
     from .dataset import load_dataset
 
-    names = parse_features(features if features is not None else [config.features.name])
-    for f in names:
-        require_extractor(replace(config.features, name=f))
-    check_matcher_settings(config, names)
+    names = check_evaluation(config, features)
     if degrade is not None:
         config = replace(config, degrade=degrade)
     methods = list(methods)
@@ -557,6 +554,19 @@ def read_method_run(run_dir: Path, done: dict) -> MethodRun:
     results = [QueryResult.from_json(d) for d in per_query]
     return MethodRun(results, np.asarray(done["t"], float), np.asarray(done["r"], float),
                      np.asarray(done["seconds"], float))
+
+
+def check_evaluation(config: EvalConfig, features=None) -> list[str]:
+    """The run's feature types (:func:`parse_features`; None: config.features.name), after the checks
+    that need no data: each extractor available (a missing learned extra or weight file), each
+    type's matcher possible, the LightGlue settings used by one of them. Raises LimlocError."""
+    names = parse_features(features if features is not None else [config.features.name])
+    for f in names:
+        fcfg = replace(config.features, name=f)
+        require_extractor(fcfg)
+        resolve_matcher(feature_eval_config(config, f).localize.matcher, fcfg)
+    check_matcher_settings(config, names)
+    return names
 
 
 def check_matcher_settings(config: EvalConfig, features) -> None:

@@ -41,26 +41,17 @@ def register(sub) -> None:
 
 
 def run(args) -> int:
-    from dataclasses import replace
-
-    from ..evaluate import (
-        EvalConfig, check_matcher_settings, feature_eval_config, format_markdown, parse_features, run_evaluation,
-    )
-    from ..features import FeatureConfig, require_extractor
-    from ..matching import resolve_matcher
+    from ..evaluate import EvalConfig, check_evaluation, format_markdown, run_evaluation
+    from ..features import FeatureConfig
 
     methods = [m.strip() for m in args.methods.split(",") if m.strip()]
-    features = parse_features(args.features)
     template = FeatureConfig(max_keypoints=args.max_keypoints, **learned_from_args(args))
     config = EvalConfig(max_queries=args.max_queries, reference_every=args.reference_every,
                         rir=rir_config_from_args(args, prefix="rir-"),
                         features=template,
                         localize=query_config_from_args(args))
-    for f in features:  # a missing learned extra, weight file or an impossible matcher fails here, before any work
-        fcfg = replace(template, name=f)
-        require_extractor(fcfg)
-        resolve_matcher(feature_eval_config(config, f).localize.matcher, fcfg)
-    check_matcher_settings(config, features)
+    # A missing learned extra, weight file or an impossible matcher fails here, before a recording opens.
+    features = check_evaluation(config, args.features)
     from ..rerun_log import recording
 
     with recording(args.rerun, args.rerun_serve) as log:
