@@ -211,9 +211,9 @@ def worker_context():
     """The multiprocessing context of the local workers: 'forkserver' (a single-threaded server
     process that has imported WORKER_MODULES, started with SINGLE_THREAD_ENV), else 'spawn'.
 
-    The server is one per process, lives as long as this process and keeps the environment it
-    started with: its workers see SINGLE_THREAD_ENV as set then, whatever the environment is when
-    a pool starts later."""
+    The server is one per process and lives as long as this process. Libraries that read the
+    environment once, when loaded (BLAS thread pools), keep what the server started with; the
+    workers take on the build process's environment when their pool starts (:func:`_init_worker`)."""
     import multiprocessing
 
     if "forkserver" not in multiprocessing.get_all_start_methods():
@@ -244,8 +244,15 @@ def start_workers(workers: int, executor: str = "local") -> None:
 
 
 def _init_worker(cloud_npy: str, config: BuildConfig, with_gt: bool, spacing: float | str | None,
-                 keep_stages: bool, index_dir: str | None = None, results_dir: str | None = None) -> None:
+                 keep_stages: bool, index_dir: str | None = None, results_dir: str | None = None,
+                 environ: dict[str, str] | None = None) -> None:
     import cv2
+
+    if environ is not None:
+        # The build process's environment now (a forked worker has the fork server's, from when it
+        # started), as a spawned worker would inherit it: LIMLOC_* settings, the cache root.
+        os.environ.clear()
+        os.environ.update(environ)
 
     cv2.setNumThreads(1)  # OpenCV's own thread pool, for the same reason as SINGLE_THREAD_ENV
     keep_heap()
@@ -502,7 +509,8 @@ class _LocalPool:
             self.pool = ProcessPoolExecutor(
                 workers, mp_context=ctx, initializer=_init_worker,
                 initargs=(cloud, config, with_gt, spacing, keep_stages,
-                          None if self.index_dir is None else str(self.index_dir), str(self.results)))
+                          None if self.index_dir is None else str(self.index_dir), str(self.results),
+                          dict(os.environ)))
             # Spawned workers import everything themselves: start them first, their imports overlap
             # the index build. A fork server forks only once its own imports are done (a start waits
             # for them): build the index while it finishes, then start the workers.

@@ -326,6 +326,26 @@ def test_local_workers_fork_from_a_server_that_imported_the_stages():
     assert proc.stdout.split() == ["['1',", "'1',", "'1']", "1", "1", "True", "True"]
 
 
+def test_local_workers_see_the_environment_of_the_build_not_of_the_fork_server(demo, tmp_path, monkeypatch):
+    """A variable set after the fork server started (as a later build of the same process would)
+    reaches the workers; the thread settings the server started with stay where the user left none."""
+    from limloc.executors import make_runner
+
+    executors.start_workers(2)
+    monkeypatch.setenv("LIMLOC_PROBE_SETTING", str(tmp_path))
+    for k in executors.SINGLE_THREAD_ENV:
+        monkeypatch.delenv(k, raising=False)
+    scratch = tmp_path / "scratch"
+    scratch.mkdir()
+    runner = make_runner(2, None, 2, (demo.cloud.xyz, CONFIG, False, 0.0125, False), scratch)
+    try:
+        assert runner.pool.submit(os.getenv, "LIMLOC_PROBE_SETTING").result() == str(tmp_path)
+        assert [runner.pool.submit(os.getenv, k).result() for k in executors.SINGLE_THREAD_ENV] == ["1"] * 3
+    finally:
+        runner.close()
+    assert all(k not in os.environ for k in executors.SINGLE_THREAD_ENV)
+
+
 def test_no_dask_import_unless_asked():
     code = ("import sys, limloc.build, limloc.cli\n"
             "limloc.cli.build_parser()\n"
