@@ -238,13 +238,14 @@ def build_map(
     """
     t0 = time.perf_counter()
     check_run_options(workers, executor, scheduler)
-    start_workers(workers, executor)  # their imports overlap the cloud's loading below
     keep_heap()  # this process runs the images itself (workers=1) and prepares the cloud
     views = list(dataset.references) if names is None else [dataset.reference(n) for n in names]
     if not views:
         raise LimlocError(f"{dataset.root}: no reference images to build a map from")
     out = check_output(out_dir, overwrite)
     tiled = read_by_tiles(dataset.cloud_path, {None: "auto", True: "tiles", False: "memory"}[tiled])
+    if len(views) > 1:
+        start_workers(workers, executor)  # their imports overlap the cloud's loading below
     # Connect before loading anything: an unreachable scheduler fails at once.
     client = connect_dask(scheduler) if executor == "dask" else None
     try:
