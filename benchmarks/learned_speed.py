@@ -13,7 +13,9 @@ it was (one torch thread, float32, every retrieved reference matched) to today's
 - match_first: how many best-retrieved references are matched before the first pose;
 - nearest_refs: how many matched references nearest to the first pose give the second;
 - depth/width: LightGlue's early stopping and point pruning at limloc's defaults, at the
-  checkpoints' reference settings, or off (their gain); early stopping at a given depth confidence.
+  checkpoints' reference settings, or off (their gain); early stopping at a given depth confidence;
+- query keypoints: the query's strongest N keypoints against the map's (``query_max_keypoints``;
+  the variants before today's defaults extract the map's count).
 
 Per variant: median matching and total seconds per query (extraction included, at the variant's
 threads), localized count and recall at (5 cm, 5 deg) and (10 cm, 10 deg) against the dataset's
@@ -51,9 +53,9 @@ def variants(learned: bool, cpus: int) -> list[tuple[str, dict]]:
     if not learned:  # nn matching is numpy; torch's threads do not matter
         return [("all 10 (default)", dict(threads=cpus, match_first=0)),
                 ("match_first 3", dict(threads=cpus, match_first=3))]
-    before = dict(threads=1, precision="float32", match_first=0, adaptive="reference")
-    steps = dict(threads=cpus, precision="bfloat16", match_first=3, adaptive="reference")
-    today = dict(threads=cpus, precision="auto", match_first=3, adaptive="default")
+    before = dict(threads=1, precision="float32", match_first=0, adaptive="reference", query_keypoints=0)
+    steps = dict(threads=cpus, precision="bfloat16", match_first=3, adaptive="reference", query_keypoints=0)
+    today = dict(threads=cpus, precision="auto", match_first=3, adaptive="default", query_keypoints=None)
     return [
         ("before: 1 thread, float32, all 10 matched, reference depth/width", before),
         (f"{cpus} threads", {**before, "threads": cpus}),
@@ -73,6 +75,9 @@ def variants(learned: bool, cpus: int) -> list[tuple[str, dict]]:
         ("today's, early stop at depth 0.9", {**today, "depth": 0.9}),
         ("today's, early stop at depth 0.95, match_first 1, nearest_refs 2",
          {**today, "depth": 0.95, "match_first": 1, "nearest_refs": 2}),
+        # The query's strongest keypoints against the map's (a pair's cost follows both counts).
+        ("today's, query keypoints the map's", {**today, "query_keypoints": 0}),
+        *[(f"today's, query keypoints {n}", {**today, "query_keypoints": n}) for n in (512, 768, 1024, 1536)],
     ]
 
 
@@ -91,18 +96,20 @@ def run_variant(lmap, fcfg, queries, images, settings: dict) -> dict:
     if "depth" in settings:
         matcher = replace(matcher, depth_confidence=settings["depth"])
     loc = Localizer(lmap, LocalizeConfig(features=fcfg, matcher=matcher, match_first=settings["match_first"],
-                                         nearest_refs=settings.get("nearest_refs", LocalizeConfig.nearest_refs)))
+                                         nearest_refs=settings.get("nearest_refs", LocalizeConfig.nearest_refs),
+                                         query_max_keypoints=settings.get("query_keypoints", 0)))
     rows, est = [], {}
     for q in queries:
-        res, _ = loc.localize_image(q.name, images[q.name], q.camera, q.pose)
+        res, qf = loc.localize_image(q.name, images[q.name], q.camera, q.pose)
         rows.append({"extract": res.timings["extract"], "matching": res.timings["matching"], "total": res.seconds,
-                     "pairs": len(res.matches)})
+                     "pairs": len(res.matches), "keypoints": len(qf)})
         if res.pose is not None:
             est[q.name] = res.pose
     t, r = pose_errors(est, {q.name: q.pose for q in queries})
     rec = recall(t, r)
     med = {k: float(np.median([x[k] for x in rows])) for k in rows[0]}
-    return {**settings, "median": med, "localized": len(est), "recall_1cm_1deg": rec["1cm_1deg"],
+    return {**settings, "query_max_keypoints": loc.config.query_max_keypoints, "median": med, "localized": len(est),
+            "recall_1cm_1deg": rec["1cm_1deg"],
             "recall_5cm_5deg": rec["5cm_5deg"],
             "recall_10cm_10deg": rec["10cm_10deg"]}
 
@@ -181,8 +188,8 @@ def main(argv=None) -> int:
               "loadavg_start": list(os.getloadavg()), "features": {}}
     lines = ["# Learned features: query loop speed steps", "",
              f"{len(queries)} queries of {ds.root.name}, {cpus} CPUs; medians per query (extraction included).", "",
-             "| features | variant | pairs | extract (s) | matching (s) | total (s) | localized | (1cm,1°) | (5cm,5°) | "
-             "(10cm,10°) |", "|---|---|---|---|---|---|---|---|---|---|"]
+             "| features | variant | query keypoints | pairs | extract (s) | matching (s) | total (s) | localized | "
+             "(1cm,1°) | (5cm,5°) | (10cm,10°) |", "|---|---|---|---|---|---|---|---|---|---|---|"]
     for feats in [f.strip() for f in args.features.split(",") if f.strip()]:
         map_dir = Path(args.eval) / "maps" / f"limloc+{feats}"
         if not map_dir.is_dir():
@@ -199,7 +206,8 @@ def main(argv=None) -> int:
             r["label"] = label
             runs.append(r)
             m = r["median"]
-            lines.append(f"| {feats} | {label} | {m['pairs']:.0f} | {m['extract']:.3f} | {m['matching']:.3f} | "
+            lines.append(f"| {feats} | {label} | {m['keypoints']:.0f} | {m['pairs']:.0f} | {m['extract']:.3f} | "
+                         f"{m['matching']:.3f} | "
                          f"{m['total']:.3f} | {r['localized']}/{len(queries)} | {r['recall_1cm_1deg']:.0f} | {r['recall_5cm_5deg']:.0f} | "
                          f"{r['recall_10cm_10deg']:.0f} |")
             print(lines[-1], flush=True)

@@ -32,7 +32,7 @@ from .camera import Pose, pose_error
 from .errors import LimlocError
 from .features import EXTRACTORS, FeatureConfig, Features, extract_features, require_extractor
 from .matching import GLUE_FEATURES, default_matcher, matcher_adaptive, matcher_precision, resolve_matcher
-from .localize import LocalizationMap, LocalizeConfig, Localizer, QueryResult, write_run
+from .localize import LocalizationMap, LocalizeConfig, Localizer, QueryResult, query_feature_config, write_run
 from .executors import CHECKPOINT_SUFFIX, checkpoint_dir
 from .reduction import RIRConfig, reduce_views, thin_uniformly
 
@@ -440,10 +440,11 @@ def _evaluate(ds, queries, out: Path, state: Checkpoint, methods, names, config,
         # extracted when every run needing them was finished before a resume.
         qfeats, extract_s = {}, {}
         wanted = config.degrade and fname == names[0]
+        query_features = query_feature_config(fcfg.localize)  # the map's extraction, the query's keypoint limit
         if wanted or any(state.get(f"runs/{method_key(m, fname, several)}") is None for m in methods):
             for q in queries:
                 t0 = time.perf_counter()
-                qfeats[q.name] = extract_features(q.load_image(grayscale=True), fcfg.features, what=str(q.image_path))
+                qfeats[q.name] = extract_features(q.load_image(grayscale=True), query_features, what=str(q.image_path))
                 extract_s[q.name] = time.perf_counter() - t0
             log(f"extracted {fname} features of {len(queries)} queries "
                 f"(median {np.median(list(extract_s.values())):.2f} s per image)")
@@ -482,6 +483,7 @@ def _evaluate(ds, queries, out: Path, state: Checkpoint, methods, names, config,
                 "match_precision": matcher_precision(loc.config.matcher),
                 "match_adaptive": matcher_adaptive(loc.config.matcher),
                 "match_first": loc.config.match_first,
+                "query_max_keypoints": loc.config.query_max_keypoints,
                 **summarize(run),
                 "reference_images": analysis["reference_images"],
                 "keypoints_per_image": analysis["keypoints_per_image"],

@@ -36,6 +36,11 @@ FAIL_FEW_MATCHES = "too few 2D-3D matches"
 FAIL_PNP = "PnP failed"
 # References matched first by a learned matcher (LocalizeConfig.match_first=None).
 MATCH_FIRST_LEARNED = 3
+# A query's keypoints when LocalizeConfig.query_max_keypoints is None, by feature type: the map's
+# max_keypoints, capped here. A LightGlue pair's cost grows with the query's keypoints, and the
+# strongest 1,024 of ALIKED and XFeat keep their recall against 2,048-keypoint references (README,
+# learned features); DISK's did not (and its extraction, not matching, dominates its query).
+QUERY_MAX_KEYPOINTS = {"aliked": 1024, "xfeat": 1024}
 
 
 @dataclass(frozen=True)
@@ -63,6 +68,9 @@ class LocalizeConfig:
     confident_inliers: see match_first.
     features: query feature extraction; None takes the map's recorded configuration (its
         stats.json), else the SIFT defaults. A :class:`Localizer` holds the resolved config.
+    query_max_keypoints: keypoints extracted per query image (the strongest). 0 keeps the
+        extraction's own ``max_keypoints`` (the map's); None (the default) caps it at
+        QUERY_MAX_KEYPOINTS for the feature types listed there.
     """
 
     retrieval: str = "vocab"
@@ -78,6 +86,7 @@ class LocalizeConfig:
     features: FeatureConfig | None = None
     match_first: int | None = None
     confident_inliers: int = 100
+    query_max_keypoints: int | None = None
 
     def __post_init__(self):
         if self.retrieval not in RETRIEVAL_MODES:
@@ -91,9 +100,9 @@ class LocalizeConfig:
             raise LimlocError(f"ransac max error must be positive, got {self.ransac_max_error_px}")
         if self.min_correspondences < 4 or self.min_inliers < 4:
             raise LimlocError("min_correspondences and min_inliers must be >= 4 (P3P plus one check)")
-        for k in ("match_first", "confident_inliers"):
+        for k in ("match_first", "confident_inliers", "query_max_keypoints"):
             v = getattr(self, k)
-            if v is None and k == "match_first":
+            if v is None and k in ("match_first", "query_max_keypoints"):
                 continue
             if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 0:
                 raise LimlocError(f"{k} must be an integer >= 0, got {v!r}")
@@ -312,13 +321,24 @@ def nearest_references(pose: Pose, names: list[str], poses: dict[str, Pose], k: 
     return [names[i] for i in order[:k]]
 
 
+def query_feature_config(config: LocalizeConfig, map_features: FeatureConfig | None = None) -> FeatureConfig:
+    """The extraction of query images: ``config.features`` (else ``map_features``, else SIFT's defaults)
+    with ``config.query_max_keypoints`` applied. Idempotent: a resolved config resolves to itself."""
+    features = config.features or map_features or FeatureConfig()
+    n = config.query_max_keypoints
+    if n is None:
+        n = min(features.max_keypoints, QUERY_MAX_KEYPOINTS.get(features.name, features.max_keypoints))
+    return replace(features, max_keypoints=int(n)) if n else features
+
+
 def resolve_config(config: LocalizeConfig, lmap: LocalizationMap) -> LocalizeConfig:
-    """``config`` with concrete query features (the map's when None) and matcher (for that feature type).
+    """``config`` with concrete query features (the map's when None, with the query's keypoint limit)
+    and matcher (for that feature type).
 
     Raises:
         LimlocError: the query extractor differs from the one the map was built with.
     """
-    features = config.features or lmap.feature_config or FeatureConfig()
+    features = query_feature_config(config, lmap.feature_config)
     if lmap.feature_config is not None and features.name != lmap.feature_config.name:
         raise LimlocError(
             f"map features are {lmap.feature_config.name} but queries would use {features.name}: "
@@ -328,7 +348,8 @@ def resolve_config(config: LocalizeConfig, lmap: LocalizationMap) -> LocalizeCon
     match_first = config.match_first
     if match_first is None:
         match_first = MATCH_FIRST_LEARNED if matcher.name in GLUE_FEATURES else 0
-    return replace(config, features=features, matcher=matcher, match_first=match_first)
+    return replace(config, features=features, matcher=matcher, match_first=match_first,
+                   query_max_keypoints=features.max_keypoints)
 
 
 class Localizer:

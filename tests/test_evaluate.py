@@ -1,6 +1,7 @@
 import json
 from pathlib import Path
 
+import h5py
 import numpy as np
 import pytest
 
@@ -194,6 +195,10 @@ def test_localize_cli_on_demo_map(demo_eval, demo_dataset, tmp_path):
     for f in ("features.h5", "matches.h5", "queries_with_intrinsics.txt", "sfm/points3D.bin"):
         assert (tmp_path / "hloc" / f).is_file()
     assert log["match_first"] == 0 and log["match_precision"] is None  # sift: nn, every retrieved pair
+    map_kp = json.loads((Path(map_dir) / "stats.json").read_text())["config"]["features"]["max_keypoints"]
+    assert log["query_max_keypoints"] == map_kp  # sift: the map's extraction
+    with h5py.File(tmp_path / "hloc" / "features.h5", "r") as f:
+        assert max(len(f[q["name"]]["keypoints"]) for q in log["per_query"]) > 200
     # --match-first: the best-ranked reference first; its pose is confident, so at most the nearest
     # references of the second pose are matched besides it.
     rc = cli_main(["localize", map_dir, str(demo_dataset), str(tmp_path / "loc1"), "--max-queries", "2",
@@ -202,9 +207,34 @@ def test_localize_cli_on_demo_map(demo_eval, demo_dataset, tmp_path):
     log1 = json.loads((tmp_path / "loc1" / "log.json").read_text())
     assert log1["match_first"] == 1 and log1["localized"] == 2
     assert all(len(q["matches"]) <= 2 < len(q["retrieved"]) for q in log1["per_query"])
+    # --query-max-keypoints: the queries' strongest 200, no pair matching more.
+    rc = cli_main(["localize", map_dir, str(demo_dataset), str(tmp_path / "loc2"), "--max-queries", "2",
+                   "--query-max-keypoints", "200", "--export-hloc", str(tmp_path / "hloc2"), "--quiet"])
+    assert rc == 0
+    log2 = json.loads((tmp_path / "loc2" / "log.json").read_text())
+    assert log2["query_max_keypoints"] == 200 and log2["localized"] == 2
+    assert all(max(q["matches"].values()) <= 200 for q in log2["per_query"])
+    with h5py.File(tmp_path / "hloc2" / "features.h5", "r") as f:
+        assert all(len(f[q["name"]]["keypoints"]) == 200 for q in log2["per_query"])
     # Bad input: a CLI error, exit code 2.
     assert cli_main(["localize", str(tmp_path / "nomap"), str(demo_dataset), str(tmp_path / "x")]) == 2
     assert cli_main(["localize", map_dir, str(demo_dataset), str(tmp_path / "x"), "--match-first", "-1"]) == 2
+    assert cli_main(["localize", map_dir, str(demo_dataset), str(tmp_path / "x"), "--query-max-keypoints", "-5"]) == 2
+    assert not (tmp_path / "x").exists()
+
+
+def test_evaluate_extracts_queries_at_the_query_keypoint_limit(demo_dataset, tmp_path):
+    """evaluate --query-max-keypoints: the queries' features have that many keypoints (every pair
+    matches at most that many), the map keeps its own, and results.json records both."""
+    out = tmp_path / "ev"
+    assert cli_main(["evaluate", str(demo_dataset), str(out), "--methods", "limloc", "--max-queries", "2",
+                     "--reference-every", "6", "--max-keypoints", "800", "--query-max-keypoints", "150",
+                     "--quiet"]) == 0
+    e = json.loads((out / "results.json").read_text())["methods"]["limloc"]
+    assert e["query_max_keypoints"] == 150 and e["keypoints_per_image"] > 150 and e["localized"] == 2
+    per_query = json.loads((out / "runs" / "limloc" / "log.json").read_text())["per_query"]
+    assert all(0 < max(q["matches"].values()) <= 150 for q in per_query)
+    assert cli_main(["evaluate", str(demo_dataset), str(tmp_path / "x"), "--query-max-keypoints", "-1"]) == 2
     assert not (tmp_path / "x").exists()
 
 

@@ -633,6 +633,10 @@ def test_evaluate_several_feature_types(tmp_path):
         stats = json.loads((out / "maps" / key / "stats.json").read_text())
         assert stats["config"]["features"]["name"] == feat
     assert res["methods"]["limloc+xfeat"]["localized"] == 2
+    from limloc.localize import QUERY_MAX_KEYPOINTS
+
+    assert res["methods"]["limloc+sift"]["query_max_keypoints"] == 1024  # the map's
+    assert res["methods"]["limloc+xfeat"]["query_max_keypoints"] == min(1024, QUERY_MAX_KEYPOINTS["xfeat"])
     assert res["methods"]["limloc+xfeat"]["median_t_m"] < 0.02
     md = (out / "results.md").read_text()
     assert "| limloc+xfeat |" in md and "| image-only+sift |" in md

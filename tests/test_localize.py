@@ -214,6 +214,54 @@ def test_match_first_matches_the_rest_only_when_the_first_pose_is_not_confident(
         LocalizeConfig(confident_inliers=1.5)
 
 
+def test_query_keypoint_limit_resolves_against_the_map_features():
+    """query_max_keypoints: None caps the map's max_keypoints per feature type (QUERY_MAX_KEYPOINTS),
+    0 keeps the map's, a number is the query's; a resolved config resolves to itself."""
+    from dataclasses import replace
+
+    from limloc.localize import QUERY_MAX_KEYPOINTS, query_feature_config
+
+    sift, xfeat = FeatureConfig(max_keypoints=3000), FeatureConfig(name="xfeat", max_keypoints=2048)
+    cap = QUERY_MAX_KEYPOINTS["xfeat"]
+    assert "sift" not in QUERY_MAX_KEYPOINTS and cap < 2048
+    assert query_feature_config(LocalizeConfig(), sift) == sift
+    assert query_feature_config(LocalizeConfig(), xfeat) == replace(xfeat, max_keypoints=cap)
+    assert query_feature_config(LocalizeConfig(), replace(xfeat, max_keypoints=cap // 2)).max_keypoints == cap // 2
+    assert query_feature_config(LocalizeConfig(query_max_keypoints=0), xfeat) == xfeat
+    assert query_feature_config(LocalizeConfig(query_max_keypoints=500), sift) == replace(sift, max_keypoints=500)
+    assert query_feature_config(LocalizeConfig(features=xfeat, query_max_keypoints=4096)).max_keypoints == 4096
+    assert query_feature_config(LocalizeConfig()) == FeatureConfig()  # no map settings: SIFT's defaults
+    for q in (None, 0, 700):  # idempotent: the resolved features resolve to themselves
+        first = query_feature_config(LocalizeConfig(query_max_keypoints=q), xfeat)
+        assert query_feature_config(LocalizeConfig(features=first, query_max_keypoints=q)) == first
+    for bad in (-1, 1.5, True):
+        with pytest.raises(LimlocError, match="query_max_keypoints"):
+            LocalizeConfig(query_max_keypoints=bad)
+
+
+def test_localizer_extracts_the_query_keypoint_limit(scene_map):
+    """A query limited to a few hundred keypoints extracts that many (the strongest of the map's
+    extraction), matches no more than it has, and still localizes; the resolved config records it."""
+    from dataclasses import replace
+
+    scene, lmap = scene_map
+    lmap = replace(lmap, feature_config=FeatureConfig(max_keypoints=1500))
+    gt = look_at([1.25, 1.4, 1.45], [3.0, 2.5, 1.05])
+    img = render(scene, CAM, gt, supersample=1).image
+    base = LocalizeConfig(top_k=3, retrieval_config=RetrievalConfig(num_words=16))
+    full_loc, small_loc = Localizer(lmap, base), Localizer(lmap, replace(base, query_max_keypoints=300))
+    assert full_loc.config.query_max_keypoints == 1500 and small_loc.config.query_max_keypoints == 300
+    assert small_loc.config.features == replace(lmap.feature_config, max_keypoints=300)
+    assert Localizer(lmap, small_loc.config).config == small_loc.config
+    full, full_feats = full_loc.localize_image("q.png", img, CAM)
+    small, small_feats = small_loc.localize_image("q.png", img, CAM)
+    assert len(full_feats) > 300 == len(small_feats)
+    # The strongest 300 of the full extraction.
+    np.testing.assert_array_equal(small_feats.keypoints, full_feats.keypoints[:300])
+    assert max(full.matches.values()) > 300 >= max(small.matches.values())
+    assert small.success and pose_error(small.pose, gt)[0] < 0.01
+
+
 def test_map_round_trip_and_hloc_export(scene_map, tmp_path):
     """Written with mapio, loaded back, localized; hloc's input files have hloc's layout."""
     import h5py

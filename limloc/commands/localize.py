@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from ..localize import MATCH_FIRST_LEARNED, LocalizeConfig
+from ..localize import MATCH_FIRST_LEARNED, QUERY_MAX_KEYPOINTS, LocalizeConfig
 from ..matching import MATCHERS
 from .build_map import add_learned_arguments, learned_from_args
 
@@ -21,6 +21,10 @@ def add_query_arguments(p) -> None:
                    help="match this many best-retrieved references for the first pose and the others only when "
                         f"it has fewer than {DEFAULTS.confident_inliers} inliers (0: all at once; default "
                         f"{MATCH_FIRST_LEARNED} for the learned matchers, 0 for nn)")
+    p.add_argument("--query-max-keypoints", type=int, default=None,
+                   help="keypoints extracted per query image, the strongest (0: the map's max_keypoints; default "
+                        "the map's, at most " + ", ".join(f"{n} for {f}" for f, n in QUERY_MAX_KEYPOINTS.items())
+                        + ")")
     p.add_argument("--ransac-px", type=float, default=DEFAULTS.ransac_max_error_px,
                    help=f"PnP RANSAC threshold in pixels (default {DEFAULTS.ransac_max_error_px:g})")
     p.add_argument("--matcher", choices=MATCHERS, default="auto",
@@ -45,7 +49,7 @@ def query_config_from_args(args, **kw) -> LocalizeConfig:
     from ..matching import MatcherConfig
 
     return LocalizeConfig(top_k=args.top_k, nearest_refs=args.nearest_refs, match_first=args.match_first,
-                          ransac_max_error_px=args.ransac_px,
+                          query_max_keypoints=args.query_max_keypoints, ransac_max_error_px=args.ransac_px,
                           matcher=MatcherConfig(name=args.matcher, precision=args.match_precision,
                                                 depth_confidence=args.depth_confidence,
                                                 width_confidence=args.width_confidence), **kw)
@@ -114,6 +118,7 @@ def _run(args, log) -> int:
     write_run(args.out, run_, {"map": str(args.map), "dataset": str(ds.root), "retrieval": args.retrieval,
                                "top_k": args.top_k, "nearest_refs": args.nearest_refs, "ransac_px": args.ransac_px,
                                "match_first": config.match_first, "features": config.features.name,
+                               "query_max_keypoints": config.query_max_keypoints,
                                "matcher": config.matcher.name, "match_precision": matcher_precision(config.matcher),
                                "match_adaptive": matcher_adaptive(config.matcher)})
     if args.export_hloc:
