@@ -16,6 +16,7 @@ import sys
 from . import __version__, commands
 from .atomic import write_error_message, writing
 from .errors import LimlocError
+from .workers import start_workers
 
 EXIT_BAD_INPUT = 2
 
@@ -32,7 +33,35 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def requested_workers(argv: list[str]) -> int:
+    """The local worker processes a command line asks for: N of ``--workers N`` (or ``--workers=N``),
+    1 without it, with ``--executor dask`` (its workers are the cluster's), with help, or with a value
+    that is no integer (the parser's to report)."""
+    workers = 1
+    for i, arg in enumerate(argv):
+        if arg == "--":
+            break
+        if arg in ("-h", "--help"):
+            return 1
+        key, eq, value = arg.partition("=")
+        if key not in ("--workers", "--executor"):
+            continue
+        if not eq:
+            value = argv[i + 1] if i + 1 < len(argv) else ""
+        if key == "--executor" and value != "local":
+            return 1
+        if key == "--workers":
+            try:
+                workers = int(value)
+            except ValueError:
+                return 1
+    return workers
+
+
 def main(argv: list[str] | None = None) -> int:
+    # A command that runs local workers starts their fork server first: its imports (0.7-1.1 s)
+    # run beside this process's import of the commands (~1 s) instead of after them.
+    start_workers(requested_workers(sys.argv[1:] if argv is None else list(argv)))
     parser = build_parser()
     args = parser.parse_args(argv)
     if not getattr(args, "func", None):

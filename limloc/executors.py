@@ -3,8 +3,9 @@ cluster, and keeping finished results in a checkpoint so an interrupted build ca
 
 None of it changes the map: :mod:`limloc.build` merges the results in reference order.
 
-* ``workers=N``: N local processes (forked by a 'forkserver' that imported the stages once, started
-  when the build starts; 'spawn' where there is none), each memory-mapping the cloud from a ``.npy`` written
+* ``workers=N``: N local processes (forked by a 'forkserver' that imported the stages once,
+  :mod:`limloc.workers`, started by the command line before it imports the commands, else when the
+  build starts; 'spawn' where there is none), each memory-mapping the cloud from a ``.npy`` written
   once into the map's temporary directory, so the cloud is not sent with every task, and the
   cloud's spatial index, built once by this process while the workers start. Their results come
   back as files in that directory, not through the pool's pipe. Callers of build_map
@@ -46,6 +47,7 @@ from .features import FeatureConfig, Features
 from .heap import keep_heap
 from .stages import BuildConfig, ImageResult, run_reference, stage_features
 from .tiled import TiledCloud
+from .workers import SINGLE_THREAD_ENV, WORKER_MODULES, start_workers, worker_context  # noqa: F401  (re-exported)
 
 EXECUTORS = ("local", "dask")
 CHECKPOINT_SUFFIX = ".partial"
@@ -194,53 +196,6 @@ def _pack(stages, keep_stages: bool):
 # Per-process state of a local worker, set once by _init_worker (the cloud and its spatial index
 # are memory-mapped, so all workers share one copy in the page cache).
 _WORKER: dict = {}
-
-
-# Set for the local workers (unless the user set them): N processes already fill the cores, and
-# idle BLAS threads spinning in one worker steal the core of the other (measured: 2x per image).
-SINGLE_THREAD_ENV = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
-
-
-# What a local worker imports before its first task (numpy, scipy, OpenCV and the stages: 0.7-1.1 s
-# here): imported once by the fork server, whose forked workers start with them in place, instead
-# of by each spawned worker while the others compete for the same cores.
-WORKER_MODULES = ("cv2", "limloc.executors", "limloc.stages")
-
-
-def worker_context():
-    """The multiprocessing context of the local workers: 'forkserver' (a single-threaded server
-    process that has imported WORKER_MODULES, started with SINGLE_THREAD_ENV), else 'spawn'.
-
-    The server is one per process and lives as long as this process. Libraries that read the
-    environment once, when loaded (BLAS thread pools), keep what the server started with; the
-    workers take on the build process's environment when their pool starts (:func:`_init_worker`)."""
-    import multiprocessing
-
-    if "forkserver" not in multiprocessing.get_all_start_methods():
-        return multiprocessing.get_context("spawn")
-    ctx = multiprocessing.get_context("forkserver")
-    ctx.set_forkserver_preload(list(WORKER_MODULES))
-    return ctx
-
-
-def start_workers(workers: int, executor: str = "local") -> None:
-    """Start the local workers' fork server now (workers > 1, local executor) with SINGLE_THREAD_ENV,
-    so that its imports run while this process loads the cloud; a no-op otherwise, where there is
-    no fork server, or when it is running. This process's environment is left as it was."""
-    if workers <= 1 or executor != "local":
-        return
-    ctx = worker_context()
-    if ctx.get_start_method() != "forkserver":
-        return
-    from multiprocessing import forkserver
-
-    unset = [k for k in SINGLE_THREAD_ENV if k not in os.environ]
-    os.environ.update({k: "1" for k in unset})
-    try:
-        forkserver.ensure_running()
-    finally:
-        for k in unset:
-            os.environ.pop(k, None)
 
 
 def _init_worker(cloud_npy: str, config: BuildConfig, with_gt: bool, spacing: float | str | None,

@@ -346,6 +346,53 @@ def test_local_workers_see_the_environment_of_the_build_not_of_the_fork_server(d
     assert all(k not in os.environ for k in executors.SINGLE_THREAD_ENV)
 
 
+CLI_EARLY_PROBE = """
+import sys
+from multiprocessing import forkserver
+from limloc import cli
+seen = {}
+build_parser = cli.build_parser
+def probe():
+    # What the command line has done before it imports the commands and the stages.
+    seen["server"] = forkserver._forkserver._forkserver_pid is not None
+    seen["stages"] = "limloc.stages" in sys.modules
+    return build_parser()
+cli.build_parser = probe
+code = cli.main(sys.argv[1:])
+print(seen["server"], seen["stages"], code)
+"""
+
+
+@pytest.mark.parametrize("extra, started", [(["--workers", "2"], True), (["--workers=2"], True),
+                                            ([], False), (["--workers", "1"], False),
+                                            (["--workers", "2", "--executor", "dask"], False)])
+def test_command_line_starts_the_workers_fork_server_before_importing_the_commands(tmp_path, extra, started):
+    """With local workers asked for, the fork server is running before the command line imports the
+    commands (so its imports run beside the command line's); without them, none starts. The command
+    itself then fails as it would (a missing dataset: exit 2)."""
+    args = ["build-map", str(tmp_path / "no-dataset"), str(tmp_path / "map"), "--quiet", *extra]
+    proc = subprocess.run([sys.executable, "-c", CLI_EARLY_PROBE, *args], capture_output=True, text=True,
+                          timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.split() == [str(started), "False", "2"]
+    assert proc.stderr.startswith("error: ") and len(proc.stderr.strip().splitlines()) == 1
+    assert not (tmp_path / "map").exists()
+
+
+@pytest.mark.parametrize("argv, workers", [
+    (["build-map", "D", "M", "--workers", "3"], 3), (["build-map", "D", "M", "--workers=2"], 2),
+    (["refine-poses", "D", "O", "--workers", "2"], 2), (["build-map", "D", "M"], 1),
+    (["build-map", "D", "M", "--workers", "2", "--executor", "dask"], 1),
+    (["build-map", "D", "M", "--executor=local", "--workers", "2"], 2),
+    (["build-map", "D", "M", "--workers", "2", "--help"], 1), (["build-map", "D", "M", "--workers", "two"], 1),
+    (["build-map", "D", "M", "--workers"], 1), (["build-map", "--", "--workers", "2"], 1),
+])
+def test_requested_workers_reads_the_command_line_as_the_parser_will(argv, workers):
+    from limloc.cli import requested_workers
+
+    assert requested_workers(argv) == workers
+
+
 def test_no_dask_import_unless_asked():
     code = ("import sys, limloc.build, limloc.cli\n"
             "limloc.cli.build_parser()\n"
