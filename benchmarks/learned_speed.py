@@ -13,7 +13,8 @@ it was (one torch thread, float32, every retrieved reference matched) to today's
 - match_first: how many best-retrieved references are matched before the first pose;
 - nearest_refs: how many matched references nearest to the first pose give the second;
 - depth/width: LightGlue's early stopping and point pruning at limloc's defaults, at the
-  checkpoints' reference settings, or off (their gain); early stopping at a given depth confidence;
+  checkpoints' reference settings, or off (their gain); early stopping at a given depth confidence
+  and pruning at a given width confidence;
 - query keypoints: the query's strongest N keypoints against the map's (``query_max_keypoints``;
   the variants before today's defaults extract the map's count).
 
@@ -75,6 +76,11 @@ def variants(learned: bool, cpus: int) -> list[tuple[str, dict]]:
         ("today's, early stop at depth 0.9", {**today, "depth": 0.9}),
         ("today's, early stop at depth 0.95, match_first 1, nearest_refs 2",
          {**today, "depth": 0.95, "match_first": 1, "nearest_refs": 2}),
+        # Earlier stopping and more pruning for ALIKED / DISK (defaults 0.9 / 0.99): a pair at 2,048
+        # keypoints each 1.01 -> 0.71 s (ALIKED), 0.95 -> 0.51 s (DISK) at depth 0.8, width 0.95.
+        *[(f"today's, query keypoints {q}, early stop at depth {d}, pruning at width {w}",
+           {**today, "query_keypoints": 0 if q == "the map's" else q, "depth": d, "width": w})
+          for q in ("the map's", 1024) for d, w in ((0.85, 0.99), (0.8, 0.99), (0.8, 0.95))],
         # The query's strongest keypoints against the map's (a pair's cost follows both counts).
         ("today's, query keypoints the map's", {**today, "query_keypoints": 0}),
         *[(f"today's, query keypoints {n}", {**today, "query_keypoints": n}) for n in (512, 768, 1024, 1536)],
@@ -95,6 +101,8 @@ def run_variant(lmap, fcfg, queries, images, settings: dict) -> dict:
         matcher = replace(matcher, **GLUE_REFERENCE[fcfg.name])
     if "depth" in settings:
         matcher = replace(matcher, depth_confidence=settings["depth"])
+    if "width" in settings:
+        matcher = replace(matcher, width_confidence=settings["width"])
     loc = Localizer(lmap, LocalizeConfig(features=fcfg, matcher=matcher, match_first=settings["match_first"],
                                          nearest_refs=settings.get("nearest_refs", LocalizeConfig.nearest_refs),
                                          query_max_keypoints=settings.get("query_keypoints", 0)))
